@@ -1,0 +1,1 @@
+"""Virtual subjects and sensor waveforms for simulation, tests and demos."""
