@@ -1,0 +1,493 @@
+"""Tests of the mixed-sensitivity H∞ design (cardiopace.science.hinf)."""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+import warnings
+from typing import Any
+
+import control
+import numpy as np
+import pytest
+
+from cardiopace.science import hinf
+from cardiopace.science.errors import DesignError, InvalidInputError
+from cardiopace.science.hinf import (
+    THESIS_EQ18,
+    HinfDesign,
+    HinfWeights,
+    design_hinf,
+    is_stable_on,
+    loop_checks,
+)
+from cardiopace.science.presets import MEAN_MODEL, THESIS_MODELS, TS
+
+NYQUIST = math.pi / TS  # rad/s
+
+
+@pytest.fixture(scope="module")
+def mean_design() -> HinfDesign:
+    return design_hinf(MEAN_MODEL, in_process=True)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _stop_worker_after_module() -> Any:
+    yield
+    hinf.shutdown_worker()
+
+
+def _tf(num: Any, den: Any) -> Any:
+    return control.tf(list(num), list(den), TS)
+
+
+def _fr(sys: Any, w: np.ndarray) -> np.ndarray:
+    """Complex frequency response of a SISO system at w (rad/s)."""
+    return np.asarray(control.frequency_response(sys, w).complex).ravel()
+
+
+def _plant(theta: Any) -> Any:
+    a1, a2, b1, b2 = theta
+    return _tf([b1, b2], [1.0, a1, a2])
+
+
+def _weighted_blocks(theta: Any, num: Any, den: Any) -> list[Any]:
+    """[W1 S, W2 K S, W3 T] in discrete time, weights Tustin-sampled (H∞-norm preserving)."""
+    g, k = _plant(theta), _tf(num, den)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        w1, w2, w3 = (
+            control.sample_system(w, TS, "tustin") for w in HinfWeights().transfer_functions()
+        )
+        s = control.feedback(_tf([1.0], [1.0]), g * k)
+        t = control.feedback(g * k, 1)
+        return [w1 * s, w2 * k * s, w3 * t]
+
+
+def _sweep_norm(blocks: list[Any], w: np.ndarray) -> float:
+    mags = np.array([np.abs(_fr(b, w)) for b in blocks])
+    return float(np.max(np.sqrt(np.sum(mags**2, axis=0))))
+
+
+def _freq_grid(lo: float = 1e-8, n: int = 6000) -> np.ndarray:
+    return np.unique(
+        np.concatenate(
+            [
+                np.logspace(math.log10(lo), math.log10(NYQUIST * (1 - 1e-9)), n),
+                np.linspace(1e-6, NYQUIST * (1 - 1e-9), n),
+            ]
+        )
+    )
+
+
+def _step(theta: Any, num: Any, den: Any, n: int = 361) -> np.ndarray:
+    cl = control.feedback(_plant(theta) * _tf(num, den), 1)
+    _, y = control.step_response(cl, np.arange(n) * TS)
+    return np.asarray(y, dtype=float).ravel()
+
+
+# ------------------------------------------------------------------------------------
+# Acceptance on the thesis models
+# ------------------------------------------------------------------------------------
+
+
+def test_mean_model_meets_thesis_specification(mean_design: HinfDesign) -> None:
+    # expected: thesis section "Adaptive H∞ Control Design for Unknown Type of Exercise":
+    # zero steady-state error, zero overshoot, settling <= 200 s; the brief's tolerances:
+    # overshoot <= 1 %, 2 % settling <= 200 s, |e_ss| < 1e-3 of the step (W1 has a
+    # near-integrator, pole -1.5e-6 rad/s, so e_ss is small but not exactly 0).
+    c = mean_design.checks
+    assert c.stable
+    assert c.max_pole_radius < hinf.POLE_RADIUS_LIMIT
+    assert c.overshoot_pct <= 1.0
+    assert c.settling_s <= 200.0
+    assert abs(c.steady_state_error) < 1e-3
+    assert math.isfinite(mean_design.gamma) and mean_design.gamma > 0
+    assert mean_design.gamma_opt <= mean_design.gamma
+    print(
+        f"\nmean model: gamma_opt={mean_design.gamma_opt:.6f} gamma={mean_design.gamma:.6f} "
+        f"order={mean_design.order}\n num={mean_design.num}\n den={mean_design.den}\n {c}"
+    )
+
+
+@pytest.mark.parametrize(
+    "model", THESIS_MODELS, ids=[f"{m.subject}-{m.exercise}-{m.level}" for m in THESIS_MODELS]
+)
+def test_each_table_model_designs_a_stable_tracking_loop(model: Any) -> None:
+    # expected: thesis Table "2nd-order LTI model" (18 rows): each row designed for gives a
+    # stable loop (pole radius < POLE_RADIUS_LIMIT), |e_ss| < 1e-3 of the step (W1's
+    # near-integrator), and a finite 2 % settling time.
+    d = design_hinf(model.theta, in_process=True)
+    c = d.checks
+    assert c.stable
+    assert abs(c.steady_state_error) < 1e-3
+    assert math.isfinite(c.settling_s)
+    assert math.isfinite(d.gamma) and d.gamma > 0
+
+
+def test_worst_case_over_table_models_reported() -> None:
+    # expected: thesis Table "2nd-order LTI model"; figures for the README (no threshold
+    # beyond the per-model test above).
+    rows = [(m, design_hinf(m.theta, in_process=True).checks) for m in THESIS_MODELS]
+    worst_os = max(rows, key=lambda r: r[1].overshoot_pct)
+    worst_st = max(rows, key=lambda r: r[1].settling_s)
+    print(
+        f"\nworst overshoot {worst_os[1].overshoot_pct:.4f} % "
+        f"({worst_os[0].subject} {worst_os[0].exercise} {worst_os[0].level}); "
+        f"worst settling {worst_st[1].settling_s} s "
+        f"({worst_st[0].subject} {worst_st[0].exercise} {worst_st[0].level})"
+    )
+    assert all(c.stable for _, c in rows)
+
+
+# ------------------------------------------------------------------------------------
+# γ: cross-check and independent evaluation
+# ------------------------------------------------------------------------------------
+
+
+def test_gamma_opt_equals_control_mixsyn(mean_design: HinfDesign) -> None:
+    # expected: control.mixsyn (hinfsyn's SB10AD bisection from 1e100) on the
+    # Tustin-mapped mean model gives the same optimal γ as the shortened bisection.
+    ac, bc, cc, dc = hinf._inverse_tustin(*hinf._plant_ss(tuple(MEAN_MODEL)), TS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, _, info = control.mixsyn(control.ss(ac, bc, cc, dc), *HinfWeights().transfer_functions())
+    assert mean_design.gamma_opt == pytest.approx(float(info[0]), rel=1e-6)
+
+
+def test_inverse_tustin_round_trips_the_plant() -> None:
+    # expected: the inverse bilinear map is exact: Tustin of it gives G(z) back.
+    a, b, c, d = hinf._plant_ss(tuple(MEAN_MODEL))
+    ac, bc, cc, dc = hinf._inverse_tustin(a, b, c, d, TS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        back = control.sample_system(control.ss(ac, bc, cc, dc), TS, "tustin")
+    w = np.linspace(1e-4, NYQUIST * 0.999, 50)
+    g0 = _fr(_plant(MEAN_MODEL), w)
+    g1 = _fr(back, w)
+    np.testing.assert_allclose(g1, g0, rtol=1e-9)
+    # and the static gain of the mean model: thesis-facts "HR model", 53.5 bpm/Hz
+    assert control.dcgain(control.ss(ac, bc, cc, dc)) == pytest.approx(53.5, abs=0.05)
+
+
+@pytest.mark.parametrize("backoff", [hinf.DEFAULT_GAMMA_BACKOFF, 0.0])
+def test_weighted_closed_loop_norm_is_bounded_by_gamma(backoff: float) -> None:
+    # expected: independent evaluation of the design's claim ||[W1 S; W2 K S; W3 T]||∞ <= γ
+    # on the final discrete controller and the discrete model (weights Tustin-sampled),
+    # by control.linfnorm and by a dense frequency sweep up to Nyquist; tol 1e-6 relative
+    # (fast-mode residualisation changes the loop only next to Nyquist).
+    d = design_hinf(MEAN_MODEL, in_process=True, gamma_backoff=backoff)
+    blocks = _weighted_blocks(MEAN_MODEL, d.num, d.den)
+    sweep = _sweep_norm(blocks, _freq_grid())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        stacked = control.tf([[b.num[0][0]] for b in blocks], [[b.den[0][0]] for b in blocks], TS)
+        linf = float(control.linfnorm(control.minreal(control.ss(stacked), verbose=False))[0])
+    print(f"\nbackoff={backoff}: gamma={d.gamma:.9f} linfnorm={linf:.9f} sweep={sweep:.9f}")
+    assert sweep <= d.gamma * (1 + 1e-6)
+    assert linf <= d.gamma * (1 + 1e-6)
+    assert linf == pytest.approx(sweep, rel=1e-3)
+
+
+def test_gamma_optimal_variant_has_its_fast_pole_removed() -> None:
+    # expected: thesis-facts "Indirect adaptive mixed-sensitivity H∞ controller": the
+    # γ-optimal solution has a very fast controller pole (seen near -8e5 rad/s); it is
+    # residualised (modes faster than 100/Ts rad/s), keeping the loop stable.
+    d0 = design_hinf(MEAN_MODEL, in_process=True, gamma_backoff=0.0)
+    d1 = design_hinf(MEAN_MODEL, in_process=True)
+    assert len(d0.removed_poles) == 1
+    assert abs(d0.removed_poles[0]) > 1e5
+    assert d0.removed_poles[0].real < 0
+    assert d0.order == d1.order - 1
+    assert d1.removed_poles == ()
+    assert d0.checks.stable
+    assert abs(d0.checks.steady_state_error) < 1e-3
+    # no controller pole is left next to z = -1
+    assert np.min(np.abs(np.roots(d0.den) + 1.0)) > 0.1
+    print(f"\ngamma-optimal variant: removed {d0.removed_poles}; {d0.checks}")
+
+
+def test_residualisation_keeps_dc_gain() -> None:
+    # expected: Skogestad & Postlethwaite §11.3: residualisation preserves the DC gain.
+    rng = np.random.default_rng(1)
+    a = np.diag([-0.1, -0.5, -2e5])
+    a[0, 2] = 3.0
+    b = rng.normal(size=(3, 1))
+    c = rng.normal(size=(1, 3))
+    d = np.zeros((1, 1))
+    ar, br, cr, dr, removed = hinf._residualise_fast(a, b, c, d, 10.0)
+    dc_full = (d - c @ np.linalg.solve(a, b)).item()
+    dc_red = (dr - cr @ np.linalg.solve(ar, br)).item()
+    assert ar.shape == (2, 2)
+    assert removed == (complex(-2e5),)
+    assert dc_red == pytest.approx(dc_full, rel=1e-12)
+
+
+# ------------------------------------------------------------------------------------
+# The thesis's printed controller (Eq. "Eq18")
+# ------------------------------------------------------------------------------------
+
+
+def test_thesis_eq18_controller_compared(mean_design: HinfDesign) -> None:
+    # expected: thesis Eq. "Eq18" as printed. thesis-facts: its denominator at z = 1 is
+    # -0.0002 (rounded coefficients); computed here: a real pole at z = 1.00068 (just
+    # outside the unit circle: as printed the controller itself is unstable), yet the loop
+    # on the mean model (Eq. "Eq17", convention of thesis-facts) is stable.
+    num, den = THESIS_EQ18
+    assert np.polyval(den, 1.0) == pytest.approx(-0.0002, abs=1e-9)
+    k_poles = np.roots(den)
+    r = np.abs(k_poles)
+    assert 1.0 < r.max() < 1.001
+    th = loop_checks(MEAN_MODEL, THESIS_EQ18)
+    ours = mean_design.checks
+    assert th.stable and ours.stable
+    # final value of the printed controller's loop: 1/(1 + G(1) K(1)), K(1) = -5.27
+    g1 = (MEAN_MODEL[2] + MEAN_MODEL[3]) / (1 + MEAN_MODEL[0] + MEAN_MODEL[1])
+    k1 = np.polyval(num, 1.0) / np.polyval(den, 1.0)
+    assert th.steady_state_error == pytest.approx(1 / (1 + g1 * k1), rel=1e-9)
+
+    w_all = np.logspace(-4, math.log10(NYQUIST * 0.999), 400)
+    w_band = w_all[w_all >= 1e-3]  # exclude the near-integrator region (periods > 1.7 h)
+    kc_th = _fr(_tf(num, den), w_all)
+    kc_us = _fr(_tf(mean_design.num, mean_design.den), w_all)
+    k_th, k_us = np.abs(kc_th), np.abs(kc_us)
+    rel = np.abs(k_us / k_th - 1.0)
+    ph_th, ph_us = np.angle(kc_th, deg=True), np.angle(kc_us, deg=True)
+    dph = np.abs((ph_us - ph_th + 180.0) % 360.0 - 180.0)
+    y_th = _step(MEAN_MODEL, num, den)
+    y_us = _step(MEAN_MODEL, mean_design.num, mean_design.den)
+    rms = float(np.sqrt(np.mean((y_th - y_us) ** 2)))
+    rms_first_600s = float(np.sqrt(np.mean((y_th[:61] - y_us[:61]) ** 2)))
+    wn_th = _sweep_norm(_weighted_blocks(MEAN_MODEL, num, den), _freq_grid())
+    wn_th_band = _sweep_norm(_weighted_blocks(MEAN_MODEL, num, den), w_band)
+    print(
+        f"\nEq18 poles {k_poles}, |p| {r}; zeros {np.roots(num)}\n"
+        f"Eq18 loop on mean model: {th}\nours: {ours}\n"
+        f"|K| max rel diff 1e-4..Nyquist: {rel.max():.4g}; 1e-3..Nyquist: "
+        f"{rel[w_all >= 1e-3].max():.4g}; at w=[1e-3, 1e-2, 0.1, 0.3] rad/s ours/thesis = "
+        f"{np.interp([1e-3, 1e-2, 0.1, 0.3], w_all, k_us / k_th)}\n"
+        f"max phase diff 1e-3..Nyquist: {dph[w_all >= 1e-3].max():.1f} deg\n"
+        f"step RMS diff over 3600 s: {rms:.4g}; over 600 s: {rms_first_600s:.4g}\n"
+        f"weighted-CL norm with Eq18: full band {wn_th:.4g}, w >= 1e-3 rad/s {wn_th_band:.4g}"
+    )
+    assert np.isfinite(rel).all() and np.isfinite(rms)
+    # Ours meets the |e_ss| < 1e-3 target; the printed (rounded) Eq18 does not (-3.6e-3).
+    assert abs(ours.steady_state_error) < 1e-3 < abs(th.steady_state_error)
+
+
+# ------------------------------------------------------------------------------------
+# Representation and loop checks API
+# ------------------------------------------------------------------------------------
+
+
+def test_state_space_equals_transfer_function(mean_design: HinfDesign) -> None:
+    # expected: (A, B, C, D) and num/den describe the same K(z) (den monic).
+    d = mean_design
+    assert d.den[0] == 1.0
+    assert len(d.num) == len(d.den) == d.order + 1
+    w = np.linspace(1e-4, NYQUIST * 0.999, 60)
+    k_tf = _fr(_tf(d.num, d.den), w)
+    k_ss = _fr(control.ss(d.A, d.B, d.C, d.D, TS), w)
+    np.testing.assert_allclose(k_ss, k_tf, rtol=1e-8)
+    with pytest.raises(ValueError):
+        d.A[0, 0] = 1.0
+
+
+def test_loop_checks_accepts_design_or_pair(mean_design: HinfDesign) -> None:
+    a = loop_checks(MEAN_MODEL, mean_design)
+    b = loop_checks(MEAN_MODEL, (list(mean_design.num), list(mean_design.den)))
+    assert a == mean_design.checks
+    assert b.max_pole_radius == pytest.approx(a.max_pole_radius, rel=1e-12)
+    assert math.isfinite(a.gain_margin_db) and a.phase_margin_deg > 30.0
+
+
+def test_is_stable_on_other_models(mean_design: HinfDesign) -> None:
+    # expected: thesis Table "2nd-order LTI model": the mean-model design is not stable on
+    # every row; computed: it destabilises S1 rowing 20 /min (b1 < 0, zero at z = 31.9).
+    assert is_stable_on(mean_design, MEAN_MODEL)
+    unstable = [m for m in THESIS_MODELS if not is_stable_on(mean_design, m.theta)]
+    print(f"\nmean design unstable on: {[(m.subject, str(m.exercise), m.level) for m in unstable]}")
+    assert [(m.subject, m.exercise, m.level) for m in unstable] == [("S1", "rowing", 1)]
+    assert not is_stable_on(mean_design, (math.nan, 0.0, 1.0, 1.0))
+
+
+def test_loop_checks_on_unstable_loop_reports_inf() -> None:
+    c = loop_checks(MEAN_MODEL, ([50.0], [1.0]))  # far too much gain
+    assert not c.stable
+    assert c.max_pole_radius > 1
+    assert math.isinf(c.settling_s) and math.isinf(c.overshoot_pct)
+    assert math.isnan(c.steady_state_error)
+
+
+# ------------------------------------------------------------------------------------
+# Errors
+# ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "theta",
+    [
+        (-0.9698, 0.1119, 0.0, 0.0),  # b1 = b2 = 0: no gain
+        (-0.9698, 0.1119, math.nan, -1.4981),  # NaN
+        (-3.0, 5.0, 9.1, -1.5),  # unstable nonsense (poles of radius sqrt(5))
+        (-0.9698, 0.1119, -9.1032, 1.4981),  # negative static gain
+        (-1.5, 0.5, 9.1, -1.5),  # pole at z = 1: infinite static gain
+        (2.0, 1.0, 9.1, -1.5),  # double pole at z = -1
+    ],
+)
+def test_bad_model_raises_design_error(theta: tuple[float, ...]) -> None:
+    with pytest.raises(DesignError):
+        design_hinf(theta, in_process=True)
+
+
+def test_bad_model_raises_design_error_through_worker() -> None:
+    with pytest.raises(DesignError, match="static gain"):
+        design_hinf((-0.9698, 0.1119, 0.0, 0.0))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"ts": 0.0},
+        {"ts": -10.0},
+        {"ts": math.nan},
+        {"theta": (1.0, 2.0, 3.0)},
+        {"theta": "abcd"},
+        {"gamma_backoff": -0.1},
+        {"gamma_backoff": 2.0},
+        {"deadline_s": 0.0},
+        {"weights": "thesis"},
+    ],
+)
+def test_bad_arguments_raise_invalid_input(kwargs: dict[str, Any]) -> None:
+    args: dict[str, Any] = {"theta": MEAN_MODEL, **kwargs}
+    with pytest.raises(InvalidInputError):
+        design_hinf(**args)
+
+
+def test_bad_weights_raise_invalid_input() -> None:
+    with pytest.raises(InvalidInputError, match="stable"):
+        HinfWeights(w1_den=(1.0, -0.1))
+    with pytest.raises(InvalidInputError, match="proper"):
+        HinfWeights(w2_num=(1.0, 0.0, 1.0))
+    with pytest.raises(InvalidInputError):
+        HinfWeights(w3_num=(0.0,))
+
+
+def test_constant_weight_is_built_as_a_system() -> None:
+    # expected: thesis-facts library trap: scalar weights as plain floats raise TypeError
+    # in control 0.10.2; a constant weight given as (c,)/(1,) is built as a system.
+    w = HinfWeights(w3_num=(0.5,), w3_den=(1.0,))
+    d = design_hinf(MEAN_MODEL, weights=w, in_process=True)
+    assert d.checks.stable
+
+
+def test_loop_checks_bad_arguments() -> None:
+    with pytest.raises(InvalidInputError):
+        loop_checks((1.0, 2.0), THESIS_EQ18)
+    with pytest.raises(InvalidInputError):
+        loop_checks((math.nan, 0.0, 1.0, 1.0), THESIS_EQ18)
+    with pytest.raises(InvalidInputError, match="proper"):
+        loop_checks(MEAN_MODEL, ([1.0, 2.0, 3.0], [1.0, 0.5]))
+    with pytest.raises(InvalidInputError):
+        loop_checks(MEAN_MODEL, THESIS_EQ18, ts=0.0)
+
+
+# ------------------------------------------------------------------------------------
+# Worker process and deadline
+# ------------------------------------------------------------------------------------
+
+
+def _pid_gone(pid: int) -> bool:
+    try:
+        os.waitpid(pid, os.WNOHANG)
+    except ChildProcessError:
+        pass  # already reaped: not our child any more
+    else:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_worker_gives_the_in_process_design(mean_design: HinfDesign) -> None:
+    d = design_hinf(MEAN_MODEL)
+    np.testing.assert_allclose(d.num, mean_design.num, rtol=1e-12)
+    np.testing.assert_allclose(d.den, mean_design.den, rtol=1e-12)
+    assert d.checks == mean_design.checks
+    assert not d.A.flags.writeable
+
+
+def test_hanging_synthesis_times_out_and_leaves_nothing_running() -> None:
+    hinf.start_worker()
+    worker = hinf._WORKER
+    assert worker is not None
+    pid = worker.proc.pid
+    req = hinf._Request(
+        theta=tuple(MEAN_MODEL), ts=TS, weights=HinfWeights(), gamma_backoff=0.01, hang_s=60.0
+    )
+    deadline = 0.5
+    threads_before = threading.active_count()
+    t0 = time.perf_counter()
+    with pytest.raises(DesignError, match=r"timed out after 0\.5 s"):
+        hinf._design_via_worker(req, deadline)
+    elapsed = time.perf_counter() - t0
+    assert deadline <= elapsed < deadline + 3.0  # slack: terminate + reap on a busy machine
+    assert hinf._WORKER is None
+    assert worker.proc.poll() is not None
+    assert _pid_gone(pid)
+    assert threading.active_count() == threads_before  # no watchdog thread left behind
+    # the next design starts a fresh worker and succeeds
+    d = design_hinf(MEAN_MODEL)
+    assert d.checks.stable
+    assert hinf._WORKER is not None and hinf._WORKER.proc.pid != pid
+
+
+def test_killed_worker_is_replaced() -> None:
+    hinf.start_worker()
+    worker = hinf._WORKER
+    assert worker is not None
+    worker.proc.kill()
+    worker.proc.wait()
+    assert design_hinf(MEAN_MODEL).checks.stable
+
+
+def test_shutdown_worker_reaps_and_is_idempotent() -> None:
+    hinf.start_worker()
+    worker = hinf._WORKER
+    assert worker is not None
+    pid = worker.proc.pid
+    hinf.shutdown_worker()
+    hinf.shutdown_worker()
+    assert hinf._WORKER is None
+    assert _pid_gone(pid)
+
+
+def test_concurrent_callers_share_the_worker() -> None:
+    results: list[HinfDesign] = []
+    errors: list[BaseException] = []
+
+    def run(theta: Any) -> None:
+        try:
+            results.append(design_hinf(theta))
+        except BaseException as exc:  # collected for the assertion below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(m.theta,)) for m in THESIS_MODELS[:4]]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert not errors
+    assert len(results) == 4 and all(r.checks.stable for r in results)
+
+
+def test_benchmark_design_reports_times() -> None:
+    out = hinf.benchmark_design(5)
+    assert set(out) >= {"n", "startup_ms", "median_ms", "p95_ms"}
+    assert out["n"] == 5 and 0 < out["median_ms"] <= out["p95_ms"] <= out["max_ms"]
+    print(f"\nbenchmark (5 calls, not asserted): {out}")
