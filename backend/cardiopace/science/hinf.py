@@ -35,9 +35,10 @@ Design pipeline (:func:`design_hinf`)
    closed loop is near dead-beat and erratic in γ (measured on the mean model: overshoot
    1.47 % at the optimum, 12.6 % at +0.1 %, 3.9 % at +0.3 %, 0.005 % at +0.5 %, none at
    +1 % to +3 %, where the 2 % settling grows from 50 s to 100 s). Backing off from the
-   optimum is standard practice; 1 % is, to our understanding, the default relative γ
-   tolerance of MATLAB's ``hinfsyn`` (the thesis's tool), whose controllers have no such
-   fast pole. ``gamma_backoff=0`` gives the γ-optimal design.
+   optimum is standard practice (the γ-iteration of the thesis's MATLAB tool also stops
+   at a relative tolerance above the optimum rather than at it); 1 % is the smallest
+   backoff that gave a well-behaved loop on the mean model above. ``gamma_backoff=0``
+   gives the γ-optimal design.
 6. Fast-mode removal: controller modes faster than ``FAST_MODE_FACTOR / ts`` rad/s
    (100/ts: the top 1.3 % of the discrete band below Nyquist after Tustin warping) are
    residualised (singular perturbation in an ordered real Schur basis: ``dx_fast/dt = 0``),

@@ -1,0 +1,472 @@
+"""HR controllers behind one interface: adaptive and fixed H∞, PI, and their shared plumbing.
+
+Every controller answers ``update(hr_meas, er_est, t) -> er_target`` once per control
+tick (Ts = 10 s) after ``reset(context)``. ``hr_meas`` is the measured HR (bpm; NaN when
+missing), ``er_est`` the estimated cadence actually performed (Hz), ``t`` the time from
+the start of the profile (s). The output ER_T (Hz) is always inside the exercise's band.
+
+Linear controllers run in **polynomial form with saturated past outputs**::
+
+    den[0] u[k] = sum_i num[i] e[k-i] - sum_{i>=1} den[i] u_sat[k-i]
+
+where ``u_sat`` is what was actually cued (after the band and the rate limit). When the
+output saturates, the controller's memory is the saturated output, so its integrator does
+not wind up (Åström and Wittenmark, *Computer-Controlled Systems*, 3rd ed., 1997,
+section 9.4: the observer polynomial chosen as z^n). Missing HR (NaN) holds the last
+output and freezes the memory.
+
+**Bumpless transfer** when a new design takes over: the new controller's first output is
+computed from the same histories; the difference to what the old controller would have
+cued is kept as an offset that fades by a factor 0.5 per tick (gone to 1 % in 70 s),
+so the cue never jumps because the controller changed.
+
+References
+----------
+Thesis, section "Indirect Adaptive H∞ Controller" and section "Adaptive H∞ Control Design
+for Unknown Type of Exercise" (the schedule: first design at N = 3, then every 12
+samples; RLS on ER_est and HR_meas every sample). S. Skogestad, "Simple analytic rules for
+model reduction and PID controller tuning", J. Process Control 13 (2003) 291-309 (the
+SIMC rule of the PI baseline).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cardiopace.science._checks import as_1d_finite, check_band, check_positive
+from cardiopace.science.errors import DesignError, InvalidInputError
+from cardiopace.science.hinf import HinfDesign, design_hinf, is_stable_on
+from cardiopace.science.presets import MEAN_MODEL, TS
+from cardiopace.science.rls import RlsConfig, RlsState, hr_regressor, rls_init, rls_update
+
+__all__ = [
+    "AdaptiveHinfController",
+    "ControlContext",
+    "Controller",
+    "FixedHinfController",
+    "PiController",
+    "PolyLaw",
+    "clamp_to_band",
+    "simc_pi_gains",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class ControlContext:
+    """What a controller is told at the start of a profile.
+
+    Attributes
+    ----------
+    band : tuple of float, Hz
+        ER band; ER_T never leaves it.
+    hr_rest : float, bpm
+        Resting HR measured in the rest phase.
+    ts : float, s
+        Control period.
+    target : callable or None
+        ``target(t) -> HR_T`` (bpm) for any ``t`` (s from the profile start). Controllers
+        that use preview call it for future times; causal ones only for ``t`` now.
+    max_step_hz : float or None, Hz
+        Largest change of ER_T per tick (None: no limit).
+    theta0 : tuple of 4 float
+        Model to start from (the thesis mean model by default).
+    """
+
+    band: tuple[float, float]
+    hr_rest: float
+    ts: float = TS
+    target: Callable[[float], float] | None = None
+    max_step_hz: float | None = None
+    theta0: tuple[float, float, float, float] = MEAN_MODEL
+
+    def __post_init__(self) -> None:
+        check_band(self.band, "band")
+        check_positive(self.hr_rest, "hr_rest", unit="bpm")
+        check_positive(self.ts, "ts", unit="s")
+        if self.max_step_hz is not None:
+            check_positive(self.max_step_hz, "max_step_hz", unit="Hz")
+
+    def hr_target(self, t: float) -> float:
+        """HR_T at ``t`` (bpm)."""
+        if self.target is None:
+            raise InvalidInputError("this controller needs context.target (the HR profile)")
+        return float(self.target(t))
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """The controller interface of the closed loop and of the session runtime."""
+
+    name: str
+
+    def reset(self, context: ControlContext) -> None: ...
+
+    def update(self, hr_meas: float, er_est: float, t: float) -> float: ...
+
+
+def clamp_to_band(
+    u: float, band: tuple[float, float], previous: float | None, max_step: float | None
+) -> float:
+    """Saturate ``u`` to the band, then limit its change from ``previous``.
+
+    The result is always inside the band (the rate limit never pushes it out: the band
+    is applied last).
+    """
+    lo, hi = band
+    v = min(max(u, lo), hi)
+    if max_step is not None and previous is not None and math.isfinite(previous):
+        v = min(max(v, previous - max_step), previous + max_step)
+        v = min(max(v, lo), hi)
+    return v
+
+
+_HANUS_MAX_ZERO = 0.95
+
+
+@dataclass(slots=True)
+class PolyLaw:
+    """A discrete linear control law ``den(z) u = num(z) e`` with saturated-output memory.
+
+    Parameters
+    ----------
+    num, den : array_like
+        Coefficients in powers of ``z`` (highest first), ``len(num) <= len(den)``,
+        ``den[0] != 0``.
+    """
+
+    num: NDArray[np.float64]
+    den: NDArray[np.float64]
+    _e: list[float] = field(default_factory=list)  # e[k-1], e[k-2], ... (most recent first)
+    _u: list[float] = field(default_factory=list)  # u_sat[k-1], u_sat[k-2], ...
+    _hanus: bool = False
+
+    def __post_init__(self) -> None:
+        num = as_1d_finite(self.num, "num", min_len=1)
+        den = as_1d_finite(self.den, "den", min_len=1)
+        if num.size > den.size:
+            raise InvalidInputError(f"the law must be proper: len(num)={num.size} > {den.size}")
+        if den[0] == 0:
+            raise InvalidInputError("den[0] must not be 0")
+        # pad num so that both describe the same powers of z, and make den monic
+        self.num = np.concatenate([np.zeros(den.size - num.size), num]) / den[0]
+        self.den = den / den[0]
+        zeros = np.roots(self.num) if self.num[0] != 0 and self.num.size > 1 else np.array([])
+        self._hanus = bool(self.num[0] != 0 and np.all(np.abs(zeros) < _HANUS_MAX_ZERO))
+        self.seed([], [])
+
+    @property
+    def order(self) -> int:
+        """Number of past samples the law remembers."""
+        return int(self.den.size - 1)
+
+    def seed(self, e_hist: ArrayLike, u_hist: ArrayLike) -> None:
+        """Set the past errors and applied outputs (most recent first); missing ones are 0."""
+        n = self.order
+        e = [float(x) for x in np.asarray(e_hist, dtype=np.float64).ravel()][:n]
+        u = [float(x) for x in np.asarray(u_hist, dtype=np.float64).ravel()][:n]
+        self._e = e + [0.0] * (n - len(e))
+        self._u = u + [0.0] * (n - len(u))
+
+    def propose(self, e: float) -> float:
+        """Output for error ``e`` now, without committing it."""
+        acc = float(self.num[0]) * e
+        for i in range(self.order):
+            acc += float(self.num[i + 1]) * self._e[i] - float(self.den[i + 1]) * self._u[i]
+        return acc
+
+    @property
+    def conditioned(self) -> bool:
+        """True when saturation is handled by Hanus conditioning (see :meth:`commit`)."""
+        return self._hanus
+
+    def commit(self, e: float, u_applied: float) -> None:
+        """Record the error and the output actually applied (saturated).
+
+        When the law's zeros lie well inside the unit circle (radius < 0.95, as for a PI),
+        the stored error is the *realisable* one, the error that would have produced the
+        applied output (Hanus, Kinnaert and Henrotte, Automatica 23 (1987) 729-739): the
+        memory then stays consistent with what the plant received, and a large error
+        during saturation does not kick the output when the target returns. Otherwise
+        (the H∞ laws have a Tustin zero at z = -1, which would make the conditioned
+        memory oscillate) only the saturated output is remembered.
+        """
+        if not self.order:
+            return
+        if self._hanus:
+            e = e + (u_applied - self.propose(e)) / float(self.num[0])
+        self._e = [e, *self._e[:-1]]
+        self._u = [u_applied, *self._u[:-1]]
+
+    def history(self) -> tuple[list[float], list[float]]:
+        """Past errors and applied outputs, most recent first."""
+        return list(self._e), list(self._u)
+
+
+def simc_pi_gains(
+    theta: tuple[float, float, float, float] = MEAN_MODEL, ts: float = TS, tau_c: float = 40.0
+) -> tuple[float, float]:
+    """PI gains ``(kp, ki per tick)`` by the SIMC rule on a first-order-plus-delay fit.
+
+    The ARX(2,2) model is reduced by Skogestad's half rule: the dominant pole gives the
+    time constant ``tau = -ts / ln(p1)``, the faster pole's time constant is added to the
+    effective delay, with the half sample of the zero-order hold. Then
+    ``Kc = tau / (K (tau_c + theta))`` and ``tau_I = min(tau, 4 (tau_c + theta))``.
+
+    ``tau_c`` = 40 s aims at a closed-loop time constant that settles (4 tau_c) well within
+    the thesis's 200 s.
+    """
+    a1, a2, b1, b2 = theta
+    poles = np.sort(np.abs(np.roots([1.0, a1, a2])))[::-1]
+    if not (0 < poles[0] < 1) or (poles.size > 1 and not (0 <= poles[1] < 1)):
+        raise DesignError(f"SIMC needs a stable model with positive real poles, got {poles}")
+    gain = (b1 + b2) / (1.0 + a1 + a2)
+    if gain <= 0:
+        raise DesignError(f"SIMC needs a positive static gain, got {gain:.3g} bpm/Hz")
+    tau = -ts / math.log(poles[0])
+    tau2 = -ts / math.log(poles[1]) if poles[1] > 0 else 0.0
+    delay = 0.5 * ts + tau2
+    kc = tau / (gain * (tau_c + delay))
+    tau_i = min(tau, 4.0 * (tau_c + delay))
+    return kc, kc * ts / tau_i
+
+
+class _LinearController:
+    """Shared plumbing: error from HR_T, saturation, rate limit, missing data, transfer."""
+
+    name = "linear"
+
+    def __init__(self) -> None:
+        self._ctx: ControlContext | None = None
+        self._law: PolyLaw | None = None
+        self._u_prev: float | None = None
+        self._offset = 0.0
+
+    @property
+    def context(self) -> ControlContext:
+        if self._ctx is None:
+            raise InvalidInputError(f"{self.name}: call reset(context) before update()")
+        return self._ctx
+
+    def _error(self, hr_meas: float, t: float) -> float:
+        return self.context.hr_target(t) - hr_meas
+
+    def _apply(self, hr_meas: float, t: float) -> float:
+        ctx = self.context
+        law = self._law
+        assert law is not None
+        if not math.isfinite(hr_meas):
+            # missing data: never speed up; hold, capped at the band's middle, and freeze
+            # the memory (the safety supervisor of the service adds its own fallback)
+            mid = 0.5 * (ctx.band[0] + ctx.band[1])
+            held = min(self._u_prev, mid) if self._u_prev is not None else ctx.band[0]
+            self._u_prev = held
+            return held
+        e = self._error(hr_meas, t)
+        raw = law.propose(e) - self._offset
+        u = clamp_to_band(raw, ctx.band, self._u_prev, ctx.max_step_hz)
+        law.commit(e, u + self._offset)
+        self._offset *= 0.5
+        if abs(self._offset) < 1e-9:
+            self._offset = 0.0
+        self._u_prev = u
+        return u
+
+    def _switch_law(self, law: PolyLaw, hr_meas: float, t: float) -> None:
+        """Install ``law`` with bumpless transfer (see the module docstring)."""
+        old = self._law
+        if old is not None:
+            e_hist, u_hist = old.history()
+            law.seed(e_hist, u_hist)
+            if math.isfinite(hr_meas):
+                e = self._error(hr_meas, t)
+                self._offset += law.propose(e) - old.propose(e)
+        self._law = law
+
+
+class PiController(_LinearController):
+    """PI with anti-windup, tuned on the mean model by SIMC (the literature's baseline)."""
+
+    name = "pi"
+
+    def __init__(self, kp: float | None = None, ki: float | None = None) -> None:
+        super().__init__()
+        gains = simc_pi_gains() if kp is None or ki is None else (kp, ki)
+        self.kp, self.ki = gains
+
+    def reset(self, context: ControlContext) -> None:
+        self._ctx = context
+        # u[k] = u[k-1] + (kp + ki) e[k] - kp e[k-1]: PI in velocity (polynomial) form
+        self._law = PolyLaw(np.array([self.kp + self.ki, -self.kp]), np.array([1.0, -1.0]))
+        self._u_prev = None
+        self._offset = 0.0
+
+    def update(self, hr_meas: float, er_est: float, t: float) -> float:
+        return self._apply(hr_meas, t)
+
+
+def _law_from_design(d: HinfDesign) -> PolyLaw:
+    return PolyLaw(np.asarray(d.num, dtype=np.float64), np.asarray(d.den, dtype=np.float64))
+
+
+class FixedHinfController(_LinearController):
+    """The mean-model mixed-sensitivity H∞ design, never redesigned."""
+
+    name = "fixed-hinf"
+
+    def __init__(self, design: HinfDesign | None = None, *, deadline_s: float = 5.0) -> None:
+        super().__init__()
+        self._design = design
+        self._deadline = deadline_s
+
+    def reset(self, context: ControlContext) -> None:
+        self._ctx = context
+        if self._design is None or self._design.theta != tuple(context.theta0):
+            self._design = design_hinf(context.theta0, ts=context.ts, deadline_s=self._deadline)
+        self._law = _law_from_design(self._design)
+        self._u_prev = None
+        self._offset = 0.0
+
+    def update(self, hr_meas: float, er_est: float, t: float) -> float:
+        return self._apply(hr_meas, t)
+
+
+@dataclass(frozen=True, slots=True)
+class DesignEvent:
+    """A redesign attempt of the adaptive controller.
+
+    Attributes
+    ----------
+    tick : int
+    t : float, s
+    theta : tuple of 4 float
+        Model the design was made on.
+    accepted : bool
+    reason : str
+        Empty when accepted; else why it was rejected.
+    gamma : float
+        NaN when rejected.
+    """
+
+    tick: int
+    t: float
+    theta: tuple[float, float, float, float]
+    accepted: bool
+    reason: str
+    gamma: float
+
+
+DesignFn = Callable[[tuple[float, float, float, float], float, float], HinfDesign]
+
+
+def _default_design(
+    theta: tuple[float, float, float, float], ts: float, deadline: float
+) -> HinfDesign:
+    return design_hinf(theta, ts=ts, deadline_s=deadline)
+
+
+class AdaptiveHinfController(_LinearController):
+    """The thesis's indirect adaptive mixed-sensitivity H∞ controller.
+
+    RLS (Kalman filter, thesis initialisation) on ΔHR_meas and ER_est every tick; the
+    first design from the mean model at reset, a redesign on the current estimate at tick
+    ``first`` (3) and then every ``every`` (12) ticks. A redesign that raises, times out
+    (``deadline_s``), or is not stable on the current estimate is rejected and counted:
+    the last good controller stays in charge. A new design takes over bumplessly.
+
+    Parameters
+    ----------
+    first, every : int
+        Schedule (ticks).
+    deadline_s : float, s
+        Per-design deadline.
+    rls_config : RlsConfig, optional
+    design_fn : callable, optional
+        ``design_fn(theta, ts, deadline_s) -> HinfDesign``; tests inject failing ones.
+    """
+
+    name = "adaptive-hinf"
+
+    def __init__(
+        self,
+        *,
+        first: int = 3,
+        every: int = 12,
+        deadline_s: float = 2.0,
+        rls_config: RlsConfig | None = None,
+        design_fn: DesignFn | None = None,
+    ) -> None:
+        super().__init__()
+        if first < 1 or every < 1:
+            raise InvalidInputError(f"first and every must be >= 1, got {first}, {every}")
+        self.first, self.every = first, every
+        self.deadline_s = deadline_s
+        self.rls_config = rls_config
+        self._design_fn: DesignFn = design_fn or _default_design
+        self.rls: RlsState = rls_init()
+        self.events: list[DesignEvent] = []
+        self.design: HinfDesign | None = None
+        self._tick = 0
+        self._y_hist = [0.0, 0.0]
+        self._u_hist = [0.0, 0.0]
+
+    @property
+    def rejected_designs(self) -> int:
+        """Redesigns rejected so far."""
+        return sum(1 for ev in self.events if not ev.accepted)
+
+    @property
+    def theta(self) -> tuple[float, float, float, float]:
+        """Current RLS estimate ``(a1, a2, b1, b2)``."""
+        th = self.rls.theta
+        return float(th[0]), float(th[1]), float(th[2]), float(th[3])
+
+    def reset(self, context: ControlContext) -> None:
+        self._ctx = context
+        self.rls = rls_init(context.theta0)
+        self.events = []
+        self._tick = 0
+        self._y_hist = [0.0, 0.0]
+        self._u_hist = [0.0, 0.0]
+        self.design = self._design_fn(context.theta0, context.ts, self.deadline_s)
+        self._law = _law_from_design(self.design)
+        self._u_prev = None
+        self._offset = 0.0
+
+    def _due(self) -> bool:
+        k = self._tick
+        return k == self.first or (k > self.first and (k - self.first) % self.every == 0)
+
+    def _try_redesign(self, hr_meas: float, t: float) -> None:
+        theta = self.theta
+        try:
+            d = self._design_fn(theta, self.context.ts, self.deadline_s)
+            if not is_stable_on(d, theta):
+                raise DesignError("the design is not stable on the current estimate")
+        except DesignError as exc:
+            self.events.append(DesignEvent(self._tick, t, theta, False, str(exc), math.nan))
+            return
+        self.events.append(DesignEvent(self._tick, t, theta, True, "", float(d.gamma)))
+        self.design = d
+        self._switch_law(_law_from_design(d), hr_meas, t)
+
+    def update(self, hr_meas: float, er_est: float, t: float) -> float:
+        ctx = self.context
+        if math.isfinite(hr_meas) and math.isfinite(er_est):
+            # er_est at tick k is the cadence performed over the last period, u[k-1]
+            self._u_hist = [er_est, self._u_hist[0]]
+            y = hr_meas - ctx.hr_rest
+            phi = hr_regressor(
+                (self._y_hist[0], self._y_hist[1]), (self._u_hist[0], self._u_hist[1])
+            )
+            self.rls = rls_update(self.rls, phi, y, self.rls_config).state
+            self._y_hist = [y, self._y_hist[0]]
+        self._tick += 1
+        if self._due():
+            self._try_redesign(hr_meas, t)
+        return self._apply(hr_meas, t)

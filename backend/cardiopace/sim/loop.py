@@ -1,0 +1,229 @@
+"""The closed-loop runner: a virtual subject, a controller, a profile.
+
+Timing (the benchmark's convention, ``thesis-facts.md``): a rest phase of ``rest_s`` at
+ER = 0 (HR_rest is the mean of its measured samples, as the service measures it); then at
+each tick ``k = 0 .. N-1`` (``t = k ts`` from the profile start) the controller sees the
+HR measured at ``t`` and the cadence estimated over the last period, returns ER_T, the
+subject performs it for ``ts`` seconds, and the HR at ``t + ts`` is scored against
+HR_T(t). RMSE is always scored on the plant's true HR.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cardiopace.science._checks import check_band, check_positive
+from cardiopace.science.controllers import ControlContext, Controller
+from cardiopace.science.cues import Cue, has_cue
+from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.metrics import d_er_rms, e_rms, er_correlation
+from cardiopace.science.presets import TS
+from cardiopace.science.profile import THESIS_PROFILE, THESIS_REST_S, HrProfile
+from cardiopace.sim.subjects import Plant
+
+__all__ = ["LoopResult", "profile_overshoot_pct", "run_closed_loop"]
+
+
+@dataclass(frozen=True, slots=True)
+class LoopResult:
+    """Time series and metrics of one closed-loop run.
+
+    Series (one value per tick, ``N`` ticks): ``t`` (s from the profile start),
+    ``hr_true`` and ``hr_meas`` (bpm, at ``t + ts``), ``hr_target`` (HR_T(t)), ``er_target``
+    (ER_T cued at ``t``), ``er_applied`` (mean cadence performed over the period),
+    ``er_est`` (its estimate), ``theta`` (N x 4, the controller's model estimate, NaN if it
+    has none), ``redesign`` (bool: a new design took over at this tick), ``cue``.
+    """
+
+    t: NDArray[np.float64]
+    hr_true: NDArray[np.float64]
+    hr_meas: NDArray[np.float64]
+    hr_target: NDArray[np.float64]
+    er_target: NDArray[np.float64]
+    er_applied: NDArray[np.float64]
+    er_est: NDArray[np.float64]
+    theta: NDArray[np.float64]
+    redesign: NDArray[np.bool_]
+    cue: tuple[str, ...]
+    hr_rest: float
+    rmse_bpm: float
+    overshoot_pct: float
+    d_er_rms: float
+    r_er: float
+    er_min_hz: float
+    er_max_hz: float
+    rejected_designs: int
+    wall_s: float
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The metrics as a JSON-ready dict (NaN as None)."""
+
+        def f(x: float) -> float | None:
+            return x if math.isfinite(x) else None
+
+        return {
+            "rmse_bpm": f(self.rmse_bpm),
+            "overshoot_pct": f(self.overshoot_pct),
+            "d_er_rms": f(self.d_er_rms),
+            "r_er": f(self.r_er),
+            "er_min_hz": f(self.er_min_hz),
+            "er_max_hz": f(self.er_max_hz),
+            "rejected_designs": self.rejected_designs,
+            "wall_s": self.wall_s,
+            "hr_rest": self.hr_rest,
+        }
+
+    def series(self) -> dict[str, list[Any]]:
+        """The time series as JSON-ready lists."""
+        return {
+            "t": self.t.tolist(),
+            "hr_true": self.hr_true.tolist(),
+            "hr_meas": self.hr_meas.tolist(),
+            "hr_target": self.hr_target.tolist(),
+            "er_target": self.er_target.tolist(),
+            "er_applied": self.er_applied.tolist(),
+            "er_est": self.er_est.tolist(),
+            "theta": [[None if math.isnan(v) else v for v in row] for row in self.theta.tolist()],
+            "redesign": self.redesign.tolist(),
+            "cue": list(self.cue),
+        }
+
+
+def profile_overshoot_pct(hr: NDArray[np.float64], hr_target: NDArray[np.float64]) -> float:
+    """Largest excursion past a segment's target, in % of that target.
+
+    For a rising target it is how far HR goes above it, for a falling one how far below
+    (an undershoot), over the segment that follows each change of target. The percentage
+    is of the target HR, as the thesis reports it ("an overshoot of 1.6 %" at 115 bpm,
+    "an undershoot of 3 %" in recovery; section "Simulation Study"); a percentage of the
+    step would make ±1 bpm of ripple at 115 bpm a 7 % "overshoot".
+    """
+    worst = 0.0
+    edges = [0, *[i for i in range(1, hr_target.size) if hr_target[i] != hr_target[i - 1]]]
+    edges.append(hr_target.size)
+    prev = -math.inf
+    for a, b in itertools.pairwise(edges):
+        tgt = float(hr_target[a])
+        seg = hr[a:b]
+        seg = seg[np.isfinite(seg)]
+        if seg.size:
+            excess = float(np.max(seg) - tgt) if tgt >= prev else float(tgt - np.min(seg))
+            worst = max(worst, excess / tgt * 100.0)
+        prev = tgt
+    return worst
+
+
+def run_closed_loop(
+    plant: Plant,
+    controller: Controller,
+    profile: HrProfile = THESIS_PROFILE,
+    band: tuple[float, float] = (0.36, 1.4),
+    ts: float = TS,
+    rest_s: float = THESIS_REST_S,
+    *,
+    seed: int | None = None,
+    max_step_hz: float | None = None,
+    dead_band: float | None = None,
+) -> LoopResult:
+    """Run ``controller`` on ``plant`` through ``rest_s`` of rest and ``profile``.
+
+    Parameters
+    ----------
+    plant : Plant
+        May be wrapped in :class:`cardiopace.sim.human.HumanActuation` (then the cadence
+        performed and its estimate come from the human model; otherwise the subject
+        performs ER_T exactly and ER_est = ER_T, the thesis's assumption).
+    controller : Controller
+    profile : HrProfile
+    band : tuple of float, Hz
+    ts : float, s
+    rest_s : float, s
+        >= 2 ts (HR_rest needs samples).
+    seed : int, optional
+        Passed to ``plant.reset``.
+    max_step_hz : float, optional
+        Rate limit of ER_T per tick, passed to the controller.
+    dead_band : float, optional
+        HAS dead band (default: :data:`cardiopace.science.cues.HAS_DEAD_BAND`).
+    """
+    lo, hi = check_band(band, "band")
+    check_positive(ts, "ts", unit="s")
+    if not (math.isfinite(rest_s) and rest_s >= 2 * ts):
+        raise InvalidInputError(f"rest_s must be >= 2 ts = {2 * ts} s, got {rest_s}")
+    n = round(profile.duration_s / ts)
+    n_rest = round(rest_s / ts)
+    start = time.perf_counter()
+
+    hr = plant.reset(seed)
+    rest = []
+    for _ in range(n_rest):
+        hr = plant.step(0.0, ts)
+        rest.append(hr)
+    hr_rest = float(np.mean(rest))
+    ctx = ControlContext((lo, hi), hr_rest, ts, target=profile.target, max_step_hz=max_step_hz)
+    controller.reset(ctx)
+
+    t = np.arange(n, dtype=np.float64) * ts
+    out = {k: np.full(n, np.nan) for k in ("hr_true", "hr_meas", "er_t", "er_a", "er_e")}
+    thetas = np.full((n, 4), np.nan)
+    redesign = np.zeros(n, dtype=bool)
+    cues: list[str] = []
+    er_est = 0.0
+    cue: Cue | None = None
+    n_events = 0
+    for k in range(n):
+        u = controller.update(hr, er_est, float(t[k]))
+        if not (lo <= u <= hi):
+            raise InvalidInputError(f"{controller.name} cued ER_T = {u} Hz outside {band}")
+        hr = plant.step(u, ts)
+        er_applied = float(getattr(plant, "er_true", u))
+        er_est = float(getattr(plant, "er_est", u))
+        out["hr_meas"][k] = hr
+        out["hr_true"][k] = float(getattr(plant, "true_hr", hr))
+        out["er_t"][k] = u
+        out["er_a"][k] = er_applied
+        out["er_e"][k] = er_est
+        th = getattr(controller, "theta", None)
+        if th is not None:
+            thetas[k] = th
+        events = getattr(controller, "events", None)
+        if events is not None:
+            accepted = sum(1 for ev in events if ev.accepted)
+            redesign[k] = accepted > n_events
+            n_events = accepted
+        kw = {} if dead_band is None else {"dead_band": dead_band, "release_band": dead_band / 2}
+        cue = has_cue(u, er_est, cue, **kw)
+        cues.append(cue.value)
+    wall = time.perf_counter() - start
+
+    hr_target = np.array([profile.target(float(x)) for x in t])
+    er_t = out["er_t"]
+    return LoopResult(
+        t=t,
+        hr_true=out["hr_true"],
+        hr_meas=out["hr_meas"],
+        hr_target=hr_target,
+        er_target=er_t,
+        er_applied=out["er_a"],
+        er_est=out["er_e"],
+        theta=thetas,
+        redesign=redesign,
+        cue=tuple(cues),
+        hr_rest=hr_rest,
+        rmse_bpm=e_rms(hr_target, out["hr_true"]),
+        overshoot_pct=profile_overshoot_pct(out["hr_true"], hr_target),
+        d_er_rms=d_er_rms(er_t),
+        r_er=er_correlation(er_t, out["er_e"]),
+        er_min_hz=float(np.min(er_t)),
+        er_max_hz=float(np.max(er_t)),
+        rejected_designs=int(getattr(controller, "rejected_designs", 0)),
+        wall_s=wall,
+    )

@@ -1,0 +1,182 @@
+"""Tests of cardiopace.science.controllers.
+
+References: scipy.signal.lfilter for the unsaturated polynomial law; the SIMC formulas
+(Skogestad 2003) by hand; closed-loop properties on the thesis's mean model.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from cardiopace.science.controllers import (
+    AdaptiveHinfController,
+    ControlContext,
+    FixedHinfController,
+    PiController,
+    PolyLaw,
+    clamp_to_band,
+    simc_pi_gains,
+)
+from cardiopace.science.errors import DesignError, InvalidInputError
+from cardiopace.science.hinf import HinfDesign, design_hinf
+from cardiopace.science.presets import MEAN_MODEL
+
+BAND = (0.36, 1.4)
+
+
+def _ctx(target: float = 100.0, **kw: object) -> ControlContext:
+    return ControlContext(BAND, 70.0, 10.0, target=lambda t: target, **kw)  # type: ignore[arg-type]
+
+
+def test_poly_law_equals_lfilter_when_unsaturated() -> None:
+    # reference: scipy.signal.lfilter(num, den, e) is the same difference equation
+    rng = np.random.default_rng(0)
+    num = np.array([0.03, 0.01, -0.02])
+    den = np.array([1.0, -1.2, 0.3])
+    e = rng.normal(size=50)
+    law = PolyLaw(num, den)
+    out = []
+    for ek in e:
+        u = law.propose(float(ek))
+        law.commit(float(ek), u)
+        out.append(u)
+    np.testing.assert_allclose(out, lfilter(num, den, e), rtol=1e-12, atol=1e-15)
+
+
+def test_clamp_never_leaves_band_even_with_rate_limit() -> None:
+    assert clamp_to_band(2.0, BAND, None, None) == 1.4
+    assert clamp_to_band(0.1, BAND, None, None) == 0.36
+    # rate limit from a previous value: at most 0.05 per tick, and still inside the band
+    assert clamp_to_band(1.4, BAND, 1.0, 0.05) == pytest.approx(1.05)
+    assert clamp_to_band(0.0, BAND, 0.37, 0.05) == 0.36
+
+
+def test_simc_gains_by_hand() -> None:
+    # mean model poles 0.83594, 0.13386: tau = -10/ln(0.83594) = 55.80 s,
+    # tau2 = -10/ln(0.13386) = 4.973 s, delay = 5 + 4.973 = 9.973 s, K = 53.52 bpm/Hz,
+    # Kc = 55.80 / (53.52 (40 + 9.973)) = 0.020865, tau_I = min(55.80, 199.9) = 55.80,
+    # ki = Kc 10 / 55.80 = 0.0037390
+    kp, ki = simc_pi_gains(MEAN_MODEL)
+    assert kp == pytest.approx(0.020865, rel=1e-3)
+    assert ki == pytest.approx(0.0037390, rel=1e-3)
+    with pytest.raises(DesignError, match="positive static gain"):
+        simc_pi_gains((-0.9, 0.1, -5.0, 1.0))
+
+
+def _run_on_mean_model(ctrl: object, n: int, target: float) -> tuple[np.ndarray, np.ndarray]:
+    a1, a2, b1, b2 = MEAN_MODEL
+    c = ctrl
+    c.reset(_ctx(target))  # type: ignore[attr-defined]
+    y = [0.0, 0.0]
+    u_hist = [0.0, 0.0]
+    hr, us = [], []
+    for k in range(n):
+        u = c.update(70.0 + y[0], u_hist[0], k * 10.0)  # type: ignore[attr-defined]
+        y_new = -a1 * y[0] - a2 * y[1] + b1 * u + b2 * u_hist[0]
+        y = [y_new, y[0]]
+        u_hist = [u, u_hist[0]]
+        hr.append(70.0 + y_new)
+        us.append(u)
+    return np.array(hr), np.array(us)
+
+
+@pytest.mark.parametrize("make", [PiController, FixedHinfController, AdaptiveHinfController])
+def test_tracks_a_step_on_the_mean_model_without_offset(make: type) -> None:
+    # a 20-bpm step (70 -> 90) within reach without saturation: 20/53.5 = 0.37 Hz + band
+    hr, us = _run_on_mean_model(make(), 90, 90.0)
+    assert abs(hr[-1] - 90.0) < 0.1
+    assert np.all((us >= BAND[0]) & (us <= BAND[1]))
+
+
+def _mean_model_run(ctrl: object, targets: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    a1, a2, b1, b2 = MEAN_MODEL
+    n = len(targets)
+    ctrl.reset(  # type: ignore[attr-defined]
+        ControlContext(BAND, 70.0, 10.0, target=lambda t: targets[min(int(t // 10), n - 1)])
+    )
+    y, up = [0.0, 0.0], 0.0
+    hr, us = [], []
+    for k in range(n):
+        u = ctrl.update(70.0 + y[0], up, k * 10.0)  # type: ignore[attr-defined]
+        yn = -a1 * y[0] - a2 * y[1] + b1 * u + b2 * up
+        y, up = [yn, y[0]], u
+        hr.append(70 + yn)
+        us.append(u)
+    return np.array(hr), np.array(us)
+
+
+@pytest.mark.parametrize("make", [PiController, FixedHinfController])
+def test_anti_windup_recovers_like_the_unsaturated_loop(make: type) -> None:
+    # A target beyond reach (the band top gives 70 + 53.5 x 1.4 = 145 bpm) saturates ER_T
+    # at the top for 10 minutes; then the target drops to 120 bpm. Reference: the same
+    # controller's linear response to a 20-bpm drop from an equilibrium it can hold
+    # (140 -> 120 bpm, never saturated), scaled to the 25-bpm drop. A wound-up integrator
+    # would keep ER_T at the top long after the drop and undershoot far more.
+    hr_lin, us_lin = _mean_model_run(make(), [140.0] * 60 + [120.0] * 60)
+    assert np.all(us_lin[30:] < 1.4)  # the reference never saturates
+    ref_undershoot = (120.0 - hr_lin[60:].min()) * 25.0 / 20.0
+    hr, us = _mean_model_run(make(), [180.0] * 60 + [120.0] * 60)
+    assert us[59] == 1.4  # saturated while out of reach
+    assert us[62] < 1.4  # leaves the top within two ticks of the drop
+    assert 120.0 - hr[60:].min() <= 1.2 * ref_undershoot + 0.3
+    assert abs(hr[-1] - 120.0) < 0.5
+
+
+def test_missing_hr_never_speeds_up() -> None:
+    c = PiController()
+    c.reset(_ctx(130.0))
+    u1 = c.update(80.0, 1.0, 0.0)
+    u2 = c.update(math.nan, 1.0, 10.0)
+    assert u2 <= u1 and u2 <= 0.5 * (BAND[0] + BAND[1])
+
+
+def test_adaptive_rejects_failing_and_unstable_designs_and_goes_on() -> None:
+    good = design_hinf(MEAN_MODEL, in_process=True)
+    calls = {"n": 0}
+
+    def flaky(theta: tuple[float, float, float, float], ts: float, dl: float) -> HinfDesign:
+        calls["n"] += 1
+        if calls["n"] == 1:
+            return good  # the initial mean-model design
+        if calls["n"] == 2:
+            raise DesignError("H-infinity synthesis timed out after 2 s")
+        return good
+
+    c = AdaptiveHinfController(design_fn=flaky)
+    c.reset(_ctx(100.0))
+    for k in range(40):
+        u = c.update(70.0 + min(k, 30), 1.0, k * 10.0)
+        assert BAND[0] <= u <= BAND[1]
+    assert c.rejected_designs == 1
+    assert c.events[0].tick == 3 and not c.events[0].accepted
+    assert "timed out" in c.events[0].reason
+    assert c.events[1].tick == 15 and c.events[1].accepted
+
+
+def test_adaptive_rejects_a_design_unstable_on_the_estimate() -> None:
+    # a controller for a 10x larger gain is not what the estimate needs; here we hand it
+    # a design made for a model whose loop with the current estimate is unstable
+    aggressive = design_hinf((-0.9698, 0.1119, 0.5, 0.0), in_process=True)
+    first = design_hinf(MEAN_MODEL, in_process=True)
+    seq = iter([first, aggressive, aggressive, aggressive])
+    c = AdaptiveHinfController(design_fn=lambda th, ts, dl: next(seq))
+    c.reset(_ctx(100.0))
+    for k in range(16):
+        c.update(80.0, 1.0, k * 10.0)
+    from cardiopace.science.hinf import is_stable_on
+
+    stable = is_stable_on(aggressive, c.theta)
+    assert c.events, "a redesign was due at tick 3"
+    assert all(ev.accepted == stable for ev in c.events)
+
+
+def test_context_validation() -> None:
+    with pytest.raises(InvalidInputError, match="band"):
+        ControlContext((1.4, 0.36), 70.0)
+    c = PiController()
+    with pytest.raises(InvalidInputError, match="reset"):
+        c.update(80.0, 1.0, 0.0)

@@ -1,0 +1,45 @@
+"""Closed-loop properties on the thesis cases (cardiopace.sim.loop)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cardiopace.science.controllers import AdaptiveHinfController, PiController
+from cardiopace.science.presets import exercise_spec
+from cardiopace.sim.human import HumanActuation
+from cardiopace.sim.loop import profile_overshoot_pct, run_closed_loop
+from cardiopace.sim.subjects import switch_model
+
+CASES = [(s, e) for s in ("S1", "S2") for e in ("walking", "cycling", "rowing")]
+
+
+@pytest.mark.parametrize(("subject", "exercise"), CASES)
+def test_adaptive_hinf_tracks_each_profile_step(subject: str, exercise: str) -> None:
+    band = exercise_spec(exercise).band
+    r = run_closed_loop(switch_model(subject, exercise), AdaptiveHinfController(), band=band)
+    assert r.hr_rest == 70.0
+    assert np.all((r.er_target >= band[0]) & (r.er_target <= band[1]))
+    # the last 2 minutes of each 10-minute segment are within 2 bpm of the target on
+    # average (the switch models cannot hold 115 bpm with a constant cadence: the loop
+    # rides a small limit cycle there)
+    for seg in range(3):
+        tail = slice(seg * 60 + 48, seg * 60 + 60)
+        assert abs(np.mean(r.hr_true[tail] - r.hr_target[tail])) < 2.0
+    assert r.rejected_designs == 0
+
+
+def test_human_variant_is_stable_and_inside_the_band() -> None:
+    band = exercise_spec("rowing").band
+    plant = HumanActuation.for_exercise(switch_model("S2", "rowing"), "rowing", seed=4)
+    r = run_closed_loop(plant, PiController(), band=band)
+    assert np.all((r.er_target >= band[0]) & (r.er_target <= band[1]))
+    assert r.rmse_bpm < 15.0
+    assert 0.0 < r.r_er < 1.0
+
+
+def test_overshoot_is_percent_of_target() -> None:
+    hr_t = np.array([100.0] * 3 + [115.0] * 3 + [100.0] * 3)
+    hr = np.array([90.0, 101.0, 100.0, 110.0, 116.15, 115.0, 105.0, 97.0, 100.0])
+    # rising to 100: 1 % above; rising to 115: 1.15/115 = 1 %; falling to 100: 3 % below
+    assert profile_overshoot_pct(hr, hr_t) == pytest.approx(3.0)
