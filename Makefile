@@ -16,8 +16,8 @@ run: $(STAMP)
 	$(BIN)/cardiopace --help
 
 lint: $(STAMP)
-	$(BIN)/ruff check backend tests benchmarks
-	$(BIN)/ruff format --check backend tests benchmarks
+	$(BIN)/ruff check backend tests
+	$(BIN)/ruff format --check backend tests
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

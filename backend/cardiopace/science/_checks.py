@@ -31,9 +31,7 @@ def as_1d_finite(x: ArrayLike, name: str, *, min_len: int = 0) -> NDArray[np.flo
     return arr
 
 
-def as_2d_finite(
-    x: ArrayLike, name: str, *, ncols: int | None = None
-) -> NDArray[np.float64]:
+def as_2d_finite(x: ArrayLike, name: str, *, ncols: int | None = None) -> NDArray[np.float64]:
     """Return ``x`` as a 2-D float64 array (rows are samples), or raise naming ``name``."""
     try:
         arr = np.asarray(x, dtype=np.float64)

@@ -109,8 +109,8 @@ class HeartRateStream:
     >>> s = HeartRateStream()
     >>> s.push_rr([0.8] * 10)  # 75 bpm, ten beats ending at t = 8 s
     >>> out = s.advance(8.0)
-    >>> [round(h, 1) for h in out[1][1:]]
-    [75.0, 75.0, 75.0, 75.0, 75.0, 75.0, 75.0]
+    >>> out[1].round(1).tolist()
+    [75.0, 75.0, 75.0, 75.0, 75.0, 75.0, 75.0, 75.0]
     """
 
     t0: float = 0.0

@@ -1,0 +1,361 @@
+"""The ``cardiopace`` command.
+
+Subcommands print JSON with ``--json`` and readable text otherwise. Bad input (a missing
+file or column, NaN in data, orders out of range) ends with a one-line error on stderr
+and exit status 2; an internal failure of a computation (a design that fails) exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cardiopace import __version__
+from cardiopace.science.errors import InvalidInputError, ScienceError
+
+__all__ = ["main"]
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def _header(path: str) -> list[str]:
+    """The header row of a CSV file (stripped names)."""
+    return list(_read_columns(path, [], header_only=True))
+
+
+def _read_columns(
+    path: str, columns: Sequence[str], *, header_only: bool = False
+) -> dict[str, list[str]]:
+    """Read the named columns of a CSV file with a header row, as strings.
+
+    With ``header_only`` the keys are every column of the header and no row is read.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CliError(f"{path}: no such file")
+    try:
+        with p.open(newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            header = [h.strip() for h in (reader.fieldnames or [])]
+            reader.fieldnames = header
+            if header_only:
+                return {h: [] for h in header}
+            missing = [c for c in columns if c not in header]
+            if missing:
+                raise CliError(
+                    f"{path}: missing column(s) {', '.join(missing)}; "
+                    f"the header has {', '.join(header) or 'nothing'}"
+                )
+            out: dict[str, list[str]] = {c: [] for c in columns}
+            for row in reader:
+                for c in columns:
+                    out[c].append((row.get(c) or "").strip())
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise CliError(f"{path}: cannot read CSV ({exc})") from exc
+    return out
+
+
+def _floats(values: list[str], column: str, path: str) -> NDArray[np.float64]:
+    out = np.empty(len(values))
+    for i, v in enumerate(values):
+        try:
+            x = float(v)
+        except ValueError:
+            raise CliError(
+                f"{path}: column {column}, data row {i + 1}: not a number: {v!r}"
+            ) from None
+        if not math.isfinite(x):
+            raise CliError(f"{path}: column {column}, data row {i + 1}: not finite: {v!r}")
+        out[i] = x
+    return out
+
+
+def _parse_orders(text: str) -> list[int]:
+    try:
+        if "-" in text:
+            lo_s, hi_s = text.split("-", 1)
+            lo, hi = int(lo_s), int(hi_s)
+            orders = list(range(lo, hi + 1))
+        else:
+            orders = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise CliError(f"--orders must look like 1-5 or 1,2,3, got {text!r}") from None
+    if not orders or min(orders) < 1 or max(orders) > 20:
+        raise CliError(f"--orders must name orders between 1 and 20, got {text!r}")
+    return orders
+
+
+def _emit(obj: dict[str, Any], as_json: bool, text: str) -> None:
+    if as_json:
+        print(json.dumps(obj, indent=2, allow_nan=False))
+    else:
+        print(text)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+# ---------------------------------------------------------------- identify
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from cardiopace.science.arx import fit_orders
+
+    cols = [args.input, args.output]
+    has_bout = "bout" in _header(args.csv)
+    data = _read_columns(args.csv, [*cols, "bout"] if has_bout else cols)
+    u = _floats(data[args.input], args.input, args.csv)
+    y = _floats(data[args.output], args.output, args.csv)
+    if u.size == 0:
+        raise CliError(f"{args.csv}: no data rows")
+    orders = _parse_orders(args.orders)
+    if args.nk < 0:
+        raise CliError(f"--nk must be >= 0, got {args.nk}")
+    if not (args.ts > 0 and math.isfinite(args.ts)):
+        raise CliError(f"--ts must be > 0 s, got {args.ts}")
+    if has_bout:
+        labels = data["bout"]
+        order: list[str] = []
+        for lab in labels:
+            if lab not in order:
+                order.append(lab)
+        idx = np.asarray(labels)
+        ys = [y[idx == lab] for lab in order]
+        us = [u[idx == lab] for lab in order]
+    else:
+        ys, us = [y], [u]
+    fits = fit_orders(ys, us, orders=orders, nk=args.nk, ts=args.ts)
+
+    def row(f: Any) -> dict[str, Any]:
+        return {
+            "na": f.model.na,
+            "nb": f.model.nb,
+            "nk": f.model.nk,
+            "aic": f.aic,
+            "mdl": f.mdl,
+            "a": list(f.model.a),
+            "b": list(f.model.b),
+            "fit_r2": f.r2,
+        }
+
+    rows = [row(f) for f in fits]
+    best = min(range(len(fits)), key=lambda i: fits[i].aic)
+    obj = {"orders": rows, "best": rows[best]}
+    lines = [
+        f"{len(ys)} bout(s), {fits[0].n} regression rows",
+        "  na nb nk       AIC       MDL     R2",
+    ]
+    for r in rows:
+        mark = " <- best (AIC)" if r is rows[best] else ""
+        lines.append(
+            f"  {r['na']:2d} {r['nb']:2d} {r['nk']:2d} {r['aic']:9.2f} {r['mdl']:9.2f} "
+            f"{r['fit_r2']:6.4f}{mark}"
+        )
+    b = rows[best]
+    lines.append("best: a = " + ", ".join(f"{v:.4f}" for v in b["a"]))
+    lines.append("      b = " + ", ".join(f"{v:.4f}" for v in b["b"]))
+    _emit(obj, args.json, "\n".join(lines))
+    return 0
+
+
+# ---------------------------------------------------------------- er-estimate
+
+
+def _cmd_er_estimate(args: argparse.Namespace) -> int:
+    from cardiopace.science.exercise_rate import estimate_er
+    from cardiopace.science.presets import exercise_spec
+
+    cols = [c.strip() for c in args.columns.split(",")]
+    if len(cols) != 3:
+        raise CliError(f"--columns must name 3 columns (x,y,z), got {args.columns!r}")
+    if not (args.fs > 0 and math.isfinite(args.fs)):
+        raise CliError(f"--fs must be > 0 Hz, got {args.fs}")
+    band = exercise_spec(args.exercise).band
+    data = _read_columns(args.csv, cols)
+    acc = np.column_stack([_floats(data[c], c, args.csv) for c in cols])
+    if acc.shape[0] == 0:
+        raise CliError(f"{args.csv}: no data rows")
+    t, er = estimate_er(acc, args.fs, band)
+    out = sys.stdout
+    out.write("t,er_hz\n")
+    for ti, ei in zip(t.tolist(), er.tolist(), strict=True):
+        out.write(f"{ti:.3f},{ei:.5f}\n")
+    return 0
+
+
+# ---------------------------------------------------------------- design
+
+
+def _parse_model(text: str) -> tuple[float, float, float, float]:
+    if text.strip().lower() == "mean":
+        from cardiopace.science.presets import MEAN_MODEL
+
+        return MEAN_MODEL
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise CliError(f"--model must be a1,a2,b1,b2 (or 'mean'), got {text!r}") from None
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+        raise CliError(f"--model must be four finite numbers a1,a2,b1,b2, got {text!r}")
+    return vals[0], vals[1], vals[2], vals[3]
+
+
+def _cmd_design(args: argparse.Namespace) -> int:
+    from cardiopace.science.hinf import design_hinf
+
+    theta = _parse_model(args.model)
+    if not (args.ts > 0 and math.isfinite(args.ts)):
+        raise CliError(f"--ts must be > 0 s, got {args.ts}")
+    t0 = time.perf_counter()
+    d = design_hinf(theta, ts=args.ts, deadline_s=args.deadline)
+    ms = (time.perf_counter() - t0) * 1000.0
+    c = d.checks
+    obj = {
+        "gamma": d.gamma,
+        "num": [float(x) for x in d.num],
+        "den": [float(x) for x in d.den],
+        "stable": bool(c.stable),
+        "overshoot_pct": c.overshoot_pct,
+        "settling_s": _finite_or_none(c.settling_s),
+        "design_ms": ms,
+        "gain_margin_db": _finite_or_none(c.gain_margin_db),
+        "phase_margin_deg": _finite_or_none(c.phase_margin_deg),
+        "steady_state_error": c.steady_state_error,
+    }
+    text = "\n".join(
+        [
+            f"model a1,a2,b1,b2 = {', '.join(f'{v:g}' for v in theta)}  (Ts = {args.ts:g} s)",
+            f"gamma = {d.gamma:.4f}   design {ms:.1f} ms",
+            "K(z) num = " + ", ".join(f"{x:.6g}" for x in d.num),
+            "     den = " + ", ".join(f"{x:.6g}" for x in d.den),
+            f"closed loop: stable={c.stable}  overshoot={c.overshoot_pct:.2f} %  "
+            f"settling(2 %)={c.settling_s:.0f} s  e_ss={c.steady_state_error:.2e}",
+            f"margins: gain {c.gain_margin_db:.1f} dB, phase {c.phase_margin_deg:.1f} deg",
+        ]
+    )
+    _emit(obj, args.json, text)
+    return 0
+
+
+# ---------------------------------------------------------------- bench-core
+
+
+def _cmd_bench_core(args: argparse.Namespace) -> int:
+    from cardiopace.sim.bench_core import run_bench_core
+
+    res = run_bench_core(er_seconds=args.er_seconds, designs=args.designs, seed=args.seed)
+    text = "\n".join(
+        [
+            f"ER estimator: {res['er_data_s']:.0f} s of 50 Hz 3-axis data in "
+            f"{res['er_wall_s']:.2f} s  ({res['er_realtime_x']:.0f}x real time; "
+            f"one hour would take {res['er_wall_s_per_hour']:.2f} s)",
+            f"H-infinity design: median {res['design_median_ms']:.1f} ms, "
+            f"p95 {res['design_p95_ms']:.1f} ms over {res['designs']} designs "
+            f"(first, with worker start-up: {res['design_first_ms']:.0f} ms)",
+        ]
+    )
+    _emit(res, args.json, text)
+    return 0
+
+
+# ---------------------------------------------------------------- main
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cardiopace",
+        description="Heart-rate and VO2 steered rhythmic exercise: the science core's tools.",
+    )
+    p.add_argument("--version", action="version", version=f"cardiopace {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("identify", help="fit ARX models of several orders to a CSV record")
+    s.add_argument("--csv", required=True, help="CSV file with a header row")
+    s.add_argument("--input", required=True, help="input column (e.g. ER in Hz)")
+    s.add_argument("--output", required=True, help="output column (e.g. ΔHR in bpm)")
+    s.add_argument("--orders", default="1-5", help="orders p of ARX(p,p,nk): 1-5 or 1,2,3")
+    s.add_argument("--nk", type=int, default=1, help="input delay in samples (default 1)")
+    s.add_argument("--ts", type=float, default=10.0, help="sample time in s (default 10)")
+    s.add_argument("--json", action="store_true", help="print JSON")
+    s.set_defaults(func=_cmd_identify)
+
+    s = sub.add_parser("er-estimate", help="exercise rate from a 3-axis accelerometer CSV")
+    s.add_argument("--csv", required=True)
+    s.add_argument("--fs", type=float, default=50.0, help="sample rate in Hz (default 50)")
+    s.add_argument("--columns", default="ax,ay,az", help="the three axis columns")
+    s.add_argument("--exercise", default="cycling", choices=["walking", "cycling", "rowing"])
+    s.set_defaults(func=_cmd_er_estimate)
+
+    s = sub.add_parser("design", help="mixed-sensitivity H-infinity design for an ARX(2,2) model")
+    s.add_argument("--model", required=True, help="a1,a2,b1,b2 (or 'mean' for the thesis mean)")
+    s.add_argument("--ts", type=float, default=10.0, help="sample time in s (default 10)")
+    s.add_argument("--deadline", type=float, default=5.0, help="design deadline in s")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_cmd_design)
+
+    s = sub.add_parser("bench-core", help="ER estimator throughput and H-infinity design time")
+    s.add_argument("--er-seconds", type=float, default=3600.0, help="seconds of data to process")
+    s.add_argument("--designs", type=int, default=50, help="designs to time")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_cmd_bench_core)
+    return p
+
+
+_VALUE_OPTIONS = ("--model",)
+
+
+def _join_negative_values(argv: Sequence[str]) -> list[str]:
+    """Let ``--model -0.97,0.11,...`` through: argparse would take the value for an option."""
+    out: list[str] = []
+    it = iter(argv)
+    for a in it:
+        if a in _VALUE_OPTIONS:
+            nxt = next(it, None)
+            if nxt is None:
+                out.append(a)
+            elif (nxt.startswith("-") and nxt[1:2].isdigit()) or nxt.startswith("-."):
+                out.append(f"{a}={nxt}")
+            else:
+                out.extend([a, nxt])
+        else:
+            out.append(a)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    parser = _parser()
+    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else argv))
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        rc: int = args.func(args)
+    except (CliError, InvalidInputError) as exc:
+        print(f"cardiopace {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except ScienceError as exc:
+        print(f"cardiopace {args.command}: failed: {exc}", file=sys.stderr)
+        return 1
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

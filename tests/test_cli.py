@@ -1,0 +1,132 @@
+"""Tests of the ``cardiopace`` command line (identify, design, er-estimate, errors)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from cardiopace.cli import main
+from cardiopace.science.arx import ArxModel, simulate
+
+# a clearly second-order model (complex poles 0.75 ± 0.37j), so that order 2 is identifiable
+TRUE = ArxModel((-1.5, 0.7), (2.0, 1.0))
+
+
+def _write_bouts(path: Path, rng: np.random.Generator, with_nan: bool = False) -> None:
+    lines = ["bout,er,dhr"]
+    for bout in ("a", "b"):
+        u = rng.choice([0.8, 1.2], 300)
+        # ARX data: white equation error e, A(q) y = B(q) u + e (what AIC assumes)
+        e = rng.normal(0, 0.1, u.size)
+        y = lfilter([1.0], [1.0, *TRUE.a], e) + simulate(TRUE, u)
+        for k, (ui, yi) in enumerate(zip(u, y, strict=True)):
+            val = "nan" if with_nan and k == 7 else f"{yi:.6f}"
+            lines.append(f"{bout},{ui:.4f},{val}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_identify_json_keys_and_recovery(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "bouts.csv"
+    _write_bouts(f, np.random.default_rng(0))
+    rc = main(["identify", "--csv", str(f), "--input", "er", "--output", "dhr", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"orders", "best"}
+    keys = {"na", "nb", "nk", "aic", "mdl", "a", "b", "fit_r2"}
+    assert [set(o) for o in out["orders"]] == [keys] * 5
+    assert [o["na"] for o in out["orders"]] == [1, 2, 3, 4, 5]
+    best = out["best"]
+    # the data came from TRUE (the reference), order 2
+    assert best["na"] == 2
+    np.testing.assert_allclose(best["a"] + best["b"], TRUE.theta, rtol=0.05, atol=0.02)
+
+
+def test_identify_text_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "bouts.csv"
+    _write_bouts(f, np.random.default_rng(1))
+    assert main(["identify", "--csv", str(f), "--input", "er", "--output", "dhr"]) == 0
+    text = capsys.readouterr().out
+    assert "2 bout(s)" in text and "<- best (AIC)" in text
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--csv", "{missing}", "--input", "er", "--output", "dhr"], "no such file"),
+        (["--csv", "{good}", "--input", "cadence", "--output", "dhr"], "missing column(s) cadence"),
+        (["--csv", "{nan}", "--input", "er", "--output", "dhr"], "row 8: not finite"),
+        (["--csv", "{good}", "--input", "er", "--output", "dhr", "--orders", "0-3"], "--orders"),
+        (["--csv", "{good}", "--input", "er", "--output", "dhr", "--orders", "x"], "--orders"),
+    ],
+)
+def test_identify_bad_input_is_one_line_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], message: str
+) -> None:
+    good, nan = tmp_path / "good.csv", tmp_path / "nan.csv"
+    _write_bouts(good, np.random.default_rng(2))
+    _write_bouts(nan, np.random.default_rng(2), with_nan=True)
+    paths = {"missing": str(tmp_path / "nope.csv"), "good": str(good), "nan": str(nan)}
+    argv = [a.format(**paths) for a in argv]
+    rc = main(["identify", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert message in err
+    assert err.count("\n") == 1
+
+
+def test_design_json(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["design", "--model", "-0.9698,0.1119,9.1032,-1.4981", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    required = {"gamma", "num", "den", "stable", "overshoot_pct", "settling_s", "design_ms"}
+    assert required <= set(out)
+    # the thesis's specification for the mean model: stable, no overshoot, settling <= 200 s
+    assert out["stable"] is True
+    assert out["overshoot_pct"] <= 1.0
+    assert out["settling_s"] <= 200.0
+    assert out["den"][0] == pytest.approx(1.0)
+
+
+def test_design_bad_model(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["design", "--model", "1,2,3"]) == 2
+    assert "four finite numbers" in capsys.readouterr().err
+
+
+def test_console_script_is_installed() -> None:
+    exe = shutil.which("cardiopace", path=str(Path(sys.executable).parent))
+    assert exe is not None
+    res = subprocess.run([exe, "--help"], capture_output=True, text=True, check=False)
+    assert res.returncode == 0
+    for cmd in ("identify", "er-estimate", "design", "bench-core"):
+        assert cmd in res.stdout
+
+
+def test_er_estimate_csv(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cardiopace.sim.accelerometer import cadence_constant, synth_rhythmic_acc
+
+    # reference: the generator's true cadence, 0.9 Hz (54 pedal revolutions per minute)
+    rec = synth_rhythmic_acc(cadence_constant(0.9, 30.0, 50.0), 50.0, np.random.default_rng(5))
+    f = tmp_path / "acc.csv"
+    rows = ["time,ax,ay,az"] + [
+        f"{i / 50:.2f},{a[0]:.5f},{a[1]:.5f},{a[2]:.5f}" for i, a in enumerate(rec.acc)
+    ]
+    f.write_text("\n".join(rows) + "\n")
+    assert main(["er-estimate", "--csv", str(f), "--exercise", "cycling"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == "t,er_hz"
+    t, er = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]]).T
+    assert np.all(np.diff(t) > 0) and t[-1] <= 30.0
+    late = er[t > 10]
+    assert np.median(np.abs(late - 0.9)) / 0.9 < 0.01
+
+    assert main(["er-estimate", "--csv", str(f), "--columns", "x,y,z"]) == 2
+    assert "missing column(s) x, y, z" in capsys.readouterr().err
