@@ -217,11 +217,16 @@ def _parse_model(text: str) -> tuple[float, float, float, float]:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    from cardiopace.science.hinf import design_hinf
+    from cardiopace.science.hinf import design_hinf, start_worker
 
     theta = _parse_model(args.model)
     if not (args.ts > 0 and math.isfinite(args.ts)):
         raise CliError(f"--ts must be > 0 s, got {args.ts}")
+    if not (args.deadline > 0 and math.isfinite(args.deadline)):
+        raise CliError(f"--deadline must be > 0 s, got {args.deadline}")
+    t_start = time.perf_counter()
+    start_worker()  # the deadline-bound worker process; its start-up is reported apart
+    startup_ms = (time.perf_counter() - t_start) * 1000.0
     t0 = time.perf_counter()
     d = design_hinf(theta, ts=args.ts, deadline_s=args.deadline)
     ms = (time.perf_counter() - t0) * 1000.0
@@ -234,6 +239,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
         "overshoot_pct": c.overshoot_pct,
         "settling_s": _finite_or_none(c.settling_s),
         "design_ms": ms,
+        "worker_startup_ms": startup_ms,
         "gain_margin_db": _finite_or_none(c.gain_margin_db),
         "phase_margin_deg": _finite_or_none(c.phase_margin_deg),
         "steady_state_error": c.steady_state_error,
@@ -241,7 +247,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     text = "\n".join(
         [
             f"model a1,a2,b1,b2 = {', '.join(f'{v:g}' for v in theta)}  (Ts = {args.ts:g} s)",
-            f"gamma = {d.gamma:.4f}   design {ms:.1f} ms",
+            f"gamma = {d.gamma:.4f}   design {ms:.1f} ms (worker start-up {startup_ms:.0f} ms)",
             "K(z) num = " + ", ".join(f"{x:.6g}" for x in d.num),
             "     den = " + ", ".join(f"{x:.6g}" for x in d.den),
             f"closed loop: stable={c.stable}  overshoot={c.overshoot_pct:.2f} %  "
@@ -259,15 +265,42 @@ def _cmd_design(args: argparse.Namespace) -> int:
 def _cmd_bench_core(args: argparse.Namespace) -> int:
     from cardiopace.sim.bench_core import run_bench_core
 
-    res = run_bench_core(er_seconds=args.er_seconds, designs=args.designs, seed=args.seed)
+    res = run_bench_core(
+        er_seconds=args.er_seconds,
+        designs=args.designs,
+        seed=args.seed,
+        accuracy=not args.no_accuracy,
+    )
+    lines = []
+    for acc in res.get("er_accuracy", []):
+        lines.append(
+            f"ER accuracy at {acc['snr_db']:.0f} dB ({acc['runs']:.0f} runs, "
+            f"{acc['steps']:.0f} steps): median error {acc['median_err_pct']:.2f} %, "
+            f"95th percentile {acc['p95_err_pct']:.2f} %, octave errors "
+            f"{acc['octave_err_pct']:.2f} %; locked (±{acc['lock_tol_pct']:.0f} %) "
+            "within 5 s: start "
+            f"{acc['start_locked_within_5s_pct']:.0f} %, 20 % steps "
+            f"{acc['step_locked_within_5s_pct']:.0f} % (median {acc['step_lock_median_s']:.1f} s)"
+        )
+    cmp = res.get("thesis_controller")
+    if cmp:
+        lines.append(
+            f"vs thesis Eq18 on the mean model: |K| ratio ours/thesis {cmp['k_ratio_1e-3']:.2f} "
+            f"at 1e-3 rad/s, {cmp['k_ratio_1e-1']:.2f} at 0.1 rad/s; overshoot "
+            f"{cmp['ours_overshoot_pct']:.2f} % vs {cmp['thesis_overshoot_pct']:.2f} %, settling "
+            f"{cmp['ours_settling_s']:.0f} s vs {cmp['thesis_settling_s']:.0f} s, e_ss "
+            f"{cmp['ours_e_ss']:.1e} vs {cmp['thesis_e_ss']:.1e}; closed-loop step RMS "
+            f"difference {cmp['step_rms_diff']:.3f}"
+        )
     text = "\n".join(
         [
+            *lines,
             f"ER estimator: {res['er_data_s']:.0f} s of 50 Hz 3-axis data in "
             f"{res['er_wall_s']:.2f} s  ({res['er_realtime_x']:.0f}x real time; "
             f"one hour would take {res['er_wall_s_per_hour']:.2f} s)",
             f"H-infinity design: median {res['design_median_ms']:.1f} ms, "
             f"p95 {res['design_p95_ms']:.1f} ms over {res['designs']} designs "
-            f"(first, with worker start-up: {res['design_first_ms']:.0f} ms)",
+            f"(worker start-up, not counted: {res['design_first_ms']:.0f} ms)",
         ]
     )
     _emit(res, args.json, text)
@@ -313,6 +346,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--er-seconds", type=float, default=3600.0, help="seconds of data to process")
     s.add_argument("--designs", type=int, default=50, help="designs to time")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-accuracy", action="store_true", help="skip the accuracy runs")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_cmd_bench_core)
     return p
