@@ -1,0 +1,82 @@
+"""Tests of the constrained MPC (cardiopace.science.mpc).
+
+References: cardiopace.science.arx.simulate (an independent simulation) for the prediction
+matrices; the constraints themselves; the mean model for closed-loop properties.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cardiopace.science.arx import ArxModel, simulate
+from cardiopace.science.controllers import ControlContext
+from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.mpc import MpcController, prediction_matrices
+from cardiopace.science.presets import MEAN_MODEL
+
+BAND = (0.36, 1.4)
+
+
+def test_prediction_matrices_match_simulation() -> None:
+    # reference: arx.simulate on the whole input. In its indexing y[t] depends on u[t-1]:
+    # at "now" = index 20, y[20] is known, u[19] was applied, u[20..34] are the decisions
+    # and y[21..35] the predictions.
+    rng = np.random.default_rng(0)
+    m = ArxModel(MEAN_MODEL[:2], MEAN_MODEL[2:])
+    u = rng.uniform(0.5, 1.2, 36)
+    y = simulate(m, u)
+    f, g = prediction_matrices(MEAN_MODEL, y[20], y[19], u[19], 15)
+    np.testing.assert_allclose(f @ u[20:35] + g, y[21:36], rtol=1e-10, atol=1e-9)
+
+
+def _run(ctrl: MpcController, gain_scale: float, targets: list[float], **ctx_kw: object):
+    a1, a2, b1, b2 = MEAN_MODEL
+    b1, b2 = b1 * gain_scale, b2 * gain_scale
+    n = len(targets)
+    ctrl.reset(
+        ControlContext(
+            BAND, 70.0, 10.0, target=lambda t: targets[min(int(t // 10), n - 1)], **ctx_kw
+        )  # type: ignore[arg-type]
+    )
+    y, up = [0.0, 0.0], 0.0
+    hr, us = [], []
+    for k in range(n):
+        u = ctrl.update(70.0 + y[0], up, k * 10.0)
+        yn = -a1 * y[0] - a2 * y[1] + b1 * u + b2 * up
+        y, up = [yn, y[0]], u
+        hr.append(70.0 + yn)
+        us.append(u)
+    return np.array(hr), np.array(us)
+
+
+def test_offset_free_under_model_error_without_adaptation() -> None:
+    # the plant's gain is 1.5x the model's (80 bpm/Hz); 120 bpm needs ER = 50/80 = 0.62 Hz,
+    # inside the band. The output-disturbance estimate removes the steady-state error even
+    # with adaptation off.
+    hr, us = _run(MpcController(adapt=False), 1.5, [120.0] * 80)
+    assert abs(hr[-1] - 120.0) < 0.05
+    assert np.all((us >= BAND[0]) & (us <= BAND[1]))
+
+
+def test_band_and_rate_limit_are_respected() -> None:
+    _, us = _run(MpcController(), 1.0, [150.0] * 30 + [90.0] * 30, max_step_hz=0.05)
+    assert np.all((us >= BAND[0] - 1e-12) & (us <= BAND[1] + 1e-12))
+    assert np.max(np.abs(np.diff(us))) <= 0.05 + 1e-9
+
+
+def test_preview_moves_before_the_step_and_causal_does_not() -> None:
+    targets = [90.0] * 40 + [110.0] * 40
+    _, us_prev = _run(MpcController(preview=True), 1.0, targets)
+    _, us_caus = _run(MpcController(preview=False), 1.0, targets)
+    # settled at the same ER before the step ...
+    assert us_caus[35] == pytest.approx(us_caus[30], abs=1e-3)
+    # ... but with preview ER_T rises in the ticks before the target changes
+    assert us_prev[39] > us_caus[39] + 0.02
+
+
+def test_errors() -> None:
+    with pytest.raises(InvalidInputError, match="horizon"):
+        MpcController(horizon=1)
+    with pytest.raises(InvalidInputError, match="reset"):
+        MpcController().update(80.0, 1.0, 0.0)
