@@ -130,3 +130,71 @@ def test_er_estimate_csv(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
 
     assert main(["er-estimate", "--csv", str(f), "--columns", "x,y,z"]) == 2
     assert "missing column(s) x, y, z" in capsys.readouterr().err
+
+
+def test_identify_repeated_or_empty_bout_labels_are_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "bouts.csv"
+    rows = ["bout,er,dhr"] + [f"{b},1.0,{i}" for i, b in enumerate("AAAABBBBAAAA")]
+    f.write_text("\n".join(rows) + "\n")
+    assert main(["identify", "--csv", str(f), "--input", "er", "--output", "dhr"]) == 2
+    assert "bout 'A' appears again" in capsys.readouterr().err
+    rows = ["bout,er,dhr"] + [f"{b},1.0,{i}" for i, b in enumerate(["A", "A", "", "A"])]
+    f.write_text("\n".join(rows) + "\n")
+    assert main(["identify", "--csv", str(f), "--input", "er", "--output", "dhr"]) == 2
+    assert "empty bout label" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("rows", "message"),
+    [
+        (["0.9,1.0", "1.1,2.0", "0.9,3.0"], "regression rows"),  # too few for order 5
+        # y non-zero only in the first 5 samples: every regression row's output is 0
+        (
+            [f"{0.8 + 0.4 * (i % 2)},{i + 1 if i < 5 else 0}" for i in range(40)],
+            "nothing to fit",
+        ),
+    ],
+)
+def test_identify_unfittable_data_exit_1_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], rows: list[str], message: str
+) -> None:
+    f = tmp_path / "d.csv"
+    f.write_text("\n".join(["er,dhr", *rows]) + "\n")
+    rc = main(["identify", "--csv", str(f), "--input", "er", "--output", "dhr", "--json"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert message in err and err.count("\n") == 1
+
+
+def test_er_estimate_bad_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["er-estimate", "--csv", str(tmp_path / "none.csv")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    f = tmp_path / "nan.csv"
+    f.write_text("ax,ay,az\n0,0,9.8\n0,nan,9.8\n")
+    assert main(["er-estimate", "--csv", str(f)]) == 2
+    assert "column ay, data row 2: not finite" in capsys.readouterr().err
+
+
+def test_design_failure_is_exit_1_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    # an unstable model (pole at z = 1.2) is refused by the design: exit 1, one line
+    assert main(["design", "--model", "-1.2,0.0,9.0,0.0"]) == 1
+    err = capsys.readouterr().err
+    assert "failed:" in err and err.count("\n") == 1
+
+
+def test_design_json_keys_are_exactly_the_specified_ones(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["design", "--model", "mean", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"gamma", "num", "den", "stable", "overshoot_pct", "settling_s", "design_ms"}
+
+
+def test_bench_core_smoke(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["bench-core", "--er-seconds", "20", "--designs", "2", "--no-accuracy", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["er_data_s"] == 20.0 and out["er_wall_s"] > 0
+    assert out["designs"] == 2 and out["design_median_ms"] > 0

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -100,9 +102,20 @@ def _parse_orders(text: str) -> list[int]:
     return orders
 
 
+def _json_safe(obj: Any) -> Any:
+    """Replace NaN and infinities (not JSON) by None, recursively."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
 def _emit(obj: dict[str, Any], as_json: bool, text: str) -> None:
     if as_json:
-        print(json.dumps(obj, indent=2, allow_nan=False))
+        print(json.dumps(_json_safe(obj), indent=2, allow_nan=False))
     else:
         print(text)
 
@@ -112,6 +125,33 @@ def _finite_or_none(x: float) -> float | None:
 
 
 # ---------------------------------------------------------------- identify
+
+
+def _split_bouts(
+    labels: list[str], y: NDArray[np.float64], u: NDArray[np.float64], path: str
+) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
+    """Split rows into bouts at each change of the ``bout`` label.
+
+    A bout is one contiguous run of rows: a label that comes back after another bout, or an
+    empty label, is an error (a regression row must never straddle two experiments).
+    """
+    seen: set[str] = set()
+    starts: list[int] = []
+    for i, lab in enumerate(labels):
+        if lab == "":
+            raise CliError(f"{path}: column bout, data row {i + 1}: empty bout label")
+        if i == 0 or lab != labels[i - 1]:
+            if lab in seen:
+                raise CliError(
+                    f"{path}: column bout, data row {i + 1}: bout {lab!r} appears again after "
+                    "another bout; each bout must be one contiguous block of rows"
+                )
+            seen.add(lab)
+            starts.append(i)
+    edges = [*starts, len(labels)]
+    ys = [y[a:b] for a, b in itertools.pairwise(edges)]
+    us = [u[a:b] for a, b in itertools.pairwise(edges)]
+    return ys, us
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
@@ -130,14 +170,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     if not (args.ts > 0 and math.isfinite(args.ts)):
         raise CliError(f"--ts must be > 0 s, got {args.ts}")
     if has_bout:
-        labels = data["bout"]
-        order: list[str] = []
-        for lab in labels:
-            if lab not in order:
-                order.append(lab)
-        idx = np.asarray(labels)
-        ys = [y[idx == lab] for lab in order]
-        us = [u[idx == lab] for lab in order]
+        ys, us = _split_bouts(data["bout"], y, u, args.csv)
     else:
         ys, us = [y], [u]
     fits = fit_orders(ys, us, orders=orders, nk=args.nk, ts=args.ts)
@@ -239,10 +272,6 @@ def _cmd_design(args: argparse.Namespace) -> int:
         "overshoot_pct": c.overshoot_pct,
         "settling_s": _finite_or_none(c.settling_s),
         "design_ms": ms,
-        "worker_startup_ms": startup_ms,
-        "gain_margin_db": _finite_or_none(c.gain_margin_db),
-        "phase_margin_deg": _finite_or_none(c.phase_margin_deg),
-        "steady_state_error": c.steady_state_error,
     }
     text = "\n".join(
         [
@@ -383,12 +412,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rc: int = args.func(args)
     except (CliError, InvalidInputError) as exc:
-        print(f"cardiopace {args.command}: error: {exc}", file=sys.stderr)
+        print(f"cardiopace {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except ScienceError as exc:
-        print(f"cardiopace {args.command}: failed: {exc}", file=sys.stderr)
+        print(f"cardiopace {args.command}: failed: {_one_line(exc)}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        # the reader of stdout went away (``cardiopace er-estimate ... | head``)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     return rc
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
 
 
 if __name__ == "__main__":

@@ -96,6 +96,33 @@ def test_excitation_guard_holds_theta_at_rest() -> None:
     assert s.n_held == 100
 
 
+def test_excitation_guard_holds_theta_on_noisy_rest() -> None:
+    # At rest (ER = 0) with 1 bpm of HR noise the regressor is not small (|φ| ~ 1.4), but
+    # it carries no information on the HR response to ER: the guard on the input part of
+    # φ must hold θ, so the static gain stays at the mean model's 53.5 bpm/Hz.
+    rng = np.random.default_rng(3)
+    y = rng.normal(0.0, 1.0, 30)
+    final, _ = rls_run(y, np.zeros(30), rls_init())
+    np.testing.assert_array_equal(final.theta, MEAN_MODEL)
+    assert final.n_held == 30
+    # without the input guard the same data drag the gain far off (what the guard prevents)
+    loose = RlsConfig(min_input_norm=0.0)
+    drifted, _ = rls_run(y, np.zeros(30), rls_init(), loose)
+    gain = (drifted.theta[2] + drifted.theta[3]) / (1 + drifted.theta[0] + drifted.theta[1])
+    assert abs(gain - 53.5) > 5.0
+
+
+def test_states_and_configs_are_immutable_values() -> None:
+    cfg = RlsConfig()
+    with pytest.raises(ValueError, match="read-only"):
+        cfg.r1[0, 0] = 1.0
+    s0 = rls_init()
+    s1 = rls_update(s0, np.zeros(4), 0.0).state  # held: must still be a separate array
+    with pytest.raises(ValueError, match="read-only"):
+        s1.theta[0] = 0.0
+    np.testing.assert_array_equal(s0.theta, MEAN_MODEL)
+
+
 @settings(max_examples=200, deadline=None)
 @given(
     phis=st.lists(

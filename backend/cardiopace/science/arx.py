@@ -171,7 +171,7 @@ def _as_bouts(y: Bouts, u: Bouts) -> list[tuple[NDArray[np.float64], NDArray[np.
 
 def _check_orders(na: int, nb: int, nk: int) -> None:
     for name, v, lo in (("na", na, 0), ("nb", nb, 1), ("nk", nk, 0)):
-        if not isinstance(v, (int, np.integer)) or v < lo or v > 50:
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo or v > 50:
             raise InvalidInputError(f"{name} must be an integer in [{lo}, 50], got {v!r}")
 
 
@@ -225,7 +225,11 @@ def _fit(
     loss = sse / n
     mse = sse / (n - 1)
     msy = float(y_all @ y_all) / n
-    r2 = 1.0 - mse / msy if msy > 0 else -math.inf
+    if msy == 0.0:
+        raise IdentificationError(
+            "the output is zero on every regression row: there is nothing to fit"
+        )
+    r2 = 1.0 - mse / msy
     log_v = math.log(loss) if loss > 0 else -745.0  # exp(-745) ~ smallest double
     aic = n * log_v + 2 * d
     mdl = n * log_v + d * math.log(n)
@@ -302,10 +306,9 @@ def fit_orders(
     """
     pairs: list[tuple[int, int]] = []
     for o in orders:
-        if isinstance(o, tuple):
-            pairs.append((int(o[0]), int(o[1])))
-        else:
-            pairs.append((int(o), int(o)))
+        na, nb = (o[0], o[1]) if isinstance(o, tuple) else (o, o)
+        _check_orders(na, nb, nk)
+        pairs.append((int(na), int(nb)))
     if not pairs:
         raise InvalidInputError("orders must not be empty")
     for na, nb in pairs:

@@ -20,11 +20,17 @@ this module uses their **squares** by default (``p0="variance"``: the prior on �
 spread of the 18 identified models), and offers the printed values as
 ``p0="as_printed"``.
 
-Excitation guard: when ``|φ| < min_phi_norm`` (the subject at rest, ΔHR and ER near zero)
-there is nothing to learn, and an update would only let noise move θ. The step then
-holds θ (the random walk still adds R1 to P; the forgetting variant leaves P alone,
-which prevents the covariance wind-up that forgetting is known for). The forgetting
-variant also caps trace(P) at ``p_trace_max``.
+Excitation guard: when the input part of φ (the ER terms, the last ``n_inputs`` entries)
+has norm below ``min_input_norm`` (default 0.05 Hz: the subject is not exercising), the
+data say nothing about how HR responds to ER; an update would only fit the measurement
+noise of a resting HR into the autoregressive terms (with 1 bpm of noise at rest, 30
+unguarded updates take the static gain from 53.5 to about 16 bpm/Hz). The same holds
+when the whole φ is below ``min_phi_norm``. The step then holds θ (the random walk still
+adds R1 to P; the forgetting variant leaves P alone, which prevents the covariance
+wind-up that forgetting is known for). The forgetting variant also caps trace(P) at
+``p_trace_max``. In steady exercise φ keeps one direction (rank one); the random walk
+then lets P grow by R1 per step in the unexcited directions, 3.6e-4 over a 30-min
+session at the thesis's R1, which is negligible.
 
 References
 ----------
@@ -72,6 +78,11 @@ class RlsConfig:
         λ in (0, 1] for the forgetting-factor variant; ``None`` for the Kalman filter.
     min_phi_norm : float
         Excitation guard: no update of θ when ``|φ|`` is below this.
+    min_input_norm : float, Hz
+        Excitation guard: no update of θ when the input entries of φ have a norm below
+        this (0 disables it).
+    n_inputs : int
+        How many trailing entries of φ are input (ER) terms (2 for the HR model).
     p_trace_max : float
         Upper bound on trace(P) (forgetting variant only).
     """
@@ -81,6 +92,8 @@ class RlsConfig:
     forgetting: float | None = None
     min_phi_norm: float = 1e-3
     p_trace_max: float = 1e4
+    min_input_norm: float = 0.05
+    n_inputs: int = 2
 
     def __post_init__(self) -> None:
         r1 = np.asarray(self.r1, dtype=np.float64)
@@ -88,7 +101,17 @@ class RlsConfig:
             raise InvalidInputError(f"r1 must be a finite square matrix, got shape {r1.shape}")
         if not np.allclose(r1, r1.T) or np.min(np.linalg.eigvalsh(r1)) < 0:
             raise InvalidInputError("r1 must be symmetric positive semi-definite")
+        r1 = r1.copy()
+        r1.setflags(write=False)  # configs are shared: nobody may change them in place
         object.__setattr__(self, "r1", r1)
+        if not (math.isfinite(self.min_input_norm) and self.min_input_norm >= 0):
+            raise InvalidInputError(f"min_input_norm must be >= 0 Hz, got {self.min_input_norm}")
+        if (
+            isinstance(self.n_inputs, bool)
+            or not isinstance(self.n_inputs, int)
+            or self.n_inputs < 0
+        ):
+            raise InvalidInputError(f"n_inputs must be an int >= 0, got {self.n_inputs!r}")
         check_positive(self.r2, "r2", unit="bpm^2")
         if self.forgetting is not None:
             check_range(self.forgetting, "forgetting", 0.0, 1.0)
@@ -119,6 +142,13 @@ class RlsState:
     p: NDArray[np.float64]
     n: int = 0
     n_held: int = 0
+
+    def __post_init__(self) -> None:
+        # states are values: read-only copies, so a new state never aliases an old one
+        for name in ("theta", "p"):
+            arr = np.array(getattr(self, name), dtype=np.float64)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,6 +234,10 @@ def rls_update(
     n = state.theta.size
     if ph.size != n:
         raise InvalidInputError(f"phi must have {n} elements, got {ph.size}")
+    try:
+        y = float(y)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"y must be a number, got {y!r}") from exc
     if not math.isfinite(y):
         raise InvalidInputError(f"y must be finite, got {y}")
     theta, p = state.theta, state.p
@@ -211,7 +245,9 @@ def rls_update(
     lam = cfg.forgetting
     if cfg.r1.shape != (n, n) and lam is None:
         raise InvalidInputError(f"config.r1 must be {n} x {n}, got {cfg.r1.shape}")
-    if float(np.linalg.norm(ph)) < cfg.min_phi_norm:
+    k_in = min(cfg.n_inputs, n)
+    no_input = k_in > 0 and float(np.linalg.norm(ph[n - k_in :])) < cfg.min_input_norm
+    if no_input or float(np.linalg.norm(ph)) < cfg.min_phi_norm:
         p_new = p if lam is not None else p + cfg.r1
         return RlsStep(RlsState(theta, p_new, state.n + 1, state.n_held + 1), err, False)
     p_phi = p @ ph
