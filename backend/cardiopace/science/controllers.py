@@ -41,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cardiopace.science._checks import as_1d_finite, check_band, check_positive
 from cardiopace.science.errors import DesignError, InvalidInputError
-from cardiopace.science.hinf import HinfDesign, design_hinf, is_stable_on
+from cardiopace.science.hinf import HinfDesign, design_hinf, is_stable_on, start_worker
 from cardiopace.science.presets import MEAN_MODEL, TS
 from cardiopace.science.rls import RlsConfig, RlsState, hr_regressor, rls_init, rls_update
 
@@ -327,6 +327,7 @@ class FixedHinfController(_LinearController):
     def reset(self, context: ControlContext) -> None:
         self._ctx = context
         if self._design is None or self._design.theta != tuple(context.theta0):
+            start_worker()  # warm the synthesis worker: its start-up counts in no deadline
             self._design = design_hinf(context.theta0, ts=context.ts, deadline_s=self._deadline)
         self._law = _law_from_design(self._design)
         self._u_prev = None
@@ -433,6 +434,8 @@ class AdaptiveHinfController(_LinearController):
         self._tick = 0
         self._y_hist = [0.0, 0.0]
         self._u_hist = [0.0, 0.0]
+        if self._design_fn is _default_design:
+            start_worker()  # a session start is where the worker's start-up belongs
         self.design = self._design_fn(context.theta0, context.ts, self.deadline_s)
         self._law = _law_from_design(self.design)
         self._u_prev = None
