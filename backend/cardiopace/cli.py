@@ -326,7 +326,9 @@ def _cmd_bench_core(args: argparse.Namespace) -> int:
             *lines,
             f"ER estimator: {res['er_data_s']:.0f} s of 50 Hz 3-axis data in "
             f"{res['er_wall_s']:.2f} s  ({res['er_realtime_x']:.0f}x real time; "
-            f"one hour would take {res['er_wall_s_per_hour']:.2f} s)",
+            f"one hour would take {res['er_wall_s_per_hour']:.2f} s; walking/cycling band "
+            f"{res['er_wall_s_cycling_band']:.2f} s, rowing band "
+            f"{res['er_wall_s_rowing_band']:.2f} s)",
             f"H-infinity design: median {res['design_median_ms']:.1f} ms, "
             f"p95 {res['design_p95_ms']:.1f} ms over {res['designs']} designs "
             f"(worker start-up, not counted: {res['design_first_ms']:.0f} ms)",

@@ -13,7 +13,7 @@ import control
 import numpy as np
 import pytest
 
-from cardiopace.science import hinf
+from cardiopace.science import _hinf_worker, hinf
 from cardiopace.science.errors import DesignError, InvalidInputError
 from cardiopace.science.hinf import (
     THESIS_EQ18,
@@ -128,8 +128,11 @@ def test_each_table_model_designs_a_stable_tracking_loop(model: Any) -> None:
 
 
 def test_worst_case_over_table_models_reported() -> None:
-    # expected: thesis Table "2nd-order LTI model"; figures for the README (no threshold
-    # beyond the per-model test above).
+    # expected: thesis Table "2nd-order LTI model" (the 18 models) and its specification
+    # (zero overshoot, settling <= 200 s). The README quotes worst overshoot 0.028 % and
+    # worst settling 50 s; these bounds are a regression guard on those figures, whose
+    # independent reference is the step response simulated by loop_checks (scipy lfilter
+    # on the closed loop 1 + G K) and scored by metrics.overshoot_pct/settling_time.
     rows = [(m, design_hinf(m.theta, in_process=True).checks) for m in THESIS_MODELS]
     worst_os = max(rows, key=lambda r: r[1].overshoot_pct)
     worst_st = max(rows, key=lambda r: r[1].settling_s)
@@ -140,6 +143,8 @@ def test_worst_case_over_table_models_reported() -> None:
         f"({worst_st[0].subject} {worst_st[0].exercise} {worst_st[0].level})"
     )
     assert all(c.stable for _, c in rows)
+    assert worst_os[1].overshoot_pct <= 0.05  # %; README: 0.028 %
+    assert worst_st[1].settling_s <= 50.0 + TS  # s, one sample of slack; README: 50 s
 
 
 # ------------------------------------------------------------------------------------
@@ -273,6 +278,14 @@ def test_thesis_eq18_controller_compared(mean_design: HinfDesign) -> None:
         f"weighted-CL norm with Eq18: full band {wn_th:.4g}, w >= 1e-3 rad/s {wn_th_band:.4g}"
     )
     assert np.isfinite(rel).all() and np.isfinite(rms)
+    # Regression guards on the figures the README quotes (and bench-core prints). Their
+    # independent references: the thesis's printed Eq18 (THESIS_EQ18, as printed) and
+    # python-control's frequency_response / step_response / feedback, computed above.
+    ratio_at = np.interp([1e-3, 1e-2, 0.1], w_all, k_us / k_th)
+    np.testing.assert_allclose(ratio_at, [2.50, 2.49, 5.57], rtol=0.02)  # |K|/|K_Eq18|
+    assert dph[w_all >= 1e-3].max() == pytest.approx(80.7, abs=1.0)  # degrees
+    assert rms == pytest.approx(0.0637, rel=0.05)  # unit-step RMS difference, 3600 s
+    assert wn_th_band == pytest.approx(0.566, rel=0.02)  # Eq18's weighted norm, w >= 1e-3
     # Ours meets the |e_ss| < 1e-3 target; the printed (rounded) Eq18 does not (-3.6e-3).
     assert abs(ours.steady_state_error) < 1e-3 < abs(th.steady_state_error)
 
@@ -343,6 +356,7 @@ def test_bad_model_raises_design_error(theta: tuple[float, ...]) -> None:
 
 
 def test_bad_model_raises_design_error_through_worker() -> None:
+    hinf.start_worker()  # the deadline covers start-up; this test is about the error
     with pytest.raises(DesignError, match="static gain"):
         design_hinf((-0.9698, 0.1119, 0.0, 0.0))
 
@@ -414,7 +428,14 @@ def _pid_gone(pid: int) -> bool:
     return False
 
 
+def _worker() -> Any:
+    w = _hinf_worker._WORKER
+    assert w is not None
+    return w
+
+
 def test_worker_gives_the_in_process_design(mean_design: HinfDesign) -> None:
+    hinf.start_worker()
     d = design_hinf(MEAN_MODEL)
     np.testing.assert_allclose(d.num, mean_design.num, rtol=1e-12)
     np.testing.assert_allclose(d.den, mean_design.den, rtol=1e-12)
@@ -422,10 +443,47 @@ def test_worker_gives_the_in_process_design(mean_design: HinfDesign) -> None:
     assert not d.A.flags.writeable
 
 
+def test_cold_call_respects_deadline_and_leaves_worker_starting() -> None:
+    # The deadline bounds the whole call, worker start-up included (start-up takes ~1 s
+    # or more: importing python-control in a fresh process). The worker started in the
+    # background is kept, and the next call uses it.
+    hinf.shutdown_worker()
+    deadline = 0.05
+    t0 = time.perf_counter()
+    with pytest.raises(DesignError, match="still starting"):
+        design_hinf(MEAN_MODEL, deadline_s=deadline)
+    elapsed = time.perf_counter() - t0
+    assert elapsed < deadline + 0.5  # slack: Popen and a busy machine
+    worker = _worker()
+    assert not worker.ready and worker.proc.poll() is None  # still starting, not killed
+    pid = worker.proc.pid
+    hinf.start_worker()  # blocking warm-up: waits for that same worker
+    assert design_hinf(MEAN_MODEL).checks.stable
+    assert _worker().proc.pid == pid
+
+
+def test_worker_not_ready_within_startup_limit_is_killed(monkeypatch: Any) -> None:
+    hinf.shutdown_worker()
+    monkeypatch.setattr(_hinf_worker, "_STARTUP_TIMEOUT_S", 0.05)
+    with pytest.raises(DesignError, match="did not start within"):
+        hinf.start_worker()
+    assert _hinf_worker._WORKER is None
+    with pytest.raises(DesignError, match="still starting"):
+        design_hinf(MEAN_MODEL, deadline_s=0.01)
+    worker = _worker()
+    pid = worker.proc.pid
+    time.sleep(0.1)  # past the (patched) start-up limit: the next call kills it
+    with pytest.raises(DesignError, match="did not start within"):
+        design_hinf(MEAN_MODEL, deadline_s=10.0)
+    assert _pid_gone(pid)
+    monkeypatch.undo()
+    hinf.start_worker()
+    assert design_hinf(MEAN_MODEL).checks.stable
+
+
 def test_hanging_synthesis_times_out_and_leaves_nothing_running() -> None:
     hinf.start_worker()
-    worker = hinf._WORKER
-    assert worker is not None
+    worker = _worker()
     pid = worker.proc.pid
     req = hinf._Request(
         theta=tuple(MEAN_MODEL), ts=TS, weights=HinfWeights(), gamma_backoff=0.01, hang_s=60.0
@@ -434,36 +492,63 @@ def test_hanging_synthesis_times_out_and_leaves_nothing_running() -> None:
     threads_before = threading.active_count()
     t0 = time.perf_counter()
     with pytest.raises(DesignError, match=r"timed out after 0\.5 s"):
-        hinf._design_via_worker(req, deadline)
+        _hinf_worker.design_via_worker(req, deadline)
     elapsed = time.perf_counter() - t0
     assert deadline <= elapsed < deadline + 3.0  # slack: terminate + reap on a busy machine
-    assert hinf._WORKER is None
     assert worker.proc.poll() is not None
     assert _pid_gone(pid)
     assert threading.active_count() == threads_before  # no watchdog thread left behind
-    # the next design starts a fresh worker and succeeds
-    d = design_hinf(MEAN_MODEL)
-    assert d.checks.stable
-    assert hinf._WORKER is not None and hinf._WORKER.proc.pid != pid
+    # its replacement is already starting in the background, and the next design uses it
+    fresh = _worker()
+    assert fresh is not worker and fresh.proc.pid != pid and fresh.proc.poll() is None
+    hinf.start_worker()
+    assert design_hinf(MEAN_MODEL).checks.stable
+    assert _worker() is fresh
+
+
+def test_deadline_covers_waiting_for_a_busy_worker() -> None:
+    hinf.start_worker()
+    slow = hinf._Request(
+        theta=tuple(MEAN_MODEL), ts=TS, weights=HinfWeights(), gamma_backoff=0.01, hang_s=1.0
+    )
+    holder = threading.Thread(target=_hinf_worker.design_via_worker, args=(slow, 30.0))
+    holder.start()
+    time.sleep(0.2)  # let it take the worker
+    t0 = time.perf_counter()
+    with pytest.raises(DesignError, match="busy"):
+        design_hinf(MEAN_MODEL, deadline_s=0.1)
+    assert time.perf_counter() - t0 < 0.1 + 0.5
+    holder.join(30)
+    assert not holder.is_alive()
+    assert design_hinf(MEAN_MODEL).checks.stable  # the worker survived
 
 
 def test_killed_worker_is_replaced() -> None:
     hinf.start_worker()
-    worker = hinf._WORKER
-    assert worker is not None
+    worker = _worker()
     worker.proc.kill()
     worker.proc.wait()
-    assert design_hinf(MEAN_MODEL).checks.stable
+    # a deadline long enough for the replacement's start-up, which it now includes
+    assert design_hinf(MEAN_MODEL, deadline_s=60.0).checks.stable
+    assert _worker() is not worker
 
 
 def test_shutdown_worker_reaps_and_is_idempotent() -> None:
     hinf.start_worker()
-    worker = hinf._WORKER
-    assert worker is not None
-    pid = worker.proc.pid
+    pid = _worker().proc.pid
     hinf.shutdown_worker()
     hinf.shutdown_worker()
-    assert hinf._WORKER is None
+    assert _hinf_worker._WORKER is None
+    assert _pid_gone(pid)
+
+
+def test_shutdown_worker_stops_a_starting_worker() -> None:
+    hinf.shutdown_worker()
+    with pytest.raises(DesignError, match="still starting"):
+        design_hinf(MEAN_MODEL, deadline_s=0.01)
+    pid = _worker().proc.pid
+    hinf.shutdown_worker()
+    assert _hinf_worker._WORKER is None
     assert _pid_gone(pid)
 
 
@@ -477,6 +562,7 @@ def test_concurrent_callers_share_the_worker() -> None:
         except BaseException as exc:  # collected for the assertion below
             errors.append(exc)
 
+    hinf.start_worker()
     threads = [threading.Thread(target=run, args=(m.theta,)) for m in THESIS_MODELS[:4]]
     for t in threads:
         t.start()

@@ -327,7 +327,7 @@ class FixedHinfController(_LinearController):
     def reset(self, context: ControlContext) -> None:
         self._ctx = context
         if self._design is None or self._design.theta != tuple(context.theta0):
-            start_worker()  # warm the synthesis worker: its start-up counts in no deadline
+            start_worker()  # warm the synthesis worker (blocking), so no design deadline pays it
             self._design = design_hinf(context.theta0, ts=context.ts, deadline_s=self._deadline)
         self._law = _law_from_design(self._design)
         self._u_prev = None

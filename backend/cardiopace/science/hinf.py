@@ -53,18 +53,12 @@ Design pipeline (:func:`design_hinf`)
 
 Deadline
 --------
-SLICOT cannot be interrupted inside a thread, and ``mixsyn`` has been seen to run for
-minutes on a bad problem. So by default the synthesis runs in a persistent warm worker
-process (a ``python -c`` subprocess in its own session, talking pickled messages over a
-socketpair; safe to use from threads and asyncio, and unlike multiprocessing 'spawn' it
-never re-imports the caller's ``__main__``) that imports python-control once and serves
-requests one at a time. On a timeout the worker is terminated (then killed if needed) and
-reaped, nothing is left running, a :class:`DesignError` is raised, and the next call
-starts a fresh worker. :func:`shutdown_worker` stops it and is registered with
-:mod:`atexit`; the worker also exits when its pipe closes (its parent died). The worker
-is the one piece of module state in the science core; it belongs to the process that
-started it (a forked child starts its own). ``in_process=True`` runs the synthesis in the
-caller's process without a deadline, for callers that run their own worker.
+SLICOT cannot be interrupted inside a thread, so by default the synthesis runs in a warm
+worker process that can be killed (:mod:`cardiopace.science._hinf_worker`, the core's one
+piece of process management; :func:`start_worker` and :func:`shutdown_worker` are
+re-exported here). ``deadline_s`` bounds the whole call, the worker's start-up included:
+call :func:`start_worker` first (e.g. at a session start) when the first design must
+succeed. ``in_process=True`` runs the synthesis in this process without a deadline.
 
 References
 ----------
@@ -80,22 +74,11 @@ section 11.3 (truncation and residualisation).
 
 from __future__ import annotations
 
-import atexit
-import contextlib
-import dataclasses
 import math
-import os
-import signal
-import socket
-import subprocess
-import sys
-import threading
 import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from multiprocessing.connection import Connection
-from pathlib import Path
 from typing import Any
 
 import control
@@ -105,7 +88,8 @@ import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
 from cardiopace.science._checks import check_positive, check_range
-from cardiopace.science.errors import DesignError, InvalidInputError, ScienceError
+from cardiopace.science._hinf_worker import design_via_worker, shutdown_worker, start_worker
+from cardiopace.science.errors import DesignError, InvalidInputError
 from cardiopace.science.metrics import overshoot_pct, settling_time
 from cardiopace.science.presets import MEAN_MODEL, TS
 
@@ -153,13 +137,9 @@ _GAMMA_START_FALLBACK: float = 1e100  # control.hinfsyn's start
 _MIN_STEPS: int = 360  # 1 h at 10 s: the shortest simulated step response
 _MAX_STEPS: int = 50_000
 _DECAY: float = 1e-9  # simulate until the slowest closed-loop mode has decayed to this
-_STARTUP_TIMEOUT_S: float = 120.0
-_JOIN_TIMEOUT_S: float = 2.0
 
 
-# --------------------------------------------------------------------------------------
-# Data
-# --------------------------------------------------------------------------------------
+# --- Data -----------------------------------------------------------------------------
 
 
 def _coeffs(value: Any, name: str) -> tuple[float, ...]:
@@ -329,16 +309,18 @@ class HinfDesign:
 
 @dataclass(frozen=True)
 class _Request:
+    """One validated design problem, as sent to the worker process."""
+
     theta: tuple[float, float, float, float]
     ts: float
     weights: HinfWeights
     gamma_backoff: float
-    hang_s: float = 0.0  # test hook: the worker sleeps this long first
+    # TEST HOOK ONLY: the worker sleeps hang_s seconds before the synthesis, to simulate a
+    # hung SLICOT call. design_hinf never sets it, and the in-process path ignores it.
+    hang_s: float = 0.0
 
 
-# --------------------------------------------------------------------------------------
-# Validation
-# --------------------------------------------------------------------------------------
+# --- Validation -----------------------------------------------------------------------
 
 
 def _as_theta(theta: ArrayLike, name: str = "theta") -> tuple[float, float, float, float]:
@@ -374,9 +356,7 @@ def _check_design_model(theta: tuple[float, float, float, float]) -> None:
         )
 
 
-# --------------------------------------------------------------------------------------
-# Synthesis (runs in the worker, or in-process)
-# --------------------------------------------------------------------------------------
+# --- Synthesis (runs in the worker, or in-process) ------------------------------------
 
 
 def _f64(x: Any) -> NDArray[np.float64]:
@@ -534,9 +514,7 @@ def _design_core(req: _Request) -> HinfDesign:
     )
 
 
-# --------------------------------------------------------------------------------------
-# Loop checks
-# --------------------------------------------------------------------------------------
+# --- Loop checks ----------------------------------------------------------------------
 
 
 def _margins(
@@ -700,186 +678,7 @@ def is_stable_on(design: HinfDesign, plant_theta: ArrayLike) -> bool:
     return _loop_checks_arrays(theta, np.array(design.num), np.array(design.den), design.ts).stable
 
 
-# --------------------------------------------------------------------------------------
-# Worker process
-# --------------------------------------------------------------------------------------
-
-
-# The worker is a plain ``python -c`` subprocess rather than a multiprocessing 'spawn' or
-# 'forkserver' child: those re-import the parent's ``__main__`` script in the child, which
-# breaks any caller script without an ``if __name__ == "__main__"`` guard, and forkserver
-# leaves a server process behind. The pipe is a socketpair wrapped in a
-# multiprocessing Connection (pickled messages, poll with timeout).
-_BOOT = (
-    "import sys\nfrom cardiopace.science.hinf import _worker_main\n_worker_main(int(sys.argv[1]))\n"
-)
-_BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-_SRC_ROOT = str(Path(__file__).resolve().parents[2])  # the directory holding cardiopace/
-
-
-def _worker_main(fd: int) -> None:
-    """Entry point of the worker process: serve _Request objects until EOF or None."""
-    # Ctrl-C in the terminal is for the parent; the worker dies when its pipe closes.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    conn = Connection(fd)
-    conn.send(("ready", os.getpid()))
-    while True:
-        try:
-            req = conn.recv()
-        except (EOFError, OSError):
-            break
-        if not isinstance(req, _Request):
-            break
-        if req.hang_s > 0.0:
-            time.sleep(req.hang_s)
-        reply: tuple[str, object]
-        try:
-            reply = ("ok", _design_core(req))
-        except ScienceError as exc:
-            reply = ("err", exc)
-        except Exception as exc:  # anything else is a design failure too
-            reply = ("err", DesignError(f"synthesis failed: {type(exc).__name__}: {exc}"))
-        try:
-            conn.send(reply)
-        except OSError:
-            break
-    conn.close()
-
-
-class _Worker:
-    """One warm synthesis process and its pipe, owned by the process that started it."""
-
-    def __init__(self) -> None:
-        parent_sock, child_sock = socket.socketpair()
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (_SRC_ROOT, env.get("PYTHONPATH", "")) if p)
-        # The problems are tiny: threaded BLAS only adds contention (seen: SB10AD 3.5 ms
-        # single-threaded, 12-170 ms with OpenBLAS threads on a loaded 2-core machine).
-        env.update({k: "1" for k in _BLAS_THREAD_VARS})
-        self.owner_pid = os.getpid()
-        try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-c", _BOOT, str(child_sock.fileno())],
-                pass_fds=(child_sock.fileno(),),
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                env=env,
-                start_new_session=True,
-            )
-        except OSError as exc:
-            parent_sock.close()
-            raise DesignError(f"could not start the H-infinity worker process: {exc}") from exc
-        finally:
-            child_sock.close()
-        self.conn = Connection(parent_sock.detach())
-        try:
-            msg = self.conn.recv() if self.conn.poll(_STARTUP_TIMEOUT_S) else None
-        except (EOFError, OSError):
-            msg = None
-        if not (isinstance(msg, tuple) and msg[0] == "ready"):
-            self.close(graceful=False)
-            raise DesignError(
-                f"the H-infinity worker process did not start within {_STARTUP_TIMEOUT_S:g} s"
-            )
-
-    def request(self, req: _Request, deadline_s: float) -> HinfDesign:
-        try:
-            self.conn.send(req)
-            ready = self.conn.poll(deadline_s)
-        except (EOFError, OSError) as exc:
-            self.close(graceful=False)
-            raise DesignError("the H-infinity worker process died") from exc
-        if not ready:
-            self.close(graceful=False)
-            raise DesignError(f"H-infinity synthesis timed out after {deadline_s:g} s")
-        try:
-            kind, payload = self.conn.recv()
-        except (EOFError, OSError) as exc:
-            self.close(graceful=False)
-            raise DesignError("the H-infinity worker process died during synthesis") from exc
-        if kind == "ok" and isinstance(payload, HinfDesign):
-            # Re-run __post_init__ so the arrays are read-only again after unpickling.
-            return dataclasses.replace(payload)
-        if isinstance(payload, ScienceError):
-            raise payload
-        raise DesignError(f"unexpected reply from the H-infinity worker: {kind!r}")
-
-    def alive(self) -> bool:
-        return not self.conn.closed and self.proc.poll() is None
-
-    def close(self, *, graceful: bool = True) -> None:
-        """Stop the process and reap it; never leaves it running."""
-        if graceful and self.proc.poll() is None and not self.conn.closed:
-            with contextlib.suppress(OSError):
-                self.conn.send(None)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(_JOIN_TIMEOUT_S)
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(_JOIN_TIMEOUT_S)
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        if not self.conn.closed:
-            self.conn.close()
-
-
-_LOCK = threading.Lock()
-_WORKER: _Worker | None = None
-
-
-def _get_worker() -> _Worker:
-    """The live worker of this process (caller holds _LOCK)."""
-    global _WORKER
-    w = _WORKER
-    if w is not None and (w.owner_pid != os.getpid() or not w.alive()):
-        if w.owner_pid == os.getpid():
-            w.close(graceful=False)
-        # else: inherited across fork; it belongs to the parent, leave it alone.
-        w = _WORKER = None
-    if w is None:
-        w = _WORKER = _Worker()
-    return w
-
-
-def _design_via_worker(req: _Request, deadline_s: float) -> HinfDesign:
-    global _WORKER
-    with _LOCK:
-        worker = _get_worker()
-        try:
-            return worker.request(req, deadline_s)
-        finally:
-            if not worker.alive():
-                _WORKER = None
-
-
-def start_worker() -> None:
-    """Start the synthesis worker now (idempotent), so the first design is fast.
-
-    Start-up (importing python-control in a fresh process) takes about a second; the
-    ``deadline_s`` of :func:`design_hinf` does not include it.
-    """
-    with _LOCK:
-        _get_worker()
-
-
-def shutdown_worker() -> None:
-    """Stop and reap the synthesis worker, if any (idempotent; registered with atexit)."""
-    global _WORKER
-    with _LOCK:
-        w = _WORKER
-        _WORKER = None
-        if w is not None and w.owner_pid == os.getpid():
-            w.close()
-
-
-atexit.register(shutdown_worker)
-
-
-# --------------------------------------------------------------------------------------
-# Public design entry point
-# --------------------------------------------------------------------------------------
+# --- Public design entry point --------------------------------------------------------
 
 
 def design_hinf(
@@ -903,8 +702,11 @@ def design_hinf(
     weights : HinfWeights, optional
         Continuous-time weights (rad/s); default the thesis's.
     deadline_s : float, s
-        Wall-clock limit on the synthesis in the worker process, > 0 (start-up of the
-        worker is not counted). Ignored with ``in_process=True``.
+        Wall-clock limit on the whole call, > 0: waiting for the worker (another caller's
+        design, or its start-up) and the synthesis. If the worker is still starting when
+        it passes, :class:`DesignError` is raised and the worker keeps starting for later
+        calls; call :func:`start_worker` first when the first design must succeed.
+        Ignored with ``in_process=True``.
     gamma_backoff : float
         The returned controller is the central one at ``γ = (1 + gamma_backoff) γ_opt``,
         ``0 <= gamma_backoff <= 1``; 0 gives the γ-optimal controller (see the module
@@ -929,8 +731,9 @@ def design_hinf(
         ``gamma_backoff`` is outside [0, 1] or ``weights`` is not an HinfWeights.
     DesignError
         If the model is not finite, not stable, or has a static gain that is not
-        positive; if the synthesis fails, times out, or returns non-finite numbers; or if
-        the resulting loop is not stable with margin on ``theta``.
+        positive; if the worker is busy or still starting for the whole deadline; if the
+        synthesis fails, times out, or returns non-finite numbers; or if the resulting
+        loop is not stable with margin on ``theta``.
 
     References
     ----------
@@ -955,7 +758,7 @@ def design_hinf(
     if in_process:
         return _design_core(req)
     dl = check_positive(deadline_s, "deadline_s", unit="s")
-    return _design_via_worker(req, dl)
+    return design_via_worker(req, dl)
 
 
 def benchmark_design(

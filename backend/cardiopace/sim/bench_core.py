@@ -18,7 +18,13 @@ from numpy.typing import NDArray
 
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.exercise_rate import estimate_er
-from cardiopace.science.hinf import THESIS_EQ18, benchmark_design, design_hinf, loop_checks
+from cardiopace.science.hinf import (
+    THESIS_EQ18,
+    benchmark_design,
+    design_hinf,
+    loop_checks,
+    start_worker,
+)
 from cardiopace.science.presets import MEAN_MODEL, TS, exercise_spec
 from cardiopace.sim.accelerometer import cadence_constant, cadence_steps, synth_rhythmic_acc
 
@@ -120,6 +126,7 @@ def compare_with_thesis_controller() -> dict[str, float]:
     steady-state error on the mean model, and the RMS difference of the two closed-loop
     unit-step responses over one hour.
     """
+    start_worker()  # a cold worker would make the deadline-bound design fail fast
     ours = design_hinf(MEAN_MODEL)
     num_t, den_t = THESIS_EQ18
     k_us = control.tf(list(ours.num), list(ours.den), TS)
@@ -169,7 +176,8 @@ def run_bench_core(
     Returns
     -------
     dict
-        ``er_data_s``, ``er_wall_s`` (best of ``repeats``), ``er_realtime_x``,
+        ``er_data_s``, ``er_wall_s`` (best of ``repeats``, the slower of the
+        walking/cycling band and the rowing band; each also given), ``er_realtime_x``,
         ``er_wall_s_per_hour``, ``designs``, ``design_median_ms``, ``design_p95_ms``,
         ``design_first_ms`` (the worker process's start-up, not counted in the others).
     """
@@ -178,14 +186,18 @@ def run_bench_core(
     if designs < 1:
         raise InvalidInputError(f"designs must be >= 1, got {designs}")
     rng = np.random.default_rng(seed)
-    rec = synth_rhythmic_acc(cadence_constant(1.0, er_seconds, _FS), _FS, rng, snr_db=10.0)
-    band = exercise_spec("cycling").band
-    walls = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        estimate_er(rec.acc, _FS, band)
-        walls.append(time.perf_counter() - t0)
-    wall = min(walls)
+    walls_by_band: dict[str, float] = {}
+    for name, cadence in (("cycling", 1.0), ("rowing", 0.45)):
+        rec = synth_rhythmic_acc(cadence_constant(cadence, er_seconds, _FS), _FS, rng, snr_db=10.0)
+        band = exercise_spec(name).band
+        walls = []
+        for _ in range(max(1, repeats)):
+            t0 = time.perf_counter()
+            estimate_er(rec.acc, _FS, band)
+            walls.append(time.perf_counter() - t0)
+        walls_by_band[name] = min(walls)
+    # the rowing band's longer periods mean more lags: it is the slower of the two
+    wall = max(walls_by_band.values())
     d = benchmark_design(designs)
     extra: dict[str, Any] = {}
     if accuracy:
@@ -197,6 +209,8 @@ def run_bench_core(
         **extra,
         "er_data_s": er_seconds,
         "er_wall_s": wall,
+        "er_wall_s_cycling_band": walls_by_band["cycling"],
+        "er_wall_s_rowing_band": walls_by_band["rowing"],
         "er_realtime_x": er_seconds / wall,
         "er_wall_s_per_hour": wall * 3600.0 / er_seconds,
         "designs": designs,
