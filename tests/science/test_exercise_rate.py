@@ -9,8 +9,8 @@ is the trajectory's value at the sample ``round(t * fs)`` (the last sample it us
 Definitions used throughout:
 
 - *locked* (lock time): the first output from which all later outputs, until the next
-  cadence step or the end, are within 3 % of the true cadence; the lock time is its time
-  minus the start (or the step) time.
+  cadence step or the end, are within 3 % of the true cadence (5 % in the 0-dB lock
+  test); the lock time is its time minus the start (or the step) time.
 - *after lock* statistics: outputs from 5 s after the start (the lock-time requirement).
 - *octave error*: an output whose ratio to the truth is outside [0.7, 1.4] (near ½ or 2).
 """
@@ -122,7 +122,7 @@ def test_constant_cadence_0db_looser_bounds() -> None:
     # reference: the generator's constant true cadence, SNR 0 dB (noise power = signal power)
     # At 0 dB we assert looser, statistical bounds instead of the strict 3 % lock: median
     # error <= 1 %, 95th percentile <= 5 %, >= 97 % of outputs from 5 s on within 5 %, and
-    # octave errors <= 0.5 %. (Measured: median 0.5 %, p95 2.3 %, 98.9 % within 5 %.)
+    # octave errors <= 0.5 %. (Measured: median 0.5 %, p95 2.0 %, 100 % within 5 %.)
     errs, ratios = [], []
     for _name, _f, t, er, truth in _constant_runs(0.0):
         after = t >= 5.0
@@ -133,6 +133,45 @@ def test_constant_cadence_0db_looser_bounds() -> None:
     assert np.percentile(e, 95) <= 0.05
     assert np.mean(e <= 0.05) >= 0.97
     assert _octave_rate(np.concatenate(ratios)) <= 0.005
+
+
+def test_0db_starts_and_20_percent_steps_lock_within_5s_at_5_percent() -> None:
+    # reference: the generator's true cadence at SNR 0 dB (noise power = signal power).
+    # Lock as defined at the top with a 5 % tolerance: every output from the lock until
+    # the end (start) or the next step is within 5 % of the truth. Grid: 3 exercises x
+    # 3 cadences (band edges and middle) x 3 seeds from rest, 30 s each; and the 20 %
+    # steps of test_twenty_percent_steps_lock_within_5s, 15 s per level, x 3 seeds. Seeds
+    # are distinct from the other tests'. At least 95 % of the starts and of the steps must
+    # lock within 5 s. (Measured: 100 % and 100 %; 100 % and 99 % on seeds 3-9. Before the
+    # continuous AMDF window, the submultiple-only dip choice and the vector-anchored
+    # fusion: 70 % and 89 %, from isolated late excursions and octave re-locks.)
+    starts, steps = [], []
+    for name in EXERCISES:
+        lo, hi = _band(name)
+        for frac in FRACTIONS:
+            f = lo + frac * (hi - lo)
+            for seed in range(3):
+                rng = np.random.default_rng([seed, int(frac * 100), len(name), 0, 5])
+                rec = synth_rhythmic_acc(cadence_constant(f, 30.0, FS), FS, rng, snr_db=0.0)
+                t, er, truth, _ = _arrays(_run(rec.acc, (lo, hi)), rec.cadence_hz)
+                starts.append(_lock_time(t, er, truth, 0.0, np.inf, tol=0.05))
+        mid = 0.5 * (lo + hi)
+        sequences = (
+            [lo, 1.2 * lo, 1.44 * lo, 1.2 * lo],
+            [hi, hi / 1.2, hi / 1.44, hi / 1.2],
+            [mid, 1.2 * mid, mid, mid / 1.2],
+        )
+        for k, levels in enumerate(sequences):
+            for seed in range(3):
+                cad = cadence_steps(levels, 15.0, FS)
+                rng = np.random.default_rng([k, seed, 7, 0])
+                rec = synth_rhythmic_acc(cad, FS, rng, snr_db=0.0)
+                t, er, truth, _ = _arrays(_run(rec.acc, (lo, hi)), cad)
+                for i in range(1, len(levels)):
+                    steps.append(_lock_time(t, er, truth, i * 15.0, (i + 1) * 15.0, tol=0.05))
+    assert len(starts) == 27 and len(steps) == 81
+    assert np.mean(np.array(starts) <= 5.0) >= 0.95, sorted(starts)[-5:]
+    assert np.mean(np.array(steps) <= 5.0) >= 0.95, sorted(steps)[-5:]
 
 
 def test_strong_second_harmonic_does_not_halve_the_period() -> None:

@@ -23,9 +23,9 @@ done per *hop* of a fixed number of samples counted from the first sample, with
 running sums carried from hop to hop, and the filters carry their state exactly, so how
 the samples were chunked does not matter.
 
-Throughput: :func:`estimate_er` handles one hour of 50 Hz 3-axis data in 1.7 s (walking
-band) to 2.5 s (rowing band, longer lags) on one core, numpy-vectorised across hops. To
-time it::
+Throughput: :func:`estimate_er` handles one hour of 50 Hz 3-axis data in about 1.5 s
+(walking band) to 2 s (rowing band, longer lags) on one core, numpy-vectorised across
+hops. To time it::
 
     import time
     import numpy as np
@@ -82,6 +82,7 @@ _YIN_ABS = 0.1  # dip tolerance: within g * (1 + _YIN_REL) + _YIN_ABS of the dee
 _YIN_REL = 1.0
 _HALF_RATIO = 2.0  # T/2 guard: the dip near 2c at least this many times deeper
 _HALF_ABS = 0.05  # ... and this much deeper (normalised units)
+_SUBMULT_TOL = 0.08  # a candidate dip's lag within ±8 % of D/k, D the deepest dip's lag
 _PERIOD_MEDIAN_LEN = 3  # causal median over the current and 2 previous estimates
 _MIN_CLARITY = 0.1  # channels below this clarity are not measurements
 _MEAS_FLOOR = 0.002  # relative measurement SD at clarity 1
@@ -165,22 +166,39 @@ class ErEstimator:
     **AMDF.** Lags ``d = 1 .. d_max`` samples, the period searched in
     ``[fs / (1.03 hi), 1.03 fs / lo]`` (3 % beyond the band so that a cadence at the band
     edge still gives an interior minimum; the result is clipped to the band). At lag ``d``
-    the sum runs over the last ``N(d) = max(span − d, 0.3 d)`` samples (rounded up to
-    whole hops), so every lag looks back over about the same ``span``: a cadence change
-    has left the whole AMDF after ``span`` seconds (a fixed N would make the long lags
-    look back ``N + d``), and the window still holds a third of a period or more. The
-    thesis's ``N = 10`` samples (0.2 s) is less than a period at 50 Hz. The sums are kept
-    as running per-hop partial sums, so each output costs one hop of new differences.
-    The four channels are the three axes and the vector with the 1-norm, whose AMDF is
-    the sum of the three axis AMDFs.
+    the sum runs over the last ``N(d) = max(span − d, 0.3 d)`` samples, so every lag
+    looks back over about the same ``span``: a cadence change has left the whole AMDF
+    after ``span`` seconds (a fixed N would make the long lags look back ``N + d``), and
+    the window still holds a third of a period or more. The thesis's ``N = 10`` samples
+    (0.2 s) is less than a period at 50 Hz. The sums are kept as running per-hop partial
+    sums, so each output costs one hop of new differences; ``N(d)`` is ``k`` whole hops
+    plus the fraction ``N(d)/hop − k`` of the hop before them (that hop's mean weighted
+    in), so the window shrinks smoothly with the lag. Rounding ``N(d)`` to whole hops
+    made it jump by a hop every 10 lags: the AMDF then has a step there (one more or one
+    fewer hop of noise averaged in), and at 0 dB those steps were picked as spurious
+    local minima at fixed lags (for walking at 0.36 Hz, a third of the period estimates
+    more than 5 % off sat on them). During start-up (less than ``N(d)`` valid
+    differences) the window is every whole hop of valid differences at that lag, as
+    before: a window of exactly the valid differences, continuous in ``d``, was tried and
+    not kept, since its first estimates at the slowest cadences lean on the low-pass's
+    start-up transient and came one hop later at the bottom of the rowing band. The four
+    channels are the three axes and the vector with the 1-norm, whose AMDF is the sum of
+    the three axis AMDFs.
 
     **Dip choice (YIN, de Cheveigné 2002).** Among the interior local minima of the AMDF
     in the search range, normalised by its mean over lags ``1 .. d_max`` (one scale for
-    all lags, so that dips at T, 2T and T/2 compare fairly), with deepest value ``g``, the
-    *smallest* lag within ``g (1 + 1.0) + 0.1`` is chosen: the AMDF dips equally at T, 2T,
-    3T, so the deepest dip would be a multiple (a sub-harmonic error) about half the
-    time; the tolerance grows with ``g`` because the dips' noise does (at 0 dB dips of
-    the same depth differ by ±25 %). Against the opposite error (T/2 chosen when the
+    all lags, so that dips at T, 2T and T/2 compare fairly), the deepest, of value ``g``
+    at lag ``D``, is chosen unless a dip near a submultiple ``D/k`` (``k >= 2``, within
+    ±8 % of it) is within ``g (1 + 1.0) + 0.1``: then the deepest dip near the smallest
+    such ``D/k`` is. The AMDF dips equally at T, 2T, 3T, so the deepest dip would be a
+    multiple (a sub-harmonic error) about half the time; the tolerance grows with ``g``
+    because the dips' noise does (at 0 dB dips of the same depth differ by ±25 %). Only
+    submultiples qualify: YIN's "smallest lag within the tolerance" also took noise
+    wiggles a few per cent short of ``D`` (at 0 dB the dip is broad and ragged), which
+    biased the period short. The ±8 % is the tolerance of the T/2 guard below: ``D``
+    itself is uncertain by a few per cent at 0 dB, and ``D/k`` by as much relatively,
+    while the next wrong ratio (``D/k`` vs ``D/(k ± 1)``) is at least 25 % away in the
+    searched range (k <= 4). Against the opposite error (T/2 chosen when the
     2nd harmonic is strong): if a local minimum within ±8 % of twice the chosen lag is at
     least twice as deep (and 0.05 deeper), it is taken instead; at the true period the
     dips at T and 2T are about equal, at T/2 the fundamental leaves a residue. The
@@ -208,7 +226,10 @@ class ErEstimator:
 
     **Kalman fusion.** State: ER in Hz, a random walk with standard deviation
     ``0.045 ER`` per square-root second (2 % per 0.2-s hop). Each channel with clarity
-    ``q >= 0.1`` is a measurement ``z = 1/T`` with standard deviation
+    ``q >= 0.1`` is a measurement ``z = 1/T`` (not clipped to the band: clipping each
+    measurement before averaging them would censor the errors on one side only and bias
+    the fused ER inward at the band edges; only the output is clipped) with standard
+    deviation
     ``z · sqrt(0.002² + (0.025 (1 − q) / q)²)``: 0.3 % at q = 0.95, 0.8 % at q = 0.75,
     2 % at q = 0.55, 7 % at q = 0.25 (matched to the observed errors on synthetic data),
     unbounded as q → 0, so an axis without movement does not move the estimate and the
@@ -218,12 +239,34 @@ class ErEstimator:
     measurements near it for 0.6 s, the state was wrong (an octave error at lock, or a
     change of cadence beyond 30 %) and is re-initialised at that cluster's weighted mean.
 
+    *The vector channel anchors the state.* The state is initialised (at lock, and on
+    re-initialisation) at the weighted mean of the measurements within ±10 % of the
+    vector channel's, and a re-initialisation needs the vector channel in the cluster
+    that outweighs the state (when the vector channel has a measurement). Its AMDF is
+    the sum of the three axis AMDFs, so its noise is averaged over three axes while its
+    dip is as deep: at 0 dB 0-2 % of its period estimates are more than 5 % off, against
+    5-30 % for the axes at a similar mean clarity (0.6-0.7 against 0.5-0.7). A single
+    axis, by contrast, can show a deeper dip at 2T than at T by chance (the window at 2T
+    is the shorter one), and the clarity of a dip at a long lag is inflated by the
+    cumulative-mean normalisation (0.9 at 2T against 0.7 at T, weight ten times
+    larger): such an axis alone used to
+    outweigh the other three channels and lock or re-initialise the state at half the
+    cadence (the octave errors at 0 dB). The rhythm detector already relies on the
+    vector channel, so a lock always has a vector measurement to anchor on.
+
     **Lock time.** The first estimate needs the whole lag range: about
     ``1.24 / lo`` seconds of data (3.4 s for walking and cycling, 4.6 s for rowing).
     After a cadence change the estimate follows within about ``span`` (the AMDF then
     sees only the new cadence) and typically in 60-80 % of it; measured on synthetic
-    data at 10 dB, within 3 % of the new cadence 3.4 s (median) and at most 4.98 s
-    after a 20 % step in the preset bands (the slowest rowing cadences are the worst). On a ramp the
+    data at 10 dB, within 3 % of the new cadence 3.3 s (median) and at most 4.98 s
+    after a 20 % step in the preset bands (the slowest rowing cadences are the worst). At
+    0 dB, with a 5 % tolerance, 97-100 % of the 20 % steps and 89-97 % of the starts
+    lock within 5 s (``cardiopace.sim.bench_core.er_accuracy`` grid, its seeds and fresh
+    ones); the starts that do not are almost all at the very bottom of a band (rowing at
+    0.27 Hz: 5 s is 1.35 periods and the first estimate comes at about 4.8 s; walking at
+    0.36 Hz: a late isolated excursion beyond 5 %, the AMDF window at T being half a
+    period). A step *down to* the bottom of the rowing band takes 5.0-5.4 s at 10 dB
+    (span 5.6 s), as before these changes. On a ramp the
     estimate lags the truth by about ``span / 2 + 0.4 s`` (2.5 s for walking, 3.2 s for
     rowing): a ramp of r % per second is read r · 2.5 % low.
 
@@ -294,13 +337,21 @@ class ErEstimator:
         self._lags = np.arange(1, self._d_max + 1, dtype=np.float64)
         n_d = np.maximum(span_s * fs - self._lags, _SPAN_MIN_FRACTION * self._lags)
         # Window of each lag, in hops; first hop whose differences are all valid at it.
-        self._k_lag = np.maximum(1, np.ceil(n_d / h - 1e-9)).astype(np.int64)
+        # N(d) in hops, >= 1: k_full whole hops plus a fraction of the next older hop, so
+        # the window shrinks smoothly with the lag (see Notes, "AMDF").
+        w_hops = np.maximum(1.0, n_d / h)
+        k_full = np.floor(w_hops + 1e-9)
+        self._k_full = k_full.astype(np.int64)
+        self._w_frac = np.where(w_hops - k_full > 1e-9, w_hops - k_full, 0.0)
+        self._k_lag = self._k_full + (self._w_frac > 0)
         self._k_max = int(self._k_lag.max())
+        # First hop whose differences are all valid at each lag; hops of valid differences
+        # needed at d_max before any estimate.
         self._first_hop = np.ceil(self._lags / h - 1e-9).astype(np.int64)
-        k_start = np.ceil(_START_MIN_FRACTION * self._lags / h - 1e-9).astype(np.int64)
-        self._k_start = np.clip(k_start, 1, self._k_lag)
+        self._k_start = max(1, math.ceil(_START_MIN_FRACTION * self._d_max / h - 1e-9))
         self._lo_i = self._d_lo - 1  # array index of the shortest searched lag
         self._hi_i = self._d_hi - 1  # ... and of the longest (d_max is its right neighbour)
+        self._k_sub = max(1, self._d_hi // self._d_lo)  # largest ratio of searched lags
         self._lowpass = SosFilter(butter_lowpass_sos(cutoff_hz, fs, _BUTTER_ORDER), 3)
         self._median = CausalMedianFilter(_MEDIAN_ORDER, 3)
         self.reset()
@@ -389,16 +440,25 @@ class ErEstimator:
 
         j = self._n_hops + np.arange(n_new)  # absolute hop index
         self._n_hops += n_new
-        start_hop = np.maximum(j[:, None] - self._k_lag[None, :] + 1, self._first_hop[None, :])
-        n_valid = j[:, None] - start_hop + 1  # (n_new, L), may be <= 0
+        # Whole hops of valid differences at each lag (from hop ceil(d / hop) on): the
+        # window is all of them during start-up, then k_full hops plus w_frac of the hop
+        # before them.
+        n_valid = j[:, None] + 1 - self._first_hop[None, :]  # (n_new, L), may be <= 0
+        full = n_valid >= self._k_lag[None, :]
+        last = csum.shape[0] - 1
+        beg_hop = np.where(full, j[:, None] + 1 - self._k_full[None, :], self._first_hop[None, :])
+        beg_rows = np.clip(beg_hop - row_base, 0, last)[:, None, :]
+        old_rows = np.clip(beg_rows - 1, 0, last)
+        frac = np.where(full, self._w_frac[None, :], 0.0)[:, None, :]
+        length = np.where(full, (self._k_full + self._w_frac)[None, :], n_valid) * h
         end_rows = (j + 1 - row_base)[:, None, None]
-        beg_rows = np.clip(start_hop - row_base, 0, csum.shape[0] - 1)[:, None, :]
         c_end = np.take_along_axis(csum, np.broadcast_to(end_rows, (n_new, 3, dmax)), axis=0)
         c_beg = np.take_along_axis(csum, beg_rows.repeat(3, axis=1), axis=0)
-        ok_window = n_valid >= self._k_start[None, :]  # (n_new, L)
-        ready = ok_window[:, -1]  # the whole lag range is usable
+        c_old = np.take_along_axis(csum, old_rows.repeat(3, axis=1), axis=0)
+        ready = n_valid[:, -1] >= self._k_start  # the whole lag range is usable
         with np.errstate(invalid="ignore", divide="ignore"):
-            e3 = (c_end - c_beg) / (np.maximum(n_valid, 1)[:, None, :] * h)
+            total = c_end - c_beg + frac * (c_beg - c_old)
+            e3 = total / np.maximum(length, 1.0)[:, None, :]
             e = np.concatenate([e3, e3.sum(axis=1, keepdims=True)], axis=1)  # (n, 4, L)
             ehat = e * self._lags / np.cumsum(e, axis=2)
         # A channel whose differences are at rounding level (a constant axis: gravity
@@ -442,11 +502,19 @@ class ErEstimator:
         vals = np.where(is_min, mid, np.inf)
         g = vals.min(axis=2, keepdims=True)
         has = np.isfinite(g[:, :, 0])
-        cand = vals <= g * (1.0 + _YIN_REL) + _YIN_ABS
-        c = np.argmax(cand, axis=2)  # smallest candidate lag (index into mid)
+        lag_row = self._lags[lo_i : hi_i + 1][None, None, :]
+        # The deepest dip, at lag D, unless a dip near a submultiple D/k is within the
+        # tolerance: then the deepest dip near the smallest such D/k (largest k).
+        c = np.argmin(vals, axis=2)  # index into mid
+        ratio = (c + lo_i + 1).astype(np.float64)[:, :, None] / lag_row
+        thr = g * (1.0 + _YIN_REL) + _YIN_ABS
+        for k in range(2, self._k_sub + 1):
+            vk = np.where(np.abs(ratio - k) <= _SUBMULT_TOL * k, vals, np.inf)
+            ck = np.argmin(vk, axis=2)
+            vmin = np.take_along_axis(vk, ck[:, :, None], axis=2)
+            c = np.where(vmin[:, :, 0] <= thr[:, :, 0], ck, c)
         # Guard against T/2 (strong 2nd harmonic): a much deeper dip near twice the lag.
         lag = (c + lo_i + 1).astype(np.float64)[:, :, None]
-        lag_row = self._lags[lo_i : hi_i + 1][None, None, :]
         near2 = (lag_row >= np.floor(1.92 * lag)) & (lag_row <= np.ceil(2.08 * lag))
         vals2 = np.where(near2, vals, np.inf)
         c2 = np.argmin(vals2, axis=2)
@@ -486,7 +554,7 @@ class ErEstimator:
         """Rhythm detector with hysteresis and the Kalman fusion: (er, sd, locked)."""
         lo, hi = self.band
         ok = np.isfinite(periods_s) & (clarity >= _MIN_CLARITY)
-        z = np.clip(1.0 / periods_s[ok], lo, hi)
+        z = 1.0 / periods_s[ok]  # not clipped to the band: see Notes, "Kalman fusion"
         q = clarity[ok]
         rel_var = _MEAS_FLOOR**2 + (_MEAS_SCALE * (1.0 - q) / np.maximum(q, 1e-6)) ** 2
         w = 1.0 / rel_var
@@ -505,7 +573,7 @@ class ErEstimator:
         elif score >= self._on:
             self._locked = True
             self._below = 0
-            self._init_state(z, w, r, np.ones(z.size, dtype=bool))
+            self._init_state(z, w, r, np.ones(z.size, dtype=bool), anchor=bool(ok[3]))
         if not self._locked:
             return 0.0, 0.0, False
 
@@ -515,14 +583,18 @@ class ErEstimator:
             support = float(np.sum(w[mine]))
             others = ~mine
             other_support = 0.0
+            vector_agrees = True
             if others.any():
-                other_support = float(np.sum(w[_best_cluster(z, w, others)]))
-            if other_support > support:
+                cluster = _best_cluster(z, w, others)
+                other_support = float(np.sum(w[cluster]))
+                # The vector channel, when measured, is z's last entry; see Notes.
+                vector_agrees = not ok[3] or bool(cluster[-1])
+            if other_support > support and vector_agrees:
                 # The channels' consensus disagrees with the state: an octave error of the
                 # state, or a change of cadence beyond the gate. Re-initialise if it persists.
                 self._rejects += 1
                 if self._rejects >= self._reinit_hops:
-                    self._init_state(z, w, r, others)
+                    self._init_state(z, w, r, others, anchor=bool(ok[3]))
                     mine[:] = False
             else:
                 self._rejects = 0
@@ -530,8 +602,7 @@ class ErEstimator:
                 gain = self._p / (self._p + rj)
                 self._f += gain * (zj - self._f)
                 self._p *= 1.0 - gain
-        self._f = float(min(hi, max(lo, self._f)))
-        return self._f, math.sqrt(self._p), True
+        return float(min(hi, max(lo, self._f))), math.sqrt(self._p), True
 
     def _init_state(
         self,
@@ -539,11 +610,22 @@ class ErEstimator:
         w: NDArray[np.float64],
         r: NDArray[np.float64],
         allowed: NDArray[np.bool_],
+        *,
+        anchor: bool,
     ) -> None:
+        """State at the weighted mean of a cluster of measurements among ``allowed``.
+
+        With ``anchor`` (the vector channel is measured: z's last entry, and allowed),
+        the cluster is the allowed measurements within ±10 % of the vector channel's;
+        otherwise the best-supported cluster (:func:`_best_cluster`).
+        """
         self._rejects = 0
         if not allowed.any():
             return
-        members = _best_cluster(z, w, allowed)
+        if anchor and allowed[-1]:
+            members = (np.abs(z / z[-1] - 1.0) <= _CLUSTER_TOL) & allowed
+        else:
+            members = _best_cluster(z, w, allowed)
         self._f = float(np.sum(w[members] * z[members]) / np.sum(w[members]))
         self._p = float(1.0 / np.sum(1.0 / r[members]))
 

@@ -65,12 +65,12 @@ def er_accuracy(
     is None (never) when the last output of a level is still outside.
     """
     errs, ratios, start_locks, step_locks = [], [], [], []
-    for name in _EXERCISES:
+    for ex_i, name in enumerate(_EXERCISES):
         lo, hi = exercise_spec(name).band
         for k, frac in enumerate(_FRACTIONS):
             f = lo + frac * (hi - lo)
             for seed in range(seeds):
-                rng = np.random.default_rng([seed, k, len(name), 11])
+                rng = np.random.default_rng([seed, k, ex_i, 11])
                 rec = synth_rhythmic_acc(cadence_constant(f, seconds, _FS), _FS, rng, snr_db=snr_db)
                 t, er = estimate_er(rec.acc, _FS, (lo, hi))
                 truth = rec.cadence_hz[np.round(t * _FS).astype(int)]
@@ -79,21 +79,22 @@ def er_accuracy(
                 errs.append(np.abs(er[sel] - truth[sel]) / truth[sel])
                 ratios.append(er[sel] / truth[sel])
         mid = 0.5 * (lo + hi)
-        for k, levels in enumerate(
-            (
-                [lo, 1.2 * lo, 1.44 * lo, 1.2 * lo],
-                [hi, hi / 1.2, hi / 1.44, hi / 1.2],
-                [mid, 1.2 * mid, mid, mid / 1.2],
-            )
-        ):
+        # 20 % steps up and down, including back to each edge of the band
+        sequences = (
+            [lo, 1.2 * lo, 1.44 * lo, 1.2 * lo, lo],
+            [hi, hi / 1.2, hi / 1.44, hi / 1.2, hi],
+            [mid, 1.2 * mid, mid, mid / 1.2, mid],
+        )
+        for k, levels in enumerate(sequences):
             for seed in range(seeds):
-                rng = np.random.default_rng([seed, k, len(name), 13])
+                rng = np.random.default_rng([seed, k, ex_i, 13])
                 cad = cadence_steps(levels, 15.0, _FS)
                 rec = synth_rhythmic_acc(cad, _FS, rng, snr_db=snr_db)
                 t, er = estimate_er(rec.acc, _FS, (lo, hi))
                 truth = cad[np.round(t * _FS).astype(int)]
                 step_locks += [
-                    _lock_time(t, er, truth, i * 15.0, (i + 1) * 15.0) for i in (1, 2, 3)
+                    _lock_time(t, er, truth, i * 15.0, (i + 1) * 15.0, lock_tol)
+                    for i in range(1, len(levels))
                 ]
     e = np.concatenate(errs)
     r = np.concatenate(ratios)
