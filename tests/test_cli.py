@@ -198,3 +198,84 @@ def test_bench_core_smoke(capsys: pytest.CaptureFixture[str]) -> None:
     out = json.loads(capsys.readouterr().out)
     assert out["er_data_s"] == 20.0 and out["er_wall_s"] > 0
     assert out["designs"] == 2 and out["design_median_ms"] > 0
+
+
+def test_simulate_json_keys_and_band(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out_file = tmp_path / "run.json"
+    rc = main(
+        [
+            "simulate",
+            "--subject",
+            "S2",
+            "--exercise",
+            "rowing",
+            "--controller",
+            "pi",
+            "--json",
+            str(out_file),
+        ]
+    )
+    assert rc == 0
+    assert "RMSE" in capsys.readouterr().out
+    out = json.loads(out_file.read_text())
+    keys = {
+        "rmse_bpm",
+        "overshoot_pct",
+        "d_er_rms",
+        "r_er",
+        "er_min_hz",
+        "er_max_hz",
+        "rejected_designs",
+        "wall_s",
+        "series",
+    }
+    assert set(out) == keys
+    # rowing band (thesis-facts.md): 0.27-0.666 Hz
+    assert 0.27 <= out["er_min_hz"] <= out["er_max_hz"] <= 0.666
+    assert len(out["series"]["er_target"]) == 180
+
+
+PLANT_MODULE = '''
+class FirstOrderSubject:
+    """A researcher's own plant: ΔHR' = (K ER - ΔHR) / tau, integrated exactly."""
+
+    def __init__(self):
+        self.hr_rest = 65.0
+        self.y = 0.0
+
+    @property
+    def true_hr(self):
+        return self.hr_rest + self.y
+
+    def reset(self, seed=None):
+        self.y = 0.0
+        return self.hr_rest
+
+    def step(self, er_hz, dt):
+        import math
+        a = math.exp(-dt / 60.0)
+        self.y = a * self.y + (1 - a) * 50.0 * er_hz
+        return self.true_hr
+
+
+def make():
+    return FirstOrderSubject()
+'''
+
+
+def test_simulate_with_a_user_plant(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "my_subject.py").write_text(PLANT_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    rc = main(["simulate", "--plant", "my_subject:make", "--controller", "pi", "--json", "-"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    s = out["series"]
+    # the user's plant was used: HR_rest 65 bpm, tracked to each target at the end of
+    # each 10-minute segment (a first-order plant with gain 50 bpm/Hz is within reach)
+    for seg in range(3):
+        end = seg * 60 + 59
+        assert abs(s["hr_true"][end] - s["hr_target"][end]) < 1.0
+    assert main(["simulate", "--plant", "no_such_module_xyz:make"]) == 2
+    assert "cannot import module" in capsys.readouterr().err

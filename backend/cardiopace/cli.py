@@ -338,6 +338,57 @@ def _cmd_bench_core(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- simulate
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from cardiopace.science.presets import exercise_spec
+    from cardiopace.sim.loop import run_closed_loop
+    from cardiopace.sim.registry import make_controller, make_plant
+
+    band = exercise_spec(args.exercise).band
+    controller = make_controller(args.controller)
+    plant = make_plant(
+        args.subject,
+        args.exercise,
+        noise=args.noise,
+        human=args.human,
+        sensors=args.sensors,
+        plant=args.plant,
+        seed=args.seed,
+    )
+    r = run_closed_loop(plant, controller, band=band, seed=args.seed)
+    keys = ("rmse_bpm", "overshoot_pct", "d_er_rms", "r_er", "er_min_hz", "er_max_hz")
+    summary = r.summary()
+    obj: dict[str, Any] = {k: summary[k] for k in keys}
+    obj["rejected_designs"] = r.rejected_designs
+    obj["wall_s"] = r.wall_s
+    obj["series"] = r.series()
+    if args.json:
+        text = json.dumps(_json_safe(obj), allow_nan=False)
+        if args.json == "-":
+            print(text)
+        else:
+            try:
+                Path(args.json).write_text(text + "\n", encoding="utf-8")
+            except OSError as exc:
+                raise CliError(f"--json {args.json}: cannot write ({exc})") from exc
+    if args.json != "-":
+        who = args.plant or f"{args.subject} {args.exercise}"
+        variant = ", ".join(
+            n
+            for n, on in (("noisy", args.noise), ("human", args.human), ("sensors", args.sensors))
+            if on
+        )
+        print(
+            f"{who} ({variant or 'clean'}), {args.controller}: RMSE {r.rmse_bpm:.2f} bpm, "
+            f"overshoot {r.overshoot_pct:.1f} %, dER_T,rms {r.d_er_rms:.4f} Hz, "
+            f"R(ER_T, ER_est) {r.r_er:.3f}, ER_T {r.er_min_hz:.3f}-{r.er_max_hz:.3f} Hz, "
+            f"rejected designs {r.rejected_designs}, {r.wall_s:.2f} s"
+        )
+    return 0
+
+
 # ---------------------------------------------------------------- main
 
 
@@ -372,6 +423,22 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--deadline", type=float, default=5.0, help="design deadline in s")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_cmd_design)
+
+    s = sub.add_parser("simulate", help="run a controller on a virtual subject (closed loop)")
+    s.add_argument("--subject", default="S1", choices=["S1", "S2"])
+    s.add_argument("--exercise", default="cycling", choices=["walking", "cycling", "rowing"])
+    s.add_argument(
+        "--controller",
+        default="adaptive-hinf",
+        choices=["adaptive-hinf", "fixed-hinf", "pi", "mpc", "mpc-causal"],
+    )
+    s.add_argument("--noise", action="store_true", help="the benchmark's HR measurement noise")
+    s.add_argument("--human", action="store_true", help="a human who follows cues imperfectly")
+    s.add_argument("--sensors", action="store_true", help="run the sensor pipeline in the loop")
+    s.add_argument("--plant", help="module:factory returning your own Plant")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", metavar="FILE", help="write the result as JSON to FILE (- for stdout)")
+    s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("bench-core", help="ER estimator throughput and H-infinity design time")
     s.add_argument("--er-seconds", type=float, default=3600.0, help="seconds of data to process")

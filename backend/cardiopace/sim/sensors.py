@@ -383,10 +383,6 @@ class SensorLevelPlant:
         """The wrapped plant's resting HR, bpm."""
         return self.plant.hr_rest
 
-    @hr_rest.setter
-    def hr_rest(self, value: float) -> None:
-        self.plant.hr_rest = value
-
     @property
     def true_hr(self) -> float:
         """The wrapped plant's true HR at the end of the last step, bpm."""

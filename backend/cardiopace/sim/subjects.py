@@ -43,7 +43,10 @@ class Plant(Protocol):
     ``true_hr`` (the noise-free HR); where it does not, the measured HR is scored.
     """
 
-    hr_rest: float
+    @property
+    def hr_rest(self) -> float:
+        """Resting HR of the subject, bpm."""
+        ...
 
     def reset(self, seed: int | None = None) -> float: ...
 
