@@ -389,6 +389,76 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- bench
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from cardiopace.sim.bench import eta_text, run_bench, run_cohort, summarise_cohort
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    controllers = (
+        [c.strip() for c in args.controllers.split(",") if c.strip()] if args.controllers else None
+    )
+    started = time.perf_counter()
+    tty = sys.stderr.isatty()
+
+    def progress(done: int, total: int, label: str) -> None:
+        line = f"{eta_text(done, total, started)}  {label}"
+        if tty:
+            print(f"\r{line[:110]:<110}", end="", file=sys.stderr, flush=True)
+        elif done == total or done % 10 == 0:
+            print(line, file=sys.stderr, flush=True)
+
+    rows = run_bench(
+        controllers=controllers,
+        variants=variants,
+        oracle=not args.no_oracle,
+        oracle_budget_s=args.oracle_budget,
+        seed=args.seed,
+        progress=progress,
+    )
+    cohort_runs = (
+        run_cohort(args.cohort, controllers=controllers, seed=args.seed, progress=progress)
+        if args.cohort
+        else []
+    )
+    if tty:
+        print(file=sys.stderr)
+    obj: dict[str, Any] = {"cases": [r.as_dict() for r in rows]}
+    if cohort_runs:
+        obj["cohort"] = {"n": args.cohort, "summary": summarise_cohort(cohort_runs)}
+    if args.json:
+        try:
+            Path(args.json).write_text(
+                json.dumps(_json_safe(obj), indent=1, allow_nan=False) + "\n", encoding="utf-8"
+            )
+        except OSError as exc:
+            raise CliError(f"--json {args.json}: cannot write ({exc})") from exc
+    head = (
+        f"{'case':<13} {'variant':<8} {'controller':<14} {'RMSE':>6} {'/floor':>7} "
+        f"{'/causal':>8} {'over%':>6} {'dER_T':>7} {'ER range (Hz)':>14} {'rej':>4}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        d = r.as_dict()
+        lines.append(
+            f"{r.subject + ' ' + r.exercise:<13} {r.variant:<8} {r.controller:<14} "
+            f"{r.rmse_bpm:6.2f} {d['ratio_floor']:7.2f} {d['ratio_causal_ref']:8.2f} "
+            f"{r.overshoot_pct:6.1f} {r.d_er_rms:7.4f} "
+            f"{r.er_min_hz:6.3f}-{r.er_max_hz:<7.3f} {r.rejected_designs:4d}"
+        )
+    for c in obj.get("cohort", {}).get("summary", []):
+        lines.append(
+            f"cohort {args.cohort} x 3 exercises, human+noisy, {c['controller']}: RMSE median "
+            f"{c['rmse_median_bpm']:.2f}, p95 {c['rmse_p95_bpm']:.2f} bpm; unstable "
+            f"{c['unstable']}, out of band {c['out_of_band']}, rejected designs "
+            f"{c['rejected_designs']}"
+        )
+    lines.append(f"wall time {time.perf_counter() - started:.1f} s")
+    print("\n".join(lines))
+    return 0
+
+
 # ---------------------------------------------------------------- main
 
 
@@ -439,6 +509,16 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", metavar="FILE", help="write the result as JSON to FILE (- for stdout)")
     s.set_defaults(func=_cmd_simulate)
+
+    s = sub.add_parser("bench", help="closed-loop benchmark: thesis cases x controllers")
+    s.add_argument("--variants", default="clean,noisy,human", help="clean,noisy,human,sensors")
+    s.add_argument("--controllers", help="comma-separated names (default: all)")
+    s.add_argument("--cohort", type=int, default=0, help="also N sampled subjects per exercise")
+    s.add_argument("--no-oracle", action="store_true", help="skip the floor search")
+    s.add_argument("--oracle-budget", type=float, default=10.0, help="s per case's floor search")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")
+    s.set_defaults(func=_cmd_bench)
 
     s = sub.add_parser("bench-core", help="ER estimator throughput and H-infinity design time")
     s.add_argument("--er-seconds", type=float, default=3600.0, help="seconds of data to process")

@@ -27,6 +27,8 @@ from numpy.typing import NDArray
 from cardiopace.science.errors import InvalidInputError
 
 __all__ = [
+    "BENCHMARK_CAUSAL_REF_BPM",
+    "BENCHMARK_FLOOR_BPM",
     "MEAN_MODEL",
     "SD_MODEL",
     "THESIS_MODELS",
@@ -176,3 +178,26 @@ def thesis_model(subject: str, exercise: str | Exercise, level: int) -> ThesisMo
     raise InvalidInputError(
         f"no thesis model for subject={subject!r} (S1 or S2), level={level!r} (1, 2 or 3)"
     )
+
+
+BENCHMARK_FLOOR_BPM: dict[tuple[str, str], float] = {
+    ("S1", "walking"): 2.856,
+    ("S1", "cycling"): 3.237,
+    ("S1", "rowing"): 2.382,
+    ("S2", "walking"): 2.707,
+    ("S2", "cycling"): 2.905,
+    ("S2", "rowing"): 4.127,
+}
+"""``thesis-facts.md``, "The switch-model benchmark": the noise-free floor (best-known
+open-loop ER sequence with full knowledge of plant and profile), bpm."""
+
+BENCHMARK_CAUSAL_REF_BPM: dict[tuple[str, str], float] = {
+    ("S1", "walking"): 3.485,
+    ("S1", "cycling"): 4.970,
+    ("S1", "rowing"): 4.628,
+    ("S2", "walking"): 3.215,
+    ("S2", "cycling"): 4.155,
+    ("S2", "rowing"): 4.665,
+}
+"""``thesis-facts.md``: receding-horizon control (30 samples) that knows the plant exactly
+but not the future targets, bpm."""

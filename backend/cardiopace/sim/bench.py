@@ -1,0 +1,280 @@
+"""The closed-loop benchmark: every thesis case x every controller x variants, and a cohort.
+
+Cases are the thesis's switch models (S1, S2 x walking, cycling, rowing) on the fixed
+scenario of ``thesis-facts.md``. Variants:
+
+- ``clean``: noise-free, the subject performs ER_T exactly (the thesis's assumption);
+- ``noisy``: the benchmark's HR measurement noise (RMSE still scored on the true HR);
+- ``human``: the human actuation model (lag, delay, cadence wander, estimator error);
+- ``sensors``: the human model and the whole sensor pipeline in the loop.
+
+Every row carries the thesis-facts floor and causal reference of its case, and the
+ratio to each. The ``oracle`` row is this project's own floor: the best open-loop
+sequence found by :func:`cardiopace.sim.oracle.optimise_floor` with full knowledge of the
+clean plant and profile, started also from every controller's clean sequence (so no
+causal controller can beat it by more than the optimiser's tolerance), and replayed open
+loop in each variant.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.presets import (
+    BENCHMARK_CAUSAL_REF_BPM,
+    BENCHMARK_FLOOR_BPM,
+    exercise_spec,
+)
+from cardiopace.sim.cohort import sample_cohort
+from cardiopace.sim.human import HumanActuation
+from cardiopace.sim.loop import LoopResult, run_closed_loop
+from cardiopace.sim.registry import CONTROLLERS, make_controller, make_plant
+
+__all__ = ["CASES", "VARIANTS", "BenchRow", "run_bench", "run_cohort", "summarise_cohort"]
+
+CASES: tuple[tuple[str, str], ...] = tuple(
+    (s, e) for s in ("S1", "S2") for e in ("walking", "cycling", "rowing")
+)
+VARIANTS: tuple[str, ...] = ("clean", "noisy", "human", "sensors")
+
+Progress = Callable[[int, int, str], None]
+
+
+@dataclass(frozen=True, slots=True)
+class BenchRow:
+    """One run of the benchmark (all figures of :class:`~cardiopace.sim.loop.LoopResult`)."""
+
+    subject: str
+    exercise: str
+    variant: str
+    controller: str
+    rmse_bpm: float
+    floor_bpm: float
+    causal_ref_bpm: float
+    overshoot_pct: float
+    d_er_rms: float
+    r_er: float
+    er_min_hz: float
+    er_max_hz: float
+    rejected_designs: int
+    wall_s: float
+
+    @property
+    def ratio_floor(self) -> float:
+        """RMSE over the thesis-facts floor."""
+        return self.rmse_bpm / self.floor_bpm
+
+    def as_dict(self) -> dict[str, Any]:
+        def f(x: float) -> float | None:
+            return x if math.isfinite(x) else None
+
+        return {
+            "subject": self.subject,
+            "exercise": self.exercise,
+            "variant": self.variant,
+            "controller": self.controller,
+            "rmse_bpm": f(self.rmse_bpm),
+            "floor_bpm": self.floor_bpm,
+            "causal_ref_bpm": self.causal_ref_bpm,
+            "ratio_floor": f(self.ratio_floor),
+            "ratio_causal_ref": f(self.rmse_bpm / self.causal_ref_bpm),
+            "overshoot_pct": f(self.overshoot_pct),
+            "d_er_rms": f(self.d_er_rms),
+            "r_er": f(self.r_er),
+            "er_min_hz": f(self.er_min_hz),
+            "er_max_hz": f(self.er_max_hz),
+            "rejected_designs": self.rejected_designs,
+            "wall_s": self.wall_s,
+        }
+
+
+def _row(subject: str, exercise: str, variant: str, name: str, r: LoopResult) -> BenchRow:
+    key = (subject, exercise)
+    return BenchRow(
+        subject,
+        exercise,
+        variant,
+        name,
+        r.rmse_bpm,
+        BENCHMARK_FLOOR_BPM[key],
+        BENCHMARK_CAUSAL_REF_BPM[key],
+        r.overshoot_pct,
+        r.d_er_rms,
+        r.r_er,
+        r.er_min_hz,
+        r.er_max_hz,
+        r.rejected_designs,
+        r.wall_s,
+    )
+
+
+def _variant_plant(subject: str, exercise: str, variant: str, seed: int) -> Any:
+    return make_plant(
+        subject,
+        exercise,
+        noise=variant == "noisy",
+        human=variant in ("human", "sensors"),
+        sensors=variant == "sensors",
+        seed=seed,
+    )
+
+
+def run_bench(
+    *,
+    controllers: Sequence[str] | None = None,
+    variants: Sequence[str] = ("clean", "noisy", "human"),
+    cases: Sequence[tuple[str, str]] = CASES,
+    oracle: bool = True,
+    oracle_budget_s: float = 10.0,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> list[BenchRow]:
+    """Run every case x variant x controller (and the oracle) once.
+
+    Parameters
+    ----------
+    controllers : sequence of str, optional
+        Names from :data:`cardiopace.sim.registry.CONTROLLERS` (default: all).
+    variants : sequence of str
+        From :data:`VARIANTS`.
+    oracle : bool
+        Add the ``oracle`` rows (needs the clean variant's sequences as starts).
+    oracle_budget_s : float, s
+        Time budget of each case's floor search.
+    progress : callable, optional
+        ``progress(done, total, label)`` after each run.
+    """
+    names = list(controllers) if controllers is not None else list(CONTROLLERS)
+    for v in variants:
+        if v not in VARIANTS:
+            raise InvalidInputError(f"variant must be one of {', '.join(VARIANTS)}, got {v!r}")
+    for n in names:
+        make_controller(n)  # validates the name
+    total = len(cases) * (len(names) + int(oracle)) * len(variants) + (len(cases) if oracle else 0)
+    done = 0
+    rows: list[BenchRow] = []
+    for subject, exercise in cases:
+        band = exercise_spec(exercise).band
+        clean_sequences: list[np.ndarray] = []
+        for variant in variants:
+            for name in names:
+                r = run_closed_loop(
+                    _variant_plant(subject, exercise, variant, seed),
+                    make_controller(name),
+                    band=band,
+                    seed=seed,
+                )
+                rows.append(_row(subject, exercise, variant, name, r))
+                if variant == "clean":
+                    clean_sequences.append(r.er_target)
+                done += 1
+                if progress:
+                    progress(done, total, f"{subject} {exercise} {variant} {name}")
+        if oracle:
+            from cardiopace.sim.oracle import OracleController, optimise_floor
+
+            fl = optimise_floor(
+                subject, exercise, starts=clean_sequences, seed=seed, time_budget_s=oracle_budget_s
+            )
+            done += 1
+            if progress:
+                progress(done, total, f"{subject} {exercise} floor search")
+            for variant in variants:
+                r = run_closed_loop(
+                    _variant_plant(subject, exercise, variant, seed),
+                    OracleController(fl.er),
+                    band=band,
+                    seed=seed,
+                )
+                rows.append(_row(subject, exercise, variant, "oracle", r))
+                done += 1
+                if progress:
+                    progress(done, total, f"{subject} {exercise} {variant} oracle")
+    return rows
+
+
+def run_cohort(
+    n: int,
+    *,
+    controllers: Sequence[str] | None = None,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> list[dict[str, Any]]:
+    """``n`` sampled subjects per exercise, human and noisy, each controller once.
+
+    Returns one dict per run: exercise, subject index, controller, RMSE, ER range, whether
+    ER_T stayed in the band, and ``stable`` (the last 5 minutes' HR within 15 bpm of the
+    target and not growing: a loop that diverges or limit-cycles wildly is not stable).
+    """
+    if n < 1:
+        raise InvalidInputError(f"cohort size must be >= 1, got {n}")
+    names = list(controllers) if controllers is not None else list(CONTROLLERS)
+    exercises = ("walking", "cycling", "rowing")
+    total = n * len(exercises) * len(names)
+    done = 0
+    out: list[dict[str, Any]] = []
+    for exercise in exercises:
+        band = exercise_spec(exercise).band
+        subjects = sample_cohort(n, seed=seed, exercise=exercise, noise=True)
+        for i, subj in enumerate(subjects):
+            for name in names:
+                plant = HumanActuation.for_exercise(subj, exercise, seed=seed + i)
+                r = run_closed_loop(plant, make_controller(name), band=band, seed=seed + i)
+                tail = r.hr_true[-30:] - r.hr_target[-30:]
+                stable = bool(
+                    np.all(np.isfinite(tail))
+                    and np.max(np.abs(tail)) < 15.0
+                    and np.std(tail[-15:]) <= 2.0 * np.std(tail[:15]) + 1.0
+                )
+                out.append(
+                    {
+                        "exercise": exercise,
+                        "subject": i,
+                        "controller": name,
+                        "rmse_bpm": r.rmse_bpm,
+                        "er_min_hz": r.er_min_hz,
+                        "er_max_hz": r.er_max_hz,
+                        "in_band": bool(band[0] <= r.er_min_hz and r.er_max_hz <= band[1]),
+                        "stable": stable,
+                        "rejected_designs": r.rejected_designs,
+                    }
+                )
+                done += 1
+                if progress:
+                    progress(done, total, f"cohort {exercise} #{i} {name}")
+    return out
+
+
+def summarise_cohort(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Median and 95th percentile of RMSE, unstable and out-of-band counts per controller."""
+    out = []
+    for name in sorted({r["controller"] for r in runs}):
+        sel = [r for r in runs if r["controller"] == name]
+        rmse = np.array([r["rmse_bpm"] for r in sel])
+        out.append(
+            {
+                "controller": name,
+                "runs": len(sel),
+                "rmse_median_bpm": float(np.median(rmse)),
+                "rmse_p95_bpm": float(np.percentile(rmse, 95)),
+                "unstable": sum(1 for r in sel if not r["stable"]),
+                "out_of_band": sum(1 for r in sel if not r["in_band"]),
+                "rejected_designs": sum(int(r["rejected_designs"]) for r in sel),
+            }
+        )
+    return out
+
+
+def eta_text(done: int, total: int, started: float) -> str:
+    """``"[done/total] ... ETA 12 s"`` for a progress line."""
+    elapsed = time.perf_counter() - started
+    left = elapsed / done * (total - done) if done else math.nan
+    eta = f"{left:.0f} s" if math.isfinite(left) else "?"
+    return f"[{done}/{total}] {elapsed:.0f} s elapsed, ETA {eta}"
