@@ -82,3 +82,14 @@ def test_bad_arguments() -> None:
         switch_model("S9", "walking")
     with pytest.raises(InvalidInputError, match="tau_s"):
         HumanParams(tau_s=0.0)
+
+
+def test_er_exactly_on_a_threshold_selects_the_lower_row() -> None:
+    # thesis-facts.md: row 2 if lo < ER <= hi; rowing hi = 0.42 Hz exactly must be row 2
+    p = switch_model("S1", "rowing")
+    q = switch_model("S1", "rowing")
+    p.reset()
+    q.reset()
+    q.theta_rows[2] = q.theta_rows[1]  # a plant whose row 3 is row 2: the two must agree
+    for _ in range(5):
+        assert p.step(0.42, 10.0) == q.step(0.42, 10.0)

@@ -176,7 +176,11 @@ class SwitchModelPlant:
             remaining -= take
             self.t += take
             if self._acc_dt >= self.ts - eps:
-                self._advance(self._acc_er / self._acc_dt)
+                # one ER over the whole period is applied as given: its mean would be
+                # rounded (0.42 * 10 / 10 = 0.42000000000000004) and could cross a row's
+                # threshold that the ER itself sits exactly on
+                whole = take >= self.ts - eps
+                self._advance(er_hz if whole else self._acc_er / self._acc_dt)
                 self._acc_er = 0.0
                 self._acc_dt = 0.0
         return self._measure()
