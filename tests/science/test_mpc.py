@@ -80,3 +80,11 @@ def test_errors() -> None:
         MpcController(horizon=1)
     with pytest.raises(InvalidInputError, match="reset"):
         MpcController().update(80.0, 1.0, 0.0)
+
+
+def test_missing_hr_never_speeds_up() -> None:
+    c = MpcController()
+    c.reset(ControlContext(BAND, 70.0, 10.0, target=lambda t: 130.0))
+    u1 = c.update(80.0, 1.0, 0.0)
+    u2 = c.update(float("nan"), u1, 10.0)
+    assert u2 <= u1 and u2 <= 0.5 * (BAND[0] + BAND[1])

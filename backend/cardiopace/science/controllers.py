@@ -53,6 +53,7 @@ __all__ = [
     "PiController",
     "PolyLaw",
     "clamp_to_band",
+    "hold_on_missing",
     "simc_pi_gains",
 ]
 
@@ -108,6 +109,16 @@ class Controller(Protocol):
     def reset(self, context: ControlContext) -> None: ...
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float: ...
+
+
+def hold_on_missing(previous: float | None, band: tuple[float, float]) -> float:
+    """The cue when HR is missing: never faster than before, at most the band's middle.
+
+    No speed-up is ever cued on missing data; the safety supervisor of the service adds
+    its own fallback and alarm on top.
+    """
+    mid = 0.5 * (band[0] + band[1])
+    return min(previous, mid) if previous is not None else band[0]
 
 
 def clamp_to_band(
@@ -261,12 +272,9 @@ class _LinearController:
         law = self._law
         assert law is not None
         if not math.isfinite(hr_meas):
-            # missing data: never speed up; hold, capped at the band's middle, and freeze
-            # the memory (the safety supervisor of the service adds its own fallback)
-            mid = 0.5 * (ctx.band[0] + ctx.band[1])
-            held = min(self._u_prev, mid) if self._u_prev is not None else ctx.band[0]
-            self._u_prev = held
-            return held
+            # missing data: freeze the memory and hold safely
+            self._u_prev = hold_on_missing(self._u_prev, ctx.band)
+            return self._u_prev
         e = self._error(hr_meas, t)
         raw = law.propose(e) - self._offset
         u = clamp_to_band(raw, ctx.band, self._u_prev, ctx.max_step_hz)

@@ -41,7 +41,7 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from cardiopace.science.controllers import ControlContext, clamp_to_band
+from cardiopace.science.controllers import ControlContext, clamp_to_band, hold_on_missing
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import MEAN_MODEL
 from cardiopace.science.rls import RlsConfig, RlsState, hr_regressor, rls_init, rls_update
@@ -183,10 +183,8 @@ class MpcController:
             raise InvalidInputError("mpc: call reset(context) before update()")
         lo, hi = ctx.band
         if not math.isfinite(hr_meas):
-            mid = 0.5 * (lo + hi)
-            held = min(self._applied, mid) if self._applied is not None else lo
-            self._applied = held
-            return held
+            self._applied = hold_on_missing(self._applied, ctx.band)
+            return self._applied
         y = hr_meas - ctx.hr_rest
         u_last = er_est if math.isfinite(er_est) else self._u_prev
         if self.adapt:

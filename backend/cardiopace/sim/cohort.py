@@ -86,7 +86,7 @@ from cardiopace.science.presets import (
     thesis_models_array,
 )
 from cardiopace.science.profile import THESIS_PROFILE, HrProfile
-from cardiopace.sim.subjects import MeasurementNoise
+from cardiopace.sim.subjects import MeasurementNoise, advance_periods
 
 __all__ = [
     "HR_REST_LIMITS",
@@ -244,22 +244,9 @@ class ArxSubject:
 
     def step(self, er_hz: float, dt: float) -> float:
         """Apply ``er_hz`` (Hz, >= 0) for ``dt`` s (> 0); return the measured HR (bpm)."""
-        if not (math.isfinite(er_hz) and er_hz >= 0):
-            raise InvalidInputError(f"er_hz must be finite and >= 0, got {er_hz}")
-        if not (math.isfinite(dt) and dt > 0):
-            raise InvalidInputError(f"dt must be > 0 s, got {dt}")
-        remaining = dt
-        eps = 1e-9 * self.ts
-        while remaining > eps:
-            take = min(remaining, self.ts - self._acc_dt)
-            self._acc_er += er_hz * take
-            self._acc_dt += take
-            remaining -= take
-            self.t += take
-            if self._acc_dt >= self.ts - eps:
-                self._advance(self._acc_er / self._acc_dt)
-                self._acc_er = 0.0
-                self._acc_dt = 0.0
+        self.t, self._acc_er, self._acc_dt = advance_periods(
+            er_hz, dt, self.ts, self.t, self._acc_er, self._acc_dt, self._advance
+        )
         return self._measure()
 
 

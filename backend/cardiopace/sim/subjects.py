@@ -17,6 +17,7 @@ the noise-free one, on which RMSE is scored.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -30,6 +31,7 @@ __all__ = [
     "MeasurementNoise",
     "Plant",
     "SwitchModelPlant",
+    "advance_periods",
     "switch_model",
 ]
 
@@ -163,27 +165,48 @@ class SwitchModelPlant:
 
     def step(self, er_hz: float, dt: float) -> float:
         """Apply ``er_hz`` (Hz, >= 0) for ``dt`` s; return the measured HR (bpm)."""
-        if not (math.isfinite(er_hz) and er_hz >= 0):
-            raise InvalidInputError(f"er_hz must be finite and >= 0, got {er_hz}")
-        if not (math.isfinite(dt) and dt > 0):
-            raise InvalidInputError(f"dt must be > 0 s, got {dt}")
-        remaining = dt
-        eps = 1e-9 * self.ts
-        while remaining > eps:
-            take = min(remaining, self.ts - self._acc_dt)
-            self._acc_er += er_hz * take
-            self._acc_dt += take
-            remaining -= take
-            self.t += take
-            if self._acc_dt >= self.ts - eps:
-                # one ER over the whole period is applied as given: its mean would be
-                # rounded (0.42 * 10 / 10 = 0.42000000000000004) and could cross a row's
-                # threshold that the ER itself sits exactly on
-                whole = take >= self.ts - eps
-                self._advance(er_hz if whole else self._acc_er / self._acc_dt)
-                self._acc_er = 0.0
-                self._acc_dt = 0.0
+        self.t, self._acc_er, self._acc_dt = advance_periods(
+            er_hz, dt, self.ts, self.t, self._acc_er, self._acc_dt, self._advance
+        )
         return self._measure()
+
+
+def advance_periods(
+    er_hz: float,
+    dt: float,
+    ts: float,
+    t: float,
+    acc_er: float,
+    acc_dt: float,
+    advance: Callable[[float], None],
+) -> tuple[float, float, float]:
+    """Feed ``er_hz`` for ``dt`` seconds to a model that advances once per period ``ts``.
+
+    The ER applied over each period is its time-weighted mean; ``advance(er)`` is called
+    at each period's end. Returns the new ``(t, acc_er, acc_dt)`` (time, and the
+    part-period accumulated so far). Shared by every discrete-time virtual subject.
+    """
+    if not (math.isfinite(er_hz) and er_hz >= 0):
+        raise InvalidInputError(f"er_hz must be finite and >= 0, got {er_hz}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise InvalidInputError(f"dt must be > 0 s, got {dt}")
+    remaining = dt
+    eps = 1e-9 * ts
+    while remaining > eps:
+        take = min(remaining, ts - acc_dt)
+        acc_er += er_hz * take
+        acc_dt += take
+        remaining -= take
+        t += take
+        if acc_dt >= ts - eps:
+            # one ER over the whole period is applied as given: its mean would be rounded
+            # (0.42 * 10 / 10 = 0.42000000000000004) and could cross a row's threshold
+            # that the ER itself sits exactly on
+            whole = take >= ts - eps
+            advance(er_hz if whole else acc_er / acc_dt)
+            acc_er = 0.0
+            acc_dt = 0.0
+    return t, acc_er, acc_dt
 
 
 def switch_model(
