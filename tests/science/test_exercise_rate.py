@@ -96,6 +96,16 @@ def _constant_runs(
                 yield name, f, t, er, truth
 
 
+def _step_sequences(lo: float, hi: float) -> tuple[list[float], ...]:
+    """20 % steps up and down from and back to each band edge, and around mid-band."""
+    mid = 0.5 * (lo + hi)
+    return (
+        [lo, 1.2 * lo, 1.44 * lo, 1.2 * lo, lo],
+        [hi, hi / 1.2, hi / 1.44, hi / 1.2, hi],
+        [mid, 1.2 * mid, mid, mid / 1.2, mid],
+    )
+
+
 def _octave_rate(ratios: NDArray[np.float64]) -> float:
     return float(np.mean((ratios < 0.7) | (ratios > 1.4)))
 
@@ -142,9 +152,11 @@ def test_0db_starts_and_20_percent_steps_lock_within_5s_at_5_percent() -> None:
     # 3 cadences (band edges and middle) x 3 seeds from rest, 30 s each; and the 20 %
     # steps of test_twenty_percent_steps_lock_within_5s, 15 s per level, x 3 seeds. Seeds
     # are distinct from the other tests'. At least 95 % of the starts and of the steps must
-    # lock within 5 s. (Measured: 100 % and 100 %; 100 % and 99 % on seeds 3-9. Before the
-    # continuous AMDF window, the submultiple-only dip choice and the vector-anchored
-    # fusion: 70 % and 89 %, from isolated late excursions and octave re-locks.)
+    # lock within 5 s. The steps include those back to each band edge (down to the
+    # bottom of the band, the hardest). (Measured: 100 % and 97 %; 100 % and 98 % on
+    # seeds 3-9. Before the continuous AMDF window, the submultiple-only dip choice and
+    # the vector-anchored fusion: 70 % and 89 % of the steps without the returns to the
+    # edges, from isolated late excursions and octave re-locks.)
     starts, steps = [], []
     for name in EXERCISES:
         lo, hi = _band(name)
@@ -155,13 +167,7 @@ def test_0db_starts_and_20_percent_steps_lock_within_5s_at_5_percent() -> None:
                 rec = synth_rhythmic_acc(cadence_constant(f, 30.0, FS), FS, rng, snr_db=0.0)
                 t, er, truth, _ = _arrays(_run(rec.acc, (lo, hi)), rec.cadence_hz)
                 starts.append(_lock_time(t, er, truth, 0.0, np.inf, tol=0.05))
-        mid = 0.5 * (lo + hi)
-        sequences = (
-            [lo, 1.2 * lo, 1.44 * lo, 1.2 * lo],
-            [hi, hi / 1.2, hi / 1.44, hi / 1.2],
-            [mid, 1.2 * mid, mid, mid / 1.2],
-        )
-        for k, levels in enumerate(sequences):
+        for k, levels in enumerate(_step_sequences(lo, hi)):
             for seed in range(3):
                 cad = cadence_steps(levels, 15.0, FS)
                 rng = np.random.default_rng([k, seed, 7, 0])
@@ -169,7 +175,7 @@ def test_0db_starts_and_20_percent_steps_lock_within_5s_at_5_percent() -> None:
                 t, er, truth, _ = _arrays(_run(rec.acc, (lo, hi)), cad)
                 for i in range(1, len(levels)):
                     steps.append(_lock_time(t, er, truth, i * 15.0, (i + 1) * 15.0, tol=0.05))
-    assert len(starts) == 27 and len(steps) == 81
+    assert len(starts) == 27 and len(steps) == 108
     assert np.mean(np.array(starts) <= 5.0) >= 0.95, sorted(starts)[-5:]
     assert np.mean(np.array(steps) <= 5.0) >= 0.95, sorted(steps)[-5:]
 
@@ -190,19 +196,18 @@ def test_strong_second_harmonic_does_not_halve_the_period() -> None:
 
 @pytest.mark.parametrize("name", EXERCISES)
 def test_twenty_percent_steps_lock_within_5s(name: str) -> None:
-    # reference: the piecewise-constant true cadence (20 % steps up and down, at the bottom,
-    # the top and the middle of the band), 15 s per level, 10 dB, 2 seeds
+    # reference: the piecewise-constant true cadence, 15 s per level, 10 dB, 4 seeds: 20 %
+    # steps away from each band edge and back to it (down to the very bottom of the band,
+    # the slowest case: 3.7 s periods for rowing), and around mid-band. Every level,
+    # including the first (the start), must lock within 5 s at 3 % (definition at the top).
+    # (Measured: at most 4.78 s on these seeds; on seeds 4-11, 358 of 360 levels within
+    # 5 s, the other two 5.18 s, both steps down to the rowing bottom, the method's limit
+    # there. Before the tapered 5.8-s window such steps took 5.2-5.6 s.)
     lo, hi = _band(name)
-    mid = 0.5 * (lo + hi)
-    sequences = (
-        [lo, 1.2 * lo, 1.44 * lo, 1.2 * lo],
-        [hi, hi / 1.2, hi / 1.44, hi / 1.2],
-        [mid, 1.2 * mid, mid, mid / 1.2],
-    )
     seg = 15.0
     errs = []
-    for k, levels in enumerate(sequences):
-        for seed in range(2):
+    for k, levels in enumerate(_step_sequences(lo, hi)):
+        for seed in range(4):
             rng = np.random.default_rng([k, seed, 7])
             cad = cadence_steps(levels, seg, FS)
             rec = synth_rhythmic_acc(cad, FS, rng, snr_db=10.0)
@@ -210,7 +215,7 @@ def test_twenty_percent_steps_lock_within_5s(name: str) -> None:
             for i in range(len(levels)):
                 t0 = i * seg
                 lock = _lock_time(t, er, truth, t0, t0 + seg)
-                assert lock <= 5.0, f"{levels}: level {i} locked after {lock} s"
+                assert lock <= 5.0, f"{levels}, seed {seed}: level {i} locked after {lock} s"
                 sel = (t >= t0 + 5.0) & (t < t0 + seg)
                 errs.append(np.abs(er[sel] - truth[sel]) / truth[sel])
     e = np.concatenate(errs)
@@ -221,7 +226,7 @@ def test_twenty_percent_steps_lock_within_5s(name: str) -> None:
 @pytest.mark.parametrize("name", EXERCISES)
 def test_ramps_across_the_band(name: str) -> None:
     # reference: the linear true cadence ramp lo -> hi and hi -> lo over 600 s, 10 dB.
-    # The estimator lags a ramp by about span/2 + 0.4 s (2.5 s walking, 3.2 s rowing), so
+    # The estimator lags a ramp by about 2.5 s (walking) to 3 s (rowing), so
     # the error grows with the ramp rate: 600 s across the band is an incremental test
     # (about 0.5 %/s relative at the bottom of the walking band). Faster ramps are worse:
     # over 120 s the median error is about 2.5 % (see the ErEstimator docstring).

@@ -23,7 +23,7 @@ done per *hop* of a fixed number of samples counted from the first sample, with
 running sums carried from hop to hop, and the filters carry their state exactly, so how
 the samples were chunked does not matter.
 
-Throughput: :func:`estimate_er` handles one hour of 50 Hz 3-axis data in about 1.5 s
+Throughput: :func:`estimate_er` handles one hour of 50 Hz 3-axis data in about 1.7 s
 (walking band) to 2 s (rowing band, longer lags) on one core, numpy-vectorised across
 hops. To time it::
 
@@ -74,8 +74,10 @@ _BUTTER_ORDER = 8  # thesis
 _MEDIAN_ORDER = 5  # thesis
 _CUTOFF_FACTOR = 3.0  # default low-pass cut-off, multiples of the band's top
 _PRIME_SAMPLES = 5  # the low-pass starts at the mean of this many first samples
-_SPAN_PERIODS = 1.5  # default span N(d) + d, in slowest periods 1/lo
+_SPAN_PERIODS = 1.5  # default span N(d) + d at least this many slowest periods 1/lo
+
 _SPAN_MIN_FRACTION = 0.3  # N(d) >= this fraction of the lag
+_SPAN_MIN_S = 5.8  # default span at least this (s): see Notes, "AMDF"
 _START_MIN_FRACTION = 0.2  # during start-up a lag is usable once N(d) >= this * d
 _LAG_MARGIN = 0.03  # search 3 % beyond the band
 _YIN_ABS = 0.1  # dip tolerance: within g * (1 + _YIN_REL) + _YIN_ABS of the deepest
@@ -140,7 +142,7 @@ class ErEstimator:
         (default 0.2 s: 10 samples at 50 Hz).
     span_s : float or None, s
         Time spanned by the AMDF at each lag, ``N(d) + d`` (see Notes). Default
-        ``1.5 / lo`` (4.2 s for walking and cycling, 5.6 s for rowing).
+        ``max(1.5 / lo, 5.8 s)`` (5.8 s for all three preset bands).
     cutoff_hz : float or None, Hz
         Low-pass -3 dB frequency, ``hi < cutoff_hz < 0.49 fs``. Default ``3 · hi``
         (capped at ``0.45 fs``).
@@ -170,20 +172,58 @@ class ErEstimator:
     looks back over about the same ``span``: a cadence change has left the whole AMDF
     after ``span`` seconds (a fixed N would make the long lags look back ``N + d``), and
     the window still holds a third of a period or more. The thesis's ``N = 10`` samples
-    (0.2 s) is less than a period at 50 Hz. The sums are kept as running per-hop partial
-    sums, so each output costs one hop of new differences; ``N(d)`` is ``k`` whole hops
-    plus the fraction ``N(d)/hop − k`` of the hop before them (that hop's mean weighted
-    in), so the window shrinks smoothly with the lag. Rounding ``N(d)`` to whole hops
-    made it jump by a hop every 10 lags: the AMDF then has a step there (one more or one
-    fewer hop of noise averaged in), and at 0 dB those steps were picked as spurious
-    local minima at fixed lags (for walking at 0.36 Hz, a third of the period estimates
-    more than 5 % off sat on them). During start-up (less than ``N(d)`` valid
-    differences) the window is every whole hop of valid differences at that lag, as
-    before: a window of exactly the valid differences, continuous in ``d``, was tried and
-    not kept, since its first estimates at the slowest cadences lean on the low-pass's
-    start-up transient and came one hop later at the bottom of the rowing band. The four
-    channels are the three axes and the vector with the 1-norm, whose AMDF is the sum of
-    the three axis AMDFs.
+    (0.2 s) is less than a period at 50 Hz.
+
+    *Triangular taper.* The mean over the window is weighted, the weight falling
+    linearly from the newest difference to zero at the window's start (``N(d)`` ago).
+    After a cadence step the AMDF at the new period is dominated by the differences whose
+    both samples follow the step, and those are the newest: with uniform weights they had
+    to fill about 80 % of the window before the estimate came within 3 %, so a step down
+    to the bottom of the rowing band (period 3.7 s, window 1.9 s) took 5.0-5.6 s; with
+    the taper the newest half of the window carries 3/4 of the weight. The price is
+    noise: the taper averages ``(Σw)² / Σw² = 3/4`` as many differences as a uniform
+    window of the same length, which the longer default span below more than repays.
+    During start-up (fewer valid differences than the window) the weights are the same,
+    over the valid differences only, so the first estimates, with no old cadence to
+    flush, average the data nearly uniformly (a triangle over the valid data alone put
+    the weight on a few hops and made the first rowing estimates 3 % off at 10 dB).
+
+    *Span.* The default span is ``max(1.5 / lo, 5.8 s)``; for the preset bands 5.8 s
+    (it was ``1.5 / lo``: 4.2 s for walking and cycling, 5.6 s for rowing). The 5.8 s is
+    bounded on both sides. Below: at 4.2 s the window at the slowest walking period
+    (2.8 s) held half a period, and at 0 dB SNR the estimate at 0.36 Hz made late
+    excursions beyond 5 % (a third of the walking and cycling starts at the band bottom
+    never locked at 5 %); with ``span >= 2 d_max = 2 · 1.03 / 0.36 = 5.7 s`` every lag of
+    the walking band averages at least a whole period of differences, so ``e(d)`` does
+    not depend on where in the cycle the window starts, and those excursions are gone.
+    Above: the 5-s lock requirement at the slowest preset period, rowing's 3.7 s; a step
+    down to it needs the new cadence to dominate the window at ``d ≈ 3.7 s``, and on
+    20 seeds of the ``er_accuracy`` 20 % steps at 10 dB (240 rowing steps, 20 of them down
+    to the band bottom) the steps that missed 5 s, all near the bottom, were one (5.18 s)
+    with 5.8 s, two (5.18 s) with 6.0 s and three (up to 5.38 s) with 6.2 s. 5.8 s is
+    thus the lower end of what meets both bounds; a longer span is quieter at 0 dB but
+    slower after a step, a shorter one would break the walking bound. The bounds leave
+    little room: a band whose slowest period is much longer than 3.7 s cannot be
+    followed within 5 s after a step down to it by this method.
+
+    The sums are kept as running per-hop partial sums of ``|x(i) − x(i − d)|`` and of the
+    same times the hop index (for the linear weights), so each output costs one hop of new
+    differences; ``N(d)`` is ``k`` whole hops plus the fraction ``N(d)/hop − k`` of the hop
+    before them (weighted in with its share of the triangle), so the window shrinks
+    smoothly with the lag. Rounding ``N(d)`` to whole hops made it jump by a hop every 10
+    lags: the AMDF then has a step there (one more or one fewer hop of noise averaged
+    in), and at 0 dB those steps were picked as spurious local minima at fixed lags (for
+    walking at 0.36 Hz, a third of the period estimates more than 5 % off sat on them).
+    During start-up (less than ``N(d)`` valid differences) the window is every whole hop
+    of valid differences at that lag, with the weights above: a window of exactly the
+    valid differences, continuous in ``d``, was tried and not kept, since its first
+    estimates at the slowest cadences lean on the low-pass's start-up transient and came
+    one hop later at the bottom of the rowing band. The hop-index-weighted sums grow as
+    the square of the hop count, so the relative rounding of a window's weighted sum is
+    about ``1e-16 (hops so far / hops in the window)²``: 1e-10 after an hour, 1e-7 after a
+    day, far below the dips' structure (for recordings of many days, reset the estimator
+    now and then). The four channels are the three axes and the vector with the 1-norm,
+    whose AMDF is the sum of the three axis AMDFs.
 
     **Dip choice (YIN, de Cheveigné 2002).** Among the interior local minima of the AMDF
     in the search range, normalised by its mean over lags ``1 .. d_max`` (one scale for
@@ -222,7 +262,14 @@ class ErEstimator:
     ``off_threshold`` (0.25) for ``off_hops`` hops; otherwise ``er_hz`` is 0.0. The
     vector channel pools the three axes: with short windows at long lags a single noisy
     axis can show a chance dip of clarity 0.7 at rest, the vector channel stays below
-    0.25 (and reaches about 0.5 at 0 dB SNR with the movement on one axis).
+    0.25 (and reaches about 0.5 at 0 dB SNR with the movement on one axis). The
+    detector's clarity is read at the vector channel's chosen lag on the *uniformly*
+    weighted window (same span, no taper): detecting a rhythm is a test of periodicity
+    against noise, where averaging the most differences matters and a cadence step does
+    not, and the taper's 3/4 as many differences let chance dips of low-passed white
+    noise at long lags reach 0.42 at rest in the rowing band (0.31-0.37 uniform, as
+    before the taper). The clarities reported and used by the fusion are the tapered
+    ones.
 
     **Kalman fusion.** State: ER in Hz, a random walk with standard deviation
     ``0.045 ER`` per square-root second (2 % per 0.2-s hop). Each channel with clarity
@@ -255,20 +302,20 @@ class ErEstimator:
     vector channel, so a lock always has a vector measurement to anchor on.
 
     **Lock time.** The first estimate needs the whole lag range: about
-    ``1.24 / lo`` seconds of data (3.4 s for walking and cycling, 4.6 s for rowing).
-    After a cadence change the estimate follows within about ``span`` (the AMDF then
-    sees only the new cadence) and typically in 60-80 % of it; measured on synthetic
-    data at 10 dB, within 3 % of the new cadence 3.3 s (median) and at most 4.98 s
-    after a 20 % step in the preset bands (the slowest rowing cadences are the worst). At
-    0 dB, with a 5 % tolerance, 97-100 % of the 20 % steps and 89-97 % of the starts
-    lock within 5 s (``cardiopace.sim.bench_core.er_accuracy`` grid, its seeds and fresh
-    ones); the starts that do not are almost all at the very bottom of a band (rowing at
-    0.27 Hz: 5 s is 1.35 periods and the first estimate comes at about 4.8 s; walking at
-    0.36 Hz: a late isolated excursion beyond 5 %, the AMDF window at T being half a
-    period). A step *down to* the bottom of the rowing band takes 5.0-5.4 s at 10 dB
-    (span 5.6 s), as before these changes. On a ramp the
-    estimate lags the truth by about ``span / 2 + 0.4 s`` (2.5 s for walking, 3.2 s for
-    rowing): a ramp of r % per second is read r · 2.5 % low.
+    ``1.24 / lo`` seconds of data (3.4 s for walking and cycling, 4.6 s for rowing; the
+    first output then comes at 4.78 s for rowing). After a cadence change the estimate
+    follows within about ``span`` (the AMDF then sees only the new cadence) and, with the
+    taper, typically in about half of it. Measured with
+    ``cardiopace.sim.bench_core.er_accuracy`` (20 % steps up and down, back to each band
+    edge, 15 s per level) on its seeds and on 16 fresh ones: at 10 dB every start and
+    every step but one (5.18 s, a step down to the rowing bottom) within 3 % in 5 s
+    (median 3.2 s after a step); at 0 dB with a 5 % tolerance, 96-98 % of the starts and
+    98.6-99.7 % of the steps within 5 s. The starts that do not lock are almost all rowing at
+    0.27 Hz (5 s is 1.35 periods, the window at the period 0.57 of a period): a late
+    isolated excursion beyond 5 %. Before the taper and the 5.8-s span: 100 % / 99.3 % at
+    10 dB (steps down to the rowing bottom 5.2-5.6 s) and 92 % / 98 % at 0 dB. On a ramp
+    the estimate lags the truth by about 2.5 s for walking and 3 s for rowing: a ramp of
+    r % per second is read about r · 2.5 % low.
 
     Examples
     --------
@@ -311,7 +358,7 @@ class ErEstimator:
             )
         hop_s = check_range(hop_s, "hop_s", 1.0 / fs, 1.0, unit="s")
         if span_s is None:
-            span_s = _SPAN_PERIODS / lo
+            span_s = max(_SPAN_PERIODS / lo, _SPAN_MIN_S)
         span_s = check_range(span_s, "span_s", 1.0 / lo, 60.0, unit="s")
         if cutoff_hz is None:
             cutoff_hz = min(_CUTOFF_FACTOR * hi, 0.45 * fs)
@@ -380,8 +427,10 @@ class ErEstimator:
         self._tail: NDArray[np.float64] | None = None
         self._n_hops = 0
         # Running sums over hops of |x(i) - x(i-d)|, per axis and lag: row j holds the sum
-        # over hops 0 .. j-1 (row 0 is zero); the last k_max + 1 rows are kept.
+        # over hops 0 .. j-1 (row 0 is zero); the last k_max + 1 rows are kept. _msum is
+        # the same with each hop's sum multiplied by its hop index (for the taper).
         self._csum = np.zeros((1, 3, self._d_max))
+        self._msum = np.zeros((1, 3, self._d_max))
         self._period_hist = np.full((_PERIOD_MEDIAN_LEN - 1, 4), np.nan)
         self._locked = False
         self._below = 0
@@ -432,17 +481,22 @@ class ErEstimator:
         win = np.lib.stride_tricks.sliding_window_view(hist, dmax + 1, axis=0)
         diff = np.abs(win[:, :, dmax:] - win[:, :, :dmax])
         hop_sums = diff.reshape(n_new, h, 3, dmax).sum(axis=1)[:, :, ::-1]
+        j = self._n_hops + np.arange(n_new)  # absolute hop index
         csum = np.cumsum(np.concatenate([self._csum[-1:], hop_sums], axis=0), axis=0)
         csum = np.concatenate([self._csum[:-1], csum], axis=0)
+        msum = np.cumsum(
+            np.concatenate([self._msum[-1:], hop_sums * j[:, None, None]], axis=0), axis=0
+        )
+        msum = np.concatenate([self._msum[:-1], msum], axis=0)
         # csum row r holds hops 0 .. (row_base + r - 1); hop j's window ends at row j + 1.
         row_base = self._n_hops + 1 - self._csum.shape[0]
         self._csum = csum[-(self._k_max + 1) :]
+        self._msum = msum[-(self._k_max + 1) :]
 
-        j = self._n_hops + np.arange(n_new)  # absolute hop index
         self._n_hops += n_new
         # Whole hops of valid differences at each lag (from hop ceil(d / hop) on): the
         # window is all of them during start-up, then k_full hops plus w_frac of the hop
-        # before them.
+        # before them, weighted by a triangle (below).
         n_valid = j[:, None] + 1 - self._first_hop[None, :]  # (n_new, L), may be <= 0
         full = n_valid >= self._k_lag[None, :]
         last = csum.shape[0] - 1
@@ -450,27 +504,42 @@ class ErEstimator:
         beg_rows = np.clip(beg_hop - row_base, 0, last)[:, None, :]
         old_rows = np.clip(beg_rows - 1, 0, last)
         frac = np.where(full, self._w_frac[None, :], 0.0)[:, None, :]
-        length = np.where(full, (self._k_full + self._w_frac)[None, :], n_valid) * h
         end_rows = (j + 1 - row_base)[:, None, None]
         c_end = np.take_along_axis(csum, np.broadcast_to(end_rows, (n_new, 3, dmax)), axis=0)
         c_beg = np.take_along_axis(csum, beg_rows.repeat(3, axis=1), axis=0)
         c_old = np.take_along_axis(csum, old_rows.repeat(3, axis=1), axis=0)
         ready = n_valid[:, -1] >= self._k_start  # the whole lag range is usable
         with np.errstate(invalid="ignore", divide="ignore"):
-            total = c_end - c_beg + frac * (c_beg - c_old)
+            # Triangular weights (Notes, "AMDF"): hop a hops back from the newest gets
+            # K - a - 1/2 (the integral of K - age over the hop), the partial hop w_frac^2 / 2,
+            # in total K^2 / 2. The sum of (K - 1/2 - j + m) s_m over hops m uses the running
+            # sums of s_m and m s_m. During start-up the same weights, over the valid hops.
+            kk = (self._k_full + self._w_frac)[None, :]
+            m_end = np.take_along_axis(msum, np.broadcast_to(end_rows, (n_new, 3, dmax)), axis=0)
+            m_beg = np.take_along_axis(msum, beg_rows.repeat(3, axis=1), axis=0)
+            coef = (kk - 0.5 - j[:, None])[:, None, :]
+            total = coef * (c_end - c_beg) + (m_end - m_beg) + 0.5 * frac**2 * (c_beg - c_old)
+            nv = np.clip(n_valid, 0, None)
+            length = np.where(full, 0.5 * kk**2, nv * (kk - 0.5 * nv)) * h
+            length_u = np.where(full, kk, nv) * h
             e3 = total / np.maximum(length, 1.0)[:, None, :]
             e = np.concatenate([e3, e3.sum(axis=1, keepdims=True)], axis=1)  # (n, 4, L)
             ehat = e * self._lags / np.cumsum(e, axis=2)
+            # The rhythm detector reads the vector channel's clarity on the same window with
+            # uniform weights (Notes, "Rhythm detector"): 4/3 as many differences averaged.
+            u3 = (c_end - c_beg + frac * (c_beg - c_old)) / np.maximum(length_u, 1.0)[:, None, :]
+            eu = u3.sum(axis=1)  # (n, L)
+            ehat_u = eu * self._lags / np.cumsum(eu, axis=1)
         # A channel whose differences are at rounding level (a constant axis: gravity
         # only) has no dips worth the name; its AMDF must exceed 1e-9 of its magnitude.
         level = np.abs(x).reshape(n_new, h, 3).max(axis=1)
         level = np.concatenate([level, level.sum(axis=1, keepdims=True)], axis=1)
-        raw_period, clarity = self._pick(e, ehat, ready, level)
+        raw_period, clarity, score = self._pick(e, ehat, ehat_u, ready, level)
         periods = self._period_median(raw_period)
         periods_s = periods / self.fs
         out: list[ErEstimate] = []
         for k in range(n_new):
-            er, sd, locked = self._fuse(periods_s[k], clarity[k])
+            er, sd, locked = self._fuse(periods_s[k], clarity[k], float(score[k]))
             out.append(
                 ErEstimate(
                     t=float((j[k] + 1) * h - 1) / self.fs,
@@ -487,10 +556,15 @@ class ErEstimator:
         self,
         e: NDArray[np.float64],
         ehat: NDArray[np.float64],
+        ehat_u: NDArray[np.float64],
         ready: NDArray[np.bool_],
         level: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Period lag (samples, refined) and clarity per hop and channel; NaN / 0 if none."""
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Period lag (samples, refined) and clarity per hop and channel; NaN / 0 if none.
+
+        Also the rhythm score per hop: the vector channel's clarity at its chosen lag on
+        the uniformly weighted AMDF ``ehat_u`` (0 where it has no dip).
+        """
         lo_i, hi_i = self._lo_i, self._hi_i
         scale = e.mean(axis=2, keepdims=True)
         alive = scale > _ROUNDING_LEVEL * level[:, :, None]
@@ -533,7 +607,9 @@ class ErEstimator:
         q = np.clip(1.0 - np.take_along_axis(ehat, ci, axis=2)[:, :, 0], 0.0, 1.0)
         period = np.where(has, c + 1 + delta, np.nan)
         clarity = np.where(has, np.nan_to_num(q), 0.0)
-        return period, clarity
+        q_u = 1.0 - np.take_along_axis(ehat_u, ci[:, 3, :], axis=1)[:, 0]
+        score = np.where(has[:, 3], np.clip(np.nan_to_num(q_u), 0.0, 1.0), 0.0)
+        return period, clarity, score
 
     def _period_median(self, raw: NDArray[np.float64]) -> NDArray[np.float64]:
         """Causal median of the current and the two previous estimates of each channel.
@@ -549,9 +625,12 @@ class ErEstimator:
         return np.where(full, med, raw)
 
     def _fuse(
-        self, periods_s: NDArray[np.float64], clarity: NDArray[np.float64]
+        self, periods_s: NDArray[np.float64], clarity: NDArray[np.float64], rhythm: float
     ) -> tuple[float, float, bool]:
-        """Rhythm detector with hysteresis and the Kalman fusion: (er, sd, locked)."""
+        """Rhythm detector with hysteresis and the Kalman fusion: (er, sd, locked).
+
+        ``rhythm`` is the vector channel's clarity on the uniformly weighted AMDF.
+        """
         lo, hi = self.band
         ok = np.isfinite(periods_s) & (clarity >= _MIN_CLARITY)
         z = 1.0 / periods_s[ok]  # not clipped to the band: see Notes, "Kalman fusion"
@@ -561,7 +640,7 @@ class ErEstimator:
         r = z**2 * rel_var
         # Rhythm is judged on the vector channel: it pools the three axes, so a chance dip
         # of one noisy axis does not count as movement.
-        score = float(clarity[3]) if np.isfinite(periods_s[3]) else 0.0
+        score = rhythm if np.isfinite(periods_s[3]) else 0.0
 
         if self._locked:
             if score < self._off:
