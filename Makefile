@@ -16,8 +16,8 @@ run: $(STAMP)
 	$(BIN)/cardiopace --help
 
 lint: $(STAMP)
-	$(BIN)/ruff check backend tests
-	$(BIN)/ruff format --check backend tests
+	$(BIN)/ruff check backend tests alembic
+	$(BIN)/ruff format --check backend tests alembic
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
