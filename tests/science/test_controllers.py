@@ -53,6 +53,9 @@ def test_clamp_never_leaves_band_even_with_rate_limit() -> None:
     # rate limit from a previous value: at most 0.05 per tick, and still inside the band
     assert clamp_to_band(1.4, BAND, 1.0, 0.05) == pytest.approx(1.05)
     assert clamp_to_band(0.0, BAND, 0.37, 0.05) == 0.36
+    # a non-finite command never leaves the band: it holds the previous value
+    assert clamp_to_band(math.nan, BAND, 0.9, 0.05) == 0.9
+    assert clamp_to_band(math.inf, BAND, None, None) == 0.36
 
 
 def test_simc_gains_by_hand() -> None:

@@ -127,9 +127,12 @@ def clamp_to_band(
     """Saturate ``u`` to the band, then limit its change from ``previous``.
 
     The result is always inside the band (the rate limit never pushes it out: the band
-    is applied last).
+    is applied last). A non-finite ``u`` (a numerical failure upstream) holds
+    ``previous``, or gives the band's lower edge when there is none.
     """
     lo, hi = band
+    if not math.isfinite(u):
+        u = previous if previous is not None and math.isfinite(previous) else lo
     v = min(max(u, lo), hi)
     if max_step is not None and previous is not None and math.isfinite(previous):
         v = min(max(v, previous - max_step), previous + max_step)

@@ -1,0 +1,834 @@
+"""The safety supervisor: pure rules between the controller and the exerciser.
+
+The runtime holds a :class:`SafetyState` and feeds it three streams, all stamped with
+the same clock (the runtime's receive time, seconds):
+
+- every HR sample (1 Hz or per beat) through :func:`on_hr_sample`;
+- a watchdog call :func:`check` at least every ``alarm_latency_s`` (1 s);
+- the controller's ER_T at each control tick (10 s) through :func:`supervise`, which
+  returns the :class:`SupervisedCue` that may go to the subject;
+
+and the clinician's or the subject's actions through :func:`stop`, :func:`loop_on` and
+:func:`loop_off`. Every function is ``f(state, t, ...) -> (state, outputs)``: no clock,
+no I/O; alarms are raised and cleared as :class:`SafetyEvent` values for the runtime to
+store and publish.
+
+The rules (issue #4, part 5 "The safety supervisor", unless stated):
+
+1. **Band and rate limit.** ER_T never leaves the exercise band; it rises by at most
+   ``max_step_hz`` per tick, and falls by at most ``max_step_hz`` unless a rule below
+   asks for a slower cadence at once. A non-finite or missing ER_T from the controller
+   holds the last ER_T (the band's lower edge before the first tick) and raises the
+   technical alarm ``er_target_invalid``. Default 0.1 Hz per 10-s tick: 6 steps, pedal
+   revolutions or strokes per minute, which on the thesis's mean model (static gain
+   53.5 bpm/Hz) moves the steady-state HR by about 5 bpm per tick, so crossing the
+   walking / cycling band (1.04 Hz) takes at least 11 ticks (110 s) and the rowing band
+   (0.40 Hz) 4 ticks; a metronome change of 6 /min is one a person follows within a
+   few beats.
+2. **HR ceiling.** HR strictly above the ceiling on every plausible sample for
+   ``ceiling_hold_s`` (10 s) raises the high-priority alarm ``hr_ceiling``; while it is
+   active every cue is SLOW DOWN and ER_T falls by ``max_step_hz`` per tick (to the
+   band's lower edge at most). The alarm clears on the first sample at or below the
+   ceiling. Default ceiling 85 % of HRmax (``220 - age``): the top of the thesis's
+   aerobic zone, 35-85 % HRmax (chapter "Modelling and Control of Heart Rate During
+   Rhythmic Exercises", Introduction), and inside the "vigorous" class of the ACSM
+   intensity table (77-95 % HRmax; ACSM's Guidelines for Exercise Testing and
+   Prescription; Garber et al., Med Sci Sports Exerc 43 (2011) 1334-1359). A clinician
+   may set another ceiling within guard rails of 50-95 % HRmax: above 95 % is the ACSM
+   "near-maximal" class, which no unsupervised loop should chase; below 50 % HRmax the
+   ceiling sits near resting HR and would stop every session.
+3. **Missing HR.** HR is *missing* when no plausible sample arrived for
+   ``no_hr_timeout_s`` (5 s, alarm ``no_hr``), the last sample was outside
+   ``hr_valid_range`` (30-230 bpm, or not a number; alarm ``hr_implausible``), HR is
+   flat-lined (alarm ``flatline``: every plausible sample of the last ``flatline_s`` = 30 s
+   lies within a spread below ``flatline_spread_bpm`` = 0.5 bpm, which for devices that
+   report whole bpm means identical values), or the runtime says so (``hr_ok=False``,
+   alarm ``hr_unavailable``). Each is a medium-priority technical alarm, raised by the
+   call that sees the condition (so within ``alarm_latency_s`` when :func:`check` runs
+   at 1 Hz) and cleared when it ends. While HR is missing no SPEED UP is ever cued: the
+   cue is MAINTAIN and ER_T is :func:`~cardiopace.science.controllers.hold_on_missing`
+   of the last ER_T (never faster than before, at most the band's midpoint), reached at
+   once (a slower cadence is the safe direction).
+4. **Expiry.** Every cue carries ``issued_at`` and ``expires_at = issued_at +
+   cue_ttl_s``; :func:`is_stale` tells the subject screen to drop it. Default 15 s: one
+   10-s tick plus 5 s for transport and a late tick, so a fresh cue never expires before
+   its successor, and a screen that lost its link drops the cue 5 s after the next one
+   was due instead of pacing the subject for another whole tick. ``cue_ttl_s`` must
+   exceed ``tick_s``.
+5. **Stop.** :func:`stop` (clinician or subject) returns a STOP cue in the same call
+   (no ER_T, beep off), logs who and when, and every later cue is STOP.
+6. **Advisory mode.** A session starts with ``deliver_to_subject=False`` (cues shown to
+   the clinician only) until :func:`loop_on`, unless the protocol says otherwise
+   (``SafetyConfig(start_in_advisory=False)``). A STOP cue is always delivered.
+
+Not here: the "last good controller" rule for failed redesigns lives in
+:mod:`cardiopace.science.controllers`, which keeps the old law and transfers bumplessly.
+
+Examples
+--------
+>>> cfg = SafetyConfig(band=(0.36, 1.4), age=40)
+>>> cfg.ceiling_bpm
+153.0
+>>> s = safety_init(cfg, t=0.0)
+>>> s, _ = on_hr_sample(s, 9.5, 100.0)
+>>> s, cue = supervise(s, 10.0, er_target=2.0, er_est=1.4)
+>>> cue.cue.value, cue.er_target, cue.expires_at, cue.deliver_to_subject
+('maintain', 1.4, 25.0, False)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from enum import StrEnum
+
+from cardiopace.science._checks import check_band, check_positive
+from cardiopace.science.controllers import clamp_to_band, hold_on_missing
+from cardiopace.science.cues import Cue, beep_period_s, has_cue
+from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.physiology import hr_max
+from cardiopace.science.presets import TS
+
+__all__ = [
+    "CEILING_FRACTION",
+    "CEILING_GUARD_RAILS",
+    "HR_VALID_RANGE",
+    "Alarm",
+    "CueReason",
+    "EventAction",
+    "EventKind",
+    "Priority",
+    "SafetyConfig",
+    "SafetyEvent",
+    "SafetyState",
+    "SupervisedCue",
+    "check",
+    "hr_is_usable",
+    "is_stale",
+    "loop_off",
+    "loop_on",
+    "on_hr_sample",
+    "safety_init",
+    "stop",
+    "supervise",
+]
+
+HR_VALID_RANGE: tuple[float, float] = (30.0, 230.0)
+"""Plausible HR, bpm (issue #4); values outside are treated as missing."""
+CEILING_FRACTION = 0.85
+"""Default HR ceiling as a fraction of HRmax (top of the thesis's aerobic zone)."""
+CEILING_GUARD_RAILS: tuple[float, float] = (0.50, 0.95)
+"""Allowed clinician ceilings as fractions of HRmax."""
+
+
+class Priority(StrEnum):
+    """How urgently the clinician must look."""
+
+    HIGH = "high"
+    MEDIUM = "medium"
+    LOW = "low"
+
+
+class EventKind(StrEnum):
+    """What an alarm or a logged event is about."""
+
+    HR_CEILING = "hr_ceiling"
+    NO_HR = "no_hr"
+    HR_IMPLAUSIBLE = "hr_implausible"
+    FLATLINE = "flatline"
+    HR_UNAVAILABLE = "hr_unavailable"
+    ER_TARGET_INVALID = "er_target_invalid"
+    STOPPED = "stopped"
+    LOOP_ON = "loop_on"
+    LOOP_OFF = "loop_off"
+
+
+class EventAction(StrEnum):
+    """An alarm raised or cleared, or an action logged."""
+
+    RAISED = "raised"
+    CLEARED = "cleared"
+    LOGGED = "logged"
+
+
+class CueReason(StrEnum):
+    """Which rule chose the cue."""
+
+    CONTROL = "control"
+    HR_CEILING = "hr_ceiling"
+    HR_MISSING = "hr_missing"
+    STOPPED = "stopped"
+
+
+_PRIORITY: dict[EventKind, Priority] = {
+    EventKind.HR_CEILING: Priority.HIGH,
+    EventKind.NO_HR: Priority.MEDIUM,
+    EventKind.HR_IMPLAUSIBLE: Priority.MEDIUM,
+    EventKind.FLATLINE: Priority.MEDIUM,
+    EventKind.HR_UNAVAILABLE: Priority.MEDIUM,
+    EventKind.ER_TARGET_INVALID: Priority.MEDIUM,
+    # a stop may be the subject in distress: the clinician must see it at once
+    EventKind.STOPPED: Priority.HIGH,
+    EventKind.LOOP_ON: Priority.LOW,
+    EventKind.LOOP_OFF: Priority.LOW,
+}
+
+_MISSING_KINDS = (
+    EventKind.NO_HR,
+    EventKind.HR_IMPLAUSIBLE,
+    EventKind.FLATLINE,
+    EventKind.HR_UNAVAILABLE,
+)
+
+_UNITS = {
+    "max_step_hz": "Hz",
+    "ceiling_hold_s": "s",
+    "no_hr_timeout_s": "s",
+    "flatline_s": "s",
+    "flatline_spread_bpm": "bpm",
+    "cue_ttl_s": "s",
+    "tick_s": "s",
+    "alarm_latency_s": "s",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Alarm:
+    """An active alarm.
+
+    Attributes
+    ----------
+    kind : EventKind
+    priority : Priority
+    raised_at : float, s
+    message : str
+    """
+
+    kind: EventKind
+    priority: Priority
+    raised_at: float
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyEvent:
+    """An alarm raised or cleared, or an action logged (stop, loop on / off).
+
+    Attributes
+    ----------
+    kind : EventKind
+    priority : Priority
+    t : float, s
+    message : str
+    action : EventAction
+    who : str or None
+        Who acted (stop, loop on / off); None for alarms.
+    """
+
+    kind: EventKind
+    priority: Priority
+    t: float
+    message: str
+    action: EventAction
+    who: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisedCue:
+    """What may go to the subject after the safety rules.
+
+    Attributes
+    ----------
+    cue : Cue
+    er_target : float or None, Hz
+        Inside the band; None with STOP.
+    beep_period_s : float or None, s
+        ``1 / er_target``; None (beep off) with STOP.
+    issued_at, expires_at : float, s
+        The subject screen drops the cue at ``expires_at`` (:func:`is_stale`).
+    deliver_to_subject : bool
+        False in advisory mode (clinician only); a STOP is always delivered.
+    reason : CueReason
+    alarms : tuple of Alarm
+        Active after this call.
+    events : tuple of SafetyEvent
+        Raised, cleared or logged by this call.
+    """
+
+    cue: Cue
+    er_target: float | None
+    beep_period_s: float | None
+    issued_at: float
+    expires_at: float
+    deliver_to_subject: bool
+    reason: CueReason
+    alarms: tuple[Alarm, ...] = ()
+    events: tuple[SafetyEvent, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyConfig:
+    """The supervisor's limits for one session.
+
+    Parameters
+    ----------
+    band : tuple of float, Hz
+        Exercise band ``(lo, hi)``, ``0 < lo < hi``.
+    age : float, years
+        10 to 100; gives HRmax = 220 - age.
+    hr_ceiling_bpm : float or None, bpm
+        The clinician's ceiling, within 50-95 % of HRmax; None: 85 % of HRmax.
+    max_step_hz : float, Hz
+        Largest rise (and ordinary fall) of ER_T per tick; default 0.1.
+    ceiling_hold_s : float, s
+        HR above the ceiling this long raises ``hr_ceiling``; default 10.
+    no_hr_timeout_s : float, s
+        No plausible HR this long raises ``no_hr``; default 5.
+    flatline_s, flatline_spread_bpm : float, s and bpm
+        HR within a spread below ``flatline_spread_bpm`` for ``flatline_s`` is flat-lined;
+        defaults 30 s and 0.5 bpm.
+    hr_valid_range : tuple of float, bpm
+        Plausible HR, inclusive; default (30, 230).
+    cue_ttl_s : float, s
+        Cue lifetime, > ``tick_s``; default 15.
+    tick_s : float, s
+        Control tick; default 10 (thesis Ts).
+    alarm_latency_s : float, s
+        Call :func:`check` at least this often; default 1.
+    start_in_advisory : bool
+        True (default): cues go to the clinician only until :func:`loop_on`.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming the argument and its allowed range.
+    """
+
+    band: tuple[float, float]
+    age: float
+    hr_ceiling_bpm: float | None = None
+    max_step_hz: float = 0.1
+    ceiling_hold_s: float = 10.0
+    no_hr_timeout_s: float = 5.0
+    flatline_s: float = 30.0
+    flatline_spread_bpm: float = 0.5
+    hr_valid_range: tuple[float, float] = HR_VALID_RANGE
+    cue_ttl_s: float = 15.0
+    tick_s: float = TS
+    alarm_latency_s: float = 1.0
+    start_in_advisory: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "band", check_band(self.band, "band"))
+        hmax = hr_max(self.age)  # validates age
+        object.__setattr__(self, "age", float(self.age))
+        for name, unit in _UNITS.items():
+            object.__setattr__(self, name, check_positive(getattr(self, name), name, unit=unit))
+        object.__setattr__(
+            self, "hr_valid_range", check_band(self.hr_valid_range, "hr_valid_range")
+        )
+        if self.cue_ttl_s <= self.tick_s:
+            raise InvalidInputError(
+                f"cue_ttl_s must be > tick_s ({self.tick_s:g} s) so that a fresh cue outlives "
+                f"the tick, got {self.cue_ttl_s:g} s"
+            )
+        if self.hr_ceiling_bpm is not None:
+            lo_f, hi_f = CEILING_GUARD_RAILS
+            lo, hi = lo_f * hmax, hi_f * hmax
+            try:
+                v = float(self.hr_ceiling_bpm)
+            except (TypeError, ValueError) as exc:
+                raise InvalidInputError(
+                    f"hr_ceiling_bpm must be a number, got {self.hr_ceiling_bpm!r}"
+                ) from exc
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise InvalidInputError(
+                    f"hr_ceiling_bpm must lie within the guard rails {lo_f:.0%} to {hi_f:.0%} "
+                    f"of HRmax ({lo:.1f} to {hi:.1f} bpm at age {self.age:g}), got {v}"
+                )
+            object.__setattr__(self, "hr_ceiling_bpm", v)
+        vlo, vhi = self.hr_valid_range
+        if not vlo <= self.ceiling_bpm < vhi:
+            raise InvalidInputError(
+                f"the HR ceiling ({self.ceiling_bpm:.1f} bpm) must lie inside hr_valid_range "
+                f"[{vlo:g}, {vhi:g}) bpm, or it could never be seen"
+            )
+
+    @property
+    def hr_max_bpm(self) -> float:
+        """Age-predicted HRmax, bpm."""
+        return hr_max(self.age)
+
+    @property
+    def ceiling_bpm(self) -> float:
+        """The ceiling in force, bpm: the clinician's, else 85 % of HRmax."""
+        if self.hr_ceiling_bpm is not None:
+            return self.hr_ceiling_bpm
+        return CEILING_FRACTION * self.hr_max_bpm
+
+    @property
+    def midpoint_hz(self) -> float:
+        """The band's midpoint, Hz: the highest ER_T cued on missing HR."""
+        return 0.5 * (self.band[0] + self.band[1])
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyState:
+    """The supervisor's memory (frozen; each call returns a new one).
+
+    Attributes
+    ----------
+    config : SafetyConfig
+    started_at : float, s
+        Reference of the no-HR watchdog before the first sample.
+    last_hr_t, last_hr_bpm : float or None
+        Last plausible sample, s and bpm.
+    last_sample_t : float or None, s
+        Last sample of any kind (samples must come in time order).
+    hr_history : tuple of (t, bpm)
+        Plausible samples of the last ``flatline_s`` (plus the one just before).
+    above_ceiling_since : float or None, s
+        Start of the current run of samples above the ceiling.
+    last_tick_t : float or None, s
+    last_er_target : float or None, Hz
+        Last supervised ER_T (the rate limit's reference).
+    last_cue : Cue or None
+        Last controller-chosen cue (the HAS hysteresis).
+    loop_on : bool
+        Cues go to the subject.
+    stopped_at : float or None, s
+    stopped_by : str or None
+    alarms : tuple of Alarm
+        Active alarms, in the order raised.
+    """
+
+    config: SafetyConfig
+    started_at: float
+    last_hr_t: float | None = None
+    last_hr_bpm: float | None = None
+    last_sample_t: float | None = None
+    hr_history: tuple[tuple[float, float], ...] = ()
+    above_ceiling_since: float | None = None
+    last_tick_t: float | None = None
+    last_er_target: float | None = None
+    last_cue: Cue | None = None
+    loop_on: bool = False
+    stopped_at: float | None = None
+    stopped_by: str | None = None
+    alarms: tuple[Alarm, ...] = ()
+
+    @property
+    def stopped(self) -> bool:
+        """True once :func:`stop` was called."""
+        return self.stopped_at is not None
+
+    def alarm(self, kind: EventKind) -> Alarm | None:
+        """The active alarm of ``kind``, or None."""
+        for a in self.alarms:
+            if a.kind is kind:
+                return a
+        return None
+
+    def has_alarm(self, kind: EventKind) -> bool:
+        """True if an alarm of ``kind`` is active."""
+        return self.alarm(kind) is not None
+
+
+def _time(t: object, name: str = "t") -> float:
+    try:
+        v = float(t)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a number of seconds, got {t!r}") from exc
+    if not math.isfinite(v):
+        raise InvalidInputError(f"{name} must be finite, got {v}")
+    return v
+
+
+def _not_before(t: float, last: float | None, what: str) -> None:
+    if last is not None and t < last:
+        raise InvalidInputError(
+            f"t must not go back in time for {what}: got {t:g} s after {last:g} s"
+        )
+
+
+def _float_or_nan(x: object) -> float:
+    """Device and controller values as float; anything unusable becomes NaN."""
+    if x is None:
+        return math.nan
+    try:
+        return float(x)  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError):
+        return math.nan
+
+
+def _who(who: object) -> str:
+    if not isinstance(who, str) or not who.strip():
+        raise InvalidInputError(f"who must be a non-empty string, got {who!r}")
+    return who.strip()
+
+
+def _raise_alarm(
+    state: SafetyState, kind: EventKind, t: float, message: str, events: list[SafetyEvent]
+) -> SafetyState:
+    if state.has_alarm(kind):
+        return state
+    alarm = Alarm(kind, _PRIORITY[kind], t, message)
+    events.append(SafetyEvent(kind, alarm.priority, t, message, EventAction.RAISED))
+    return replace(state, alarms=(*state.alarms, alarm))
+
+
+def _clear_alarm(
+    state: SafetyState, kind: EventKind, t: float, message: str, events: list[SafetyEvent]
+) -> SafetyState:
+    current = state.alarm(kind)
+    if current is None:
+        return state
+    events.append(SafetyEvent(kind, current.priority, t, message, EventAction.CLEARED))
+    return replace(state, alarms=tuple(a for a in state.alarms if a.kind is not kind))
+
+
+def _trim_history(
+    history: tuple[tuple[float, float], ...], t: float, window: float
+) -> tuple[tuple[float, float], ...]:
+    # keep the window plus the newest sample before it, which proves the window is covered
+    cut = t - window
+    i = 0
+    while i < len(history) and history[i][0] < cut:
+        i += 1
+    return history[max(i - 1, 0) :]
+
+
+def _flat_duration(history: tuple[tuple[float, float], ...], spread: float) -> float:
+    """Span (s) of the longest recent run of samples whose spread is below ``spread``."""
+    if not history:
+        return 0.0
+    t_new, v = history[-1]
+    lo = hi = v
+    t_start = t_new
+    for ti, vi in reversed(history[:-1]):
+        lo, hi = min(lo, vi), max(hi, vi)
+        if hi - lo >= spread:
+            break
+        t_start = ti
+    return t_new - t_start
+
+
+def safety_init(config: SafetyConfig, t: float) -> SafetyState:
+    """A fresh supervisor for a session that starts at ``t``.
+
+    Parameters
+    ----------
+    config : SafetyConfig
+    t : float, s
+        Session start: the no-HR watchdog counts from here until the first sample.
+
+    Returns
+    -------
+    SafetyState
+        In advisory mode unless ``config.start_in_advisory`` is False.
+    """
+    if not isinstance(config, SafetyConfig):
+        raise InvalidInputError(f"config must be a SafetyConfig, got {type(config).__name__}")
+    return SafetyState(config=config, started_at=_time(t), loop_on=not config.start_in_advisory)
+
+
+def on_hr_sample(
+    state: SafetyState, t: float, bpm: float | None
+) -> tuple[SafetyState, tuple[SafetyEvent, ...]]:
+    """Take one HR sample (1 Hz or per beat).
+
+    A value outside ``hr_valid_range`` (or NaN, inf, None, not a number) is treated as
+    missing: it raises ``hr_implausible`` and does not feed the watchdog, the flatline
+    rule or the ceiling rule. A plausible value clears ``hr_implausible`` and ``no_hr``,
+    then updates the flatline rule (raise or clear ``flatline``) and the ceiling rule
+    (raise ``hr_ceiling`` after ``ceiling_hold_s`` above the ceiling; clear at or below
+    it). A flat-lined value still counts for the ceiling: a reading above it is never
+    ignored.
+
+    Parameters
+    ----------
+    state : SafetyState
+    t : float, s
+        Sample time, not before the previous sample's.
+    bpm : float or None, bpm
+
+    Returns
+    -------
+    state : SafetyState
+    events : tuple of SafetyEvent
+    """
+    t = _time(t)
+    _not_before(t, state.last_sample_t, "HR samples")
+    cfg = state.config
+    events: list[SafetyEvent] = []
+    v = _float_or_nan(bpm)
+    lo, hi = cfg.hr_valid_range
+    state = replace(state, last_sample_t=t)
+    if not (math.isfinite(v) and lo <= v <= hi):
+        msg = f"HR sample {v:g} bpm is outside {lo:g}-{hi:g} bpm: treated as missing"
+        state = _raise_alarm(state, EventKind.HR_IMPLAUSIBLE, t, msg, events)
+        return state, tuple(events)
+
+    state = _clear_alarm(state, EventKind.HR_IMPLAUSIBLE, t, f"HR plausible ({v:g} bpm)", events)
+    state = _clear_alarm(state, EventKind.NO_HR, t, f"HR received ({v:g} bpm)", events)
+
+    history = _trim_history((*state.hr_history, (t, v)), t, cfg.flatline_s)
+    state = replace(state, last_hr_t=t, last_hr_bpm=v, hr_history=history)
+    flat_for = _flat_duration(history, cfg.flatline_spread_bpm)
+    if flat_for >= cfg.flatline_s:
+        msg = (
+            f"HR flat-lined: within {cfg.flatline_spread_bpm:g} bpm for {flat_for:.0f} s "
+            f"(limit {cfg.flatline_s:g} s): treated as missing"
+        )
+        state = _raise_alarm(state, EventKind.FLATLINE, t, msg, events)
+    else:
+        state = _clear_alarm(state, EventKind.FLATLINE, t, "HR varies again", events)
+
+    ceiling = cfg.ceiling_bpm
+    if v > ceiling:
+        since = state.above_ceiling_since if state.above_ceiling_since is not None else t
+        state = replace(state, above_ceiling_since=since)
+        if t - since >= cfg.ceiling_hold_s:
+            msg = (
+                f"HR {v:g} bpm above the ceiling {ceiling:.1f} bpm for {t - since:.0f} s: slow down"
+            )
+            state = _raise_alarm(state, EventKind.HR_CEILING, t, msg, events)
+    else:
+        state = replace(state, above_ceiling_since=None)
+        msg = f"HR {v:g} bpm back at or below the ceiling {ceiling:.1f} bpm"
+        state = _clear_alarm(state, EventKind.HR_CEILING, t, msg, events)
+    return state, tuple(events)
+
+
+def check(state: SafetyState, t: float) -> tuple[SafetyState, tuple[SafetyEvent, ...]]:
+    """The watchdog: raise ``no_hr`` when no plausible HR came for ``no_hr_timeout_s``.
+
+    Call it at least every ``alarm_latency_s`` (1 s): the alarm is then raised at most
+    that long after the timeout. It clears on the next plausible sample
+    (:func:`on_hr_sample`).
+
+    Parameters
+    ----------
+    state : SafetyState
+    t : float, s
+
+    Returns
+    -------
+    state : SafetyState
+    events : tuple of SafetyEvent
+    """
+    t = _time(t)
+    cfg = state.config
+    events: list[SafetyEvent] = []
+    ref = state.last_hr_t if state.last_hr_t is not None else state.started_at
+    gap = t - ref
+    if gap >= cfg.no_hr_timeout_s:
+        msg = f"no valid HR for {gap:.1f} s (limit {cfg.no_hr_timeout_s:g} s): check the HR sensor"
+        state = _raise_alarm(state, EventKind.NO_HR, t, msg, events)
+    return state, tuple(events)
+
+
+def hr_is_usable(state: SafetyState, t: float) -> bool:
+    """True if HR at ``t`` is recent, plausible and not flat-lined (the runtime's ``hr_ok``).
+
+    Parameters
+    ----------
+    state : SafetyState
+    t : float, s
+    """
+    t = _time(t)
+    if any(state.has_alarm(k) for k in _MISSING_KINDS if k is not EventKind.HR_UNAVAILABLE):
+        return False
+    return state.last_hr_t is not None and t - state.last_hr_t < state.config.no_hr_timeout_s
+
+
+def _stop_cue(state: SafetyState, t: float, events: tuple[SafetyEvent, ...]) -> SupervisedCue:
+    return SupervisedCue(
+        cue=Cue.STOP,
+        er_target=None,
+        beep_period_s=None,
+        issued_at=t,
+        expires_at=t + state.config.cue_ttl_s,
+        deliver_to_subject=True,
+        reason=CueReason.STOPPED,
+        alarms=state.alarms,
+        events=events,
+    )
+
+
+def supervise(
+    state: SafetyState,
+    t: float,
+    er_target: float | None,
+    er_est: float | None = None,
+    hr_ok: bool = True,
+) -> tuple[SafetyState, SupervisedCue]:
+    """Apply the rules to the controller's ER_T at a control tick.
+
+    Runs :func:`check` first. Then, in order of precedence: after :func:`stop`, STOP;
+    with ``hr_ceiling`` active, SLOW DOWN with ER_T one ``max_step_hz`` below the last
+    (and no higher than the missing-HR fallback if HR is also missing); with HR missing,
+    MAINTAIN at :func:`~cardiopace.science.controllers.hold_on_missing` of the last ER_T
+    (at most the band's midpoint); otherwise the controller's ER_T, saturated to the band
+    and rate-limited (:func:`~cardiopace.science.controllers.clamp_to_band`), with the
+    HAS cue (:func:`~cardiopace.science.cues.has_cue`). No input, NaN and inf included,
+    takes ER_T out of the band.
+
+    Parameters
+    ----------
+    state : SafetyState
+    t : float, s
+        Tick time, not before the previous tick's.
+    er_target : float or None, Hz
+        The controller's ER_T; NaN, inf or None hold the last ER_T and raise
+        ``er_target_invalid``.
+    er_est : float or None, Hz
+        Estimated cadence; NaN, None or negative: unknown.
+    hr_ok : bool
+        False when the runtime itself judges HR unusable (raises ``hr_unavailable``).
+
+    Returns
+    -------
+    state : SafetyState
+    cue : SupervisedCue
+        With the events of this call.
+    """
+    t = _time(t)
+    _not_before(t, state.last_tick_t, "control ticks")
+    if state.stopped:
+        state = replace(state, last_tick_t=t)
+        return state, _stop_cue(state, t, ())
+
+    cfg = state.config
+    state, ev = check(state, t)
+    events = list(ev)
+    if hr_ok:
+        state = _clear_alarm(state, EventKind.HR_UNAVAILABLE, t, "HR usable again", events)
+    else:
+        msg = "HR reported unusable by the runtime: treated as missing"
+        state = _raise_alarm(state, EventKind.HR_UNAVAILABLE, t, msg, events)
+
+    lo = cfg.band[0]
+    prev = state.last_er_target
+    target = _float_or_nan(er_target)
+    if math.isfinite(target):
+        state = _clear_alarm(
+            state, EventKind.ER_TARGET_INVALID, t, "controller output finite again", events
+        )
+        base = target
+    else:
+        msg = f"controller gave ER_T = {target}: holding the last ER_T"
+        state = _raise_alarm(state, EventKind.ER_TARGET_INVALID, t, msg, events)
+        base = prev if prev is not None else lo
+    est = _float_or_nan(er_est)
+    est_known = est if math.isfinite(est) and est >= 0 else None
+
+    missing = any(state.has_alarm(k) for k in _MISSING_KINDS)
+    if missing:
+        u = hold_on_missing(prev, cfg.band)
+    else:
+        u = clamp_to_band(base, cfg.band, prev, cfg.max_step_hz)
+
+    last_cue: Cue | None = None
+    if state.has_alarm(EventKind.HR_CEILING):
+        u = lo if prev is None else min(u, prev - cfg.max_step_hz)
+        u = clamp_to_band(u, cfg.band, None, None)
+        cue, reason = Cue.SLOW_DOWN, CueReason.HR_CEILING
+    elif missing:
+        cue, reason = Cue.MAINTAIN, CueReason.HR_MISSING
+    else:
+        cue = has_cue(u, est_known, state.last_cue)
+        reason = CueReason.CONTROL
+        last_cue = cue
+
+    state = replace(state, last_tick_t=t, last_er_target=u, last_cue=last_cue)
+    out = SupervisedCue(
+        cue=cue,
+        er_target=u,
+        beep_period_s=beep_period_s(u),
+        issued_at=t,
+        expires_at=t + cfg.cue_ttl_s,
+        deliver_to_subject=state.loop_on,
+        reason=reason,
+        alarms=state.alarms,
+        events=tuple(events),
+    )
+    return state, out
+
+
+def is_stale(cue: SupervisedCue, now: float) -> bool:
+    """True if the subject screen must drop ``cue`` at ``now`` (s); NaN ``now`` is stale."""
+    return not now < cue.expires_at
+
+
+def stop(state: SafetyState, t: float, who: str) -> tuple[SafetyState, SupervisedCue]:
+    """End cues now: return a STOP cue and log who stopped, and when.
+
+    Every later :func:`supervise` returns STOP (no ER_T, beep off). A second stop
+    returns STOP again and keeps the first who and when. To resume, start a new state.
+
+    Parameters
+    ----------
+    state : SafetyState
+    t : float, s
+    who : str
+        Who stopped (e.g. ``"clinician:7"`` or ``"subject"``).
+
+    Returns
+    -------
+    state : SafetyState
+    cue : SupervisedCue
+        The STOP cue, issued at ``t``, with the ``stopped`` event.
+    """
+    t = _time(t)
+    name = _who(who)
+    if state.stopped:
+        return state, _stop_cue(state, t, ())
+    event = SafetyEvent(
+        EventKind.STOPPED,
+        _PRIORITY[EventKind.STOPPED],
+        t,
+        f"stopped by {name} at t = {t:g} s",
+        EventAction.LOGGED,
+        who=name,
+    )
+    state = replace(state, stopped_at=t, stopped_by=name, last_er_target=None, last_cue=None)
+    return state, _stop_cue(state, t, (event,))
+
+
+def _set_loop(
+    state: SafetyState, t: float, who: str, on: bool
+) -> tuple[SafetyState, tuple[SafetyEvent, ...]]:
+    t = _time(t)
+    name = _who(who)
+    if state.loop_on is on:
+        return state, ()
+    kind = EventKind.LOOP_ON if on else EventKind.LOOP_OFF
+    what = "cues go to the subject" if on else "advisory mode: cues to the clinician only"
+    event = SafetyEvent(
+        kind, _PRIORITY[kind], t, f"{kind.value} by {name}: {what}", EventAction.LOGGED, who=name
+    )
+    return replace(state, loop_on=on), (event,)
+
+
+def loop_on(state: SafetyState, t: float, who: str) -> tuple[SafetyState, tuple[SafetyEvent, ...]]:
+    """Leave advisory mode: later cues have ``deliver_to_subject=True``.
+
+    Parameters
+    ----------
+    state : SafetyState
+    t : float, s
+    who : str
+
+    Returns
+    -------
+    state : SafetyState
+    events : tuple of SafetyEvent
+        One ``loop_on`` event, or none if the loop was already on.
+    """
+    return _set_loop(state, t, who, True)
+
+
+def loop_off(state: SafetyState, t: float, who: str) -> tuple[SafetyState, tuple[SafetyEvent, ...]]:
+    """Back to advisory mode (STOP still goes out); arguments and result as :func:`loop_on`."""
+    return _set_loop(state, t, who, False)
