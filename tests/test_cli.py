@@ -279,3 +279,11 @@ def test_simulate_with_a_user_plant(
         assert abs(s["hr_true"][end] - s["hr_target"][end]) < 1.0
     assert main(["simulate", "--plant", "no_such_module_xyz:make"]) == 2
     assert "cannot import module" in capsys.readouterr().err
+
+
+def test_argparse_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["identify", "--input", "er"])  # --csv and --output missing
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "the following arguments are required" in err and err.count("\n") == 1
