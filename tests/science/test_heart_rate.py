@@ -126,3 +126,12 @@ def test_bad_input() -> None:
         s.push_beats([1.5])
     with pytest.raises(InvalidInputError, match="period"):
         to_control_samples([1.0] * 20, period=0)
+
+
+def test_late_beats_are_counted() -> None:
+    s = HeartRateStream(t0=0.0)
+    s.push_beats([0.5, 1.3, 2.1])
+    s.advance(5.0)  # promises no beat before t = 5 s will come
+    s.push_beats([2.9])  # breaks the promise: its 1-Hz sample (t = 3 s) is out already
+    s.push_beats([5.7])
+    assert s.late_beats == 1

@@ -118,6 +118,7 @@ class HeartRateStream:
     n_beats: int = 0
     rejected_range: int = 0
     rejected_jump: int = 0
+    late_beats: int = 0
     _last_beat: float | None = None
     _ref: deque[float] = field(default_factory=lambda: deque(maxlen=_MEDIAN_LEN))
     # accepted beats not yet consumed by the sampler: (time, hr); the one before the
@@ -176,6 +177,10 @@ class HeartRateStream:
 
     def _accept_or_reject(self, bt: float, rr: float) -> None:
         self.n_beats += 1
+        if bt <= self.t0 + self._next_k - 1:
+            # the 1-Hz sample for this beat's time was already emitted: the beat still
+            # counts for what follows, but the stream now differs from a batch call
+            self.late_beats += 1
         if not (RR_MIN_S <= rr <= RR_MAX_S):
             self.rejected_range += 1
             return
@@ -192,6 +197,7 @@ class HeartRateStream:
 
         The caller promises that no beat earlier than ``t_now`` will still arrive (with a
         belt, pass the time of the latest beat, or the wall clock less a small latency).
+        A beat that breaks the promise is counted in ``late_beats``.
 
         Returns
         -------
