@@ -153,14 +153,21 @@ def karvonen_target(intensity: float, age: float, hr_rest: float) -> float:
     Parameters
     ----------
     intensity : float
-        Fraction of the reserve, 0 to 1.
+        Fraction of the heart-rate reserve, 0 to 1 (0.6 means 60 %).
     age : float, years
+        10 to 100.
     hr_rest : float, bpm
+        Resting heart rate, 30 to 120.
 
     Returns
     -------
     float, bpm
         ``HRrest + intensity * (HRmax - HRrest)``.
+
+    References
+    ----------
+    M. J. Karvonen, E. Kentala and O. Mustala, "The effects of training on heart rate; a
+    longitudinal study", Ann. Med. Exp. Biol. Fenn. 35 (1957) 307-315.
     """
     k = check_range(intensity, "intensity", 0.0, 1.0)
     hr_r = check_range(hr_rest, "hr_rest", *HR_REST_RANGE, unit="bpm")
@@ -171,7 +178,26 @@ def karvonen_target(intensity: float, age: float, hr_rest: float) -> float:
 
 
 def pct_hr_max(hr: float, age: float) -> float:
-    """Heart rate as a fraction of the age-predicted maximum (0.7 means 70 %)."""
+    """Heart rate as a fraction of the age-predicted maximum.
+
+    Parameters
+    ----------
+    hr : float, bpm
+        0 to 260.
+    age : float, years
+        10 to 100.
+
+    Returns
+    -------
+    float
+        ``hr / (220 - age)``; 0.7 means 70 % of HRmax.
+
+    References
+    ----------
+    Thesis, chapter "Estimation and Control of Oxygen Consumption" (Δ%HRmax as an input of
+    the VO2 estimator) and chapter "Modelling and Control of Heart Rate", Introduction (the
+    aerobic zone, 35-85 % HRmax).
+    """
     h = check_range(hr, "hr", 0.0, 260.0, unit="bpm")
     return h / hr_max(age)
 
