@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cardiopace import __version__
+from cardiopace.science._checks import finite_or_none
 from cardiopace.science.errors import InvalidInputError, ScienceError
 
 __all__ = ["main"]
@@ -118,10 +119,6 @@ def _emit(obj: dict[str, Any], as_json: bool, text: str) -> None:
         print(json.dumps(_json_safe(obj), indent=2, allow_nan=False))
     else:
         print(text)
-
-
-def _finite_or_none(x: float) -> float | None:
-    return x if math.isfinite(x) else None
 
 
 # ---------------------------------------------------------------- identify
@@ -270,7 +267,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
         "den": [float(x) for x in d.den],
         "stable": bool(c.stable),
         "overshoot_pct": c.overshoot_pct,
-        "settling_s": _finite_or_none(c.settling_s),
+        "settling_s": finite_or_none(c.settling_s),
         "design_ms": ms,
     }
     text = "\n".join(

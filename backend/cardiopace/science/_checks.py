@@ -83,3 +83,8 @@ def check_band(band: tuple[float, float], name: str = "band") -> tuple[float, fl
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
         raise InvalidInputError(f"{name} must satisfy 0 < lo < hi, got ({lo}, {hi})")
     return lo, hi
+
+
+def finite_or_none(x: float) -> float | None:
+    """``x`` if finite, else None (JSON has no NaN or infinity)."""
+    return x if math.isfinite(x) else None

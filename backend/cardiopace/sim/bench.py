@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from cardiopace.science._checks import finite_or_none
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import (
     BENCHMARK_CAUSAL_REF_BPM,
@@ -72,9 +73,7 @@ class BenchRow:
         return self.rmse_bpm / self.floor_bpm
 
     def as_dict(self) -> dict[str, Any]:
-        def f(x: float) -> float | None:
-            return x if math.isfinite(x) else None
-
+        f = finite_or_none
         return {
             "subject": self.subject,
             "exercise": self.exercise,

@@ -16,6 +16,7 @@ import control
 import numpy as np
 from numpy.typing import NDArray
 
+from cardiopace.science._checks import finite_or_none
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.exercise_rate import estimate_er
 from cardiopace.science.hinf import (
@@ -105,18 +106,14 @@ def er_accuracy(
         "median_err_pct": float(np.median(e) * 100),
         "p95_err_pct": float(np.percentile(e, 95) * 100),
         "octave_err_pct": float(octave * 100),
-        "start_lock_max_s": _finite_or_none(float(np.max(start_locks))),
+        "start_lock_max_s": finite_or_none(float(np.max(start_locks))),
         "start_locked_within_5s_pct": float(np.mean(np.array(start_locks) <= 5.0) * 100),
         "step_lock_median_s": float(np.median(step_locks)),
-        "step_lock_max_s": _finite_or_none(float(np.max(step_locks))),
+        "step_lock_max_s": finite_or_none(float(np.max(step_locks))),
         "step_locked_within_5s_pct": float(np.mean(np.array(step_locks) <= 5.0) * 100),
         "runs": float(len(start_locks)),
         "steps": float(len(step_locks)),
     }
-
-
-def _finite_or_none(x: float) -> float | None:
-    return x if math.isfinite(x) else None
 
 
 def compare_with_thesis_controller() -> dict[str, float]:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cardiopace.science._checks import check_band, check_positive
+from cardiopace.science._checks import check_band, check_positive, finite_or_none
 from cardiopace.science.controllers import ControlContext, Controller
 from cardiopace.science.cues import Cue, has_cue
 from cardiopace.science.errors import InvalidInputError
@@ -66,9 +66,7 @@ class LoopResult:
     def summary(self) -> dict[str, Any]:
         """The metrics as a JSON-ready dict (NaN as None)."""
 
-        def f(x: float) -> float | None:
-            return x if math.isfinite(x) else None
-
+        f = finite_or_none
         return {
             "rmse_bpm": f(self.rmse_bpm),
             "overshoot_pct": f(self.overshoot_pct),
