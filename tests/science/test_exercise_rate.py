@@ -466,3 +466,47 @@ def test_noise_free_single_axis_and_constant_axes() -> None:
     assert all(o.locked and abs(o.er_hz - 1.0) <= 0.002 for o in late)
     assert all(type(o.er_hz) is float for o in out)
     assert np.isnan(late[-1].periods_s[1]) and np.isnan(late[-1].periods_s[2])
+
+
+def _random_jerks(
+    n: int, rng: np.random.Generator, per_10min: float, shape: str
+) -> NDArray[np.float64]:
+    """Isolated transients: Poisson times, 0.5-s bumps of 1-3 m/s², random sign and axis.
+
+    ``shape`` 'sine' is a half-sine of 0.5 s, 'gauss' a Gaussian of SD 0.5/6 s centred in
+    its 0.5 s. No two bumps are related: there is no rhythm in the signal.
+    """
+    t = np.arange(n) / FS
+    acc = np.zeros((n, 3))
+    for t0 in rng.uniform(0.0, n / FS, rng.poisson(per_10min * n / FS / 600.0)):
+        amp = rng.uniform(1.0, 3.0) * rng.choice([-1.0, 1.0])
+        axis = int(rng.integers(3))
+        if shape == "sine":
+            sel = (t >= t0) & (t < t0 + 0.5)
+            acc[sel, axis] += amp * np.sin(np.pi * (t[sel] - t0) / 0.5)
+        else:
+            acc[:, axis] += amp * np.exp(-0.5 * ((t - t0 - 0.25) / (0.5 / 6.0)) ** 2)
+    return acc
+
+
+@pytest.mark.parametrize("name", EXERCISES)
+@pytest.mark.parametrize("per_10min", [30, 60, 120, 200])
+def test_random_jerks_at_rest_are_not_a_rhythm(name: str, per_10min: int) -> None:
+    # reference: no rhythmic movement (true cadence 0): gravity on z plus 0.05 m/s² white
+    # noise (no drift, no rotation) plus random jerks (_random_jerks), 120 s per run,
+    # half-sine and Gaussian bumps x seeds 0-2 (rng [seed, per_10min, len(name),
+    # len(shape)]). Pooled over the 6 runs, >= 99 % of the outputs after 2 s must be
+    # er 0 and not locked. (Before the split-window lock check the rowing band was
+    # locked for 5.7-15.7 % of these outputs, walking and cycling 0-2.1 %; after it, at
+    # most 0.99 % (rowing at 120 and 200 per 10 min): the 99 % has little margin.)
+    band = _band(name)
+    ok = []
+    for shape in ("sine", "gauss"):
+        for seed in range(3):
+            rng = np.random.default_rng([seed, per_10min, len(name), len(shape)])
+            n = int(120 * FS)
+            rest = synth_rest_acc(n, FS, rng, noise_sd=0.05, drift_deg=0.0, rotation=None)
+            out = _run(rest.acc + _random_jerks(n, rng, per_10min, shape), band)
+            after = np.array([o.t for o in out]) >= 2.0
+            ok.append(np.array([o.er_hz == 0.0 and not o.locked for o in out])[after])
+    assert np.mean(np.concatenate(ok)) >= 0.99

@@ -24,7 +24,7 @@ running sums carried from hop to hop, and the filters carry their state exactly,
 the samples were chunked does not matter.
 
 Throughput: :func:`estimate_er` handles one hour of 50 Hz 3-axis data in about 1.7 s
-(walking band) to 2 s (rowing band, longer lags) on one core, numpy-vectorised across
+(walking band) to 2.5 s (rowing band, longer lags) on one core, numpy-vectorised across
 hops. To time it::
 
     import time
@@ -93,6 +93,9 @@ _RANDOM_WALK = 0.045  # relative random-walk SD of ER per sqrt(second)
 _GATE = 0.3  # measurements within ±30 % of the state update it
 _CLUSTER_TOL = 0.1  # channels within ±10 % vote together
 _REINIT_S = 0.6  # consensus away from the state this long: re-initialise
+_ACTIVITY_ON = 0.3  # lock needs the dip to explain the signal in both window halves
+_LOCK_RUN = 2  # after start-up, lock conditions needed on this many consecutive hops
+_NOISE_RATIO = math.sqrt(math.pi / 2.0)  # white noise: mean |a - b| = sqrt(2/pi) * sd(a - b)
 _ROUNDING_LEVEL = 1e-9  # AMDF scale below this fraction of |x|: a constant channel
 
 
@@ -271,6 +274,39 @@ class ErEstimator:
     before the taper). The clarities reported and used by the fusion are the tapered
     ones.
 
+    *Isolated transients.* At rest, random jerks (0.5-s bumps of 1-3 m/s² on random axes,
+    Poisson in time) make chance dips: two similar bumps ``T`` apart cancel at lag ``T``,
+    and at long lags, where the window ``N(d)`` is shorter than the lag, a window that
+    misses a bump which the windows of shorter lags contain has a noise-only ``e(d)``,
+    deep against the cumulative mean. Over gravity plus 0.05 m/s² noise (no drift, no
+    rotation) that locked the rowing band for 5-15 % of the outputs at 30-200 jerks per
+    10 min, walking and cycling 0-2 %. A new lock (not the hysteresis while locked)
+    therefore also needs the dip to be periodicity *across the window*: the window of
+    the chosen lag is split into its older and newer half, and in each half the
+    vector AMDF at the lag must be small against the signal the differences compare,
+    ``r = sqrt(π/2) e / Σ_axes sqrt(2 min(v_new, v_old)) <= 0.7`` (``1 − r >= 0.3``),
+    ``v_new`` an axis's variance over the half and ``v_old`` over the same stretch one
+    lag earlier (whole hops). White noise gives ``r ≈ 1`` (for independent Gaussian
+    samples ``E|a − b| = sqrt(2/π) sd(a − b)``); a quiet half, or one holding one bump
+    of a pair, gives ``r >= 1``; a rhythm gives ``r`` well below 1 in both halves. The
+    minimum of the two variances makes a bump on one side only not count as signal.
+    This alone left 0-1.8 % of these outputs locked (rowing 0.1-1.8 %, walking and
+    cycling 0-1.1 %), in episodes of 1-2.5 s, mostly of two same-axis bumps whose
+    filtered waveforms, tails included, cancel over both halves for one hop. So after
+    start-up a lock also needs both conditions (clarity ``>= on_threshold`` and the
+    split-window check) on 2 consecutive hops (0.4 s at the default hop): a rhythm that
+    is there stays there, the chance cancellations mostly last one hop; with both, the
+    jerks of ``test_random_jerks_at_rest_are_not_a_rhythm`` lock at most 0.99 % of the
+    outputs (rowing at 120 and 200 per 10 min; 5.7-15.7 % before), 0-0.6 % elsewhere. The check is
+    skipped during start-up (the window is then the few valid hops, and at the slowest
+    rowing cadence half of it is a fraction of a period, whose variance is small: it
+    cut the 0-dB starts within 5 s from 98.3 % to 95 %); with thirds instead of halves,
+    or the check also applied while locked, or the threshold at 0.6, ``er_accuracy`` at
+    0 dB got worse (steps within 5 s 97.2 %, 88.9 %, 95.8 % against 98.6 %), so none of
+    those was kept. With the check and the 2 hops as they are, ``er_accuracy`` at 10 and
+    0 dB is unchanged (the same outputs on its seeds: the starts lock during start-up,
+    and the steps are followed while locked).
+
     **Kalman fusion.** State: ER in Hz, a random walk with standard deviation
     ``0.045 ER`` per square-root second (2 % per 0.2-s hop). Each channel with clarity
     ``q >= 0.1`` is a measurement ``z = 1/T`` (not clipped to the band: clipping each
@@ -392,6 +428,7 @@ class ErEstimator:
         self._w_frac = np.where(w_hops - k_full > 1e-9, w_hops - k_full, 0.0)
         self._k_lag = self._k_full + (self._w_frac > 0)
         self._k_max = int(self._k_lag.max())
+        self._x_keep = self._k_max + math.ceil(self._d_max / h) + 2
         # First hop whose differences are all valid at each lag; hops of valid differences
         # needed at d_max before any estimate.
         self._first_hop = np.ceil(self._lags / h - 1e-9).astype(np.int64)
@@ -431,9 +468,15 @@ class ErEstimator:
         # the same with each hop's sum multiplied by its hop index (for the taper).
         self._csum = np.zeros((1, 3, self._d_max))
         self._msum = np.zeros((1, 3, self._d_max))
+        # Running sums over hops of x - ref and (x - ref)^2 per axis (rows as _csum; the
+        # last _x_keep rows kept), for the rhythm detector's activity check.
+        self._ref = np.zeros(3)
+        self._xsum = np.zeros((1, 3))
+        self._x2sum = np.zeros((1, 3))
         self._period_hist = np.full((_PERIOD_MEDIAN_LEN - 1, 4), np.nan)
         self._locked = False
         self._below = 0
+        self._run = 0
         self._rejects = 0
         self._f = 0.0
         self._p = 0.0
@@ -475,6 +518,7 @@ class ErEstimator:
         h, dmax = self._hop, self._d_max
         if self._tail is None:
             self._tail = np.repeat(x[:1], dmax, axis=0)
+            self._ref = x[0].copy()
         hist = np.concatenate([self._tail, x], axis=0)
         self._tail = hist[-dmax:].copy()
         # win[n, a, p] = hist[n + p, a]; p = dmax is the current sample, lag = dmax - p.
@@ -534,12 +578,24 @@ class ErEstimator:
         # only) has no dips worth the name; its AMDF must exceed 1e-9 of its magnitude.
         level = np.abs(x).reshape(n_new, h, 3).max(axis=1)
         level = np.concatenate([level, level.sum(axis=1, keepdims=True)], axis=1)
-        raw_period, clarity, score = self._pick(e, ehat, ehat_u, ready, level)
+        raw_period, clarity, score, c3 = self._pick(e, ehat, ehat_u, ready, level)
+        rows = np.arange(n_new)
+        act = self._activity(x, n_new, j, beg_hop[rows, c3], c3, csum, row_base)
+        # During start-up the window is too short to split (the check is skipped).
+        startup = ~full[rows, c3]
+        act = np.where(startup, 1.0, act)
+        lockable = act >= _ACTIVITY_ON
         periods = self._period_median(raw_period)
         periods_s = periods / self.fs
         out: list[ErEstimate] = []
         for k in range(n_new):
-            er, sd, locked = self._fuse(periods_s[k], clarity[k], float(score[k]))
+            er, sd, locked = self._fuse(
+                periods_s[k],
+                clarity[k],
+                float(score[k]),
+                lockable=bool(lockable[k]),
+                startup=bool(startup[k]),
+            )
             out.append(
                 ErEstimate(
                     t=float((j[k] + 1) * h - 1) / self.fs,
@@ -552,6 +608,67 @@ class ErEstimator:
             )
         return out
 
+    def _activity(
+        self,
+        x: NDArray[np.float64],
+        n_new: int,
+        j: NDArray[np.int64],
+        beg_hop: NDArray[np.int64],
+        c3: NDArray[np.int64],
+        csum: NDArray[np.float64],
+        row_base: int,
+    ) -> NDArray[np.float64]:
+        """Split-window periodicity of the vector channel at its chosen lag, per hop.
+
+        Also advances the running sums of ``x − ref`` and ``(x − ref)²`` per axis. The
+        lag's window (hops ``beg_hop .. j``, at lag ``c3 + 1`` samples) is split into an
+        older and a newer half; in each half ``r = sqrt(π/2) e / Σ_axes sqrt(2 min(v_new,
+        v_old))``, ``e`` the vector channel's uniform AMDF over the half, ``v_new`` an
+        axis's variance over the half and ``v_old`` over the same hops ``round(d / hop)``
+        hops earlier (the samples the differences reach back to). Returns ``1 − max r``
+        over the halves: about 0 for noise (``r ≈ 1``), near 1 for a periodic signal well
+        above the noise (see Notes, "Rhythm detector").
+        """
+        h = self._hop
+        xr = (x - self._ref).reshape(n_new, h, 3)
+        s1 = np.cumsum(np.concatenate([self._xsum[-1:], xr.sum(axis=1)], axis=0), axis=0)
+        s2 = np.cumsum(np.concatenate([self._x2sum[-1:], (xr * xr).sum(axis=1)], axis=0), axis=0)
+        s1 = np.concatenate([self._xsum[:-1], s1], axis=0)
+        s2 = np.concatenate([self._x2sum[:-1], s2], axis=0)
+        base = int(j[0]) + 1 - self._xsum.shape[0]  # absolute hop count of row 0
+        self._xsum = s1[-self._x_keep :]
+        self._x2sum = s2[-self._x_keep :]
+        shift = np.rint((c3 + 1) / h).astype(np.int64)
+        end = j + 1
+        mid = (beg_hop + end + 1) // 2
+        last = csum.shape[0] - 1
+
+        def amdf(b: NDArray[np.int64], en: NDArray[np.int64]) -> NDArray[np.float64]:
+            lo_r = np.clip(b - row_base, 0, last)
+            hi_r = np.clip(en - row_base, 0, last)
+            tot = (csum[hi_r, :, c3] - csum[lo_r, :, c3]).sum(axis=1)
+            return np.asarray(tot / (np.maximum(en - b, 1) * float(h)))
+
+        def var(b: NDArray[np.int64], en: NDArray[np.int64]) -> NDArray[np.float64]:
+            b = np.clip(b, 0, None)
+            en = np.clip(en, 0, None)
+            cnt = np.maximum(en - b, 1)[:, None] * float(h)
+            rb = np.clip(b - base, 0, s1.shape[0] - 1)
+            re = np.clip(en - base, 0, s1.shape[0] - 1)
+            m1 = (s1[re] - s1[rb]) / cnt
+            m2 = (s2[re] - s2[rb]) / cnt
+            return np.asarray(np.maximum(m2 - m1 * m1, 0.0) * (en > b)[:, None])
+
+        r = np.zeros(n_new)
+        for b, en in ((beg_hop, mid), (mid, end)):
+            v_new = var(b, en)
+            v_old = var(b - shift, en - shift)
+            spread = np.sqrt(2.0 * np.minimum(v_new, v_old)).sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rr = np.nan_to_num(_NOISE_RATIO * amdf(b, en) / spread, nan=1.0, posinf=1.0)
+            r = np.maximum(r, rr)
+        return np.asarray(np.nan_to_num(1.0 - r, nan=0.0, neginf=0.0))
+
     def _pick(
         self,
         e: NDArray[np.float64],
@@ -559,7 +676,7 @@ class ErEstimator:
         ehat_u: NDArray[np.float64],
         ready: NDArray[np.bool_],
         level: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
         """Period lag (samples, refined) and clarity per hop and channel; NaN / 0 if none.
 
         Also the rhythm score per hop: the vector channel's clarity at its chosen lag on
@@ -609,7 +726,7 @@ class ErEstimator:
         clarity = np.where(has, np.nan_to_num(q), 0.0)
         q_u = 1.0 - np.take_along_axis(ehat_u, ci[:, 3, :], axis=1)[:, 0]
         score = np.where(has[:, 3], np.clip(np.nan_to_num(q_u), 0.0, 1.0), 0.0)
-        return period, clarity, score
+        return period, clarity, score, np.asarray(c[:, 3], dtype=np.int64)
 
     def _period_median(self, raw: NDArray[np.float64]) -> NDArray[np.float64]:
         """Causal median of the current and the two previous estimates of each channel.
@@ -625,11 +742,18 @@ class ErEstimator:
         return np.where(full, med, raw)
 
     def _fuse(
-        self, periods_s: NDArray[np.float64], clarity: NDArray[np.float64], rhythm: float
+        self,
+        periods_s: NDArray[np.float64],
+        clarity: NDArray[np.float64],
+        rhythm: float,
+        *,
+        lockable: bool,
+        startup: bool,
     ) -> tuple[float, float, bool]:
         """Rhythm detector with hysteresis and the Kalman fusion: (er, sd, locked).
 
-        ``rhythm`` is the vector channel's clarity on the uniformly weighted AMDF.
+        ``rhythm`` is the vector channel's clarity on the uniformly weighted AMDF;
+        ``lockable`` is False when the split-window check fails (no new lock then).
         """
         lo, hi = self.band
         ok = np.isfinite(periods_s) & (clarity >= _MIN_CLARITY)
@@ -642,6 +766,8 @@ class ErEstimator:
         # of one noisy axis does not count as movement.
         score = rhythm if np.isfinite(periods_s[3]) else 0.0
 
+        run = self._run
+        self._run = run + 1 if score >= self._on and lockable else 0
         if self._locked:
             if score < self._off:
                 self._below += 1
@@ -649,7 +775,7 @@ class ErEstimator:
                     self._locked = False
             else:
                 self._below = 0
-        elif score >= self._on:
+        elif score >= self._on and lockable and (startup or run >= _LOCK_RUN - 1):
             self._locked = True
             self._below = 0
             self._init_state(z, w, r, np.ones(z.size, dtype=bool), anchor=bool(ok[3]))
