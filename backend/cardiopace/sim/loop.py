@@ -177,6 +177,7 @@ def run_closed_loop(
     er_est = 0.0
     cue: Cue | None = None
     n_events = 0
+    cue_kw = {} if dead_band is None else {"dead_band": dead_band, "release_band": dead_band / 2}
     for k in range(n):
         u = controller.update(hr, er_est, float(t[k]))
         if not (lo <= u <= hi):
@@ -197,8 +198,7 @@ def run_closed_loop(
             accepted = sum(1 for ev in events if ev.accepted)
             redesign[k] = accepted > n_events
             n_events = accepted
-        kw = {} if dead_band is None else {"dead_band": dead_band, "release_band": dead_band / 2}
-        cue = has_cue(u, er_est, cue, **kw)
+        cue = has_cue(u, er_est, cue, **cue_kw)
         cues.append(cue.value)
     wall = time.perf_counter() - start
 
