@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/cardiopace --help
+	$(BIN)/cardiopace serve --demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check backend tests alembic

@@ -466,6 +466,21 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from cardiopace.serve import serve
+
+    return serve(host=args.host, port=args.port, data_dir=args.data_dir, demo=args.demo)
+
+
+def _cmd_create_clinician(args: argparse.Namespace) -> int:
+    from cardiopace.serve import create_clinician_command
+
+    try:
+        return create_clinician_command(args.email, args.password, args.data_dir)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="cardiopace",
@@ -523,6 +538,23 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")
     s.set_defaults(func=_cmd_bench)
+
+    s = sub.add_parser("serve", help="run the service (API, WebSockets, session runtime)")
+    s.add_argument("--host", default=None, help="interface (default CARDIOPACE_HOST or 127.0.0.1)")
+    s.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    s.add_argument("--data-dir", default=None, help="database and secret key (default ./data)")
+    s.add_argument(
+        "--demo",
+        action="store_true",
+        help="create a demo clinician, subject and a live simulated session",
+    )
+    s.set_defaults(func=_cmd_serve)
+
+    s = sub.add_parser("create-clinician", help="create a clinician account")
+    s.add_argument("--email", required=True)
+    s.add_argument("--password", required=True)
+    s.add_argument("--data-dir", default=None, help="the service's data directory")
+    s.set_defaults(func=_cmd_create_clinician)
 
     s = sub.add_parser("bench-core", help="ER estimator throughput and H-infinity design time")
     s.add_argument("--er-seconds", type=float, default=3600.0, help="seconds of data to process")

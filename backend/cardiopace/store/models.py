@@ -368,6 +368,10 @@ class ControlLogEntry(Base):
     gamma: Mapped[float | None]
     cue: Mapped[str | None] = mapped_column(sa.String(16))
     vo2_est: Mapped[float | None]  # ml/min/kg
+    phase: Mapped[str | None] = mapped_column(sa.String(32))
+    resp_rate: Mapped[float | None]  # breaths/min
+    delivered: Mapped[bool | None]  # cue shown to the subject (loop on), not advisory only
+    reason: Mapped[str | None] = mapped_column(sa.String(16))  # which safety rule chose it
 
 
 class Alarm(Base):
@@ -393,6 +397,7 @@ class Alarm(Base):
         sa.ForeignKey("clinicians.id", ondelete="RESTRICT")
     )
     acknowledged_at: Mapped[dt.datetime | None]
+    cleared_t: Mapped[float | None]  # s since the session start, when the condition ended
 
 
 class Marker(Base):

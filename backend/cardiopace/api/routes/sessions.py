@@ -1,0 +1,387 @@
+"""``/api/sessions``: create, start, steer, stop and read exercise sessions.
+
+Every route takes the clinician from the bearer token (or cookie) and reaches only that
+clinician's sessions: another clinician's session is a 404, the same as a missing one.
+Every read and every action is written to the audit log.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import sqlalchemy as sa
+from fastapi import APIRouter, HTTPException, Request, status
+
+from cardiopace.api.deps import (
+    CurrentClinician,
+    DbSession,
+    IdPath,
+    actor_name,
+    audit,
+    not_found,
+    owned_device,
+    owned_session,
+    owned_subject,
+)
+from cardiopace.api.security import new_share_token
+from cardiopace.api.session_schemas import (
+    AlarmOut,
+    ControlLogPage,
+    MarkerIn,
+    SessionCreated,
+    SessionIn,
+    SessionOut,
+)
+from cardiopace.runtime.manager import SessionError, SessionManager
+from cardiopace.runtime.protocols import ProtocolError, get_protocol
+from cardiopace.science.presets import exercise_spec
+from cardiopace.store import models as m
+
+__all__ = ["router"]
+
+router = APIRouter(prefix="/api/sessions", tags=["sessions"])
+
+_LOG_COLUMNS = (
+    "tick",
+    "t",
+    "phase",
+    "hr",
+    "d_hr",
+    "hr_target",
+    "er_target",
+    "er_est",
+    "resp_rate",
+    "cue",
+    "delivered",
+    "reason",
+    "a1",
+    "a2",
+    "b1",
+    "b2",
+    "p11",
+    "p22",
+    "p33",
+    "p44",
+    "controller_num",
+    "controller_den",
+    "gamma",
+    "vo2_est",
+)
+
+
+def _manager(request: Request) -> SessionManager:
+    manager: SessionManager = request.app.state.manager
+    return manager
+
+
+def _http(exc: SessionError) -> HTTPException:
+    code = {"not_found": 404, "conflict": 409, "invalid": 422}.get(exc.code, 400)
+    return HTTPException(status_code=code, detail=str(exc))
+
+
+def _iso(x: Any) -> str | None:
+    return None if x is None else x.isoformat()
+
+
+def _check_device(spec: dict[str, Any]) -> None:
+    from cardiopace.devices.factory import make_device
+
+    try:
+        make_device(spec)
+    except (ValueError, TypeError) as exc:
+        raise HTTPException(status_code=422, detail=f"device: {exc}") from exc
+
+
+def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) -> SessionOut:
+    """The response body of one session (live values when it runs)."""
+    params = row.params or {}
+    protocol = get_protocol(row.protocol, params.get("phases"))
+    band = params.get("band") or exercise_spec(row.exercise).band
+    runner = manager.get(row.id)
+    live = runner.snapshot() if runner is not None else None
+    alarms = [
+        AlarmOut(
+            id=a.id,
+            t=a.t,
+            priority=a.priority,
+            kind=a.kind,
+            message=a.message,
+            cleared_t=a.cleared_t,
+            acknowledged_at=_iso(a.acknowledged_at),
+        ).model_dump()
+        for a in db.scalars(
+            sa.select(m.Alarm).where(m.Alarm.session_id == row.id).order_by(m.Alarm.id)
+        )
+    ]
+    return SessionOut(
+        id=row.id,
+        subject_id=row.subject_id,
+        exercise=row.exercise,
+        protocol=row.protocol,
+        controller=row.controller,
+        state=runner.state if runner is not None else row.state,  # type: ignore[arg-type]
+        phase=(live or {}).get("phase") or row.phase,
+        loop_on=runner.loop_is_on if runner is not None else row.loop_on,
+        band=(float(band[0]), float(band[1])),
+        phases=protocol.as_table(),
+        hr_rest=row.hr_rest,
+        resp_rest=row.resp_rest,
+        live=live,
+        alarms=alarms,
+        created_at=row.created_at.isoformat(),
+        started_at=_iso(row.started_at),
+        ended_at=_iso(row.ended_at),
+    )
+
+
+@router.post("", status_code=status.HTTP_201_CREATED)
+def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> SessionCreated:
+    """Create a session for one of the clinician's subjects (state ``created``)."""
+    owned_subject(db, me, body.subject_id)
+    lo, hi = exercise_spec(body.exercise).band
+    band = None
+    if body.band is not None:
+        b_lo, b_hi = body.band
+        if not (lo <= b_lo < b_hi <= hi):
+            raise HTTPException(
+                422,
+                f"band must be a narrowing of the {body.exercise} band [{lo}, {hi}] Hz "
+                f"with lo < hi, got {list(body.band)}",
+            )
+        band = [b_lo, b_hi]
+    phases = [p.model_dump() for p in body.phases] if body.phases else None
+    try:
+        get_protocol(body.protocol, phases)
+    except ProtocolError as exc:
+        raise HTTPException(422, str(exc)) from exc
+    device_id = None
+    if body.device_id is not None:
+        dev = owned_device(db, me, body.device_id)
+        device: dict[str, Any] = {**(dev.config or {}), "kind": dev.kind}
+        device_id = dev.id
+    elif body.device is not None:
+        device = body.device.model_dump()
+    else:
+        device = {"kind": "simulated"}
+    if device["kind"] == "simulated":
+        device.setdefault("exercise", body.exercise)
+        if body.time_scale is not None:
+            device["time_scale"] = body.time_scale
+    if device["kind"] == "websocket" and device_id is None:
+        raise HTTPException(422, "a websocket device must be a registered device (device_id)")
+    _check_device(device)
+    time_scale = body.time_scale or device.get("time_scale") or 1.0
+    if not isinstance(time_scale, int | float) or not 0 < float(time_scale) <= 1000:
+        raise HTTPException(422, "time_scale must satisfy 0 < time_scale <= 1000")
+    if body.hr_ceiling_bpm is not None:
+        subject = owned_subject(db, me, body.subject_id)
+        hmax = 220 - subject.age
+        if not 0.5 * hmax <= body.hr_ceiling_bpm <= 0.95 * hmax:
+            raise HTTPException(
+                422,
+                f"hr_ceiling_bpm must lie within 50-95 % of HRmax ({0.5 * hmax:.0f} to "
+                f"{0.95 * hmax:.0f} bpm at age {subject.age}), got {body.hr_ceiling_bpm}",
+            )
+    token, token_hash = new_share_token()
+    row = m.ExerciseSession(
+        subject_id=body.subject_id,
+        owner_id=me.id,
+        device_id=device_id,
+        exercise=body.exercise,
+        protocol=body.protocol,
+        controller=body.controller,
+        params={
+            "device": device,
+            "phases": phases,
+            "band": band,
+            "hr_ceiling_bpm": body.hr_ceiling_bpm,
+            "time_scale": float(time_scale),
+            "loop_on_at_start": body.loop_on_at_start,
+        },
+        share_token_hash=token_hash,
+    )
+    db.add(row)
+    db.flush()
+    audit(db, me, "session.create", "session", row.id, {"subject_id": body.subject_id})
+    db.commit()
+    return SessionCreated(
+        id=row.id,
+        share_token=token,
+        state=row.state,
+        subject_id=row.subject_id,
+        exercise=row.exercise,
+        protocol=row.protocol,
+        controller=row.controller,
+        cue_url=f"/cue/{token}",
+    )
+
+
+@router.get("")
+def list_sessions(request: Request, db: DbSession, me: CurrentClinician) -> list[SessionOut]:
+    """The clinician's sessions, newest first."""
+    rows = db.scalars(
+        sa.select(m.ExerciseSession)
+        .where(m.ExerciseSession.owner_id == me.id)
+        .order_by(m.ExerciseSession.id.desc())
+        .limit(500)
+    ).all()
+    audit(db, me, "session.list", "session", None, {"count": len(rows)})
+    db.commit()
+    return [session_out(r, _manager(request), db) for r in rows]
+
+
+@router.get("/{session_id}")
+def get_session(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> SessionOut:
+    """State, phase, latest values and alarms of one session."""
+    row = owned_session(db, me, session_id)
+    audit(db, me, "session.read", "session", session_id)
+    db.commit()
+    return session_out(row, _manager(request), db)
+
+
+@router.get("/{session_id}/log")
+def get_log(
+    session_id: IdPath,
+    db: DbSession,
+    me: CurrentClinician,
+    offset: int = 0,
+    limit: int = 500,
+) -> ControlLogPage:
+    """The 10-s control log, in tick order, paged (``limit`` at most 5000)."""
+    if not 0 <= offset <= 10**9:
+        raise HTTPException(422, "offset must satisfy 0 <= offset <= 1e9")
+    if not 1 <= limit <= 5000:
+        raise HTTPException(422, "limit must satisfy 1 <= limit <= 5000")
+    owned_session(db, me, session_id)
+    cols = [getattr(m.ControlLogEntry, c) for c in _LOG_COLUMNS]
+    where = m.ControlLogEntry.session_id == session_id
+    total = db.scalar(sa.select(sa.func.count()).select_from(m.ControlLogEntry).where(where))
+    rows = db.execute(
+        sa.select(*cols).where(where).order_by(m.ControlLogEntry.tick).offset(offset).limit(limit)
+    ).all()
+    items = []
+    for r in rows:
+        item = dict(zip(_LOG_COLUMNS, r, strict=True))
+        for k, v in item.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                item[k] = None
+        items.append(item)
+    audit(db, me, "session.log.read", "session", session_id, {"offset": offset, "limit": limit})
+    db.commit()
+    return ControlLogPage(items=items, total=int(total or 0), offset=offset, limit=limit)
+
+
+async def _action(
+    request: Request, db: DbSession, me: CurrentClinician, session_id: int, action: str
+) -> SessionOut:
+    owned_session(db, me, session_id)
+    manager = _manager(request)
+    who = actor_name(me)
+    try:
+        if action == "start":
+            await manager.start(session_id)
+        elif action == "resume":
+            await manager.start(session_id, resume=True)
+        elif action == "stop":
+            await manager.stop(session_id, who)
+        elif action == "loop-on":
+            manager.require(session_id).loop_on(who)
+        elif action == "loop-off":
+            manager.require(session_id).loop_off(who)
+    except SessionError as exc:
+        raise _http(exc) from exc
+    audit(db, me, f"session.{action}", "session", session_id)
+    db.commit()
+    db.expire_all()
+    row = db.get(m.ExerciseSession, session_id)
+    if row is None:  # pragma: no cover - deleted meanwhile
+        raise not_found("session")
+    return session_out(row, manager, db)
+
+
+@router.post("/{session_id}/start")
+async def start_session(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> SessionOut:
+    """Start a created session (advisory until loop-on, unless created with
+    ``loop_on_at_start``)."""
+    return await _action(request, db, me, session_id, "start")
+
+
+@router.post("/{session_id}/resume")
+async def resume_session(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> SessionOut:
+    """Resume an interrupted session from its last logged time."""
+    return await _action(request, db, me, session_id, "resume")
+
+
+@router.post("/{session_id}/stop")
+async def stop_session(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> SessionOut:
+    """Stop: a STOP cue at once, then the session ends (``stopped``). Also ends a created
+    or interrupted session."""
+    return await _action(request, db, me, session_id, "stop")
+
+
+@router.post("/{session_id}/loop-on")
+async def loop_on(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> SessionOut:
+    """Deliver cues to the subject."""
+    return await _action(request, db, me, session_id, "loop-on")
+
+
+@router.post("/{session_id}/loop-off")
+async def loop_off(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> SessionOut:
+    """Back to advisory mode (cues to the clinician only)."""
+    return await _action(request, db, me, session_id, "loop-off")
+
+
+@router.post("/{session_id}/markers", status_code=status.HTTP_201_CREATED)
+def add_marker(
+    session_id: IdPath, body: MarkerIn, request: Request, db: DbSession, me: CurrentClinician
+) -> dict[str, Any]:
+    """Put a note on the session's timeline (at the current session time when it runs)."""
+    owned_session(db, me, session_id)
+    runner = _manager(request).get(session_id)
+    t = runner.clock.now() if runner is not None else 0.0
+    marker = m.Marker(session_id=session_id, t=t, note=body.note, author=actor_name(me))
+    db.add(marker)
+    db.flush()
+    audit(db, me, "session.marker", "session", session_id, {"marker_id": marker.id})
+    db.commit()
+    return {"id": marker.id, "t": t, "note": marker.note}
+
+
+@router.post("/{session_id}/alarms/{alarm_id}/ack")
+def ack_alarm(
+    session_id: IdPath, alarm_id: IdPath, db: DbSession, me: CurrentClinician
+) -> AlarmOut:
+    """Acknowledge an alarm."""
+    import datetime as dt
+
+    owned_session(db, me, session_id)
+    alarm = db.get(m.Alarm, alarm_id)
+    if alarm is None or alarm.session_id != session_id:
+        raise not_found("alarm")
+    if alarm.acknowledged_at is None:
+        alarm.acknowledged_by = me.id
+        alarm.acknowledged_at = dt.datetime.now(dt.UTC)
+    audit(db, me, "alarm.ack", "alarm", alarm_id, {"session_id": session_id})
+    db.commit()
+    return AlarmOut(
+        id=alarm.id,
+        t=alarm.t,
+        priority=alarm.priority,
+        kind=alarm.kind,
+        message=alarm.message,
+        cleared_t=alarm.cleared_t,
+        acknowledged_at=_iso(alarm.acknowledged_at),
+    )

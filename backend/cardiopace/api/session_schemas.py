@@ -1,0 +1,141 @@
+"""Request and response bodies of the session routes (pydantic v2)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+
+__all__ = [
+    "AlarmOut",
+    "ControlLogPage",
+    "DeviceSpec",
+    "MarkerIn",
+    "PhaseIn",
+    "SessionCreated",
+    "SessionIn",
+    "SessionOut",
+]
+
+Exercise = Literal["walking", "cycling", "rowing"]
+ControllerName = Literal["adaptive-hinf", "fixed-hinf", "pi", "mpc", "mpc-causal"]
+PhaseName = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=40)]
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PhaseIn(_In):
+    """One row of a protocol's phase table (the first is the rest phase, target null)."""
+
+    name: PhaseName
+    duration_s: Annotated[float, Field(strict=True, ge=10, le=7200, allow_inf_nan=False)]
+    target_bpm: Annotated[float, Field(strict=True, ge=40, le=220, allow_inf_nan=False)] | None
+
+
+class DeviceSpec(BaseModel):
+    """The device of a session: a transport kind and its parameters.
+
+    ``{"kind": "simulated", "time_scale": 60}`` or ``{"kind": "serial-line", "url": ...}``;
+    the parameters are checked by the transport's own configuration model.
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    kind: Literal["simulated", "serial-line", "serial-csafe", "ble", "websocket"]
+
+
+class SessionIn(_In):
+    """A new session."""
+
+    subject_id: Annotated[int, Field(strict=True, ge=1, le=2**62)]
+    exercise: Exercise
+    protocol: Annotated[str, StringConstraints(min_length=1, max_length=64)] = "hr-thesis"
+    phases: Annotated[list[PhaseIn], Field(min_length=2, max_length=50)] | None = None
+    controller: ControllerName = "adaptive-hinf"
+    device: DeviceSpec | None = None
+    device_id: Annotated[int, Field(strict=True, ge=1, le=2**62)] | None = None
+    hr_ceiling_bpm: (
+        Annotated[float, Field(strict=True, ge=60, le=220, allow_inf_nan=False)] | None
+    ) = None
+    band: (
+        tuple[
+            Annotated[float, Field(strict=True, gt=0, le=5, allow_inf_nan=False)],
+            Annotated[float, Field(strict=True, gt=0, le=5, allow_inf_nan=False)],
+        ]
+        | None
+    ) = None
+    time_scale: Annotated[float, Field(strict=True, gt=0, le=1000, allow_inf_nan=False)] | None = (
+        None
+    )
+    loop_on_at_start: bool = False
+
+    @field_validator("device")
+    @classmethod
+    def _small(cls, value: DeviceSpec | None) -> DeviceSpec | None:
+        if value is not None and len(value.model_dump_json()) > 4096:
+            raise ValueError("device must serialise to at most 4096 bytes of JSON")
+        return value
+
+
+class SessionCreated(BaseModel):
+    """A created session, with its share token for the subject screen (shown once)."""
+
+    id: int
+    share_token: str
+    state: str
+    subject_id: int
+    exercise: str
+    protocol: str
+    controller: str
+    cue_url: str
+
+
+class SessionOut(BaseModel):
+    """A session's state and, while it runs, its latest values."""
+
+    id: int
+    subject_id: int
+    exercise: str
+    protocol: str
+    controller: str
+    state: Literal["created", "running", "finished", "interrupted", "stopped"]
+    phase: str | None
+    loop_on: bool
+    band: tuple[float, float]
+    phases: list[dict[str, Any]]
+    hr_rest: float | None
+    resp_rest: float | None
+    live: dict[str, Any] | None = None
+    alarms: list[dict[str, Any]] = []
+    created_at: str
+    started_at: str | None
+    ended_at: str | None
+
+
+class ControlLogPage(BaseModel):
+    """A page of the 10-s control log."""
+
+    items: list[dict[str, Any]]
+    total: int
+    offset: int
+    limit: int
+
+
+class MarkerIn(_In):
+    """A note on the session's timeline."""
+
+    note: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=2000)]
+
+
+class AlarmOut(BaseModel):
+    """A stored alarm."""
+
+    id: int
+    t: float
+    priority: str
+    kind: str
+    message: str
+    cleared_t: float | None
+    acknowledged_at: str | None

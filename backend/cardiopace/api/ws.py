@@ -1,0 +1,275 @@
+"""The WebSockets: the clinician's live view, the subject's cues, device ingest.
+
+Authentication happens on the handshake, before ``accept``: the token comes as
+``?token=`` (or the session cookie for the clinician), and a browser's ``Origin`` must be
+one of the allowed origins. A refused handshake is closed with a code that says why:
+
+- 4401: no token, or a token that is not valid for this socket;
+- 4403: the ``Origin`` is not allowed;
+- 4404: no such session for this clinician (another clinician's session looks missing),
+  or no live session for this device;
+- 1009: a message too large; 1008: a message that breaks the rules (bad JSON, schema,
+  rate): ingest replies with an error message first and closes only after repeated abuse.
+
+``/ws/sessions/{id}/live`` (clinician): a ``backfill`` message with the session so far
+(its state and every control-log row), then every ``samples``, ``tick``, ``alarm``,
+``stored`` and ``state`` message as it happens. ``/ws/sessions/{id}/cues`` (subject
+screen, share token): the current cue, then each new one; the screen may send
+``{"type": "stop"}`` (the subject's stop button). ``/ws/ingest`` (device token): JSON
+messages of samples, each answered with ``{"type": "accepted", "accepted": n}`` or an
+error; ``{"type": "stored", ...}`` messages say what has been committed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+from typing import Any
+
+import sqlalchemy as sa
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from starlette.concurrency import run_in_threadpool
+
+from cardiopace.api.deps import (
+    check_ws_origin,
+    clinician_from_token,
+    device_from_token,
+    session_from_share_token,
+    ws_token,
+)
+from cardiopace.api.routes.sessions import _LOG_COLUMNS
+from cardiopace.runtime.bus import Subscription, cues_topic, live_topic
+from cardiopace.runtime.manager import SessionManager
+from cardiopace.settings import Settings
+from cardiopace.store import models as m
+
+__all__ = ["MAX_CLIENT_MESSAGE_BYTES", "router"]
+
+_log = logging.getLogger(__name__)
+
+router = APIRouter(tags=["websockets"])
+
+MAX_CLIENT_MESSAGE_BYTES = 4096
+"""Largest message a clinician or subject socket accepts (they only send small commands)."""
+
+
+def _state(ws: WebSocket) -> tuple[Settings, Any, SessionManager]:
+    app = ws.app
+    return app.state.settings, app.state.sessionmaker, app.state.manager
+
+
+async def _refuse(ws: WebSocket, code: int, reason: str) -> None:
+    await ws.close(code=code, reason=reason)
+
+
+def _json_default(x: Any) -> Any:
+    if hasattr(x, "isoformat"):
+        return x.isoformat()
+    return str(x)
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, float) and value != value:  # NaN
+        return None
+    if isinstance(value, float) and value in (float("inf"), float("-inf")):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+async def _send(ws: WebSocket, msg: dict[str, Any]) -> None:
+    await ws.send_text(json.dumps(_clean(msg), allow_nan=False, default=_json_default))
+
+
+async def _reader(ws: WebSocket, on_message: Any) -> None:
+    while True:
+        text = await ws.receive_text()
+        if len(text) > MAX_CLIENT_MESSAGE_BYTES:
+            await ws.close(code=1009, reason="message too large")
+            return
+        await on_message(text)
+
+
+async def _serve(ws: WebSocket, sub: Subscription, on_message: Any = None) -> None:
+    async def ignore(_text: str) -> None:
+        return None
+
+    pump = asyncio.ensure_future(_pump_clean(ws, sub))
+    read = asyncio.ensure_future(_reader(ws, on_message or ignore))
+    try:
+        await asyncio.wait({pump, read}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        sub.close()
+        for task in (pump, read):
+            task.cancel()
+        await asyncio.gather(pump, read, return_exceptions=True)
+        with contextlib.suppress(Exception):
+            await ws.close()
+
+
+async def _pump_clean(ws: WebSocket, sub: Subscription) -> None:
+    while True:
+        msg = await sub.get()
+        await _send(ws, msg)
+        if msg.get("type") == "end":
+            return
+
+
+@router.websocket("/ws/sessions/{session_id}/live")
+async def live(ws: WebSocket, session_id: int) -> None:
+    """The clinician's live view of one of their sessions."""
+    settings, sessionmaker, manager = _state(ws)
+    if not check_ws_origin(ws, settings):
+        await _refuse(ws, 4403, "origin not allowed")
+        return
+    token = ws_token(ws)
+
+    def authorise() -> tuple[int | None, dict[str, Any] | None]:
+        with sessionmaker() as db:
+            clinician = clinician_from_token(db, settings, token)
+            if clinician is None:
+                return None, None
+            row = db.get(m.ExerciseSession, session_id)
+            if row is None or row.owner_id != clinician.id:
+                return clinician.id, None
+            from cardiopace.api.deps import audit
+
+            audit(db, clinician, "session.live", "session", session_id)
+            db.commit()
+            cols = [getattr(m.ControlLogEntry, c) for c in _LOG_COLUMNS]
+            log = [
+                dict(zip(_LOG_COLUMNS, r, strict=True))
+                for r in db.execute(
+                    sa.select(*cols)
+                    .where(m.ControlLogEntry.session_id == session_id)
+                    .order_by(m.ControlLogEntry.tick)
+                ).all()
+            ]
+            return clinician.id, {"state": row.state, "phase": row.phase, "log": log}
+
+    clinician_id, backfill = await run_in_threadpool(authorise)
+    if clinician_id is None:
+        await _refuse(ws, 4401, "a clinician token is required")
+        return
+    if backfill is None:
+        await _refuse(ws, 4404, "no such session")
+        return
+    # subscribe before the backfill is sent, so nothing falls between the two
+    sub = manager.bus.subscribe(live_topic(session_id))
+    await ws.accept()
+    runner = manager.get(session_id)
+    snapshot = runner.snapshot() if runner is not None else None
+    try:
+        await _send(ws, {"type": "backfill", "session": snapshot, **backfill})
+    except (WebSocketDisconnect, RuntimeError):
+        sub.close()
+        return
+    await _serve(ws, sub)
+
+
+@router.websocket("/ws/sessions/{session_id}/cues")
+async def cues(ws: WebSocket, session_id: int) -> None:
+    """The subject screen: cues only, with the session's share token."""
+    settings, sessionmaker, manager = _state(ws)
+    if not check_ws_origin(ws, settings):
+        await _refuse(ws, 4403, "origin not allowed")
+        return
+    token = ws.query_params.get("token")
+
+    def authorise() -> bool:
+        with sessionmaker() as db:
+            row = session_from_share_token(db, token)
+            return row is not None and row.id == session_id
+
+    if not await run_in_threadpool(authorise):
+        await _refuse(ws, 4401, "this session's share token is required")
+        return
+    sub = manager.bus.subscribe(cues_topic(session_id), maxsize=50)
+    await ws.accept()
+    runner = manager.get(session_id)
+    first: dict[str, Any] = {"type": "hello", "session_id": session_id}
+    if runner is not None:
+        first["state"] = runner.state
+        first["unit"] = runner.unit
+    await _send(ws, first)
+
+    async def on_message(text: str) -> None:
+        try:
+            msg = json.loads(text)
+        except json.JSONDecodeError:
+            await _send(ws, {"type": "error", "message": "messages must be JSON"})
+            return
+        if isinstance(msg, dict) and msg.get("type") == "stop":
+            live_runner = manager.get(session_id)
+            if live_runner is not None:
+                live_runner.stop("subject")
+            await _send(ws, {"type": "stopped"})
+        else:
+            await _send(ws, {"type": "error", "message": 'the only command is {"type": "stop"}'})
+
+    await _serve(ws, sub, on_message)
+
+
+@router.websocket("/ws/ingest")
+async def ingest(ws: WebSocket) -> None:
+    """Device ingest with a device token, into the live session that uses the device."""
+    settings, sessionmaker, manager = _state(ws)
+    if not check_ws_origin(ws, settings):
+        await _refuse(ws, 4403, "origin not allowed")
+        return
+    token = ws.query_params.get("token")
+
+    def authorise() -> int | None:
+        with sessionmaker() as db:
+            device = device_from_token(db, token)
+            return None if device is None else int(device.id)
+
+    device_id = await run_in_threadpool(authorise)
+    if device_id is None:
+        await _refuse(ws, 4401, "a device token is required")
+        return
+    runner = next((r for r in manager.runners.values() if r.config.device_id == device_id), None)
+    push = getattr(runner.device, "push_json", None) if runner is not None else None
+    if runner is None or push is None:
+        await _refuse(ws, 4404, "no live session uses this device")
+        return
+    from cardiopace.devices.websocket import IngestError
+
+    sub = manager.bus.subscribe(live_topic(runner.sid), maxsize=100)
+    await ws.accept()
+    errors = 0
+    try:
+        while True:
+            text = await ws.receive_text()
+            try:
+                result = push(text)
+            except IngestError as exc:
+                errors += 1
+                await _send(ws, {"type": "error", "code": exc.code, "message": str(exc)})
+                if errors >= 20:
+                    await ws.close(code=1008, reason="too many invalid messages")
+                    return
+                continue
+            errors = 0
+            await _send(ws, {"type": "accepted", "accepted": int(result.accepted)})
+            stored = _latest_stored(sub)
+            if stored is not None:
+                await _send(ws, stored)
+    except WebSocketDisconnect:
+        return
+    finally:
+        sub.close()
+
+
+def _latest_stored(sub: Subscription) -> dict[str, Any] | None:
+    latest = None
+    while not sub.queue.empty():
+        msg = sub.queue.get_nowait()
+        if msg.get("type") == "stored":
+            latest = msg
+    return latest

@@ -1,0 +1,819 @@
+"""One live session: device samples in, the 10-s control tick, the store and the bus out.
+
+:class:`SessionRunner` is the asyncio side of a session. Its :meth:`SessionRunner.run`
+runs these tasks until the protocol ends, the session is stopped, or it is cancelled
+(server shutdown: the session is then *interrupted*, its data intact):
+
+- the device (:class:`~cardiopace.devices.base.DeviceClient`), which pushes records into
+  :meth:`on_samples`; device time is mapped to session time by the offset seen on the
+  first batch;
+- the watchdog, every session second: the streaming estimators
+  (:class:`~cardiopace.runtime.pipeline.SignalPipeline`), the safety rules' HR intake and
+  watchdog (:mod:`cardiopace.science.safety`), and the live samples on the bus;
+- the writer, every ``flush_s`` of wall time: the raw records in one committed
+  transaction per batch (:class:`~cardiopace.runtime.writer.StoreWriter`); only then are
+  they *acknowledged* (counted in :attr:`acknowledged` and announced on the bus);
+- the control tick, every 10 session seconds (computed ``_DATA_LATENCY_S`` = 2 s after the
+  period's end, once its last records are in): in the rest phase HR is logged and HR_rest
+  and RespR_rest are measured (mean of the rest's last 2 minutes); then the controller of
+  issue #3 runs in a worker thread with a wall-clock deadline (an H∞ redesign never blocks
+  the event loop; a late call leaves ER_T held and raises an alarm), the safety rules turn
+  its ER_T into the cue, the cue goes to the device (the simulator's virtual subject
+  follows it) and to the subject screen, and one control-log row is stored.
+
+Alarms: those of the safety rules, plus the runtime's own technical alarms:
+``er_missing`` (no accelerometer or cadence record for 5 s while exercising),
+``device_fault`` (bad bytes or frames; at most one per 10 s), ``device_lost`` (the
+transport stopped), ``design_rejected`` (a controller redesign failed, timed out or was
+unstable; the last good controller stays in charge), ``controller_late`` (the controller
+did not answer within its deadline), ``store_error``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from cardiopace.devices.base import DeviceClient, DeviceFault
+from cardiopace.devices.samples import (
+    AccSample,
+    CadenceSample,
+    HrSample,
+    RespSample,
+    RrSample,
+    Sample,
+)
+from cardiopace.runtime.bus import Bus, cues_topic, live_topic
+from cardiopace.runtime.clock import SessionClock
+from cardiopace.runtime.pipeline import SignalPipeline
+from cardiopace.runtime.protocols import Protocol
+from cardiopace.runtime.writer import StoreWriter
+from cardiopace.science import safety as sf
+from cardiopace.science.controllers import ControlContext, Controller
+from cardiopace.science.cues import Cue
+from cardiopace.science.presets import MEAN_MODEL, TS, exercise_spec
+from cardiopace.store import models as m
+from cardiopace.store.db import insert_samples
+
+__all__ = ["RunnerConfig", "SessionRunner"]
+
+_log = logging.getLogger(__name__)
+
+_REST_WINDOW_S = 120.0
+_ER_MISSING_S = 5.0
+_FAULT_ALARM_EVERY_S = 10.0
+_MAX_STEP_HZ = 0.1
+_DATA_LATENCY_S = 2.0
+
+
+@dataclass(slots=True)
+class RunnerConfig:
+    """What a runner needs to know about its session.
+
+    Attributes
+    ----------
+    session_id : int
+    exercise : str
+    protocol : Protocol
+    controller : str
+        A name of :data:`cardiopace.sim.registry.CONTROLLERS`.
+    age : float, years
+    hr_ceiling_bpm : float or None, bpm
+    band : tuple of float or None, Hz
+        Narrowed band (inside the exercise's); None for the exercise's own.
+    time_scale : float
+        Session seconds per wall second.
+    loop_on : bool
+        Cues go to the subject from the start (else advisory until switched on).
+    t_start : float, s
+        Session time to start from (a resumed session continues).
+    hr_rest, resp_rest : float or None
+        Already measured (a resumed session); then the rest phase is not repeated.
+    theta0 : tuple of 4 float
+        Model the controller starts from.
+    flush_s : float, s (wall)
+        Raw-sample batch period.
+    controller_deadline_s : float, s (wall)
+        Longest wait for one controller update (an H∞ redesign has its own 2-s deadline).
+    device_id : int or None
+        The registered device the session reads (None for an ad-hoc simulator).
+    """
+
+    session_id: int
+    exercise: str
+    protocol: Protocol
+    controller: str
+    age: float
+    hr_ceiling_bpm: float | None = None
+    band: tuple[float, float] | None = None
+    time_scale: float = 1.0
+    loop_on: bool = False
+    t_start: float = 0.0
+    hr_rest: float | None = None
+    resp_rest: float | None = None
+    theta0: tuple[float, float, float, float] = MEAN_MODEL
+    flush_s: float = 0.5
+    controller_deadline_s: float = 5.0
+    device_id: int | None = None
+
+
+@dataclass(slots=True)
+class _Buffers:
+    rr: list[dict[str, Any]] = field(default_factory=list)
+    acc: list[dict[str, Any]] = field(default_factory=list)
+    resp: list[dict[str, Any]] = field(default_factory=list)
+    hr: list[dict[str, Any]] = field(default_factory=list)
+    er: list[dict[str, Any]] = field(default_factory=list)
+
+    def take(self) -> dict[str, list[dict[str, Any]]]:
+        out = {"rr": self.rr, "acc": self.acc, "resp": self.resp, "hr": self.hr, "er": self.er}
+        self.rr, self.acc, self.resp, self.hr, self.er = [], [], [], [], []
+        return out
+
+    def put_back(self, rows: dict[str, list[dict[str, Any]]]) -> None:
+        for k, v in rows.items():
+            getattr(self, k)[:0] = v
+
+
+def _f(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+class SessionRunner:
+    """The runtime of one live session (see the module docstring).
+
+    Parameters
+    ----------
+    config : RunnerConfig
+    device : DeviceClient
+    writer : StoreWriter
+    bus : Bus
+    controller_factory : callable
+        ``factory(name) -> Controller``.
+    """
+
+    def __init__(
+        self,
+        config: RunnerConfig,
+        device: DeviceClient,
+        writer: StoreWriter,
+        bus: Bus,
+        controller_factory: Callable[[str], Controller],
+    ) -> None:
+        self.config = config
+        self.device = device
+        self.writer = writer
+        self.bus = bus
+        self._controller_factory = controller_factory
+        spec = exercise_spec(config.exercise)
+        self.band = config.band or spec.band
+        self.unit = spec.unit
+        self.clock = SessionClock(config.time_scale, t0=config.t_start)
+        self.pipeline = SignalPipeline(config.exercise, t0=config.t_start)
+        self.safety = sf.safety_init(
+            sf.SafetyConfig(
+                band=self.band,
+                age=config.age,
+                hr_ceiling_bpm=config.hr_ceiling_bpm,
+                max_step_hz=_MAX_STEP_HZ,
+                start_in_advisory=not config.loop_on,
+            ),
+            config.t_start,
+        )
+        self.sid = config.session_id
+        self.state = "running"
+        self.phase = ""
+        self.hr_rest = config.hr_rest
+        self.resp_rest = config.resp_rest
+        self.controller: Controller | None = None
+        self.cue: sf.SupervisedCue | None = None
+        self.last_tick: dict[str, Any] | None = None
+        self.received: dict[str, int] = {"rr": 0, "acc": 0, "resp": 0, "hr": 0, "cadence": 0}
+        self.acknowledged: dict[str, int] = {"rr": 0, "acc": 0, "resp": 0, "hr": 0, "er": 0}
+        self.faults = 0
+        self.ticks = 0
+        self.alarms: dict[str, dict[str, Any]] = {}
+        self._alarm_ids: dict[str, int] = {}
+        self._buf = _Buffers()
+        self._offset: float | None = None
+        self._stop = asyncio.Event()
+        self._stopped_by: str | None = None
+        self._pending_update: asyncio.Future[float] | None = None
+        self._last_fault_alarm = -math.inf
+        self._recv_wall: float | None = None
+        self._new_rr: list[tuple[float, float]] = []
+        self._tick_k = 0
+        self._design_events = 0
+        self._device_lost = False
+        self.started_wall = time.time()
+
+    # -- the device sink ---------------------------------------------------------------
+
+    def on_samples(self, samples: Sequence[Sample]) -> None:
+        """Take a batch from the device (device clock), store and process it."""
+        if not samples:
+            return
+        now = self.clock.now()
+        if self._offset is None:
+            self._offset = now - max(s.t for s in samples)
+        off = self._offset
+        sid = self.sid
+        mapped: list[Sample] = []
+        for s in samples:
+            t = s.t + off
+            if isinstance(s, RrSample):
+                self._buf.rr.append({"session_id": sid, "t": t, "rr_s": s.rr_s})
+                self.received["rr"] += 1
+                mapped.append(RrSample(t, s.rr_s))
+                self._new_rr.append((t, s.rr_s))
+            elif isinstance(s, AccSample):
+                self._buf.acc.append(
+                    {"session_id": sid, "t": t, "ax": s.ax, "ay": s.ay, "az": s.az}
+                )
+                self.received["acc"] += 1
+                mapped.append(AccSample(t, s.ax, s.ay, s.az))
+            elif isinstance(s, RespSample):
+                self._buf.resp.append({"session_id": sid, "t": t, "value": s.value})
+                self.received["resp"] += 1
+                mapped.append(RespSample(t, s.value))
+            elif isinstance(s, HrSample):
+                self._buf.hr.append({"session_id": sid, "t": t, "bpm": s.bpm})
+                self.received["hr"] += 1
+                mapped.append(HrSample(t, s.bpm))
+            elif isinstance(s, CadenceSample):
+                self.received["cadence"] += 1
+                mapped.append(CadenceSample(t, s.hz))
+        if self._recv_wall is None:
+            self._recv_wall = time.time()
+        try:
+            self.pipeline.add(mapped)
+        except ValueError as exc:  # a stream the estimators cannot take: keep the data
+            self._fault(DeviceFault("invalid-sample", f"records not processed: {exc}"))
+
+    def on_fault(self, fault: DeviceFault) -> None:
+        """Take a transport fault from the device."""
+        self._fault(fault)
+
+    def _fault(self, fault: DeviceFault) -> None:
+        self.faults += 1
+        _log.warning("session %s device fault (%s): %s", self.sid, fault.kind, fault.message)
+        t = self.clock.now()
+        if fault.fatal:
+            self._device_lost = True
+            self._raise("device_lost", "high", f"device stopped: {fault.message}", t)
+        elif t - self._last_fault_alarm >= _FAULT_ALARM_EVERY_S:
+            self._last_fault_alarm = t
+            self._raise("device_fault", "low", f"{fault.kind}: {fault.message}", t, once=False)
+
+    # -- alarms ------------------------------------------------------------------------
+
+    def _raise(self, kind: str, priority: str, message: str, t: float, once: bool = True) -> None:
+        if once and kind in self.alarms:
+            return
+        alarm = {"kind": kind, "priority": priority, "message": message, "t": t}
+        self.alarms[kind] = alarm
+        self.bus.publish(live_topic(self.sid), {"type": "alarm", "action": "raised", **alarm})
+        sid = self.sid
+
+        def job(db: Session) -> int:
+            row = m.Alarm(session_id=sid, t=t, priority=priority, kind=kind, message=message)
+            db.add(row)
+            db.flush()
+            return int(row.id)
+
+        self._spawn(self._store_alarm(kind, job))
+
+    async def _store_alarm(self, kind: str, job: Callable[[Session], int]) -> None:
+        with contextlib.suppress(Exception):
+            self._alarm_ids[kind] = await self.writer.submit(job)
+
+    def _clear(self, kind: str, message: str, t: float) -> None:
+        if kind not in self.alarms:
+            return
+        del self.alarms[kind]
+        self.bus.publish(
+            live_topic(self.sid),
+            {"type": "alarm", "action": "cleared", "kind": kind, "message": message, "t": t},
+        )
+        row_id = self._alarm_ids.pop(kind, None)
+        if row_id is not None:
+
+            def job(db: Session) -> None:
+                db.execute(sa.update(m.Alarm).where(m.Alarm.id == row_id).values(cleared_t=t))
+
+            self._spawn(self.writer.submit(job))
+
+    def _safety_events(self, events: Sequence[sf.SafetyEvent]) -> None:
+        for ev in events:
+            if ev.action is sf.EventAction.RAISED:
+                self._raise(ev.kind.value, ev.priority.value, ev.message, ev.t)
+            elif ev.action is sf.EventAction.CLEARED:
+                self._clear(ev.kind.value, ev.message, ev.t)
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    # -- controls from the API ---------------------------------------------------------
+
+    def loop_on(self, who: str) -> None:
+        """Deliver cues to the subject from the next tick."""
+        self.safety, events = sf.loop_on(self.safety, self.clock.now(), who)
+        self._safety_events(events)
+        self._spawn(self._store_session(loop_on=True))
+
+    def loop_off(self, who: str) -> None:
+        """Back to advisory mode."""
+        self.safety, events = sf.loop_off(self.safety, self.clock.now(), who)
+        self._safety_events(events)
+        self._spawn(self._store_session(loop_on=False))
+
+    def stop(self, who: str) -> None:
+        """End cues at once (STOP to the subject) and end the session."""
+        t = self.clock.now()
+        if self._stopped_by is None:
+            self.safety, cue = sf.stop(self.safety, t, who)
+            self._stopped_by = who
+            self._send_cue(cue, t)
+            self._safety_events(cue.events)
+        self._stop.set()
+
+    @property
+    def loop_is_on(self) -> bool:
+        """Cues are delivered to the subject."""
+        return bool(self.safety.loop_on)
+
+    # -- the main task -----------------------------------------------------------------
+
+    async def run(self) -> str:
+        """Run the session to its end; returns the final state."""
+        self._tasks: set[asyncio.Future[Any]] = set()
+        self._spawn(self._store_session(state="running", started=True))
+        device_task = asyncio.ensure_future(self._run_device())
+        flush_task = asyncio.ensure_future(self._flush_loop())
+        watch_task = asyncio.ensure_future(self._watch_loop())
+        final = "interrupted"
+        try:
+            final = await self._tick_loop()
+        except asyncio.CancelledError:
+            final = "interrupted"
+            raise
+        except Exception:
+            _log.exception("session %s failed", self.sid)
+            final = "interrupted"
+        finally:
+            self.state = final
+            for task in (watch_task, flush_task):
+                task.cancel()
+            with contextlib.suppress(Exception):
+                await self.device.close()
+            device_task.cancel()
+            await asyncio.gather(device_task, watch_task, flush_task, return_exceptions=True)
+            await asyncio.shield(self._finish(final))
+        return final
+
+    async def _finish(self, final: str) -> None:
+        with contextlib.suppress(Exception):
+            self._advance_pipeline()
+        await self._flush()
+        if self._tasks:
+            await asyncio.gather(*tuple(self._tasks), return_exceptions=True)
+        await self._store_session(state=final, ended=True)
+        self.bus.publish(live_topic(self.sid), {"type": "state", **self.snapshot()})
+        self.bus.publish(cues_topic(self.sid), {"type": "end", "state": final})
+
+    async def _run_device(self) -> None:
+        try:
+            await self.device.run(self)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # a transport must not take the session down
+            _log.exception("session %s device crashed", self.sid)
+            self._fault(DeviceFault("crash", f"{type(exc).__name__}: {exc}", fatal=True))
+
+    async def _store_session(
+        self,
+        *,
+        state: str | None = None,
+        started: bool = False,
+        ended: bool = False,
+        loop_on: bool | None = None,
+    ) -> None:
+        sid, phase = self.sid, self.phase or None
+        hr_rest, resp_rest = _f(self.hr_rest), _f(self.resp_rest)
+        resp_rest = resp_rest if resp_rest is None or 0 < resp_rest < 100 else None
+
+        def job(db: Session) -> None:
+            row = db.get(m.ExerciseSession, sid)
+            if row is None:
+                return
+            now = dt.datetime.now(dt.UTC)
+            if state is not None:
+                row.state = state
+            if started and row.started_at is None:
+                row.started_at = now
+            if ended:
+                row.ended_at = now
+            if loop_on is not None:
+                row.loop_on = loop_on
+            row.phase = phase
+            if hr_rest is not None:
+                row.hr_rest = hr_rest
+                subj = db.get(m.Subject, row.subject_id)
+                if subj is not None and subj.hr_rest is None:
+                    subj.hr_rest = hr_rest
+            if resp_rest is not None:
+                row.resp_rest = resp_rest
+                subj = db.get(m.Subject, row.subject_id)
+                if subj is not None and subj.resp_rest is None:
+                    subj.resp_rest = resp_rest
+
+        try:
+            await self.writer.submit(job)
+        except Exception:
+            _log.exception("session %s: cannot store its state", self.sid)
+
+    # -- writer ------------------------------------------------------------------------
+
+    async def _flush_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.config.flush_s)
+            await self._flush()
+
+    async def _flush(self) -> None:
+        rows = self._buf.take()
+        if not any(rows.values()):
+            return
+
+        def job(db: Session) -> dict[str, int]:
+            return {k: insert_samples(db, k, v) for k, v in rows.items() if v}
+
+        try:
+            counts = await self.writer.submit(job)
+        except Exception as exc:
+            self._buf.put_back(rows)
+            self._raise("store_error", "high", f"cannot store samples: {exc}", self.clock.now())
+            return
+        self._clear("store_error", "samples stored again", self.clock.now())
+        for k, n in counts.items():
+            self.acknowledged[k] += n
+        self.bus.publish(
+            live_topic(self.sid), {"type": "stored", "acknowledged": dict(self.acknowledged)}
+        )
+
+    # -- watchdog: estimators, safety intake, live samples -----------------------------
+
+    def _advance_pipeline(self) -> None:
+        now = self.clock.now()
+        out = self.pipeline.advance(now)
+        for t, bpm in out.implausible:
+            self.safety, ev = sf.on_hr_sample(self.safety, t, bpm)
+            self._safety_events(ev)
+        for t, bpm in out.hr:
+            if math.isfinite(bpm):
+                self.safety, ev = sf.on_hr_sample(self.safety, t, bpm)
+                self._safety_events(ev)
+                self._buf.hr.append({"session_id": self.sid, "t": t, "bpm": bpm})
+        for t, hz in out.er:
+            self._buf.er.append({"session_id": self.sid, "t": t, "er_hz": hz})
+        self.safety, ev = sf.check(self.safety, now)
+        self._safety_events(ev)
+        self._check_er(now)
+        rr, self._new_rr = self._new_rr, []
+        if out.hr or out.er or out.resp or rr:
+            recv, self._recv_wall = self._recv_wall, None
+            self.bus.publish(
+                live_topic(self.sid),
+                {
+                    "type": "samples",
+                    "t": now,
+                    "hr": [[t, _f(v)] for t, v in out.hr],
+                    "er": [[t, v] for t, v in out.er],
+                    "resp": [[t, v] for t, v in out.resp],
+                    "rr": [[t, v] for t, v in rr],
+                    "received_at": recv,
+                    "published_at": time.time(),
+                },
+            )
+
+    def _check_er(self, now: float) -> None:
+        _, phase, _ = self.config.protocol.phase_at(now)
+        if phase.target_bpm is None:
+            return
+        last = max(
+            (x for x in (self.pipeline.last_acc_t, self.pipeline._last_cad) if x is not None),
+            default=None,
+        )
+        if last is None or now - last > _ER_MISSING_S:
+            self._raise("er_missing", "medium", "no cadence data for 5 s: ER unknown", now)
+        else:
+            self._clear("er_missing", "cadence data again", now)
+
+    async def _watch_loop(self) -> None:
+        t = math.floor(self.clock.now()) + 1.0
+        while True:
+            await self.clock.sleep_until(t)
+            try:
+                self._advance_pipeline()
+            except Exception:
+                _log.exception("session %s: the estimators failed on this batch", self.sid)
+            t = max(t + 1.0, math.floor(self.clock.now()))
+
+    # -- the control tick --------------------------------------------------------------
+
+    async def _tick_loop(self) -> str:
+        # Tick k at t = 10 k logs the period (t - 10, t] just ended and, while the
+        # protocol lasts, cues the next one: phase_at(t) is the phase about to run.
+        proto = self.config.protocol
+        end = proto.duration_s
+        k = math.floor(self.config.t_start / TS + 1e-9) + 1
+        while True:
+            t = k * TS
+            # wait for the period's last records: they arrive in batches, and the 1-Hz HR
+            # of a second is emitted hr_latency_s after it
+            sleep = asyncio.ensure_future(self.clock.sleep_until(t + _DATA_LATENCY_S))
+            stop = asyncio.ensure_future(self._stop.wait())
+            await asyncio.wait({sleep, stop}, return_when=asyncio.FIRST_COMPLETED)
+            sleep.cancel()
+            stop.cancel()
+            if self._stop.is_set():
+                return "stopped"
+            self._advance_pipeline()
+            done = t >= end - 1e-9
+            _, phase, left = proto.phase_at(min(t, end - 1e-6))
+            if phase.name != self.phase:
+                self.phase = phase.name
+                self._spawn(self._store_session())
+            if done:
+                await self._final_tick(k, t, phase.name)
+                return "finished"
+            if phase.target_bpm is None:
+                await self._rest_tick(k, t, phase.name, left)
+            else:
+                if self.controller is None:
+                    await self._start_control(t)
+                await self._control_tick(k, t, phase.name, left, t - proto.rest_s)
+            k += 1
+
+    def _period_target(self, t_prof: float) -> float | None:
+        """HR_T of the period (t - 10, t] that a tick logs (None in the rest phase)."""
+        if t_prof - TS < -1e-9:
+            return None
+        return self.config.protocol.profile.target(t_prof - TS)
+
+    async def _final_tick(self, k: int, t: float, phase: str) -> None:
+        t_prof = t - self.config.protocol.rest_s
+        row = self._log_row(
+            k,
+            t,
+            phase,
+            hr=self.pipeline.hr_mean(t),
+            resp=self.pipeline.resp_last(),
+            target=self._period_target(t_prof),
+            er=self.pipeline.er_mean(t),
+        )
+        await self._store_tick(row)
+
+    async def _rest_tick(self, k: int, t: float, phase: str, left: float) -> None:
+        hr = self.pipeline.hr_mean(t)
+        resp = self.pipeline.resp_last()
+        row = self._log_row(k, t, phase, hr=hr, resp=resp, er=self.pipeline.er_mean(t))
+        self.bus.publish(
+            cues_topic(self.sid),
+            {
+                "type": "cue",
+                "cue": "rest",
+                "er_target": None,
+                "beep_period_s": None,
+                "phase": phase,
+                "phase_left_s": left,
+                "unit": self.unit,
+                "expires_in_s": self.safety.config.cue_ttl_s / self.clock.time_scale,
+                "issued_at_unix": time.time(),
+            },
+        )
+        await self._store_tick(row)
+
+    async def _start_control(self, t: float) -> None:
+        if self.hr_rest is None:
+            vals = [
+                v
+                for tt, v in self.pipeline.hr_hist
+                if t - _REST_WINDOW_S < tt <= t and math.isfinite(v)
+            ]
+            self.hr_rest = float(np.mean(vals)) if len(vals) >= 10 else None
+            resp = [v for tt, v in self.pipeline.resp_hist if t - _REST_WINDOW_S < tt <= t]
+            self.resp_rest = float(np.mean(resp)) if resp else None
+            if self.hr_rest is None:
+                self._raise(
+                    "hr_rest_unknown",
+                    "medium",
+                    "no HR in the rest phase: HR_rest taken as 70 bpm until measured",
+                    t,
+                )
+            self._spawn(self._store_session())
+        ctx = ControlContext(
+            band=self.band,
+            hr_rest=self.hr_rest or 70.0,
+            ts=TS,
+            target=self.config.protocol.profile.target,
+            max_step_hz=_MAX_STEP_HZ,
+            theta0=self.config.theta0,
+        )
+        controller = self._controller_factory(self.config.controller)
+        await asyncio.to_thread(controller.reset, ctx)
+        self.controller = controller
+
+    async def _controller_update(self, hr: float, er: float, t_prof: float) -> float | None:
+        ctrl = self.controller
+        assert ctrl is not None
+        if self._pending_update is not None and not self._pending_update.done():
+            self._raise("controller_late", "medium", "controller still busy: ER_T held", t_prof)
+            return None
+        fut: asyncio.Future[float] = asyncio.ensure_future(
+            asyncio.to_thread(ctrl.update, hr, er, t_prof)
+        )
+        self._pending_update = fut
+        try:
+            u = await asyncio.wait_for(
+                asyncio.shield(fut), timeout=self.config.controller_deadline_s
+            )
+        except TimeoutError:
+            self._raise(
+                "controller_late",
+                "medium",
+                f"controller gave no ER_T within {self.config.controller_deadline_s:g} s: held",
+                self.clock.now(),
+            )
+            return None
+        except Exception as exc:
+            _log.exception("session %s controller failed", self.sid)
+            self._raise("controller_error", "medium", f"controller failed: {exc}", t_prof)
+            return None
+        self._clear("controller_late", "controller answering again", self.clock.now())
+        return float(u)
+
+    async def _control_tick(self, k: int, t: float, phase: str, left: float, t_prof: float) -> None:
+        hr = self.pipeline.hr_mean(t)
+        er = self.pipeline.er_mean(t)
+        resp = self.pipeline.resp_last()
+        hr_usable = sf.hr_is_usable(self.safety, t) and math.isfinite(hr)
+        u = await self._controller_update(hr if hr_usable else math.nan, er, t_prof)
+        self.safety, cue = sf.supervise(
+            self.safety, t, u, er_est=er if math.isfinite(er) else None, hr_ok=True
+        )
+        self._safety_events(cue.events)
+        self._check_designs(t)
+        self._send_cue(cue, t, phase=phase, left=left)
+        target = self._period_target(t_prof)
+        row = self._log_row(k, t, phase, hr=hr, resp=resp, target=target, er=er, cue=cue)
+        await self._store_tick(row)
+
+    def _check_designs(self, t: float) -> None:
+        events = getattr(self.controller, "events", None)
+        if not events:
+            return
+        new = events[self._design_events :]
+        self._design_events = len(events)
+        for ev in new:
+            if not getattr(ev, "accepted", True):
+                self._raise(
+                    "design_rejected",
+                    "low",
+                    f"redesign rejected, last good controller kept: {ev.reason}",
+                    t,
+                    once=False,
+                )
+
+    def _send_cue(
+        self, cue: sf.SupervisedCue, t: float, *, phase: str | None = None, left: float = 0.0
+    ) -> None:
+        self.cue = cue
+        deliver = cue.deliver_to_subject or cue.cue is Cue.STOP
+        er_t = cue.er_target
+        if deliver:
+            self.device.command(er_t if cue.cue is not Cue.STOP else None, cue.cue.value)
+        ttl_wall = (cue.expires_at - cue.issued_at) / self.clock.time_scale
+        msg = {
+            "type": "cue",
+            "cue": cue.cue.value if deliver else "advisory",
+            "er_target": er_t if deliver else None,
+            "er_target_per_min": er_t * 60.0 if deliver and er_t is not None else None,
+            "beep_period_s": cue.beep_period_s if deliver else None,
+            "unit": self.unit,
+            "phase": phase or self.phase,
+            "phase_left_s": left,
+            "t": t,
+            "expires_at": cue.expires_at,
+            "expires_in_s": ttl_wall,
+            "issued_at_unix": time.time(),
+        }
+        self.bus.publish(cues_topic(self.sid), msg)
+
+    def _log_row(
+        self,
+        k: int,
+        t: float,
+        phase: str,
+        *,
+        hr: float,
+        resp: float,
+        target: float | None = None,
+        er: float = math.nan,
+        cue: sf.SupervisedCue | None = None,
+    ) -> dict[str, Any]:
+        row: dict[str, Any] = {
+            "session_id": self.sid,
+            "tick": k,
+            "t": t,
+            "phase": phase,
+            "hr": _f(hr),
+            "d_hr": _f(hr - self.hr_rest) if self.hr_rest is not None else None,
+            "hr_target": target,
+            "er_target": cue.er_target if cue else None,
+            "er_est": _f(er),
+            "resp_rate": _f(resp),
+            "cue": cue.cue.value if cue else None,
+            "delivered": (cue.deliver_to_subject or cue.cue is Cue.STOP) if cue else None,
+            "reason": cue.reason.value if cue else None,
+        }
+        ctrl = self.controller
+        theta = getattr(ctrl, "theta", None) if ctrl is not None else None
+        if theta is not None:
+            row.update(zip(("a1", "a2", "b1", "b2"), (_f(float(x)) for x in theta), strict=True))
+        rls = getattr(ctrl, "rls", None)
+        p = getattr(rls, "p", None)
+        if p is not None:
+            d = np.diag(np.asarray(p, dtype=np.float64))
+            if d.size == 4:
+                row.update(
+                    zip(("p11", "p22", "p33", "p44"), (_f(x) for x in d.tolist()), strict=True)
+                )
+        events = getattr(ctrl, "events", None)
+        design = getattr(ctrl, "design", None)
+        if events and design is not None:
+            last = events[-1]
+            if last.accepted and abs(last.t - (t - self.config.protocol.rest_s)) < 1e-6:
+                row["controller_num"] = [float(x) for x in np.ravel(design.num)]
+                row["controller_den"] = [float(x) for x in np.ravel(design.den)]
+                row["gamma"] = _f(float(design.gamma))
+        self.ticks += 1
+        self.last_tick = {
+            **{k2: v for k2, v in row.items() if k2 != "session_id"},
+            "alarms": list(self.alarms.values()),
+            "loop_on": self.loop_is_on,
+        }
+        self.bus.publish(live_topic(self.sid), {"type": "tick", **self.last_tick})
+        return row
+
+    async def _store_tick(self, row: dict[str, Any]) -> None:
+        def job(db: Session) -> None:
+            db.execute(sa.insert(m.ControlLogEntry), [row])
+
+        try:
+            await self.writer.submit(job)
+        except Exception as exc:
+            self._raise("store_error", "high", f"cannot store the control log: {exc}", row["t"])
+
+    # -- views -------------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """The live state for ``GET /api/sessions/{id}``."""
+        now = self.clock.now()
+        _, phase, left = self.config.protocol.phase_at(now)
+        return {
+            "state": self.state,
+            "phase": phase.name if self.state == "running" else self.phase,
+            "phase_left_s": left,
+            "t": now,
+            "loop_on": self.loop_is_on,
+            "hr_rest": self.hr_rest,
+            "resp_rest": self.resp_rest,
+            "latest": self.last_tick,
+            "cue": None
+            if self.cue is None
+            else {
+                "cue": self.cue.cue.value,
+                "er_target": self.cue.er_target,
+                "expires_at": self.cue.expires_at,
+                "delivered": self.cue.deliver_to_subject,
+            },
+            "alarms": list(self.alarms.values()),
+            "received": dict(self.received),
+            "acknowledged": dict(self.acknowledged),
+            "device_faults": self.faults,
+            "device": getattr(self.device, "emitted", None),
+            "rejected_designs": int(getattr(self.controller, "rejected_designs", 0) or 0),
+        }

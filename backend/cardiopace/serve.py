@@ -1,0 +1,162 @@
+"""``cardiopace serve`` and ``cardiopace create-clinician``: the service's own commands.
+
+``serve`` migrates the database to head, starts the session runtime and listens with
+uvicorn. ``--demo`` makes sure a demo clinician exists (its password is generated and
+printed once, when it is created), adds a demo subject, and creates and starts a session
+on the simulator with the loop on, so a new user sees a live session at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import sys
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+from fastapi import FastAPI
+
+from cardiopace.settings import Settings
+
+__all__ = ["DEMO_EMAIL", "create_clinician_command", "make_settings", "serve"]
+
+_log = logging.getLogger(__name__)
+
+DEMO_EMAIL = "demo@cardiopace.local"
+"""The demo clinician's e-mail."""
+
+
+def make_settings(
+    *, data_dir: str | None = None, host: str | None = None, port: int | None = None
+) -> Settings:
+    """Settings from the environment, overridden by the command's options."""
+    kw: dict[str, Any] = {}
+    if data_dir is not None:
+        kw["data_dir"] = Path(data_dir)
+    if host is not None:
+        kw["host"] = host
+    if port is not None:
+        kw["port"] = port
+    return Settings(**kw)
+
+
+def create_clinician_command(email: str, password: str, data_dir: str | None) -> int:
+    """Create a clinician account in the service's database (migrated first)."""
+    from cardiopace.api.accounts import AccountError, create_clinician
+    from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
+
+    settings = make_settings(data_dir=data_dir)
+    upgrade_to_head(settings.database_url)
+    engine = make_engine(settings.database_url)
+    try:
+        with make_sessionmaker(engine)() as db:
+            try:
+                clinician = create_clinician(db, email, password)
+            except AccountError as exc:
+                raise ValueError(str(exc)) from exc
+            db.commit()
+            print(f"created clinician {clinician.email} (id {clinician.id})")
+    finally:
+        engine.dispose()
+    return 0
+
+
+def _demo_setup(app: FastAPI) -> dict[str, Any]:
+    from cardiopace.api.accounts import create_clinician
+    from cardiopace.api.security import new_share_token
+    from cardiopace.store import models as m
+
+    info: dict[str, Any] = {}
+    with app.state.sessionmaker() as db:
+        clinician = db.scalars(
+            sa.select(m.Clinician).where(m.Clinician.email == DEMO_EMAIL)
+        ).first()
+        if clinician is None:
+            password = secrets.token_urlsafe(12)
+            clinician = create_clinician(db, DEMO_EMAIL, password)
+            info["password"] = password
+        subject = db.scalars(
+            sa.select(m.Subject).where(
+                m.Subject.owner_id == clinician.id, m.Subject.name == "Demo subject"
+            )
+        ).first()
+        if subject is None:
+            subject = m.Subject(
+                owner_id=clinician.id,
+                name="Demo subject",
+                age=40,
+                sex="female",
+                mass_kg=65.0,
+                height_cm=168.0,
+            )
+            db.add(subject)
+            db.flush()
+        token, token_hash = new_share_token()
+        session = m.ExerciseSession(
+            subject_id=subject.id,
+            owner_id=clinician.id,
+            exercise="cycling",
+            protocol="hr-thesis",
+            controller="adaptive-hinf",
+            params={
+                "device": {"kind": "simulated", "subject": "S1", "exercise": "cycling"},
+                "time_scale": 1.0,
+                "loop_on_at_start": True,
+            },
+            share_token_hash=token_hash,
+        )
+        db.add(session)
+        db.commit()
+        info.update(session_id=session.id, share_token=token, email=clinician.email)
+    return info
+
+
+def serve(
+    *,
+    host: str | None = None,
+    port: int | None = None,
+    data_dir: str | None = None,
+    demo: bool = False,
+    log_level: str = "info",
+) -> int:
+    """Run the service until interrupted."""
+    import uvicorn
+
+    from cardiopace.api.service import create_service_app
+
+    settings = make_settings(data_dir=data_dir, host=host, port=port)
+    base = f"http://{settings.host}:{settings.port}"
+
+    async def on_started(app: FastAPI) -> None:
+        if not demo:
+            return
+        from starlette.concurrency import run_in_threadpool
+
+        info = await run_in_threadpool(_demo_setup, app)
+        await app.state.manager.start(info["session_id"])
+        lines = [
+            "cardiopace demo:",
+            f"  clinician   {info['email']}",
+            (
+                f"  password    {info['password']}   (shown once; keep it)"
+                if "password" in info
+                else "  password    (printed when the demo clinician was created)"
+            ),
+            f"  session     {info['session_id']} (simulated subject S1, cycling, loop on)",
+            f"  API docs    {base}/docs",
+            f"  live        ws://{settings.host}:{settings.port}/ws/sessions/"
+            f"{info['session_id']}/live?token=<access token>",
+            f"  cues        ws://{settings.host}:{settings.port}/ws/sessions/"
+            f"{info['session_id']}/cues?token={info['share_token']}",
+        ]
+        print("\n".join(lines), flush=True)
+
+    app = create_service_app(settings, on_started=on_started)
+    print(f"cardiopace: data in {settings.data_dir}, listening on {base}", flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(serve())
