@@ -392,6 +392,7 @@ class SessionRunner:
             await asyncio.gather(*tuple(self._tasks), return_exceptions=True)
         await self._store_session(state=final, ended=True)
         self.bus.publish(live_topic(self.sid), {"type": "state", **self.snapshot()})
+        self.bus.publish(live_topic(self.sid), {"type": "end", "state": final})
         self.bus.publish(cues_topic(self.sid), {"type": "end", "state": final})
 
     async def _run_device(self) -> None:

@@ -1,0 +1,41 @@
+"""The closed-loop reference of issue #3 for the end-to-end bounds.
+
+The service runs the same virtual subject (thesis switch model, the human actuation model,
+the sensor-level pipeline) with the same controller, and the same 0.1 Hz per tick rate
+limit that the safety rules impose. ``run_closed_loop`` of :mod:`cardiopace.sim.loop`
+measures that set-up in-process; the service must track about as well. It is scored here on
+the *measured* HR, as the service's log holds only what the sensors saw.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cardiopace.science.presets import exercise_spec
+from cardiopace.sim.loop import run_closed_loop
+from cardiopace.sim.registry import make_controller, make_plant
+
+MARGIN_FACTOR = 1.25
+"""The service may be 25 % worse than the in-process loop: it measures HR from batches of
+R-R beats with 2 s of latency, its subject's noise is a different draw, and the rest phase
+runs with the loop in advisory mode until the test switches it on."""
+MARGIN_BPM = 1.0
+
+
+def reference_rmse(subject: str, exercise: str, controller: str, seed: int = 0) -> float:
+    """RMSE (bpm) of measured HR against HR_T of the in-process loop."""
+    plant = make_plant(subject, exercise, human=True, sensors=True, seed=seed)
+    r = run_closed_loop(
+        plant,
+        make_controller(controller),
+        band=exercise_spec(exercise).band,
+        max_step_hz=0.1,
+        seed=seed,
+    )
+    err = r.hr_meas - r.hr_target
+    return float(np.sqrt(np.nanmean(err**2)))
+
+
+def bound(subject: str, exercise: str, controller: str) -> float:
+    """The end-to-end RMSE bound, bpm."""
+    return MARGIN_FACTOR * reference_rmse(subject, exercise, controller) + MARGIN_BPM

@@ -1,0 +1,114 @@
+"""End to end: ``cardiopace serve`` as a subprocess, a simulated session at time_scale 60.
+
+The test logs in, creates a subject and a session, starts it, switches the loop on, reads
+``/ws/sessions/{id}/live`` and ``/ws/sessions/{id}/cues`` until the session ends, and
+checks every phase ran, HR followed the profile (within the in-process reference of
+issue #3, see ``reference.py``), ER_T stayed in the band, every emitted raw sample is in
+the database, and the 10-s log has one row per tick.
+"""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+import time
+
+import numpy as np
+import pytest
+
+from cardiopace.science.presets import exercise_spec
+from tests.e2e.conftest import Reader, Server, login
+from tests.e2e.reference import bound
+
+pytestmark = pytest.mark.slow
+
+PROTOCOL_S = 2100.0  # hr-thesis: 5 min rest + 3 x 10 min
+TICKS = int(PROTOCOL_S / 10)
+
+
+def _rmse(items: list[dict[str, object]]) -> float:
+    err = [
+        float(r["hr"]) - float(r["hr_target"])  # type: ignore[arg-type]
+        for r in items
+        if r["hr_target"] is not None and r["hr"] is not None
+    ]
+    assert len(err) == 180, len(err)
+    return float(np.sqrt(np.mean(np.square(err))))
+
+
+def test_simulated_session_end_to_end(server: Server) -> None:
+    api = login(server)
+    subject = api.post(
+        "/api/subjects",
+        {"name": "E2E", "age": 40, "sex": "female", "mass_kg": 65.0, "height_cm": 168.0},
+        expect=201,
+    )
+    created = api.post(
+        "/api/sessions",
+        {
+            "subject_id": subject["id"],
+            "exercise": "cycling",
+            "protocol": "hr-thesis",
+            "controller": "adaptive-hinf",
+            "device": {"kind": "simulated", "subject": "S1", "time_scale": 60},
+        },
+        expect=201,
+    )
+    sid, share = created["id"], created["share_token"]
+    assert share.startswith("cps_")
+    live = Reader(f"{server.ws_base}/ws/sessions/{sid}/live?token={api.token}")
+    cues = Reader(f"{server.ws_base}/ws/sessions/{sid}/cues?token={share}")
+    live.start()
+    cues.start()
+    assert live.connected.wait(20) and cues.connected.wait(20)
+    started = api.post(f"/api/sessions/{sid}/start")
+    assert started["state"] == "running"
+    assert started["loop_on"] is False  # advisory until the clinician switches the loop on
+    assert api.post(f"/api/sessions/{sid}/loop-on")["loop_on"] is True
+    t0 = time.monotonic()
+    live.join(PROTOCOL_S / 60 + 60)
+    cues.join(10)
+    assert not live.is_alive(), "the session did not end in time"
+    assert live.error is None and cues.error is None
+    wall = time.monotonic() - t0
+    assert wall < PROTOCOL_S / 60 + 30
+
+    state = api.get(f"/api/sessions/{sid}")
+    assert state["state"] == "finished"
+    log = api.get(f"/api/sessions/{sid}/log?offset=0&limit=5000")
+    items = log["items"]
+    # one row per tick, ticks 1..210 at t = 10 k
+    assert log["total"] == TICKS == len(items)
+    assert [r["tick"] for r in items] == list(range(1, TICKS + 1))
+    assert {r["phase"] for r in items} == {"rest", "warm-up", "exercise", "cool-down"}
+    lo, hi = exercise_spec("cycling").band
+    er_t = [r["er_target"] for r in items if r["er_target"] is not None]
+    assert len(er_t) == 180
+    assert all(lo <= u <= hi for u in er_t)
+    rmse = _rmse(items)
+    assert rmse <= bound("S1", "cycling", "adaptive-hinf"), rmse
+    assert all(math.isfinite(r["hr"]) for r in items)
+
+    # the live view saw the ticks, the samples and the end
+    ticks = live.of("tick")
+    assert len(ticks) >= TICKS - 5  # a slow reader may lose the oldest, never the newest
+    assert live.of("backfill") and live.of("samples")
+    final = live.of("state")[-1]
+    assert final["state"] == "finished"
+    emitted = final["device"]
+    assert emitted["acc"] > 0.95 * PROTOCOL_S * 50 and emitted["rr"] > 0
+    # every emitted raw sample is stored, and was acknowledged
+    with sqlite3.connect(server.db_file) as db:
+        for stream, table in (("rr", "rr_samples"), ("acc", "acc_samples"), ("resp", "resp_samples")):
+            n = db.execute(f"SELECT count(*) FROM {table} WHERE session_id = ?", (sid,)).fetchone()[0]
+            assert n == emitted[stream] == final["acknowledged"][stream], stream
+        n_log = db.execute("SELECT count(*) FROM control_log WHERE session_id = ?", (sid,)).fetchone()
+        assert n_log[0] == TICKS
+    # the subject's screen got cues with an expiry and the beep period 1 / ER_T
+    shown = [c for c in cues.of("cue") if c["cue"] in ("speed_up", "slow_down", "maintain")]
+    assert len(shown) >= 150
+    for c in shown:
+        assert c["expires_in_s"] > 0
+        assert c["beep_period_s"] == pytest.approx(1.0 / c["er_target"])
+        assert "hr" not in c  # the subject never sees HR
+    assert cues.of("end")
