@@ -99,10 +99,18 @@ def test_simulated_session_end_to_end(server: Server) -> None:
     assert emitted["acc"] > 0.95 * PROTOCOL_S * 50 and emitted["rr"] > 0
     # every emitted raw sample is stored, and was acknowledged
     with sqlite3.connect(server.db_file) as db:
-        for stream, table in (("rr", "rr_samples"), ("acc", "acc_samples"), ("resp", "resp_samples")):
-            n = db.execute(f"SELECT count(*) FROM {table} WHERE session_id = ?", (sid,)).fetchone()[0]
+        for stream, table in (
+            ("rr", "rr_samples"),
+            ("acc", "acc_samples"),
+            ("resp", "resp_samples"),
+        ):
+            n = db.execute(f"SELECT count(*) FROM {table} WHERE session_id = ?", (sid,)).fetchone()[
+                0
+            ]
             assert n == emitted[stream] == final["acknowledged"][stream], stream
-        n_log = db.execute("SELECT count(*) FROM control_log WHERE session_id = ?", (sid,)).fetchone()
+        n_log = db.execute(
+            "SELECT count(*) FROM control_log WHERE session_id = ?", (sid,)
+        ).fetchone()
         assert n_log[0] == TICKS
     # the subject's screen got cues with an expiry and the beep period 1 / ER_T
     shown = [c for c in cues.of("cue") if c["cue"] in ("speed_up", "slow_down", "maintain")]
