@@ -149,6 +149,9 @@ class SessionManager:
             flush_s=self.flush_s,
             device_id=row.device_id,
         )
+        if device_cfg.get("kind") == "simulated":
+            # the virtual subject lives on the session's clock
+            device_cfg["time_scale"] = cfg.time_scale
         if resume is not None:
             cfg.t_start = float(resume["t"])
             cfg.hr_rest = row.hr_rest

@@ -62,6 +62,7 @@ from cardiopace.runtime.writer import StoreWriter
 from cardiopace.science import safety as sf
 from cardiopace.science.controllers import ControlContext, Controller
 from cardiopace.science.cues import Cue
+from cardiopace.science.hinf import start_worker
 from cardiopace.science.presets import MEAN_MODEL, TS, exercise_spec
 from cardiopace.store import models as m
 from cardiopace.store.db import insert_samples
@@ -75,6 +76,7 @@ _ER_MISSING_S = 5.0
 _FAULT_ALARM_EVERY_S = 10.0
 _MAX_STEP_HZ = 0.1
 _DATA_LATENCY_S = 2.0
+_START_GRACE_S = 5.0
 
 
 @dataclass(slots=True)
@@ -189,7 +191,8 @@ class SessionRunner:
                 max_step_hz=_MAX_STEP_HZ,
                 start_in_advisory=not config.loop_on,
             ),
-            config.t_start,
+            # a belt needs a few beats before its first HR: the no-HR watchdog starts later
+            config.t_start + _START_GRACE_S,
         )
         self.sid = config.session_id
         self.state = "running"
@@ -361,6 +364,10 @@ class SessionRunner:
         """Run the session to its end; returns the final state."""
         self._tasks: set[asyncio.Future[Any]] = set()
         self._spawn(self._store_session(state="running", started=True))
+        if "hinf" in self.config.controller:
+            # warm the H∞ synthesis worker (about 1 s to start) during the rest phase, so
+            # the first design at the end of rest does not wait for it
+            self._spawn(asyncio.to_thread(start_worker))
         device_task = asyncio.ensure_future(self._run_device())
         flush_task = asyncio.ensure_future(self._flush_loop())
         watch_task = asyncio.ensure_future(self._watch_loop())

@@ -1,0 +1,132 @@
+"""Fault injection on a live session (issue #4): each fault produces the cue and the alarm
+of the safety rules, and the session keeps running to its end.
+
+The simulator's fault windows (:class:`cardiopace.devices.simulated.SimFault`) are on the
+device clock, which starts with the session: a window at 180-250 s falls in the exercise
+phase of the short protocol (rest 120 s, exercise 240 s at 105 bpm, at time_scale 50).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from cardiopace.science import _hinf_worker
+from cardiopace.science.controllers import AdaptiveHinfController, Controller
+from cardiopace.science.errors import DesignError
+from cardiopace.science.hinf import HinfWeights, _Request
+from cardiopace.science.presets import exercise_spec
+from tests.runtime.conftest import Run, run_session
+
+pytestmark = pytest.mark.slow
+
+LO, HI = exercise_spec("cycling").band
+MID = 0.5 * (LO + HI)
+WINDOW = (180.0, 250.0)
+
+
+def _sim(fault: str | None = None) -> dict[str, Any]:
+    cfg: dict[str, Any] = {"kind": "simulated", "subject": "S1", "exercise": "cycling"}
+    if fault is not None:
+        cfg["faults"] = [{"kind": fault, "start_s": WINDOW[0], "duration_s": WINDOW[1] - WINDOW[0]}]
+    return cfg
+
+
+def _in_window(run: Run, lo_s: float, hi_s: float) -> list[dict[str, Any]]:
+    return [r for r in run.log if lo_s <= r["t"] <= hi_s and r["cue"] is not None]
+
+
+def _common(run: Run) -> None:
+    assert run.final == "finished"  # the session kept running to its end
+    assert len(run.log) == 36  # 360 s / 10 s
+    u = [r["er_target"] for r in run.log if r["er_target"] is not None]
+    assert u and all(LO <= x <= HI for x in u)
+
+
+@pytest.mark.parametrize(
+    ("fault", "alarm", "settle_s"),
+    [
+        ("hr-stop", "no_hr", 5.0 + 2.0),  # 5 s timeout, then the 1-s watchdog
+        ("hr-flat", "flatline", 30.0 + 2.0),  # 30 s of identical HR
+        ("hr-jump", "hr_implausible", 2.0),  # 250 bpm is outside 30-230 bpm at once
+    ],
+)
+def test_hr_faults_fall_back_to_maintain_and_alarm(
+    tmp_path: Path, fault: str, alarm: str, settle_s: float
+) -> None:
+    run = run_session(tmp_path, _sim(fault))
+    _common(run)
+    raised = [a for a in run.alarms if a["kind"] == alarm]
+    assert raised, run.alarm_kinds()
+    first = min(a["t"] for a in raised)
+    # raised within the rule's time after the fault began (plus the 1.5-s HR latency)
+    assert WINDOW[0] <= first <= WINDOW[0] + settle_s + 1.5, first
+    assert all(a["priority"] == "medium" for a in raised)
+    assert any(a["cleared_t"] is not None and a["cleared_t"] > WINDOW[1] for a in raised)
+    # while HR is missing: MAINTAIN at most at the band's midpoint, never SPEED UP
+    during = _in_window(run, first + 10.0, WINDOW[1])
+    assert during
+    for r in during:
+        assert r["cue"] == "maintain" and r["reason"] == "hr_missing"
+        assert r["er_target"] <= MID + 1e-12
+    # and after it, control resumes
+    after = _in_window(run, WINDOW[1] + 40.0, 360.0)
+    assert any(r["reason"] == "control" for r in after)
+
+
+def test_accelerometer_stop_raises_er_missing_and_maintains(tmp_path: Path) -> None:
+    run = run_session(tmp_path, _sim("acc-stop"))
+    _common(run)
+    raised = [a for a in run.alarms if a["kind"] == "er_missing"]
+    assert raised and WINDOW[0] <= raised[0]["t"] <= WINDOW[0] + 5.0 + 2.0
+    assert raised[0]["cleared_t"] is not None
+    during = _in_window(run, WINDOW[0] + 20.0, WINDOW[1])
+    assert during and all(r["er_est"] is None for r in during)
+    # ER unknown: the HAS rule cannot compare, so it never cues SPEED UP
+    assert all(r["cue"] == "maintain" for r in during)
+
+
+class _FailingDesign:
+    """A design function whose redesigns raise (the first design, at reset, works)."""
+
+    def __init__(self, mode: str) -> None:
+        self.mode = mode
+        self.calls = 0
+
+    def __call__(self, theta: tuple[float, float, float, float], ts: float, deadline: float) -> Any:
+        self.calls += 1
+        if self.calls == 1:
+            from cardiopace.science.hinf import design_hinf
+
+            return design_hinf(theta, ts=ts, deadline_s=deadline)
+        if self.mode == "raise":
+            raise DesignError("injected: synthesis failed")
+        # a synthesis that hangs in the real worker until its deadline kills it
+        req = _Request(theta=theta, ts=ts, weights=HinfWeights(), gamma_backoff=0.01, hang_s=60.0)
+        return _hinf_worker.design_via_worker(req, deadline)
+
+
+@pytest.mark.parametrize("mode", ["raise", "hang"])
+def test_failed_redesign_keeps_last_good_controller(tmp_path: Path, mode: str) -> None:
+    made: list[AdaptiveHinfController] = []
+
+    def factory(name: str) -> Controller:
+        ctrl = AdaptiveHinfController(design_fn=_FailingDesign(mode), deadline_s=0.5)
+        made.append(ctrl)
+        return ctrl
+
+    run = run_session(tmp_path, _sim(), controller_factory=factory)
+    _common(run)
+    ctrl = made[0]
+    assert ctrl.rejected_designs >= 2  # N = 3, then every 12 ticks, over 24 ticks
+    reasons = {ev.reason for ev in ctrl.events if not ev.accepted}
+    assert any(("injected" in r) if mode == "raise" else ("timed out" in r) for r in reasons)
+    rejected = [a for a in run.alarms if a["kind"] == "design_rejected"]
+    assert len(rejected) == ctrl.rejected_designs
+    assert all(a["priority"] == "low" for a in rejected)
+    # the mean-model controller stayed in charge and kept cueing under the control rule
+    control = [r for r in run.log if r["reason"] == "control"]
+    assert len(control) >= 20
+    assert run.snapshot["rejected_designs"] == ctrl.rejected_designs
