@@ -146,7 +146,9 @@ def test_serial_gateway_session_end_to_end(server: Server) -> None:
         lo, hi = exercise_spec("cycling").band
         assert all(lo <= r["er_target"] <= hi for r in items if r["er_target"] is not None)
         rmse = _rmse(items)
-        assert rmse <= bound("S1", "cycling", "adaptive-hinf"), rmse
+        limit = bound("S1", "cycling", "adaptive-hinf")
+        print(f"\n{__name__}: RMSE {rmse:.2f} bpm, bound {limit:.2f} bpm")
+        assert rmse <= limit, rmse
         final = live.of("state")[-1]
         assert final["device_faults"] == 0
         # every line the gateway wrote before the session ended was stored
