@@ -1,0 +1,330 @@
+"""FastAPI dependencies and the helpers every route and WebSocket endpoint shares.
+
+HTTP routes declare what they need through the aliases here::
+
+    @router.get("/things/{thing_id}")
+    def read_thing(thing_id: IdPath, db: DbSession, me: CurrentClinician) -> ThingOut: ...
+
+- :data:`SettingsDep`: the app's :class:`~cardiopace.settings.Settings`;
+- :data:`DbSession`: a SQLAlchemy session from ``app.state.sessionmaker``, closed after the
+  request (not committed: a route commits what it wrote);
+- :data:`CurrentClinician`: the clinician of the request's access token, taken from
+  ``Authorization: Bearer <jwt>`` or else the HttpOnly cookie :data:`COOKIE_NAME`; anything
+  else (no token, a bad, expired or foreign-key token, a share or device token, a disabled
+  or deleted account) is a 401 with ``WWW-Authenticate: Bearer``;
+- :data:`IdPath`: a path id bounded to SQLite's integer range, so a huge id is a 422;
+  :data:`OffsetQuery` and :data:`LimitQuery`: bounded paging parameters.
+
+WebSocket endpoints cannot use the HTTP errors; they call :func:`check_ws_origin`,
+:func:`ws_token` and one of :func:`clinician_from_token`, :func:`session_from_share_token`,
+:func:`device_from_token`, which return None instead of raising, and close the socket
+themselves.
+
+:func:`audit` records who did or read what; :func:`owned_subject`, :func:`owned_session` and
+:func:`owned_device` fetch a clinician's own object or raise a 404 that looks the same for
+another clinician's object as for a missing one.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Iterator
+from typing import Annotated, Any
+
+import sqlalchemy as sa
+from fastapi import Depends, HTTPException, Path, Query, Request, WebSocket, status
+from fastapi.security import APIKeyCookie, HTTPBearer
+from sqlalchemy.orm import Session, sessionmaker
+
+from cardiopace.api.security import (
+    DEVICE_TOKEN_PREFIX,
+    MAX_TOKEN_LENGTH,
+    SHARE_TOKEN_PREFIX,
+    TokenError,
+    decode_access_token,
+    hash_token,
+    token_kind,
+)
+from cardiopace.settings import Settings
+from cardiopace.store.models import AuditLogEntry, Clinician, Device, ExerciseSession, Subject
+
+__all__ = [
+    "COOKIE_NAME",
+    "MAX_ID",
+    "MAX_LIMIT",
+    "MAX_OFFSET",
+    "CurrentClinician",
+    "DbSession",
+    "IdPath",
+    "LimitQuery",
+    "OffsetQuery",
+    "SettingsDep",
+    "actor_name",
+    "audit",
+    "check_ws_origin",
+    "clinician_from_token",
+    "device_from_token",
+    "get_current_clinician",
+    "get_db",
+    "get_settings_dep",
+    "not_found",
+    "owned_device",
+    "owned_session",
+    "owned_subject",
+    "session_from_share_token",
+    "unauthorized",
+    "ws_token",
+]
+
+_log = logging.getLogger(__name__)
+
+COOKIE_NAME = "cardiopace_token"
+"""The HttpOnly cookie carrying a clinician's access token."""
+MAX_ID = 2**63 - 1
+"""Largest id a path accepts (SQLite's and PostgreSQL's BIGINT maximum)."""
+
+MAX_OFFSET = 1_000_000_000
+"""Largest ``offset`` of a paged list."""
+MAX_LIMIT = 1000
+"""Largest ``limit`` of a paged list."""
+
+_WHO_CLINICIAN = re.compile(r"clinician:([1-9][0-9]{0,17})")
+
+# Declared only so that /docs shows both ways of authenticating; the header and the cookie
+# are read by get_current_clinician itself, which needs to tell "absent" from "malformed".
+_bearer_scheme = HTTPBearer(auto_error=False, description="Access token from /api/auth/login")
+_cookie_scheme = APIKeyCookie(name=COOKIE_NAME, auto_error=False)
+
+
+def get_settings_dep(request: Request) -> Settings:
+    """The settings the app was created with (``app.state.settings``)."""
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_db(request: Request) -> Iterator[Session]:
+    """A database session for one request, closed (and rolled back if uncommitted) after it."""
+    factory: sessionmaker[Session] = request.app.state.sessionmaker
+    with factory() as db:
+        yield db
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+DbSession = Annotated[Session, Depends(get_db)]
+IdPath = Annotated[int, Path(ge=1, le=MAX_ID, description="object id")]
+OffsetQuery = Annotated[int, Query(ge=0, le=MAX_OFFSET, description="rows to skip")]
+LimitQuery = Annotated[int, Query(ge=1, le=MAX_LIMIT, description="rows to return at most")]
+
+
+def unauthorized(detail: str = "not authenticated") -> HTTPException:
+    """A 401 with ``WWW-Authenticate: Bearer``."""
+    return HTTPException(
+        status_code=status.HTTP_401_UNAUTHORIZED,
+        detail=detail,
+        headers={"WWW-Authenticate": "Bearer"},
+    )
+
+
+def not_found(what: str) -> HTTPException:
+    """A 404 ``"<what> not found"``, the same for another clinician's object and a missing one."""
+    return HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail=f"{what} not found")
+
+
+class _AuthFailure(Exception):
+    """Why a token does not authenticate a clinician (the message is the 401's detail)."""
+
+
+def _resolve_clinician(db: Session, settings: Settings, token: str) -> Clinician:
+    kind = token_kind(token)
+    if kind == "share":
+        raise _AuthFailure("a session share token cannot be used on this route")
+    if kind == "device":
+        raise _AuthFailure("a device token cannot be used on this route")
+    try:
+        clinician_id = decode_access_token(settings, token)
+    except TokenError as exc:
+        _log.info("refused access token: %s", exc)
+        raise _AuthFailure("invalid or expired token") from exc
+    clinician = db.get(Clinician, clinician_id)
+    if clinician is None:
+        raise _AuthFailure("invalid or expired token")
+    if not clinician.active:
+        raise _AuthFailure("this account is disabled")
+    return clinician
+
+
+def clinician_from_token(db: Session, settings: Settings, token: str | None) -> Clinician | None:
+    """The active clinician of an access token, or None for any other token or none.
+
+    Parameters
+    ----------
+    db : sqlalchemy.orm.Session
+        Where the clinician is looked up.
+    settings : Settings
+        Gives the signing key.
+    token : str or None
+        As sent; share and device tokens give None.
+    """
+    if not token:
+        return None
+    try:
+        return _resolve_clinician(db, settings, token)
+    except _AuthFailure:
+        return None
+
+
+def get_current_clinician(
+    request: Request,
+    db: DbSession,
+    settings: SettingsDep,
+    _bearer: Annotated[object, Depends(_bearer_scheme)],
+    _cookie: Annotated[object, Depends(_cookie_scheme)],
+) -> Clinician:
+    """The clinician making the request; a 401 with ``WWW-Authenticate: Bearer`` otherwise.
+
+    An ``Authorization`` header, when present, must be ``Bearer <token>`` and is used even if
+    a cookie is sent too; without one, the :data:`COOKIE_NAME` cookie is used.
+    """
+    header = request.headers.get("authorization")
+    if header is not None:
+        scheme, _, token = header.strip().partition(" ")
+        token = token.strip()
+        if scheme.lower() != "bearer" or not token:
+            raise unauthorized("the Authorization header must be 'Bearer <token>'")
+    else:
+        token = request.cookies.get(COOKIE_NAME, "")
+        if not token:
+            raise unauthorized("not authenticated")
+    try:
+        return _resolve_clinician(db, settings, token)
+    except _AuthFailure as exc:
+        raise unauthorized(str(exc)) from exc
+
+
+CurrentClinician = Annotated[Clinician, Depends(get_current_clinician)]
+
+
+def check_ws_origin(websocket: WebSocket, settings: Settings) -> bool:
+    """Whether a WebSocket handshake's ``Origin`` is allowed.
+
+    A browser always sends ``Origin``; it must be one of ``settings.allowed_origins``
+    (compared without case and trailing slash). A handshake without ``Origin`` comes from a
+    non-browser client (a gateway, a script) and is allowed: it still has to present a token.
+    """
+    origin = websocket.headers.get("origin")
+    if origin is None:
+        return True
+    wanted = origin.strip().rstrip("/").lower()
+    return any(wanted == allowed.lower() for allowed in settings.allowed_origins)
+
+
+def ws_token(websocket: WebSocket) -> str | None:
+    """The token of a WebSocket handshake: ``?token=...``, else the :data:`COOKIE_NAME` cookie.
+
+    Returns None when neither is given, or when the token is empty or longer than
+    :data:`~cardiopace.api.security.MAX_TOKEN_LENGTH`.
+    """
+    token = websocket.query_params.get("token") or websocket.cookies.get(COOKIE_NAME)
+    if not token or len(token) > MAX_TOKEN_LENGTH:
+        return None
+    return token
+
+
+def session_from_share_token(db: Session, token: str | None) -> ExerciseSession | None:
+    """The session whose share token (``cps_...``) this is, or None."""
+    if not token or not token.startswith(SHARE_TOKEN_PREFIX) or len(token) > MAX_TOKEN_LENGTH:
+        return None
+    return db.scalars(
+        sa.select(ExerciseSession).where(ExerciseSession.share_token_hash == hash_token(token))
+    ).one_or_none()
+
+
+def device_from_token(db: Session, token: str | None) -> Device | None:
+    """The device whose ingest token (``cpd_...``) this is, or None."""
+    if not token or not token.startswith(DEVICE_TOKEN_PREFIX) or len(token) > MAX_TOKEN_LENGTH:
+        return None
+    return db.scalars(sa.select(Device).where(Device.token_hash == hash_token(token))).one_or_none()
+
+
+def actor_name(clinician: Clinician) -> str:
+    """The audit log's name of a clinician: ``clinician:<id>``."""
+    return f"clinician:{clinician.id}"
+
+
+def audit(
+    db: Session,
+    who: Clinician | str,
+    action: str,
+    object_type: str | None,
+    object_id: int | str | None,
+    detail: dict[str, Any] | None = None,
+) -> AuditLogEntry:
+    """Add an audit log row to ``db`` (the caller commits it with its own changes).
+
+    Parameters
+    ----------
+    db : sqlalchemy.orm.Session
+        The session of the request.
+    who : Clinician or str
+        The actor: a clinician, or a name such as ``"clinician:3"``, ``"device:7"``,
+        ``"system"``. A clinician (or ``"clinician:<id>"``) also fills ``clinician_id``.
+    action : str
+        What happened, ``<object>.<verb>``: ``"subject.read"``, ``"session.stop"``, ...
+    object_type : str or None
+        ``"subject"``, ``"session"``, ``"device"``, ``"clinician"``, ...
+    object_id : int, str or None
+        The object's id.
+    detail : dict, optional
+        Small JSON-able facts (the fields changed, a reason); no personal data.
+
+    Raises
+    ------
+    ValueError
+        If ``who`` or ``action`` is empty or longer than its column (320, 64 characters).
+    """
+    clinician_id: int | None
+    if isinstance(who, Clinician):
+        name, clinician_id = f"clinician:{who.id}", who.id
+    else:
+        name = who
+        match = _WHO_CLINICIAN.fullmatch(who)
+        clinician_id = int(match.group(1)) if match else None
+    if not name or len(name) > 320:
+        raise ValueError(f"who must have 1-320 characters, got {len(name)}")
+    if not action or len(action) > 64:
+        raise ValueError(f"action must have 1-64 characters, got {action!r}")
+    entry = AuditLogEntry(
+        who=name,
+        clinician_id=clinician_id,
+        action=action,
+        object_type=object_type,
+        object_id=None if object_id is None else str(object_id),
+        detail=detail,
+    )
+    db.add(entry)
+    return entry
+
+
+def owned_subject(db: Session, clinician: Clinician, subject_id: int) -> Subject:
+    """The clinician's subject ``subject_id``; a 404 if missing or another clinician's."""
+    subject = db.get(Subject, subject_id)
+    if subject is None or subject.owner_id != clinician.id:
+        raise not_found("subject")
+    return subject
+
+
+def owned_session(db: Session, clinician: Clinician, session_id: int) -> ExerciseSession:
+    """The clinician's session ``session_id``; a 404 if missing or another clinician's."""
+    es = db.get(ExerciseSession, session_id)
+    if es is None or es.owner_id != clinician.id:
+        raise not_found("session")
+    return es
+
+
+def owned_device(db: Session, clinician: Clinician, device_id: int) -> Device:
+    """The clinician's device ``device_id``; a 404 if missing or another clinician's."""
+    device = db.get(Device, device_id)
+    if device is None or device.owner_id != clinician.id:
+        raise not_found("device")
+    return device

@@ -1,0 +1,107 @@
+"""``/api/devices``: a clinician's sensors and machines, and their ingest tokens.
+
+A device's token (``cpd_...``) is shown once, when the device is created or the token
+rotated; only its sha256 is stored. Rotating invalidates the old token at once. Another
+clinician's device is a 404, the same as a missing one. Writes are audited.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import sqlalchemy as sa
+from fastapi import APIRouter, Response, status
+
+from cardiopace.api.deps import (
+    CurrentClinician,
+    DbSession,
+    IdPath,
+    LimitQuery,
+    OffsetQuery,
+    audit,
+    owned_device,
+)
+from cardiopace.api.schemas import DeviceCreated, DeviceIn, DeviceOut, DevicePatch
+from cardiopace.api.security import new_device_token
+from cardiopace.store.models import Device
+
+__all__ = ["router"]
+
+router = APIRouter(prefix="/api/devices", tags=["devices"])
+
+_NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    404: {"description": "No such device of this clinician"}
+}
+
+
+@router.get("")
+def list_devices(
+    db: DbSession, me: CurrentClinician, offset: OffsetQuery = 0, limit: LimitQuery = 200
+) -> list[DeviceOut]:
+    """The clinician's devices, oldest first."""
+    devices = db.scalars(
+        sa.select(Device)
+        .where(Device.owner_id == me.id)
+        .order_by(Device.id)
+        .offset(offset)
+        .limit(limit)
+    ).all()
+    return [DeviceOut.from_device(d) for d in devices]
+
+
+@router.post("", status_code=status.HTTP_201_CREATED)
+def create_device(body: DeviceIn, db: DbSession, me: CurrentClinician) -> DeviceCreated:
+    """Register a device; the response carries its ingest token, shown this once."""
+    token, token_hash = new_device_token()
+    device = Device(
+        owner_id=me.id,
+        kind=body.kind.value,
+        name=body.name,
+        config=body.config,
+        token_hash=token_hash,
+    )
+    db.add(device)
+    db.flush()
+    audit(db, me, "device.create", "device", device.id, {"kind": device.kind})
+    db.commit()
+    return DeviceCreated.with_token(device, token)
+
+
+@router.get("/{device_id}", responses=_NOT_FOUND)
+def read_device(device_id: IdPath, db: DbSession, me: CurrentClinician) -> DeviceOut:
+    """One device (without its token)."""
+    return DeviceOut.from_device(owned_device(db, me, device_id))
+
+
+@router.patch("/{device_id}", responses=_NOT_FOUND)
+def update_device(
+    device_id: IdPath, body: DevicePatch, db: DbSession, me: CurrentClinician
+) -> DeviceOut:
+    """Change the fields given (``config`` is replaced whole, not merged)."""
+    device = owned_device(db, me, device_id)
+    changes = body.model_dump(exclude_unset=True, mode="json")
+    for field, value in changes.items():
+        setattr(device, field, value)
+    audit(db, me, "device.update", "device", device.id, {"fields": sorted(changes)})
+    db.commit()
+    return DeviceOut.from_device(device)
+
+
+@router.delete("/{device_id}", status_code=status.HTTP_204_NO_CONTENT, responses=_NOT_FOUND)
+def delete_device(device_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
+    """Delete a device; sessions that used it keep their data and lose the link."""
+    device = owned_device(db, me, device_id)
+    db.delete(device)
+    audit(db, me, "device.delete", "device", device_id)
+    db.commit()
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post("/{device_id}/token", responses=_NOT_FOUND)
+def rotate_device_token(device_id: IdPath, db: DbSession, me: CurrentClinician) -> DeviceCreated:
+    """Give the device a new ingest token (shown this once); the old one stops working."""
+    device = owned_device(db, me, device_id)
+    token, device.token_hash = new_device_token()
+    audit(db, me, "device.token_rotate", "device", device.id)
+    db.commit()
+    return DeviceCreated.with_token(device, token)

@@ -1,0 +1,290 @@
+"""Request and response bodies of the REST API (pydantic v2).
+
+Inputs forbid unknown fields and bound every string and number, so that a malformed or
+oversized value is a 422 naming the field and its allowed range, never a database error.
+Numbers are strict (``"30"`` is not an age) and finite; strings are stripped of surrounding
+white space before their length is checked. Outputs are built from the ORM objects
+(``from_attributes``) and never carry a hash of a password or token.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from typing import Annotated, Any, ClassVar, Literal, Self
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    field_validator,
+    model_validator,
+)
+
+from cardiopace.devices.base import DeviceKind
+from cardiopace.store.models import Device
+
+__all__ = [
+    "MAX_CONFIG_BYTES",
+    "MAX_CONFIG_DEPTH",
+    "ClinicianOut",
+    "DeviceCreated",
+    "DeviceIn",
+    "DeviceOut",
+    "DevicePatch",
+    "LoginIn",
+    "SessionSummary",
+    "SubjectIn",
+    "SubjectOut",
+    "SubjectPatch",
+    "TokenOut",
+]
+
+MAX_CONFIG_BYTES = 4096
+"""Largest device ``config``, in bytes of its compact JSON (UTF-8)."""
+MAX_CONFIG_DEPTH = 8
+"""Deepest nesting of lists and objects allowed in a device ``config``."""
+
+Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
+Email = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=320)]
+Password = Annotated[str, StringConstraints(min_length=1, max_length=1024)]
+Sex = Literal["male", "female"]
+Age = Annotated[int, Field(strict=True, ge=5, le=110, description="years")]
+MassKg = Annotated[float, Field(strict=True, ge=20, le=300, allow_inf_nan=False)]
+HeightCm = Annotated[float, Field(strict=True, ge=100, le=250, allow_inf_nan=False)]
+HrRest = Annotated[float, Field(strict=True, ge=30, le=120, allow_inf_nan=False)]
+RespRest = Annotated[float, Field(strict=True, ge=4, le=40, allow_inf_nan=False)]
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class LoginIn(_In):
+    """``POST /api/auth/login``: the clinician's email and password."""
+
+    email: Email
+    password: Password
+
+
+class TokenOut(BaseModel):
+    """An access token, also set as the ``cardiopace_token`` cookie."""
+
+    access_token: str
+    token_type: Literal["bearer"] = "bearer"
+    expires_in: int = Field(description="seconds until the token expires")
+
+
+class ClinicianOut(_Out):
+    """The logged-in clinician (``GET /api/auth/me``)."""
+
+    id: int
+    email: str
+    active: bool
+    created_at: dt.datetime
+
+
+class SubjectIn(_In):
+    """A new subject (exerciser).
+
+    Parameters
+    ----------
+    name : str
+        1-200 characters after stripping.
+    age : int, years
+        5-110.
+    sex : {"male", "female"}
+    mass_kg : float, kg
+        20-300.
+    height_cm : float, cm
+        100-250.
+    hr_rest : float, beats/min, optional
+        30-120, when already measured.
+    resp_rest : float, breaths/min, optional
+        4-40, when already measured.
+    """
+
+    name: Name
+    age: Age
+    sex: Sex
+    mass_kg: MassKg
+    height_cm: HeightCm
+    hr_rest: HrRest | None = None
+    resp_rest: RespRest | None = None
+
+
+class SubjectPatch(_In):
+    """A partial update of a subject: the fields given replace the stored ones.
+
+    ``hr_rest`` and ``resp_rest`` may be set to null (not measured); the other fields may
+    be left out but not nulled.
+    """
+
+    _NULLABLE: ClassVar[frozenset[str]] = frozenset({"hr_rest", "resp_rest"})
+
+    name: Name | None = None
+    age: Age | None = None
+    sex: Sex | None = None
+    mass_kg: MassKg | None = None
+    height_cm: HeightCm | None = None
+    hr_rest: HrRest | None = None
+    resp_rest: RespRest | None = None
+
+    @model_validator(mode="after")
+    def _no_null_required(self) -> SubjectPatch:
+        _refuse_nulls(self, self._NULLABLE)
+        return self
+
+
+class SubjectOut(_Out):
+    """A stored subject; ``vo2max`` and ``vo2rest`` (ml/min/kg) once measured."""
+
+    id: int
+    name: str
+    age: int
+    sex: str
+    mass_kg: float
+    height_cm: float
+    hr_rest: float | None
+    resp_rest: float | None
+    vo2max: float | None
+    vo2rest: float | None
+    created_at: dt.datetime
+
+
+class SessionSummary(_Out):
+    """One line of ``GET /api/subjects/{id}/sessions``."""
+
+    id: int
+    subject_id: int
+    exercise: str
+    protocol: str
+    controller: str
+    state: str
+    phase: str | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    ended_at: dt.datetime | None
+
+
+def _depth(value: Any, limit: int) -> int:
+    """Nesting depth of a JSON value, stopping once past ``limit`` (no deep recursion)."""
+    depth = 0
+    level: list[Any] = [value]
+    while level:
+        containers = [v for v in level if isinstance(v, dict | list)]
+        if not containers:
+            break
+        depth += 1
+        if depth > limit:
+            break
+        level = [item for c in containers for item in (c.values() if isinstance(c, dict) else c)]
+    return depth
+
+
+def _check_config(value: dict[str, Any]) -> dict[str, Any]:
+    depth = _depth(value, MAX_CONFIG_DEPTH)
+    if depth > MAX_CONFIG_DEPTH:
+        raise ValueError(f"config may nest at most {MAX_CONFIG_DEPTH} levels deep")
+    try:
+        text = json.dumps(value, allow_nan=False, separators=(",", ":"), ensure_ascii=False)
+    except ValueError as exc:
+        raise ValueError("config must hold only finite numbers (no NaN or Infinity)") from exc
+    except TypeError as exc:
+        raise ValueError(f"config must be plain JSON: {exc}") from exc
+    size = len(text.encode("utf-8"))
+    if size > MAX_CONFIG_BYTES:
+        raise ValueError(f"config must be at most {MAX_CONFIG_BYTES} bytes as JSON, got {size}")
+    return value
+
+
+class DeviceIn(_In):
+    """A new device.
+
+    Parameters
+    ----------
+    kind : DeviceKind
+        The transport: ``simulated``, ``serial-line``, ``serial-csafe``, ``ble``,
+        ``websocket``.
+    name : str
+        1-200 characters after stripping.
+    config : dict
+        Transport parameters (port, baud rate, address, ...), at most 4 KiB as JSON and 8
+        levels deep; checked against the transport when a session opens the device.
+    """
+
+    kind: Annotated[DeviceKind, Field(strict=False)]
+    name: Name
+    config: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("config", mode="after")
+    @classmethod
+    def _bounded_config(cls, value: dict[str, Any]) -> dict[str, Any]:
+        return _check_config(value)
+
+
+class DevicePatch(_In):
+    """A partial update of a device; none of the given fields may be null."""
+
+    kind: Annotated[DeviceKind, Field(strict=False)] | None = None
+    name: Name | None = None
+    config: dict[str, Any] | None = None
+
+    @field_validator("config", mode="after")
+    @classmethod
+    def _bounded_config(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+        return None if value is None else _check_config(value)
+
+    @model_validator(mode="after")
+    def _no_nulls(self) -> DevicePatch:
+        _refuse_nulls(self, frozenset())
+        return self
+
+
+class DeviceOut(BaseModel):
+    """A stored device; ``has_token`` says whether an ingest token is set (never the hash)."""
+
+    id: int
+    kind: str
+    name: str
+    config: dict[str, Any]
+    created_at: dt.datetime
+    has_token: bool
+
+    @classmethod
+    def from_device(cls, device: Device) -> Self:
+        """The view of ``device`` (the token hash stays behind)."""
+        return cls(
+            id=device.id,
+            kind=device.kind,
+            name=device.name,
+            config=device.config,
+            created_at=device.created_at,
+            has_token=device.token_hash is not None,
+        )
+
+
+class DeviceCreated(DeviceOut):
+    """A device with its ingest token ``cpd_...``, shown this once (creation or rotation)."""
+
+    token: str
+
+    @classmethod
+    def with_token(cls, device: Device, token: str) -> DeviceCreated:
+        """The view of ``device`` plus its new plain-text ``token``."""
+        return cls(**DeviceOut.from_device(device).model_dump(), token=token)
+
+
+def _refuse_nulls(model: BaseModel, nullable: frozenset[str]) -> None:
+    nulled = sorted(
+        name
+        for name in model.model_fields_set
+        if getattr(model, name) is None and name not in nullable
+    )
+    if nulled:
+        raise ValueError(f"{', '.join(nulled)} cannot be null; leave the field out instead")
