@@ -550,6 +550,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     s.set_defaults(func=_cmd_serve)
 
+    # its options are parsed by cardiopace.loadbench.main (see main below)
+    sub.add_parser("bench-load", help="load benchmark: N simulated sessions in one server")
+
     s = sub.add_parser("create-clinician", help="create a clinician account")
     s.add_argument("--email", required=True)
     s.add_argument("--password", required=True)
@@ -589,6 +592,11 @@ def _join_negative_values(argv: Sequence[str]) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
+    raw = list(sys.argv[1:] if argv is None else argv)
+    if raw[:1] == ["bench-load"]:
+        from cardiopace.loadbench import main as load_main
+
+        return load_main(raw[1:])
     parser = _parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else argv))
     if not getattr(args, "func", None):
