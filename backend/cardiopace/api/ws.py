@@ -107,7 +107,10 @@ async def _serve(ws: WebSocket, sub: Subscription, on_message: Any = None) -> No
         sub.close()
         for task in (pump, read):
             task.cancel()
-        await asyncio.gather(pump, read, return_exceptions=True)
+        # the handler itself may be cancelled (the server closing the connection): the two
+        # tasks are cancelled already, and the cancellation must not escape the endpoint
+        with contextlib.suppress(asyncio.CancelledError):
+            await asyncio.shield(asyncio.gather(pump, read, return_exceptions=True))
         with contextlib.suppress(Exception):
             await ws.close()
 

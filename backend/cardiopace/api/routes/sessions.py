@@ -165,6 +165,7 @@ def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> Sess
     else:
         device = {"kind": "simulated"}
     if device["kind"] == "simulated":
+        device.setdefault("subject", "S1")  # the thesis's first switch-model subject
         device.setdefault("exercise", body.exercise)
         if body.time_scale is not None:
             device["time_scale"] = body.time_scale

@@ -1,0 +1,332 @@
+"""Tests of the WebSockets (api/ws.py) on the whole service: who may open each socket, the
+close code that says why a handshake is refused, and what malformed messages get."""
+
+from __future__ import annotations
+
+import json
+import secrets
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+import sqlalchemy as sa
+from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
+from starlette.websockets import WebSocketDisconnect
+
+from cardiopace.api.security import create_access_token
+from cardiopace.api.ws import MAX_CLIENT_MESSAGE_BYTES
+from cardiopace.devices.websocket import MAX_MESSAGE_BYTES
+from cardiopace.settings import Settings
+from tests.api.conftest import Account, audit_rows
+
+EVIL_ORIGIN = "https://evil.example"
+
+# Tables a refused socket or a refused message must leave as they were.
+_TABLES = ("sessions", "hr_samples", "rr_samples", "control_log", "markers", "alarms")
+
+
+def _session(client: TestClient, account: Account, subject_id: int, **change: Any) -> Any:
+    body = {
+        "subject_id": subject_id,
+        "exercise": "cycling",
+        "protocol": "hr-thesis",
+        "controller": "adaptive-hinf",
+        "device": {"kind": "simulated", "subject": "S1", "time_scale": 60},
+        **change,
+    }
+    response = client.post("/api/sessions", json=body, headers=account.headers)
+    assert response.status_code == 201, response.text
+    return response.json()
+
+
+def _device(client: TestClient, account: Account) -> tuple[int, str]:
+    response = client.post(
+        "/api/devices",
+        json={"kind": "websocket", "name": "phone", "config": {}},
+        headers=account.headers,
+    )
+    assert response.status_code == 201, response.text
+    return response.json()["id"], response.json()["token"]
+
+
+def _token(settings: Settings, account: Account) -> str:
+    return create_access_token(settings, account.id)
+
+
+def _refused(client: TestClient, url: str, **kwargs: Any) -> tuple[int, str]:
+    """The close code and reason of a handshake the server must refuse."""
+    try:
+        with client.websocket_connect(url, **kwargs) as ws:
+            first = ws.receive_text()
+            _hang_up(ws)
+    except WebSocketDisconnect as exc:
+        return exc.code, str(exc.reason)
+    pytest.fail(f"{url[:80]}: accepted, the first message was {first[:80]!r}")
+
+
+def _hang_up(ws: Any) -> None:
+    """Close from the client and wait for the server's close, as a browser would.
+
+    Leaving ``websocket_connect`` while the endpoint still serves makes the TestClient
+    cancel it, and that cancellation escapes the endpoint's ``_serve`` as a CancelledError.
+    """
+    ws.close(1000)
+    while ws.receive()["type"] != "websocket.close":
+        pass
+
+
+def _wait_for(predicate: Callable[[], bool], timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def _snapshot(db: Session) -> dict[str, list[tuple[Any, ...]]]:
+    db.expire_all()
+    return {
+        t: [tuple(r) for r in db.execute(sa.text(f"SELECT * FROM {t} ORDER BY id"))]
+        for t in _TABLES
+    }
+
+
+@pytest.fixture
+def setup(
+    client: TestClient,
+    settings: Settings,
+    clinician_a: Account,
+    clinician_b: Account,
+    subject_a: int,
+) -> dict[str, Any]:
+    """Two sessions of clinician A (not started), a device of A, and every kind of token."""
+    first = _session(client, clinician_a, subject_a)
+    second = _session(client, clinician_a, subject_a)
+    _, device_token = _device(client, clinician_a)
+    return {
+        "sid": first["id"],
+        "share": first["share_token"],
+        "other_share": second["share_token"],
+        "device": device_token,
+        "a": _token(settings, clinician_a),
+        "b": _token(settings, clinician_b),
+    }
+
+
+# --- /ws/sessions/{id}/live ------------------------------------------------------------------
+
+
+def test_live_refuses_every_token_but_the_owners(
+    client: TestClient, setup: dict[str, Any], db: Session
+) -> None:
+    sid = setup["sid"]
+    url = f"/ws/sessions/{sid}/live"
+    before = _snapshot(db)
+    audit_before = len(audit_rows(db))
+    cases = {
+        "no token": (url, 4401),
+        "empty token": (f"{url}?token=", 4401),
+        "garbage token": (f"{url}?token=garbage", 4401),
+        "huge token": (f"{url}?token={'e' * 5000}", 4401),
+        "share token": (f"{url}?token={setup['share']}", 4401),
+        "device token": (f"{url}?token={setup['device']}", 4401),
+        "forged share token": (f"{url}?token=cps_{secrets.token_urlsafe(32)}", 4401),
+        "another clinician": (f"{url}?token={setup['b']}", 4404),
+        "a missing session": (f"/ws/sessions/{sid + 1000}/live?token={setup['a']}", 4404),
+    }
+    failures = []
+    for name, (target, code) in cases.items():
+        got, reason = _refused(client, target)
+        if got != code or not reason:
+            failures.append((name, got, reason))
+    assert failures == []
+    assert _snapshot(db) == before
+    assert len(audit_rows(db)) == audit_before  # a refused socket reads nothing
+
+
+def test_live_refuses_a_foreign_origin_even_with_the_owners_token(
+    client: TestClient, setup: dict[str, Any], settings: Settings
+) -> None:
+    url = f"/ws/sessions/{setup['sid']}/live?token={setup['a']}"
+    code, reason = _refused(client, url, headers={"Origin": EVIL_ORIGIN})
+    assert (code, reason) == (4403, "origin not allowed")
+    for origin in ("null", settings.allowed_origins[0] + ".evil.example"):
+        assert _refused(client, url, headers={"Origin": origin})[0] == 4403, origin
+    # The same token from an allowed origin is accepted.
+    with client.websocket_connect(url, headers={"Origin": settings.allowed_origins[0]}) as ws:
+        assert ws.receive_json()["type"] == "backfill"
+        _hang_up(ws)
+
+
+def test_live_accepts_the_owner_with_a_backfill_first(
+    client: TestClient, setup: dict[str, Any], db: Session, clinician_a: Account
+) -> None:
+    sid = setup["sid"]
+    with client.websocket_connect(f"/ws/sessions/{sid}/live?token={setup['a']}") as ws:
+        first = ws.receive_json()
+        _hang_up(ws)
+    assert first["type"] == "backfill"
+    assert first["state"] == "created" and first["log"] == []
+    assert first["session"] is None  # not running: no live snapshot
+    (row,) = audit_rows(db, "session.live")
+    assert (row.who, row.object_id) == (clinician_a.who, str(sid))
+
+
+def test_live_closes_on_a_message_too_large(client: TestClient, setup: dict[str, Any]) -> None:
+    with client.websocket_connect(f"/ws/sessions/{setup['sid']}/live?token={setup['a']}") as ws:
+        assert ws.receive_json()["type"] == "backfill"
+        ws.send_text("x" * MAX_CLIENT_MESSAGE_BYTES)  # the limit itself is fine (ignored)
+        ws.send_text("x" * (MAX_CLIENT_MESSAGE_BYTES + 1))
+        with pytest.raises(WebSocketDisconnect) as info:
+            ws.receive_text()
+    assert info.value.code == 1009
+
+
+# --- /ws/sessions/{id}/cues ------------------------------------------------------------------
+
+
+def test_cues_refuses_every_token_but_the_sessions_share_token(
+    client: TestClient, setup: dict[str, Any], db: Session
+) -> None:
+    sid = setup["sid"]
+    url = f"/ws/sessions/{sid}/cues"
+    before = _snapshot(db)
+    cases = {
+        "no token": url,
+        "garbage token": f"{url}?token=garbage",
+        "huge share-shaped token": f"{url}?token=cps_{'e' * 5000}",
+        "forged share token": f"{url}?token=cps_{secrets.token_urlsafe(32)}",
+        "the owner's clinician token": f"{url}?token={setup['a']}",
+        "another clinician's token": f"{url}?token={setup['b']}",
+        "device token": f"{url}?token={setup['device']}",
+        "another session's share token": f"{url}?token={setup['other_share']}",
+        "a missing session": f"/ws/sessions/{sid + 1000}/cues?token={setup['share']}",
+    }
+    failures = []
+    for name, target in cases.items():
+        code, reason = _refused(client, target)
+        if code != 4401 or "share token" not in reason:
+            failures.append((name, code, reason))
+    assert failures == []
+    code, reason = _refused(
+        client, f"{url}?token={setup['share']}", headers={"Origin": EVIL_ORIGIN}
+    )
+    assert (code, reason) == (4403, "origin not allowed")
+    assert _snapshot(db) == before
+
+
+def test_cues_accepts_the_share_token_with_a_hello_first(
+    client: TestClient, setup: dict[str, Any]
+) -> None:
+    sid = setup["sid"]
+    with client.websocket_connect(f"/ws/sessions/{sid}/cues?token={setup['share']}") as ws:
+        first = ws.receive_json()
+        _hang_up(ws)
+    assert first == {"type": "hello", "session_id": sid}  # not running: no state yet
+
+
+def test_cues_answers_malformed_commands_and_closes_on_a_huge_one(
+    client: TestClient, setup: dict[str, Any], db: Session
+) -> None:
+    before = _snapshot(db)
+    url = f"/ws/sessions/{setup['sid']}/cues?token={setup['share']}"
+    with client.websocket_connect(url) as ws:
+        assert ws.receive_json()["type"] == "hello"
+        ws.send_text("this is not JSON")
+        assert ws.receive_json() == {"type": "error", "message": "messages must be JSON"}
+        for command in ('{"type": "faster"}', "[1, 2]", '"stop"', "null", '{"type": 5}'):
+            ws.send_text(command)
+            reply = ws.receive_json()
+            assert reply["type"] == "error", command
+            assert "the only command is" in reply["message"], command
+        # Still open after all that: a stop of a session that does not run changes nothing.
+        ws.send_text(json.dumps({"type": "stop"}))
+        assert ws.receive_json() == {"type": "stopped"}
+        ws.send_text("x" * 5000)
+        with pytest.raises(WebSocketDisconnect) as info:
+            ws.receive_text()
+    assert info.value.code == 1009
+    assert _snapshot(db) == before
+
+
+# --- /ws/ingest ------------------------------------------------------------------------------
+
+
+def test_ingest_refuses_every_token_but_a_device_token(
+    client: TestClient, setup: dict[str, Any], db: Session
+) -> None:
+    before = _snapshot(db)
+    cases = {
+        "no token": "/ws/ingest",
+        "garbage token": "/ws/ingest?token=garbage",
+        "forged device token": f"/ws/ingest?token=cpd_{secrets.token_urlsafe(32)}",
+        "huge device-shaped token": f"/ws/ingest?token=cpd_{'e' * 5000}",
+        "clinician token": f"/ws/ingest?token={setup['a']}",
+        "share token": f"/ws/ingest?token={setup['share']}",
+    }
+    failures = []
+    for name, target in cases.items():
+        code, reason = _refused(client, target)
+        if code != 4401 or "device token" not in reason:
+            failures.append((name, code, reason))
+    assert failures == []
+    code, reason = _refused(client, f"/ws/ingest?token={setup['device']}")
+    assert (code, reason) == (4404, "no live session uses this device")
+    code, _ = _refused(
+        client, f"/ws/ingest?token={setup['device']}", headers={"Origin": EVIL_ORIGIN}
+    )
+    assert code == 4403
+    assert _snapshot(db) == before
+
+
+def test_ingest_into_a_live_session_refuses_malformed_messages(
+    client: TestClient, clinician_a: Account, subject_a: int, db: Session
+) -> None:
+    device_id, device_token = _device(client, clinician_a)
+    sid = _session(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
+    response = client.post(f"/api/sessions/{sid}/start", headers=clinician_a.headers)
+    assert response.status_code == 200, response.text
+    manager = client.app.state.manager  # type: ignore[attr-defined]
+    hr_before = len(_snapshot(db)["hr_samples"])
+    try:
+        with client.websocket_connect(f"/ws/ingest?token={device_token}") as ws:
+            bad: list[tuple[str, str]] = [
+                ("not JSON", "invalid-json"),
+                ("[1, 2, 3]", "invalid-message"),
+                ('{"type": "samples", "hr": [[1.0, "72"]]}', "invalid-message"),
+                ('{"type": "samples", "hr": [[1.0, 720]]}', "invalid-sample"),
+                ('{"type": "samples", "hr": [[-1.0, 72]]}', "invalid-sample"),
+                ('{"type": "samples", "hr": [[1.0, NaN]]}', "invalid"),
+                ('{"type": "samples", "watts": [[1.0, 90]]}', "invalid-message"),
+                ('{"type": "samples", "hr": [[1.0, 72]], "x": ' + "1" * 5000 + "}", "invalid"),
+                (
+                    '{"type": "samples", "hr": [' + "[1.0, 72]," * 6000 + "[1.0, 72]]}",
+                    "too-many-records",
+                ),
+                ("x" * (MAX_MESSAGE_BYTES + 1), "too-large"),
+            ]
+            for text, code in bad:
+                ws.send_text(text)
+                reply = ws.receive_json()
+                assert reply["type"] == "error", (text[:60], reply)
+                assert reply["code"].startswith(code), (text[:60], reply)
+                assert reply["message"], text[:60]
+            # A good message after all those is still accepted.
+            ws.send_text('{"type": "samples", "hr": [[1.0, 72]], "rr": [[1.0, 0.83]]}')
+            assert ws.receive_json() == {"type": "accepted", "accepted": 2}
+            # Repeated abuse closes the socket: after the 20th refused message in a row.
+            refused = 0
+            with pytest.raises(WebSocketDisconnect) as info:
+                for _ in range(40):
+                    ws.send_text("{")
+                    assert ws.receive_json()["type"] == "error"
+                    refused += 1
+            assert (info.value.code, refused) == (1008, 20)
+    finally:
+        response = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)
+        assert response.status_code == 200, response.text
+        _wait_for(lambda: manager.get(sid) is None)
+    # Stopped, so flushed: of all those messages only the good one's single HR value can
+    # have been stored (the refused ones held thousands of records).
+    assert len(_snapshot(db)["hr_samples"]) - hr_before <= 1
