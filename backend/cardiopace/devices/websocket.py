@@ -1,0 +1,343 @@
+"""Samples pushed over a websocket: the phone page and device-token ingest.
+
+The API's websocket endpoint owns the connection; for each text message it calls
+:meth:`WebSocketDevice.push_json` and answers the client with the result (the number of
+records accepted) or, for an :class:`IngestError`, an error reply carrying its ``code``.
+:meth:`WebSocketDevice.run` hands the accepted batches to the session's sink, in the
+order they were pushed.
+
+Message
+-------
+One JSON object (UTF-8 text, at most :data:`MAX_MESSAGE_BYTES`)::
+
+    {"type": "samples",
+     "hr":      [[t, bpm], ...],
+     "rr":      [[t, s], ...],
+     "acc":     [[t, ax, ay, az], ...],
+     "resp":    [[t, v], ...],
+     "cadence": [[t, hz], ...]}
+
+Every list is optional; together they hold at most :data:`MAX_RECORDS` records. ``t``
+is seconds on the sender's clock (>= 0); the units and ranges are those of
+:mod:`cardiopace.devices.samples` (bpm 0-300, R-R 0.2-3 s, each axis within ±16 g in
+m/s², cadence 0-5 Hz). Numbers must be JSON numbers (no strings, booleans, NaN or
+infinities). A message with any bad record is rejected whole: nothing of it is
+delivered, so a client can resend it corrected.
+
+Limits
+------
+At most :data:`MAX_MESSAGES_PER_S` messages per second, by a token bucket of that
+capacity refilled at that rate (a burst of 20 is accepted, then one message every
+50 ms); a rejected message still costs its token, so a flood of bad messages is throttled
+too. At most :data:`MAX_PENDING` accepted batches wait for ``run``; beyond that messages
+are refused with ``"busy"`` until it catches up.
+
+Error codes: ``"closed"``, ``"rate-limited"``, ``"too-large"``, ``"busy"``,
+``"invalid-json"``, ``"invalid-message"``, ``"too-many-records"``, ``"invalid-sample"``.
+
+Examples
+--------
+>>> dev = WebSocketDevice()
+>>> dev.push_json('{"type": "samples", "hr": [[1.0, 72]], "rr": [[1.0, 0.83]]}')
+IngestResult(accepted=2)
+>>> try:
+...     dev.push_json('{"type": "samples", "hr": [[1.0, 720]]}')
+... except IngestError as exc:
+...     print(exc.code, "-", exc.message)
+invalid-sample - hr[0]: bpm must satisfy 0 <= bpm <= 300 bpm, got 720
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import pydantic
+
+from cardiopace.devices.base import DeviceClient, DeviceFault, DeviceKind, SampleSink
+from cardiopace.devices.errors import InvalidSampleError
+from cardiopace.devices.factory import validate_config
+from cardiopace.devices.samples import (
+    AccSample,
+    CadenceSample,
+    HrSample,
+    RespSample,
+    RrSample,
+    Sample,
+)
+
+__all__ = [
+    "MAX_MESSAGES_PER_S",
+    "MAX_MESSAGE_BYTES",
+    "MAX_PENDING",
+    "MAX_RECORDS",
+    "IngestError",
+    "IngestMessage",
+    "IngestResult",
+    "WebSocketConfig",
+    "WebSocketDevice",
+]
+
+MAX_RECORDS = 5000
+"""Most records one message may carry, all lists together."""
+MAX_MESSAGE_BYTES = 512 * 1024
+"""Longest message, bytes of UTF-8 text."""
+MAX_MESSAGES_PER_S = 20
+"""Sustained message rate, messages/s (also the burst size)."""
+MAX_PENDING = 256
+"""Most accepted batches waiting for ``run``."""
+
+Clock = Callable[[], float]
+
+_Pair = tuple[float, float]
+_Quad = tuple[float, float, float, float]
+
+
+class IngestMessage(pydantic.BaseModel):
+    """One ``"samples"`` message (see the module docstring); every list is optional."""
+
+    model_config = pydantic.ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+
+    type: Literal["samples"]
+    hr: list[_Pair] = pydantic.Field(default_factory=list)
+    rr: list[_Pair] = pydantic.Field(default_factory=list)
+    acc: list[_Quad] = pydantic.Field(default_factory=list)
+    resp: list[_Pair] = pydantic.Field(default_factory=list)
+    cadence: list[_Pair] = pydantic.Field(default_factory=list)
+
+    @property
+    def n_records(self) -> int:
+        """Records in all lists."""
+        return len(self.hr) + len(self.rr) + len(self.acc) + len(self.resp) + len(self.cadence)
+
+
+@dataclass(frozen=True, slots=True)
+class IngestResult:
+    """What :meth:`WebSocketDevice.push_json` accepted.
+
+    Attributes
+    ----------
+    accepted : int
+        Records queued for the sink.
+    """
+
+    accepted: int
+
+
+class IngestError(ValueError):
+    """A pushed message was refused; nothing of it is delivered.
+
+    Parameters
+    ----------
+    code : str
+        Machine-readable reason (see the module docstring).
+    message : str
+        What is wrong, in words fit for the client.
+    """
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class WebSocketConfig(pydantic.BaseModel):
+    """JSON configuration of :class:`WebSocketDevice`: ``{"kind": "websocket"}``."""
+
+    model_config = pydantic.ConfigDict(extra="forbid", strict=True)
+
+    kind: Literal["websocket"]
+
+
+def _location(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "message"
+
+
+def _build(msg: IngestMessage) -> list[Sample]:
+    """The records of a message, or an IngestError naming the first bad one."""
+    streams: tuple[tuple[str, list[_Pair] | list[_Quad], Callable[..., Sample]], ...] = (
+        ("hr", msg.hr, HrSample),
+        ("rr", msg.rr, RrSample),
+        ("acc", msg.acc, AccSample),
+        ("resp", msg.resp, RespSample),
+        ("cadence", msg.cadence, CadenceSample),
+    )
+    out: list[Sample] = []
+    for name, rows, make in streams:
+        for i, row in enumerate(rows):
+            try:
+                out.append(make(*row))
+            except InvalidSampleError as exc:
+                raise IngestError("invalid-sample", f"{name}[{i}]: {exc}") from exc
+    return out
+
+
+class WebSocketDevice(DeviceClient):
+    """Samples pushed by the API's websocket endpoint, delivered by :meth:`run`.
+
+    Parameters
+    ----------
+    clock : callable, optional
+        Monotonic time, s, for the rate limit; default :func:`time.monotonic`.
+
+    Notes
+    -----
+    :meth:`push_json`, :meth:`connection_lost` and :meth:`run` must be called from the
+    same event loop (the endpoint's handler and the session task share it).
+    """
+
+    kind = DeviceKind.WEBSOCKET
+
+    def __init__(self, *, clock: Clock | None = None) -> None:
+        self._clock: Clock = time.monotonic if clock is None else clock
+        self._tokens = float(MAX_MESSAGES_PER_S)
+        self._refilled = self._clock()
+        self._pending: collections.deque[list[Sample]] = collections.deque()
+        self._wake: asyncio.Event | None = None
+        self._closed = False
+        self._lost: str | None = None
+        self.accepted = 0
+        self.rejected = 0
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> WebSocketDevice:
+        """Build from ``{"kind": "websocket"}``.
+
+        Raises
+        ------
+        DeviceConfigError
+            If the config has other fields.
+        """
+        validate_config(WebSocketConfig, config, "websocket device config")
+        return cls()
+
+    # -- ingest (called by the endpoint) -----------------------------------------------
+
+    def push_json(self, text: str) -> IngestResult:
+        """Validate one message and queue its records for the sink.
+
+        Parameters
+        ----------
+        text : str
+            The message as received (see the module docstring).
+
+        Returns
+        -------
+        IngestResult
+            How many records were accepted.
+
+        Raises
+        ------
+        IngestError
+            If the device is closed, the client is over its rate, the message is too
+            large or malformed, or any record is invalid (nothing is queued then).
+        """
+        try:
+            batch = self._validate(text)
+        except IngestError:
+            self.rejected += 1
+            raise
+        if batch:
+            self._pending.append(batch)
+            if self._wake is not None:
+                self._wake.set()
+        self.accepted += 1
+        return IngestResult(accepted=len(batch))
+
+    def connection_lost(self, reason: str = "websocket closed") -> None:
+        """The endpoint's connection dropped: ``run`` reports a fatal fault and returns.
+
+        Parameters
+        ----------
+        reason : str
+            Goes into the fault's message.
+        """
+        if self._closed or self._lost is not None:
+            return
+        self._lost = reason or "websocket closed"
+        if self._wake is not None:
+            self._wake.set()
+
+    # -- DeviceClient ------------------------------------------------------------------
+
+    async def run(self, sink: SampleSink) -> None:
+        """Deliver the pushed batches to ``sink`` in order until closed or lost.
+
+        Batches accepted before :meth:`close` are still delivered; after
+        :meth:`connection_lost` the queued batches go out, then one fatal
+        ``"port-lost"`` fault.
+
+        Parameters
+        ----------
+        sink : SampleSink
+        """
+        self._wake = asyncio.Event()
+        while True:
+            while self._pending:
+                sink.on_samples(self._pending.popleft())
+            if self._lost is not None:
+                sink.on_fault(DeviceFault("port-lost", self._lost, fatal=True))
+                return
+            if self._closed:
+                return
+            self._wake.clear()
+            await self._wake.wait()
+
+    async def close(self) -> None:
+        """Refuse further messages and make ``run`` return; safe to call more than once."""
+        self._closed = True
+        if self._wake is not None:
+            self._wake.set()
+
+    # -- internals -----------------------------------------------------------------------
+
+    def _take_token(self) -> bool:
+        now = self._clock()
+        elapsed = max(0.0, now - self._refilled)
+        self._refilled = now
+        self._tokens = min(float(MAX_MESSAGES_PER_S), self._tokens + elapsed * MAX_MESSAGES_PER_S)
+        if self._tokens < 1.0:
+            return False
+        self._tokens -= 1.0
+        return True
+
+    def _validate(self, text: str) -> list[Sample]:
+        if self._closed or self._lost is not None:
+            raise IngestError("closed", "the device is closed; no more samples are accepted")
+        if not self._take_token():
+            raise IngestError(
+                "rate-limited", f"more than {MAX_MESSAGES_PER_S} messages per second; slow down"
+            )
+        if not isinstance(text, str):
+            raise IngestError("invalid-message", f"message must be text, got {type(text).__name__}")
+        # a str of n characters is at least n bytes of UTF-8: skip encoding a huge one
+        if len(text) > MAX_MESSAGE_BYTES or len(text.encode("utf-8", "surrogatepass")) > (
+            MAX_MESSAGE_BYTES
+        ):
+            raise IngestError(
+                "too-large", f"message must be at most {MAX_MESSAGE_BYTES} bytes of UTF-8"
+            )
+        if len(self._pending) >= MAX_PENDING:
+            raise IngestError("busy", "too many batches waiting to be processed; retry shortly")
+        try:
+            msg = IngestMessage.model_validate_json(text)
+        except pydantic.ValidationError as exc:
+            errors = exc.errors()
+            if any(e["type"] in ("json_invalid", "json_type") for e in errors):
+                raise IngestError("invalid-json", f"not a JSON object: {errors[0]['msg']}") from exc
+            shown = "; ".join(f"{_location(e['loc'])}: {e['msg']}" for e in errors[:5])
+            more = f" (and {len(errors) - 5} more)" if len(errors) > 5 else ""
+            raise IngestError("invalid-message", shown + more) from exc
+        n = msg.n_records
+        if n > MAX_RECORDS:
+            raise IngestError(
+                "too-many-records", f"a message may carry at most {MAX_RECORDS} records, got {n}"
+            )
+        return _build(msg)

@@ -1,0 +1,259 @@
+"""Websocket ingest device (cardiopace.devices.websocket): validation, limits, delivery."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import Sequence
+
+import pytest
+
+from cardiopace.devices.base import DeviceFault, DeviceKind
+from cardiopace.devices.factory import DeviceConfigError
+from cardiopace.devices.samples import (
+    AccSample,
+    CadenceSample,
+    HrSample,
+    RespSample,
+    RrSample,
+    Sample,
+)
+from cardiopace.devices.websocket import (
+    MAX_MESSAGE_BYTES,
+    MAX_MESSAGES_PER_S,
+    MAX_PENDING,
+    MAX_RECORDS,
+    IngestError,
+    IngestResult,
+    WebSocketDevice,
+)
+
+
+class Sink:
+    def __init__(self) -> None:
+        self.batches: list[list[Sample]] = []
+        self.faults: list[DeviceFault] = []
+
+    def on_samples(self, samples: Sequence[Sample]) -> None:
+        self.batches.append(list(samples))
+
+    def on_fault(self, fault: DeviceFault) -> None:
+        self.faults.append(fault)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _msg(**streams: object) -> str:
+    return json.dumps({"type": "samples", **streams})
+
+
+def _code(dev: WebSocketDevice, text: str) -> str:
+    with pytest.raises(IngestError) as info:
+        dev.push_json(text)
+    assert info.value.message and str(info.value).startswith(info.value.code + ": ")
+    return info.value.code
+
+
+def test_a_message_becomes_records_delivered_in_order() -> None:
+    dev = WebSocketDevice(clock=Clock())
+    assert dev.kind is DeviceKind.WEBSOCKET
+    sink = Sink()
+    first = _msg(
+        cadence=[[1.0, 1.5]],
+        resp=[[1.0, 512]],
+        acc=[[1.0, 0.1, -9.8, 0.4], [1.02, 0.2, -9.7, 0.3]],
+        rr=[[1.0, 0.8]],
+        hr=[[1.0, 72]],
+    )
+
+    async def main() -> None:
+        assert dev.push_json(first) == IngestResult(accepted=6)  # queued before run starts
+        task = asyncio.create_task(dev.run(sink))
+        await asyncio.sleep(0)
+        assert dev.push_json(_msg(hr=[[2.0, 73.5]])) == IngestResult(accepted=1)
+        assert dev.push_json(_msg()) == IngestResult(accepted=0)  # nothing is fine
+        await asyncio.sleep(0)
+        await dev.close()
+        await asyncio.wait_for(task, 1.0)
+
+    asyncio.run(main())
+    assert sink.batches == [
+        [
+            HrSample(1.0, 72.0),
+            RrSample(1.0, 0.8),
+            AccSample(1.0, 0.1, -9.8, 0.4),
+            AccSample(1.02, 0.2, -9.7, 0.3),
+            RespSample(1.0, 512.0),
+            CadenceSample(1.0, 1.5),
+        ],
+        [HrSample(2.0, 73.5)],
+    ]
+    assert sink.faults == []
+    assert (dev.accepted, dev.rejected) == (3, 0)
+
+
+def test_one_bad_record_rejects_the_whole_message() -> None:
+    dev = WebSocketDevice(clock=Clock())
+    with pytest.raises(IngestError) as info:
+        dev.push_json(_msg(hr=[[1.0, 72], [2.0, 72]], rr=[[1.0, 0.8], [2.0, 0.1]]))
+    assert info.value.code == "invalid-sample"
+    assert info.value.message == "rr[1]: rr_s must satisfy 0.2 <= rr_s <= 3 s, got 0.1"
+    for bad in (
+        _msg(hr=[[-1.0, 72]]),
+        _msg(acc=[[0.0, 0.0, 0.0, 200.0]]),
+        _msg(cadence=[[0.0, 6.0]]),
+    ):
+        assert _code(dev, bad) == "invalid-sample"
+    sink = Sink()
+
+    async def main() -> None:
+        task = asyncio.create_task(dev.run(sink))
+        await dev.close()
+        await asyncio.wait_for(task, 1.0)
+
+    asyncio.run(main())
+    assert sink.batches == []  # nothing of a rejected message was delivered
+    assert dev.rejected == 4
+
+
+@pytest.mark.parametrize(
+    ("text", "code", "fragment"),
+    [
+        ('{"type": "samples", "hr": [[1, 72]', "invalid-json", "EOF"),
+        ("", "invalid-json", "Invalid JSON"),
+        ("[1, 2]", "invalid-message", "Input should be an object"),
+        ('{"type": "heartbeat"}', "invalid-message", "type: Input should be 'samples'"),
+        ('{"hr": [[1, 72]]}', "invalid-message", "type: Field required"),
+        ('{"type": "samples", "spo2": []}', "invalid-message", "spo2: Extra inputs"),
+        ('{"type": "samples", "hr": [["1", 72]]}', "invalid-message", "hr[0][0]: Input should"),
+        ('{"type": "samples", "hr": [[1, true]]}', "invalid-message", "hr[0][1]"),
+        ('{"type": "samples", "hr": [[1, NaN]]}', "invalid-message", "finite number"),
+        ('{"type": "samples", "hr": [[1, 1e999]]}', "invalid-message", "finite number"),
+        ('{"type": "samples", "acc": [[1, 2, 3]]}', "invalid-message", "acc[0][3]: Field"),
+        ('{"type": "samples", "rr": [[1, 0.8, 2]]}', "invalid-message", "rr[0]: Tuple"),
+        ('{"type": "samples", "rr": {"t": 1}}', "invalid-message", "rr: Input should be"),
+    ],
+)
+def test_malformed_messages(text: str, code: str, fragment: str) -> None:
+    dev = WebSocketDevice(clock=Clock())
+    with pytest.raises(IngestError) as info:
+        dev.push_json(text)
+    assert info.value.code == code
+    assert fragment in info.value.message
+
+
+def test_record_count_limit() -> None:
+    dev = WebSocketDevice(clock=Clock())
+    half = MAX_RECORDS // 2
+    ok = _msg(hr=[[float(i), 70] for i in range(half)], resp=[[float(i), 1] for i in range(half)])
+    assert dev.push_json(ok).accepted == MAX_RECORDS
+    over = _msg(hr=[[float(i), 70] for i in range(half)], rr=[[0.0, 0.8]] * (half + 1))
+    with pytest.raises(IngestError) as info:
+        dev.push_json(over)
+    assert info.value.code == "too-many-records" and str(MAX_RECORDS + 1) in info.value.message
+
+
+def test_size_limit_counts_utf8_bytes() -> None:
+    dev = WebSocketDevice(clock=Clock())
+    # fewer characters than the limit, but two bytes each: refused before parsing
+    wide = '{"type": "samples", "note": "' + "é" * (MAX_MESSAGE_BYTES // 2 + 10) + '"}'
+    assert len(wide) < MAX_MESSAGE_BYTES < len(wide.encode())
+    assert _code(dev, wide) == "too-large"
+    assert _code(dev, " " * (MAX_MESSAGE_BYTES + 1)) == "too-large"
+    # exactly at the limit (trailing blanks are valid JSON) it is accepted
+    padded = _msg(hr=[[1.0, 72]]).ljust(MAX_MESSAGE_BYTES)
+    assert dev.push_json(padded).accepted == 1
+
+
+def test_rate_limit_is_a_token_bucket_on_the_injected_clock() -> None:
+    clock = Clock()
+    dev = WebSocketDevice(clock=clock)
+    good = _msg(hr=[[1.0, 72]])
+    for _ in range(MAX_MESSAGES_PER_S):  # the burst
+        dev.push_json(good)
+    assert _code(dev, good) == "rate-limited"
+    clock.now += 0.5 / MAX_MESSAGES_PER_S  # half a token
+    assert _code(dev, good) == "rate-limited"
+    clock.now += 0.5 / MAX_MESSAGES_PER_S + 1e-9  # one whole token since the burst
+    dev.push_json(good)
+    assert _code(dev, good) == "rate-limited"
+    clock.now += 10.0  # refills up to the burst size, not beyond
+    for _ in range(MAX_MESSAGES_PER_S):
+        dev.push_json(good)
+    assert _code(dev, good) == "rate-limited"
+    # rejected messages spend tokens too
+    clock.now += 1.0
+    for _ in range(MAX_MESSAGES_PER_S):
+        assert _code(dev, "not json") == "invalid-json"
+    assert _code(dev, good) == "rate-limited"
+
+
+def test_backlog_limit_when_run_does_not_keep_up() -> None:
+    clock = Clock()
+    dev = WebSocketDevice(clock=clock)
+    good = _msg(hr=[[1.0, 72]])
+    for _ in range(MAX_PENDING):
+        clock.now += 1.0  # stay under the rate limit
+        dev.push_json(good)
+    clock.now += 1.0
+    assert _code(dev, good) == "busy"
+    sink = Sink()
+
+    async def main() -> None:
+        task = asyncio.create_task(dev.run(sink))
+        await asyncio.sleep(0)
+        clock.now += 1.0
+        dev.push_json(good)  # drained: accepted again
+        await dev.close()
+        await asyncio.wait_for(task, 1.0)
+
+    asyncio.run(main())
+    assert len(sink.batches) == MAX_PENDING + 1
+
+
+def test_close_delivers_what_was_accepted_then_refuses() -> None:
+    dev = WebSocketDevice(clock=Clock())
+    sink = Sink()
+
+    async def main() -> None:
+        task = asyncio.create_task(dev.run(sink))
+        await asyncio.sleep(0)
+        dev.push_json(_msg(hr=[[1.0, 72]]))
+        await dev.close()
+        await dev.close()
+        await asyncio.wait_for(task, 1.0)
+
+    asyncio.run(main())
+    assert sink.batches == [[HrSample(1.0, 72.0)]]
+    assert sink.faults == []
+    assert _code(dev, _msg(hr=[[2.0, 72]])) == "closed"
+
+
+def test_connection_lost_is_one_fatal_fault_after_the_queued_batches() -> None:
+    dev = WebSocketDevice(clock=Clock())
+    sink = Sink()
+
+    async def main() -> None:
+        task = asyncio.create_task(dev.run(sink))
+        await asyncio.sleep(0)
+        dev.push_json(_msg(rr=[[1.0, 0.8]]))
+        dev.connection_lost("phone page went away")
+        dev.connection_lost("again")  # once only
+        await asyncio.wait_for(task, 1.0)
+
+    asyncio.run(main())
+    assert sink.batches == [[RrSample(1.0, 0.8)]]
+    assert sink.faults == [DeviceFault("port-lost", "phone page went away", fatal=True)]
+    assert _code(dev, _msg()) == "closed"
+
+
+def test_from_config() -> None:
+    assert isinstance(WebSocketDevice.from_config({"kind": "websocket"}), WebSocketDevice)
+    with pytest.raises(DeviceConfigError, match=r"token: Extra inputs are not permitted"):
+        WebSocketDevice.from_config({"kind": "websocket", "token": "x"})
