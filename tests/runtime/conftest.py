@@ -52,6 +52,7 @@ def run_session(
     phases: list[dict[str, Any]] | None = None,
     time_scale: float = 50.0,
     during: Callable[[Any], Any] | None = None,
+    hr_ceiling_bpm: float | None = None,
 ) -> Run:
     url = f"sqlite:///{tmp_path / 'runtime.db'}"
     upgrade_to_head(url)
@@ -75,6 +76,7 @@ def run_session(
                 "phases": phases or SHORT,
                 "time_scale": time_scale,
                 "loop_on_at_start": True,
+                "hr_ceiling_bpm": hr_ceiling_bpm,
             },
         )
         db.add(row)

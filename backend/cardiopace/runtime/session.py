@@ -216,6 +216,8 @@ class SessionRunner:
         self._last_fault_alarm = -math.inf
         self._recv_wall: float | None = None
         self._new_rr: list[tuple[float, float]] = []
+        self._implausible: list[tuple[float, float]] = []
+        self._tasks: set[asyncio.Future[Any]] = set()
         self._tick_k = 0
         self._design_events = 0
         self._device_lost = False
@@ -323,6 +325,36 @@ class SessionRunner:
                 self._raise(ev.kind.value, ev.priority.value, ev.message, ev.t)
             elif ev.action is sf.EventAction.CLEARED:
                 self._clear(ev.kind.value, ev.message, ev.t)
+            else:  # logged actions: stop, loop on / off, with who and when
+                self._log_action(ev)
+                if ev.kind is sf.EventKind.STOPPED:
+                    # a stop may be the subject in distress: the clinician sees it at once
+                    self._raise(ev.kind.value, ev.priority.value, ev.message, ev.t)
+
+    def _log_action(self, ev: sf.SafetyEvent) -> None:
+        sid, who = self.sid, ev.who or "system"
+        detail = {"t": ev.t, "message": ev.message}
+        self.bus.publish(
+            live_topic(sid),
+            {"type": "action", "kind": ev.kind.value, "who": who, "t": ev.t, "message": ev.message},
+        )
+
+        def job(db: Session) -> None:
+            clinician_id = None
+            if who.startswith("clinician:") and who[len("clinician:") :].isdigit():
+                clinician_id = int(who[len("clinician:") :])
+            db.add(
+                m.AuditLogEntry(
+                    who=who,
+                    clinician_id=clinician_id,
+                    action=f"session.{ev.kind.value}",
+                    object_type="session",
+                    object_id=str(sid),
+                    detail=detail,
+                )
+            )
+
+        self._spawn(self.writer.submit(job))
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.ensure_future(coro)
@@ -362,7 +394,6 @@ class SessionRunner:
 
     async def run(self) -> str:
         """Run the session to its end; returns the final state."""
-        self._tasks: set[asyncio.Future[Any]] = set()
         self._spawn(self._store_session(state="running", started=True))
         if "hinf" in self.config.controller:
             # warm the H∞ synthesis worker (about 1 s to start) during the rest phase, so
@@ -486,13 +517,20 @@ class SessionRunner:
     def _advance_pipeline(self) -> None:
         now = self.clock.now()
         out = self.pipeline.advance(now)
-        for t, bpm in out.implausible:
+        # The safety rules take HR in time order. Implausible beats are known as they
+        # arrive, the 1-Hz HR only hr_latency_s later: hold the beats back to merge them.
+        horizon = now - self.pipeline.hr_latency_s
+        self._implausible.extend(out.implausible)
+        due = [x for x in self._implausible if x[0] <= horizon]
+        self._implausible = [x for x in self._implausible if x[0] > horizon]
+        for t, bpm in sorted([*due, *((t, v) for t, v in out.hr if math.isfinite(v))]):
+            last = self.safety.last_sample_t
+            if last is not None and t < last:
+                continue  # a late record: the rules have moved past its time
             self.safety, ev = sf.on_hr_sample(self.safety, t, bpm)
             self._safety_events(ev)
         for t, bpm in out.hr:
             if math.isfinite(bpm):
-                self.safety, ev = sf.on_hr_sample(self.safety, t, bpm)
-                self._safety_events(ev)
                 self._buf.hr.append({"session_id": self.sid, "t": t, "bpm": bpm})
         for t, hz in out.er:
             self._buf.er.append({"session_id": self.sid, "t": t, "er_hz": hz})
