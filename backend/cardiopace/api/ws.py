@@ -264,6 +264,11 @@ async def ingest(ws: WebSocket) -> None:
             if stored is not None:
                 await _send(ws, stored)
     except WebSocketDisconnect:
+        # the phone may reconnect (a pocket, a tunnel): a technical alarm, not the end of
+        # the device; the no-HR rule takes over if the data stay away
+        from cardiopace.devices.base import DeviceFault
+
+        runner.on_fault(DeviceFault("disconnected", "the device's websocket closed"))
         return
     finally:
         sub.close()
