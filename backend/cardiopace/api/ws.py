@@ -178,20 +178,34 @@ async def live(ws: WebSocket, session_id: int) -> None:
 @router.websocket("/ws/sessions/{session_id}/cues")
 async def cues(ws: WebSocket, session_id: int) -> None:
     """The subject screen: cues only, with the session's share token."""
+    await _cues(ws, session_id)
+
+
+@router.websocket("/ws/cues")
+async def cues_by_token(ws: WebSocket) -> None:
+    """The subject screen by its share token alone (the cue page knows only the token)."""
+    await _cues(ws, None)
+
+
+async def _cues(ws: WebSocket, wanted: int | None) -> None:
     settings, sessionmaker, manager = _state(ws)
     if not check_ws_origin(ws, settings):
         await _refuse(ws, 4403, "origin not allowed")
         return
     token = ws.query_params.get("token")
 
-    def authorise() -> bool:
+    def authorise() -> int | None:
         with sessionmaker() as db:
             row = session_from_share_token(db, token)
-            return row is not None and row.id == session_id
+            if row is None or (wanted is not None and row.id != wanted):
+                return None
+            return int(row.id)
 
-    if not await run_in_threadpool(authorise):
+    found = await run_in_threadpool(authorise)
+    if found is None:
         await _refuse(ws, 4401, "this session's share token is required")
         return
+    session_id = found
     sub = manager.bus.subscribe(cues_topic(session_id), maxsize=50)
     await ws.accept()
     runner = manager.get(session_id)

@@ -386,3 +386,24 @@ def ack_alarm(
         cleared_t=alarm.cleared_t,
         acknowledged_at=_iso(alarm.acknowledged_at),
     )
+
+
+@router.post("/{session_id}/share-token")
+def new_share_link(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> dict[str, Any]:
+    """A new share token for the subject screen (the old link stops working), with the
+    screen's URL and a QR code of it (SVG)."""
+    import io
+
+    import segno
+
+    row = owned_session(db, me, session_id)
+    token, token_hash = new_share_token()
+    row.share_token_hash = token_hash
+    audit(db, me, "session.share_token", "session", session_id)
+    db.commit()
+    url = str(request.base_url).rstrip("/") + f"/cue/{token}"
+    buf = io.BytesIO()
+    segno.make(url, error="m").save(buf, kind="svg", scale=6, border=2, xmldecl=False)
+    return {"share_token": token, "cue_url": url, "qr_svg": buf.getvalue().decode()}
