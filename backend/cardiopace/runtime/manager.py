@@ -113,9 +113,15 @@ class SessionManager:
     async def shutdown(self) -> None:
         """Interrupt every live session (their data are flushed first)."""
         tasks = list(self._tasks.values())
+        runners = list(self.runners.values())
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+        # a cancelled runner still stores its last batch and its state (shielded): wait
+        # for that before the writer stops taking jobs
+        waits = [asyncio.ensure_future(r.finished.wait()) for r in runners]
+        if waits:
+            await asyncio.wait(waits, timeout=15.0)
         self.writer.close()
 
     # -- actions -----------------------------------------------------------------------

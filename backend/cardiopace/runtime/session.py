@@ -218,6 +218,9 @@ class SessionRunner:
         self._new_rr: list[tuple[float, float]] = []
         self._implausible: list[tuple[float, float]] = []
         self._tasks: set[asyncio.Future[Any]] = set()
+        self._flush_inflight: asyncio.Future[None] | None = None
+        # set once the session's last data are stored (also after a cancellation)
+        self.finished = asyncio.Event()
         self._tick_k = 0
         self._design_events = 0
         self._device_lost = False
@@ -425,6 +428,10 @@ class SessionRunner:
     async def _finish(self, final: str) -> None:
         with contextlib.suppress(Exception):
             self._advance_pipeline()
+        inflight = self._flush_inflight
+        if inflight is not None and not inflight.done():
+            with contextlib.suppress(Exception):
+                await inflight
         await self._flush()
         if self._tasks:
             await asyncio.gather(*tuple(self._tasks), return_exceptions=True)
@@ -432,6 +439,7 @@ class SessionRunner:
         self.bus.publish(live_topic(self.sid), {"type": "state", **self.snapshot()})
         self.bus.publish(live_topic(self.sid), {"type": "end", "state": final})
         self.bus.publish(cues_topic(self.sid), {"type": "end", "state": final})
+        self.finished.set()
 
     async def _run_device(self) -> None:
         try:
@@ -487,9 +495,13 @@ class SessionRunner:
     # -- writer ------------------------------------------------------------------------
 
     async def _flush_loop(self) -> None:
+        # A flush, once begun, is never cancelled: its rows are out of the buffer, and a
+        # cancelled commit would lose them. The loop may be cancelled while it sleeps or
+        # waits; _finish then awaits the flush in flight.
         while True:
             await asyncio.sleep(self.config.flush_s)
-            await self._flush()
+            self._flush_inflight = asyncio.ensure_future(self._flush())
+            await asyncio.shield(self._flush_inflight)
 
     async def _flush(self) -> None:
         rows = self._buf.take()
