@@ -19,8 +19,8 @@ scheduling jitter never accumulates into drift. When the machine cannot keep up 
 high ``time_scale`` with short chunks) the device runs as fast as it can, yielding to
 the event loop between chunks.
 
-Cost: one 1-s chunk takes about 2 ms of CPU (the sensor model and the estimators inside
-it), so a session at ``time_scale`` 60 uses roughly 15 % of one core.
+Cost: one 1-s chunk takes about 0.5 ms of CPU (the sensor model; its estimators are off,
+as the service runs its own), so a session at ``time_scale`` 60 uses about 3 % of one core.
 
 Faults
 ------
@@ -461,7 +461,8 @@ class SimulatedDevice(DeviceClient):
         inner: Plant = make_plant(self.subject, self.exercise)
         if self.human:
             inner = HumanActuation.for_exercise(inner, self.exercise, self.seed)
-        return SensorLevelPlant(inner, self.exercise, seed=self.seed)
+        # the service estimates ER and RespR itself: stream raw data only
+        return SensorLevelPlant(inner, self.exercise, seed=self.seed, estimate=False)
 
     def _samples(self, frame: SensorFrame) -> tuple[list[Sample], dict[str, int], list[str]]:
         """The records of one chunk, the count per stream, and messages of dropped ones."""

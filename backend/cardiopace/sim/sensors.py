@@ -297,6 +297,10 @@ class SensorLevelPlant:
         Longest sub-step of the wrapped plant, in ``(0, 10]`` (default 1).
     acc_fs : float, Hz
         Accelerometer sample rate, >= 8 x the band's top (default 50).
+    estimate : bool
+        Run the ER and respiratory-rate estimators on the raw data (default). False
+        leaves ``er_est`` and ``resp_bpm`` unset and the frames' estimate tuples empty:
+        for a device simulator that only streams raw data.
 
     The constructor resets the wrapped plant (through :meth:`reset`).
 
@@ -338,8 +342,12 @@ class SensorLevelPlant:
         resp: RespParams | None = None,
         substep_s: float = 1.0,
         acc_fs: float = 50.0,
+        estimate: bool = True,
     ) -> None:
         spec = exercise_spec(exercise)
+        # a service simulator only streams the raw data (the runtime estimates ER and
+        # RespR itself): it turns the two estimators off and saves most of a step's CPU
+        self.estimate = bool(estimate)
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
             raise InvalidInputError(f"seed must be an integer >= 0, got {seed!r}")
         if acc_snr_db is not None:
@@ -463,9 +471,9 @@ class SensorLevelPlant:
         beats = self._beats(grid_t, knots_t, hr_k, psi_grid)
         hr_t, hr_1hz, hr_meas = self._measure_hr(beats, t1, dt)
         acc_t, acc, cad_s = self._accelerometer(t1, knots_t, cad)
-        er_out = self._er_est.push(acc) if acc.shape[0] else []
+        er_out = self._er_est.push(acc) if acc.shape[0] and self.estimate else []
         belt = self._belt(belt_t, psi_belt)
-        resp_out = self._resp_est.push(belt) if belt.size else []
+        resp_out = self._resp_est.push(belt) if belt.size and self.estimate else []
 
         self.t = t1
         self._phi = float(phi_k[-1])
