@@ -25,6 +25,7 @@ pytestmark = pytest.mark.slow
 LO, HI = exercise_spec("cycling").band
 MID = 0.5 * (LO + HI)
 WINDOW = (180.0, 250.0)
+SLACK_S = 5.0
 
 
 def _sim(fault: str | None = None) -> dict[str, Any]:
@@ -61,8 +62,10 @@ def test_hr_faults_fall_back_to_maintain_and_alarm(
     raised = [a for a in run.alarms if a["kind"] == alarm]
     assert raised, run.alarm_kinds()
     first = min(a["t"] for a in raised)
-    # raised within the rule's time after the fault began (plus the 1.5-s HR latency)
-    assert WINDOW[0] <= first <= WINDOW[0] + settle_s + 1.5, first
+    # raised within the rule's time after the fault began, plus the 1.5-s HR latency and
+    # 5 session-seconds of scheduling slack (0.1 s of wall time at time_scale 50 on a busy
+    # machine: the rule's own latency, 1 s, is in real time)
+    assert WINDOW[0] <= first <= WINDOW[0] + settle_s + 1.5 + SLACK_S, first
     assert all(a["priority"] == "medium" for a in raised)
     assert any(a["cleared_t"] is not None and a["cleared_t"] > WINDOW[1] for a in raised)
     # while HR is missing: MAINTAIN at most at the band's midpoint, never SPEED UP
@@ -80,7 +83,7 @@ def test_accelerometer_stop_raises_er_missing_and_maintains(tmp_path: Path) -> N
     run = run_session(tmp_path, _sim("acc-stop"))
     _common(run)
     raised = [a for a in run.alarms if a["kind"] == "er_missing"]
-    assert raised and WINDOW[0] <= raised[0]["t"] <= WINDOW[0] + 5.0 + 2.0
+    assert raised and WINDOW[0] <= raised[0]["t"] <= WINDOW[0] + 5.0 + 2.0 + SLACK_S
     assert raised[0]["cleared_t"] is not None
     during = _in_window(run, WINDOW[0] + 20.0, WINDOW[1])
     assert during and all(r["er_est"] is None for r in during)

@@ -130,56 +130,58 @@ class SignalPipeline:
 
     # -- input -------------------------------------------------------------------------
 
-    def add(self, samples: Iterable[Sample]) -> None:
-        """Take records stamped in session time (seconds)."""
+    def add(self, samples: Iterable[Sample], offset: float = 0.0) -> None:
+        """Take records stamped on a device clock; ``offset`` (s) maps them to session
+        time (``t + offset``)."""
         beats: list[float] = []
         for s in samples:
+            t = s.t + offset
             if isinstance(s, RrSample):
-                if self._last_beat is not None and s.t <= self._last_beat:
+                if self._last_beat is not None and t <= self._last_beat:
                     self.out_of_order += 1
                     continue
-                self._last_beat = s.t
-                self.last_rr_t = s.t
+                self._last_beat = t
+                self.last_rr_t = t
                 bpm = 60.0 / s.rr_s
                 if not HR_VALID_RANGE[0] <= bpm <= HR_VALID_RANGE[1]:
-                    self._implausible.append((s.t, bpm))
-                beats.append(s.t)
+                    self._implausible.append((t, bpm))
+                beats.append(t)
             elif isinstance(s, AccSample):
-                if self._acc_last is not None and s.t <= self._acc_last:
+                if self._acc_last is not None and t <= self._acc_last:
                     self.out_of_order += 1
                     continue
-                if self._acc_last is not None and s.t - self._acc_last > self.acc_gap_s:
+                if self._acc_last is not None and t - self._acc_last > self.acc_gap_s:
                     self._er_pending.extend(self._flush_acc())
                     self._er.reset()
                     self._acc_t_start = None
                 if self._acc_t_start is None:
-                    self._acc_t_start = s.t
+                    self._acc_t_start = t
                     self._acc_n = 0
-                self._acc_last = s.t
-                self.last_acc_t = s.t
+                self._acc_last = t
+                self.last_acc_t = t
                 self._acc_buf.append((s.ax, s.ay, s.az))
             elif isinstance(s, RespSample):
-                if self._resp_last is not None and s.t <= self._resp_last:
+                if self._resp_last is not None and t <= self._resp_last:
                     self.out_of_order += 1
                     continue
                 if self._resp_t_start is None:
-                    self._resp_t_start = s.t
-                self._resp_last = s.t
+                    self._resp_t_start = t
+                self._resp_last = t
                 self._resp_buf.append(s.value)
             elif isinstance(s, HrSample):
-                sec = math.ceil(s.t)
+                sec = math.ceil(t)
                 if sec < self._direct_next:
                     self.out_of_order += 1
                     continue
                 self._direct_hr[sec] = s.bpm
                 if s.bpm > 0 and not HR_VALID_RANGE[0] <= s.bpm <= HR_VALID_RANGE[1]:
-                    self._implausible.append((s.t, s.bpm))
+                    self._implausible.append((t, s.bpm))
             elif isinstance(s, CadenceSample):
-                if self._last_cad is not None and s.t <= self._last_cad:
+                if self._last_cad is not None and t <= self._last_cad:
                     self.out_of_order += 1
                     continue
-                self._last_cad = s.t
-                self._cadence.append((s.t, s.hz))
+                self._last_cad = t
+                self._cadence.append((t, s.hz))
         if beats:
             self._hr_stream.push_beats(beats)
 

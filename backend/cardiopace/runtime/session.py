@@ -237,35 +237,28 @@ class SessionRunner:
             self._offset = now - max(s.t for s in samples)
         off = self._offset
         sid = self.sid
-        mapped: list[Sample] = []
+        buf = self._buf
         for s in samples:
             t = s.t + off
-            if isinstance(s, RrSample):
-                self._buf.rr.append({"session_id": sid, "t": t, "rr_s": s.rr_s})
-                self.received["rr"] += 1
-                mapped.append(RrSample(t, s.rr_s))
-                self._new_rr.append((t, s.rr_s))
-            elif isinstance(s, AccSample):
-                self._buf.acc.append(
-                    {"session_id": sid, "t": t, "ax": s.ax, "ay": s.ay, "az": s.az}
-                )
+            if isinstance(s, AccSample):
+                buf.acc.append({"session_id": sid, "t": t, "ax": s.ax, "ay": s.ay, "az": s.az})
                 self.received["acc"] += 1
-                mapped.append(AccSample(t, s.ax, s.ay, s.az))
+            elif isinstance(s, RrSample):
+                buf.rr.append({"session_id": sid, "t": t, "rr_s": s.rr_s})
+                self.received["rr"] += 1
+                self._new_rr.append((t, s.rr_s))
             elif isinstance(s, RespSample):
-                self._buf.resp.append({"session_id": sid, "t": t, "value": s.value})
+                buf.resp.append({"session_id": sid, "t": t, "value": s.value})
                 self.received["resp"] += 1
-                mapped.append(RespSample(t, s.value))
             elif isinstance(s, HrSample):
-                self._buf.hr.append({"session_id": sid, "t": t, "bpm": s.bpm})
+                buf.hr.append({"session_id": sid, "t": t, "bpm": s.bpm})
                 self.received["hr"] += 1
-                mapped.append(HrSample(t, s.bpm))
             elif isinstance(s, CadenceSample):
                 self.received["cadence"] += 1
-                mapped.append(CadenceSample(t, s.hz))
         if self._recv_wall is None:
             self._recv_wall = time.time()
         try:
-            self.pipeline.add(mapped)
+            self.pipeline.add(samples, off)
         except ValueError as exc:  # a stream the estimators cannot take: keep the data
             self._fault(DeviceFault("invalid-sample", f"records not processed: {exc}"))
 
@@ -541,9 +534,12 @@ class SessionRunner:
                 continue  # a late record: the rules have moved past its time
             self.safety, ev = sf.on_hr_sample(self.safety, t, bpm)
             self._safety_events(ev)
-        for t, bpm in out.hr:
-            if math.isfinite(bpm):
-                self._buf.hr.append({"session_id": self.sid, "t": t, "bpm": bpm})
+        if self.received["rr"]:
+            # HR from R-R beats is stored as the 1-Hz series; a device that sends HR
+            # values has them stored as they came (on_samples)
+            for t, bpm in out.hr:
+                if math.isfinite(bpm):
+                    self._buf.hr.append({"session_id": self.sid, "t": t, "bpm": bpm})
         for t, hz in out.er:
             self._buf.er.append({"session_id": self.sid, "t": t, "er_hz": hz})
         self.safety, ev = sf.check(self.safety, now)
