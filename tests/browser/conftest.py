@@ -19,7 +19,8 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from tests.e2e.conftest import EMAIL, PASSWORD, Server, create_clinician, free_port
+from tests.e2e.conftest import EMAIL, PASSWORD, Server
+from tests.e2e.conftest import server as server  # the same server fixture as the e2e tests
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -43,7 +44,9 @@ def _require_browser() -> None:
     if Path(CHROMIUM).exists():
         return
     if os.environ.get("CARDIOPACE_REQUIRE_BROWSER") == "1":
-        pytest.fail(f"chromium is required (CARDIOPACE_REQUIRE_BROWSER=1) but {CHROMIUM} is missing")
+        pytest.fail(
+            f"chromium is required (CARDIOPACE_REQUIRE_BROWSER=1) but {CHROMIUM} is missing"
+        )
     pytest.skip(f"no chromium at {CHROMIUM} (install Debian's chromium)")
 
 
@@ -58,17 +61,6 @@ def browser() -> Iterator[Any]:
             yield b
         finally:
             b.close()
-
-
-@pytest.fixture
-def server(tmp_path: Path) -> Iterator[Server]:
-    create_clinician(tmp_path)
-    srv = Server(tmp_path, free_port())
-    srv.start()
-    try:
-        yield srv
-    finally:
-        srv.stop()
 
 
 @dataclass

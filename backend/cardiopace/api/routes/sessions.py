@@ -84,6 +84,18 @@ def _iso(x: Any) -> str | None:
     return None if x is None else x.isoformat()
 
 
+def _alarm_out(a: m.Alarm) -> AlarmOut:
+    return AlarmOut(
+        id=a.id,
+        t=a.t,
+        priority=a.priority,
+        kind=a.kind,
+        message=a.message,
+        cleared_t=a.cleared_t,
+        acknowledged_at=_iso(a.acknowledged_at),
+    )
+
+
 def _check_device(spec: dict[str, Any]) -> None:
     from cardiopace.devices.factory import make_device
 
@@ -101,15 +113,7 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
     runner = manager.get(row.id)
     live = runner.snapshot() if runner is not None else None
     alarms = [
-        AlarmOut(
-            id=a.id,
-            t=a.t,
-            priority=a.priority,
-            kind=a.kind,
-            message=a.message,
-            cleared_t=a.cleared_t,
-            acknowledged_at=_iso(a.acknowledged_at),
-        ).model_dump()
+        _alarm_out(a).model_dump()
         for a in db.scalars(
             sa.select(m.Alarm).where(m.Alarm.session_id == row.id).order_by(m.Alarm.id)
         )
@@ -377,15 +381,7 @@ def ack_alarm(
         alarm.acknowledged_at = dt.datetime.now(dt.UTC)
     audit(db, me, "alarm.ack", "alarm", alarm_id, {"session_id": session_id})
     db.commit()
-    return AlarmOut(
-        id=alarm.id,
-        t=alarm.t,
-        priority=alarm.priority,
-        kind=alarm.kind,
-        message=alarm.message,
-        cleared_t=alarm.cleared_t,
-        acknowledged_at=_iso(alarm.acknowledged_at),
-    )
+    return _alarm_out(alarm)
 
 
 @router.post("/{session_id}/share-token")
