@@ -296,9 +296,9 @@ class AccSample(SampleMixin, Base):
     __tablename__ = "acc_samples"
     __table_args__ = (SampleMixin._sample_index(__tablename__),)
 
-    ax: Mapped[float]  # g
-    ay: Mapped[float]  # g
-    az: Mapped[float]  # g
+    ax: Mapped[float]  # m/s²
+    ay: Mapped[float]  # m/s²
+    az: Mapped[float]  # m/s²
 
 
 class RespSample(SampleMixin, Base):
