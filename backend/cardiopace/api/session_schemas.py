@@ -107,6 +107,12 @@ class SessionOut(BaseModel):
     phases: list[dict[str, Any]]
     hr_rest: float | None
     resp_rest: float | None
+    hr_ceiling_bpm: float = Field(
+        description="the ceiling in force: the session's, else 85 % HRmax"
+    )
+    device_id: int | None
+    device_kind: str
+    time_scale: float
     live: dict[str, Any] | None = None
     alarms: list[dict[str, Any]] = []
     created_at: str

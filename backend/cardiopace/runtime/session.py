@@ -14,7 +14,8 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
   transaction per batch (:class:`~cardiopace.runtime.writer.StoreWriter`); only then are
   they *acknowledged* (counted in :attr:`acknowledged` and announced on the bus);
 - the control tick, every 10 session seconds (computed ``_DATA_LATENCY_S`` = 2 s after the
-  period's end, once its last records are in): in the rest phase HR is logged and HR_rest
+  period's end, once its last records are in, plus ``_WALL_SLACK_S`` = 0.1 s of wall time
+  in session seconds on a sped-up clock): in the rest phase HR is logged and HR_rest
   and RespR_rest are measured (mean of the rest's last 2 minutes); then the controller of
   issue #3 runs in a worker thread with a wall-clock deadline (an H∞ redesign never blocks
   the event loop; a late call leaves ER_T held and raises an alarm), the safety rules turn
@@ -75,7 +76,9 @@ _REST_WINDOW_S = 120.0
 _ER_MISSING_S = 5.0
 _FAULT_ALARM_EVERY_S = 10.0
 _MAX_STEP_HZ = 0.1
+_HR_LATENCY_S = 1.5
 _DATA_LATENCY_S = 2.0
+_WALL_SLACK_S = 0.1
 _START_GRACE_S = 5.0
 
 
@@ -182,7 +185,14 @@ class SessionRunner:
         self.band = config.band or spec.band
         self.unit = spec.unit
         self.clock = SessionClock(config.time_scale, t0=config.t_start)
-        self.pipeline = SignalPipeline(config.exercise, t0=config.t_start)
+        # Records arrive in batches and the event loop may be late by a fraction of a
+        # second of wall time: on a sped-up clock that is many session seconds, so the
+        # estimators wait for late records that long, and the tick and the watchdog too.
+        self._slack_s = _WALL_SLACK_S * config.time_scale
+        self.pipeline = SignalPipeline(
+            config.exercise, t0=config.t_start, hr_latency_s=_HR_LATENCY_S + self._slack_s
+        )
+        self._data_latency_s = _DATA_LATENCY_S + self._slack_s
         self.safety = sf.safety_init(
             sf.SafetyConfig(
                 band=self.band,
@@ -195,6 +205,7 @@ class SessionRunner:
             config.t_start + _START_GRACE_S,
         )
         self.sid = config.session_id
+        self.clock_start = config.t_start
         self.state = "running"
         self.phase = ""
         self.hr_rest = config.hr_rest
@@ -207,7 +218,6 @@ class SessionRunner:
         self.faults = 0
         self.ticks = 0
         self.alarms: dict[str, dict[str, Any]] = {}
-        self._alarm_ids: dict[str, int] = {}
         self._buf = _Buffers()
         self._offset: float | None = None
         self._stop = asyncio.Event()
@@ -293,11 +303,19 @@ class SessionRunner:
             db.flush()
             return int(row.id)
 
-        self._spawn(self._store_alarm(kind, job))
+        self._spawn(self._store_alarm(kind, t, job))
 
-    async def _store_alarm(self, kind: str, job: Callable[[Session], int]) -> None:
-        with contextlib.suppress(Exception):
-            self._alarm_ids[kind] = await self.writer.submit(job)
+    async def _store_alarm(self, kind: str, t: float, job: Callable[[Session], int]) -> None:
+        try:
+            row_id = await self.writer.submit(job)
+        except Exception:
+            _log.exception("session %s: cannot store alarm %s", self.sid, kind)
+            return
+        # the acknowledge button needs the stored alarm's id
+        self.bus.publish(
+            live_topic(self.sid),
+            {"type": "alarm", "action": "stored", "kind": kind, "t": t, "id": row_id},
+        )
 
     def _clear(self, kind: str, message: str, t: float) -> None:
         if kind not in self.alarms:
@@ -307,13 +325,17 @@ class SessionRunner:
             live_topic(self.sid),
             {"type": "alarm", "action": "cleared", "kind": kind, "message": message, "t": t},
         )
-        row_id = self._alarm_ids.pop(kind, None)
-        if row_id is not None:
+        sid = self.sid
 
-            def job(db: Session) -> None:
-                db.execute(sa.update(m.Alarm).where(m.Alarm.id == row_id).values(cleared_t=t))
+        # Jobs run in submission order, so the row of the raise is there by now.
+        def job(db: Session) -> None:
+            db.execute(
+                sa.update(m.Alarm)
+                .where(m.Alarm.session_id == sid, m.Alarm.kind == kind, m.Alarm.cleared_t.is_(None))
+                .values(cleared_t=t)
+            )
 
-            self._spawn(self.writer.submit(job))
+        self._spawn(self.writer.submit(job))
 
     def _safety_events(self, events: Sequence[sf.SafetyEvent]) -> None:
         for ev in events:
@@ -542,9 +564,9 @@ class SessionRunner:
                     self._buf.hr.append({"session_id": self.sid, "t": t, "bpm": bpm})
         for t, hz in out.er:
             self._buf.er.append({"session_id": self.sid, "t": t, "er_hz": hz})
-        self.safety, ev = sf.check(self.safety, now)
+        self.safety, ev = sf.check(self.safety, max(now - self._slack_s, self.clock_start))
         self._safety_events(ev)
-        self._check_er(now)
+        self._check_er(now - self._slack_s)
         rr, self._new_rr = self._new_rr, []
         if out.hr or out.er or out.resp or rr:
             recv, self._recv_wall = self._recv_wall, None
@@ -597,7 +619,7 @@ class SessionRunner:
             t = k * TS
             # wait for the period's last records: they arrive in batches, and the 1-Hz HR
             # of a second is emitted hr_latency_s after it
-            sleep = asyncio.ensure_future(self.clock.sleep_until(t + _DATA_LATENCY_S))
+            sleep = asyncio.ensure_future(self.clock.sleep_until(t + self._data_latency_s))
             stop = asyncio.ensure_future(self._stop.wait())
             await asyncio.wait({sleep, stop}, return_when=asyncio.FIRST_COMPLETED)
             sleep.cancel()

@@ -35,7 +35,9 @@ from cardiopace.api.session_schemas import (
 )
 from cardiopace.runtime.manager import SessionError, SessionManager
 from cardiopace.runtime.protocols import ProtocolError, get_protocol
+from cardiopace.science.physiology import hr_max
 from cardiopace.science.presets import exercise_spec
+from cardiopace.science.safety import CEILING_FRACTION
 from cardiopace.store import models as m
 
 __all__ = ["router"]
@@ -131,6 +133,10 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
         phases=protocol.as_table(),
         hr_rest=row.hr_rest,
         resp_rest=row.resp_rest,
+        hr_ceiling_bpm=params.get("hr_ceiling_bpm") or CEILING_FRACTION * hr_max(row.subject.age),
+        device_id=row.device_id,
+        device_kind=str((params.get("device") or {}).get("kind", "simulated")),
+        time_scale=float(params.get("time_scale") or 1.0),
         live=live,
         alarms=alarms,
         created_at=row.created_at.isoformat(),

@@ -1,0 +1,218 @@
+// Subjects: the list, a form to create or edit one (age, sex, mass, height), and the
+// selected subject's past sessions.
+
+import {
+  CONTROLLERS,
+  EXERCISES,
+  STATE_TEXT,
+  api,
+  el,
+  flash,
+  fmt,
+  fmtDate,
+  initHeader,
+  requireClinician,
+  showError,
+} from "./api.js";
+
+const FIELDS = {
+  name: { id: "s-name", label: "Name" },
+  age: { id: "s-age", label: "Age", min: 5, max: 110, unit: "years", integer: true },
+  sex: { id: "s-sex", label: "Sex" },
+  mass_kg: { id: "s-mass", label: "Mass", min: 20, max: 300, unit: "kg" },
+  height_cm: { id: "s-height", label: "Height", min: 100, max: 250, unit: "cm" },
+};
+
+let subjects = [];
+let editing = null; // the subject being edited, or null for a new one
+let selected = null; // the subject whose sessions are shown
+
+function input(name) {
+  return document.getElementById(FIELDS[name].id);
+}
+
+/** The form's values, checked; throws an Error naming the field and its range. */
+function readForm() {
+  for (const f of Object.keys(FIELDS)) input(f).removeAttribute("aria-invalid");
+  const out = {};
+  const name = input("name").value.trim();
+  if (!name || name.length > 200) {
+    input("name").setAttribute("aria-invalid", "true");
+    throw new Error("Name must be 1 to 200 characters.");
+  }
+  out.name = name;
+  for (const key of ["age", "mass_kg", "height_cm"]) {
+    const spec = FIELDS[key];
+    const raw = input(key).value.trim();
+    const v = Number(raw);
+    const bad = !raw || !Number.isFinite(v) || v < spec.min || v > spec.max;
+    if (bad || (spec.integer && !Number.isInteger(v))) {
+      input(key).setAttribute("aria-invalid", "true");
+      input(key).focus();
+      throw new Error(
+        `${spec.label} must be ${spec.integer ? "a whole number " : ""}from ${spec.min} to ${
+          spec.max
+        } ${spec.unit}${raw ? `, got ${raw}` : ""}.`,
+      );
+    }
+    out[key] = v;
+  }
+  const sex = input("sex").value;
+  if (sex !== "male" && sex !== "female") {
+    input("sex").setAttribute("aria-invalid", "true");
+    throw new Error("Sex must be female or male.");
+  }
+  out.sex = sex;
+  return out;
+}
+
+function setForm(subject) {
+  editing = subject;
+  input("name").value = subject ? subject.name : "";
+  input("age").value = subject ? String(subject.age) : "";
+  input("sex").value = subject ? subject.sex : "";
+  input("mass_kg").value = subject ? String(subject.mass_kg) : "";
+  input("height_cm").value = subject ? String(subject.height_cm) : "";
+  for (const f of Object.keys(FIELDS)) input(f).removeAttribute("aria-invalid");
+  document.getElementById("form-title").textContent = subject
+    ? `Edit subject: ${subject.name}`
+    : "New subject";
+  document.getElementById("save-subject").textContent = subject ? "Save changes" : "Create subject";
+  document.getElementById("cancel-edit").hidden = !subject;
+  showError("form-error", null);
+}
+
+function renderList() {
+  const body = document.getElementById("subjects-body");
+  body.replaceChildren(
+    ...subjects.map((s) =>
+      el(
+        "tr",
+        { "data-subject-id": s.id, class: selected && selected.id === s.id ? "selected" : null },
+        el("th", { scope: "row" }, s.name),
+        el("td", { class: "num" }, String(s.age)),
+        el("td", {}, s.sex),
+        el("td", { class: "num" }, fmt(s.mass_kg, 1)),
+        el("td", { class: "num" }, fmt(s.height_cm, 1)),
+        el("td", { class: "num" }, fmt(s.hr_rest, 0)),
+        el(
+          "td",
+          { class: "actions" },
+          el(
+            "button",
+            {
+              type: "button",
+              class: "btn small secondary",
+              "aria-label": `Edit ${s.name}`,
+              onclick: () => {
+                setForm(s);
+                input("name").focus();
+              },
+            },
+            "Edit",
+          ),
+          " ",
+          el(
+            "button",
+            {
+              type: "button",
+              class: "btn small secondary",
+              "aria-label": `Sessions of ${s.name}`,
+              onclick: () => showHistory(s),
+            },
+            "Sessions",
+          ),
+        ),
+      ),
+    ),
+  );
+  document.getElementById("no-subjects").hidden = subjects.length > 0;
+}
+
+async function load() {
+  subjects = await api("/api/subjects");
+  renderList();
+}
+
+async function showHistory(subject) {
+  selected = subject;
+  renderList();
+  const card = document.getElementById("history-card");
+  document.getElementById("history-title").textContent = `Sessions of ${subject.name}`;
+  document.getElementById("history-new").href = `/sessions/new?subject=${subject.id}`;
+  card.hidden = false;
+  try {
+    const rows = await api(`/api/subjects/${subject.id}/sessions`);
+    document.getElementById("history-body").replaceChildren(
+      ...rows.map((r) =>
+        el(
+          "tr",
+          { "data-session-id": r.id },
+          el("td", {}, el("a", { href: `/sessions/${r.id}` }, `Session ${r.id}`)),
+          el("td", {}, (EXERCISES[r.exercise] || {}).label || r.exercise),
+          el("td", {}, r.protocol),
+          el("td", {}, CONTROLLERS[r.controller] || r.controller),
+          el("td", {}, el("span", { class: `chip state-${r.state}` }, STATE_TEXT[r.state] || r.state)),
+          el("td", {}, fmtDate(r.created_at)),
+          el("td", {}, fmtDate(r.ended_at)),
+        ),
+      ),
+    );
+    document.getElementById("no-history").hidden = rows.length > 0;
+    showError("page-error", null);
+  } catch (exc) {
+    showError("page-error", exc);
+  }
+}
+
+async function save(event) {
+  event.preventDefault();
+  let values;
+  try {
+    values = readForm();
+  } catch (exc) {
+    showError("form-error", exc);
+    return;
+  }
+  const button = document.getElementById("save-subject");
+  button.disabled = true;
+  try {
+    if (editing) {
+      // send only what changed: the audit log records the names of changed fields
+      const changes = {};
+      for (const [k, v] of Object.entries(values)) if (editing[k] !== v) changes[k] = v;
+      const updated = Object.keys(changes).length
+        ? await api(`/api/subjects/${editing.id}`, { method: "PATCH", body: changes })
+        : editing;
+      flash("form-status", `Saved ${updated.name}.`);
+      if (selected && selected.id === updated.id) selected = updated;
+    } else {
+      const created = await api("/api/subjects", { method: "POST", body: values });
+      flash("form-status", `Created ${created.name}.`);
+    }
+    setForm(null);
+    await load();
+  } catch (exc) {
+    showError("form-error", exc);
+  } finally {
+    button.disabled = false;
+  }
+}
+
+async function main() {
+  const me = await requireClinician();
+  initHeader(me);
+  document.getElementById("subject-form").addEventListener("submit", save);
+  document.getElementById("cancel-edit").addEventListener("click", () => setForm(null));
+  document.getElementById("new-subject").addEventListener("click", () => {
+    setForm(null);
+    input("name").focus();
+  });
+  try {
+    await load();
+  } catch (exc) {
+    showError("page-error", exc);
+  }
+}
+
+main().catch((exc) => showError("page-error", exc));

@@ -1,0 +1,427 @@
+"""The clinician pages in a real browser (issue #5, pages 1-5).
+
+One real server with two clinicians for the module. The first test walks a whole session
+through the pages: sign in (keyboard), create and edit a subject, create a simulated
+session (time_scale 60, rest 60 s + 900 s at 105 bpm, an ``hr-stop`` fault at 500-620 s)
+on the new-session page, start it and switch the loop on, watch the HR plot gain points,
+add a marker, see the stale banner while the server is frozen (SIGSTOP), see the ``no_hr``
+alarm of the fault and acknowledge it, read the overview's tile, stop, and find the session
+in the subject's history. The second test signs in the other clinician, whose page shows
+"not found" and whose live socket is refused, and then signs out.
+
+Chromium logs every HTTP error response as a console error ("Failed to load resource"),
+including the 401 of the sign-in page's ``GET /api/auth/me``. The tests name the errors
+they provoke on purpose (:func:`_expected_console`) and then require none other.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import secrets
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from playwright.sync_api import expect
+
+from tests.browser.conftest import EMAIL, PASSWORD, Watched, watch
+from tests.e2e.conftest import Server, create_clinician, free_port, login
+
+pytestmark = pytest.mark.slow
+
+OTHER_EMAIL = "other-clinician@example.org"
+OTHER_PASSWORD = "other-" + secrets.token_urlsafe(12)
+SUBJECT = "Subject BR-01"
+FAULT_START_S = 500.0
+FAULT_DURATION_S = 120.0
+FREEZE_S = 4.0
+
+
+@pytest.fixture(scope="module")
+def srv(browser: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """A server whose database holds two clinicians, created before it starts."""
+    data_dir: Path = tmp_path_factory.mktemp("clinician-pages")
+    create_clinician(data_dir)
+    create_clinician(data_dir, OTHER_EMAIL, OTHER_PASSWORD)
+    server = Server(data_dir, free_port())
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+def _expected_console(w: Watched, needle: str, count: int | None = 1) -> None:
+    """Take the console errors containing ``needle`` off ``w`` (``count`` of them, or at
+    least one when None), failing if they are not there."""
+    hits = [e for e in w.console_errors if needle in e]
+    if count is None:
+        assert hits, (needle, w.console_errors)
+    else:
+        assert len(hits) == count, (needle, count, w.console_errors)
+    w.console_errors[:] = [e for e in w.console_errors if needle not in e]
+
+
+def _shot(w: Watched, name: str) -> None:
+    """A screenshot of the top of the page (clicks may have scrolled it)."""
+    w.page.evaluate("() => window.scrollTo(0, 0)")
+    w.screenshot(name)
+
+
+def _hr_points(page: Any) -> int:
+    return int(page.evaluate("() => document.getElementById('hr-plot').data[0].x.length"))
+
+
+@contextlib.contextmanager
+def _frozen(server: Server) -> Iterator[None]:
+    """The server process stopped (SIGSTOP) for the block, resumed whatever happens."""
+    assert server.proc is not None
+    os.kill(server.proc.pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(server.proc.pid, signal.SIGCONT)
+
+
+def _sign_in_page(w: Watched, server: Server) -> None:
+    page = w.page
+    page.goto(server.base + "/")
+    expect(page.locator("#signin")).to_be_visible()
+    expect(page.locator("#site-nav")).to_be_hidden()
+    expect(page.locator("#email")).to_be_focused()
+    w.screenshot("clinician-signin")
+
+    # a wrong password is refused with a message, and the form stays
+    page.keyboard.type(EMAIL)
+    page.keyboard.press("Tab")
+    page.keyboard.type("not-the-password")
+    page.keyboard.press("Enter")
+    expect(page.locator("#signin-error")).to_have_text("Incorrect email or password.")
+    expect(page.locator("#overview")).to_be_hidden()
+
+    # keyboard only: the email is kept, the password retyped, Enter submits
+    page.locator("#password").fill("")
+    page.locator("#password").focus()
+    page.keyboard.type(PASSWORD)
+    page.keyboard.press("Enter")
+    expect(page.locator("#overview")).to_be_visible()
+    expect(page.locator("#who")).to_have_text(EMAIL)
+    expect(page.locator("#signin")).to_be_hidden()
+    expect(page.locator("#overview-title")).to_be_focused()
+    # the 401 of GET /api/auth/me (nobody signed in yet), then the wrong password's
+    _expected_console(w, "status of 401", count=2)
+
+
+def _create_and_edit_subject(w: Watched, server: Server, api: Any) -> int:
+    page = w.page
+    page.get_by_role("link", name="Subjects").click()
+    expect(page).to_have_url(server.base + "/subjects")
+    expect(page.locator("#form-title")).to_have_text("New subject")
+
+    page.fill("#s-name", SUBJECT)
+    page.fill("#s-age", "200")
+    page.select_option("#s-sex", "female")
+    page.fill("#s-mass", "64.5")
+    page.fill("#s-height", "166")
+    page.click("#save-subject")
+    expect(page.locator("#form-error")).to_contain_text("Age must be a whole number from 5 to 110")
+    assert api.get("/api/subjects") == []
+
+    page.fill("#s-age", "52")
+    page.click("#save-subject")
+    row = page.locator("#subjects-body tr", has_text=SUBJECT)
+    expect(row).to_have_count(1)
+    expect(row).to_contain_text("64.5")
+    (subject,) = api.get("/api/subjects")
+    assert (subject["name"], subject["age"], subject["sex"]) == (SUBJECT, 52, "female")
+    assert (subject["mass_kg"], subject["height_cm"]) == (64.5, 166.0)
+
+    page.get_by_role("button", name=f"Edit {SUBJECT}").click()
+    expect(page.locator("#form-title")).to_have_text(f"Edit subject: {SUBJECT}")
+    expect(page.locator("#s-mass")).to_have_value("64.5")
+    page.fill("#s-mass", "66")
+    page.fill("#s-height", "167.5")
+    page.click("#save-subject")
+    expect(row).to_contain_text("66.0")
+    expect(row).to_contain_text("167.5")
+    edited = api.get(f"/api/subjects/{subject['id']}")
+    assert (edited["mass_kg"], edited["height_cm"], edited["age"]) == (66.0, 167.5, 52)
+    return int(subject["id"])
+
+
+def _create_session(w: Watched, server: Server, api: Any, subject_id: int) -> int:
+    page = w.page
+    page.get_by_role("link", name="New session").first.click()
+    expect(page).to_have_url(server.base + "/sessions/new")
+    page.select_option("#subject", str(subject_id))
+    expect(page.locator("#subject-hint")).to_contain_text("52 years")
+    page.check("#exercise-rowing")
+    expect(page.locator("#band-info")).to_contain_text("0.27–0.666 Hz")
+    page.check("#exercise-cycling")
+    expect(page.locator("#band-info")).to_contain_text("0.36–1.4 Hz")
+    expect(page.locator("#band-state")).to_have_text("The whole band.")
+    expect(page.locator("#controller")).to_have_value("adaptive-hinf")
+
+    page.select_option("#preset", "constant")
+    expect(page.locator("#phases-body tr")).to_have_count(2)
+    expect(page.locator("#protocol-state")).to_contain_text("preset “constant”")
+    page.get_by_label("Phase 1 duration (s)").fill("60")
+    page.get_by_label("Phase 2 duration (s)").fill("900")
+    page.get_by_label("Phase 2 target HR (bpm)").fill("105")
+    expect(page.locator("#protocol-state")).to_contain_text("custom")
+    expect(page.locator("#phases-total")).to_contain_text("960 s")
+
+    expect(page.locator("#device-simulated")).to_be_checked()
+    page.fill("#time-scale", "60")
+    page.click("#add-fault")
+    page.select_option("[aria-label='Fault 1 kind']", "hr-stop")
+    page.get_by_label("Fault 1 start (s)").fill(str(int(FAULT_START_S)))
+    page.get_by_label("Fault 1 duration (s)").fill(str(int(FAULT_DURATION_S)))
+    _shot(w, "clinician-new-session")
+
+    page.click("#create-session")
+    page.wait_for_url(re.compile(r".*/sessions/\d+$"))
+    sid = int(page.url.rsplit("/", 1)[1])
+    s = api.get(f"/api/sessions/{sid}")
+    assert s["state"] == "created"
+    assert (s["subject_id"], s["exercise"], s["controller"]) == (
+        subject_id,
+        "cycling",
+        "adaptive-hinf",
+    )
+    assert s["protocol"] == "custom"
+    assert s["phases"] == [
+        {"name": "rest", "duration_s": 60.0, "target_bpm": None},
+        {"name": "exercise", "duration_s": 900.0, "target_bpm": 105.0},
+    ]
+    assert s["band"] == [0.36, 1.4]
+    return sid
+
+
+def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
+    api = login(srv)
+    w = watch(context, srv)
+    page = w.page
+    _sign_in_page(w, srv)
+    subject_id = _create_and_edit_subject(w, srv, api)
+    sid = _create_session(w, srv, api, subject_id)
+
+    # the live page of a created session
+    expect(page.locator("#title")).to_have_text(f"Session {sid}: {SUBJECT}")
+    expect(page.locator("#state-chip")).to_have_text("CREATED (NOT STARTED)")
+    expect(page.locator("#btn-loop-on")).to_be_disabled()
+    expect(page.locator("#conn-status")).to_have_text("live: connected")
+
+    page.click("#btn-start")
+    expect(page.locator("#state-chip")).to_have_text("RUNNING", timeout=15_000)
+    page.click("#btn-loop-on")
+    expect(page.locator("#loop-chip")).to_contain_text("LOOP ON")
+    expect(page.locator("#btn-loop-off")).to_be_enabled()
+    assert api.get(f"/api/sessions/{sid}")["loop_on"] is True
+
+    # the overview, left open in its own tab: its tile is read later
+    overview = watch(context, srv)
+    overview.page.goto(srv.base + "/")
+    # a hidden tab gets throttled timers and no animation frames: keep the live page in front
+    page.bring_to_front()
+
+    # the HR plot has points, a measured HR among them (read once now, again after the
+    # freeze; a second without HR is a null point, drawn as a gap)
+    page.wait_for_function(
+        "() => document.getElementById('hr-plot').data[0].y.some(v => v !== null)", polling=100
+    )
+    first = _hr_points(page)
+
+    # no live message for 3 s: the stale banner; it clears when data flow again. The
+    # session clock runs on meanwhile, so the session comes out of the freeze 240 s later:
+    # freezing early leaves the no_hr alarm of the freeze time to clear before the fault.
+    banner = page.locator("#stale-banner")
+    expect(banner).to_be_hidden()
+    t0 = time.monotonic()
+    with _frozen(srv):
+        expect(banner).to_be_visible(timeout=int(FREEZE_S * 1000))
+        assert time.monotonic() - t0 >= 2.5  # not before about 3 s
+        expect(banner).to_contain_text("DATA STALE")
+        time.sleep(max(0.0, FREEZE_S - (time.monotonic() - t0)))
+    expect(banner).to_be_hidden(timeout=10_000)
+
+    page.wait_for_function(
+        "n => document.getElementById('hr-plot').data[0].x.length > n + 20",
+        arg=first,
+        polling=100,
+    )
+    assert _hr_points(page) > first + 20
+    for plot in ("er-plot", "resp-plot", "params-plot"):
+        page.wait_for_function(
+            f"() => document.getElementById('{plot}').data[0].x.length > 0", polling=100
+        )
+
+    # what follows runs while the session heads for the fault window, at no cost in time
+    page.fill("#marker-note", "subject reports leg fatigue")
+    page.click("#btn-marker")
+    expect(page.locator("#marker-list")).to_contain_text("subject reports leg fatigue")
+    assert page.evaluate("() => document.getElementById('hr-plot').layout.shapes.length") == 1
+
+    # the overview's tile of this running session: HR against HR_T as a label
+    overview.page.bring_to_front()
+    tile = overview.page.locator(f"article.tile[data-session-id='{sid}']")
+    expect(tile).to_contain_text("RUNNING")
+    expect(tile).to_contain_text(SUBJECT)
+    expect(tile).to_contain_text("LOOP ON")
+    expect(tile.locator(".hr-line .chip")).to_have_text(
+        re.compile(r"IN RANGE \(±5\)|ABOVE \+\d+|BELOW −\d+|NO HR")
+    )
+    expect(tile).to_contain_text("pedals/min")
+    overview.screenshot("clinician-overview")
+    overview.check()
+    overview.page.close()
+    page.bring_to_front()
+
+    # the fault window stops the HR stream: a no_hr alarm covers it (raised at its start,
+    # or still up from the freeze when HR had not come back by then), priority as text
+    handle = page.wait_for_function(
+        """([lo, hi]) => {
+            const now = document.getElementById("f-time").textContent
+                .split(":").reduce((acc, part) => acc * 60 + Number(part), 0);
+            const li = [...document.querySelectorAll("#alarm-list li[data-kind='no_hr']")]
+                .find(li => {
+                    if (li.dataset.alarmId === "" || Number(li.dataset.t) > hi) return false;
+                    if (li.dataset.state === "active") return now >= lo + 5;
+                    return li.dataset.clearedT !== "" && Number(li.dataset.clearedT) >= lo + 5;
+                });
+            return li ? li.dataset.alarmId : null;
+        }""",
+        arg=[FAULT_START_S, FAULT_START_S + FAULT_DURATION_S],
+        polling=100,
+        timeout=20_000,
+    )
+    alarm_id = int(handle.json_value())
+    fault_item = page.locator(f"#alarm-list li[data-alarm-id='{alarm_id}']")
+    expect(fault_item).to_contain_text("MEDIUM")
+    expect(fault_item).to_contain_text("no valid HR")
+    fault_item.get_by_role("button", name="Acknowledge medium alarm no_hr").click()
+    expect(fault_item).to_contain_text("ACKNOWLEDGED")
+    _shot(w, "clinician-session")
+
+    # stop ends the session
+    page.click("#btn-stop")
+    expect(page.locator("#state-chip")).to_have_text("STOPPED", timeout=15_000)
+    stored = {a["id"]: a for a in api.get(f"/api/sessions/{sid}")["alarms"]}
+    assert stored[alarm_id]["kind"] == "no_hr"
+    assert stored[alarm_id]["acknowledged_at"] is not None
+    expect(page.locator("#cue-word")).to_have_text("STOP")
+    expect(page.locator("#btn-start")).to_be_disabled()
+    expect(page.locator("#btn-stop")).to_be_disabled()
+    assert api.get(f"/api/sessions/{sid}")["state"] == "stopped"
+    expect(page.locator("#stale-banner")).to_be_hidden()
+
+    # the HR plot shows the fault window as a gap: no HR value inside it (the estimator
+    # holds its last value a few seconds, and device time is offset from session time)
+    in_fault = page.evaluate(
+        """([lo, hi]) => {
+            const d = document.getElementById("hr-plot").data[0];
+            return d.x.filter((x, i) => x >= lo / 60 && x <= hi / 60 && d.y[i] !== null).length;
+        }""",
+        [FAULT_START_S + 15, FAULT_START_S + FAULT_DURATION_S - 15],
+    )
+    assert in_fault == 0
+
+    # the identified model's redesigns are marked; the plots show the last 10 min, or all
+    redesigns = int(page.inner_text("#redesigns"))
+    assert redesigns >= 1
+    assert (
+        page.evaluate("() => document.getElementById('params-plot').layout.shapes.length")
+        == redesigns
+    )
+    width = "() => (a => a.range[1] - a.range[0])(document.getElementById('hr-plot').layout.xaxis)"
+    assert page.evaluate(width) == pytest.approx(10.0, abs=0.3)
+    page.click("#btn-window")
+    expect(page.locator("#btn-window")).to_have_attribute("aria-pressed", "true")
+    page.wait_for_function(
+        "() => document.getElementById('hr-plot').layout.xaxis.autorange === true", polling=100
+    )
+    assert page.evaluate(width) >= 15.9  # the 16-min protocol: the ceiling line spans it
+
+    # the subject screen's link and QR code
+    page.click("#btn-share")
+    expect(page.locator("#share-link")).to_have_attribute("href", re.compile(r"/cue/cps_"))
+    expect(page.locator("#share-qr svg")).to_have_count(1)
+
+    # the subject's history lists the stopped session
+    page.goto(srv.base + "/subjects")
+    page.get_by_role("button", name=f"Sessions of {SUBJECT}").click()
+    history = page.locator(f"#history-body tr[data-session-id='{sid}']")
+    expect(history).to_contain_text("stopped")
+    expect(history).to_contain_text("Cycling")
+    _shot(w, "clinician-subjects")
+    w.check()
+
+
+def test_another_clinician_cannot_open_the_session(context: Any, srv: Server) -> None:
+    owner = login(srv)
+    subject = owner.post(
+        "/api/subjects",
+        {"name": "Owned", "age": 60, "sex": "male", "mass_kg": 80, "height_cm": 180},
+        expect=201,
+    )
+    session = owner.post(
+        "/api/sessions",
+        {
+            "subject_id": subject["id"],
+            "exercise": "walking",
+            "device": {"kind": "simulated", "subject": "S1", "time_scale": 60},
+        },
+        expect=201,
+    )
+    sid = session["id"]
+
+    r = context.request.post(
+        srv.base + "/api/auth/login", data={"email": OTHER_EMAIL, "password": OTHER_PASSWORD}
+    )
+    assert r.ok, r.text()
+    assert context.request.get(f"{srv.base}/api/sessions/{sid}").status == 404
+
+    w = watch(context, srv)
+    page = w.page
+    page.goto(f"{srv.base}/sessions/{sid}")
+    expect(page.locator("#not-found")).to_be_visible()
+    expect(page.locator("#nf-title")).to_have_text("Session not found")
+    expect(page.locator("#session-view")).to_be_hidden()
+    expect(page.locator("#nf-socket")).to_have_text("The live connection was refused.")
+    expect(page.locator("body")).not_to_contain_text("Owned")
+    w.screenshot("clinician-not-found")
+
+    # the page's own socket was refused at the handshake (HTTP 403, not 101)
+    ws_errors = [e for e in w.console_errors if "WebSocket connection" in e]
+    assert len(ws_errors) == 1, w.console_errors
+    assert f"/ws/sessions/{sid}/live" in ws_errors[0]
+    assert "403" in ws_errors[0]
+    _expected_console(w, "WebSocket connection")
+    _expected_console(w, "status of 404", count=None)
+
+    # nor does the session show on this clinician's overview
+    page.goto(srv.base + "/")
+    expect(page.locator("#overview")).to_be_visible()
+    expect(page.locator("#who")).to_have_text(OTHER_EMAIL)
+    expect(page.locator("#no-live")).to_be_visible()
+    expect(page.locator(f"[data-session-id='{sid}']")).to_have_count(0)
+
+    # signing out ends the cookie: a clinician page sends the browser to the sign-in form,
+    # which returns to that page afterwards
+    page.get_by_role("button", name="Sign out").click()
+    expect(page.locator("#signin")).to_be_visible()
+    page.goto(srv.base + "/subjects")
+    page.wait_for_url(re.compile(r".*/\?next=%2Fsubjects$"))
+    expect(page.locator("#signin")).to_be_visible()
+    page.fill("#email", OTHER_EMAIL)
+    page.fill("#password", OTHER_PASSWORD)
+    page.click("#signin-submit")
+    page.wait_for_url(srv.base + "/subjects")
+    expect(page.locator("#no-subjects")).to_be_visible()
+    _expected_console(w, "status of 401", count=None)
+    w.check()
