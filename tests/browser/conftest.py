@@ -50,7 +50,9 @@ def _require_browser() -> None:
     pytest.skip(f"no chromium at {CHROMIUM} (install Debian's chromium)")
 
 
-@pytest.fixture(scope="session")
+# Module scope, not session: Playwright's sync API keeps an asyncio loop running while it
+# is open, and later test modules call asyncio.run(), which refuses to run inside one.
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     _require_browser()
     from playwright.sync_api import sync_playwright
