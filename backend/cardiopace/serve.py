@@ -144,6 +144,8 @@ def serve(
                 else "  password    (printed when the demo clinician was created)"
             ),
             f"  session     {info['session_id']} (simulated subject S1, cycling, loop on)",
+            f"  dashboard   {base}/  (sign in, then {base}/sessions/{info['session_id']})",
+            f"  cue screen  {base}/cue/{info['share_token']}",
             f"  API docs    {base}/docs",
             f"  live        ws://{settings.host}:{settings.port}/ws/sessions/"
             f"{info['session_id']}/live?token=<access token>",

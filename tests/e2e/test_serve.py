@@ -9,14 +9,19 @@ the database, and the 10-s log has one row per tick.
 
 from __future__ import annotations
 
+import re
 import sqlite3
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cardiopace.science.presets import exercise_spec
-from tests.e2e.conftest import Reader, Server, login
+from cardiopace.serve import DEMO_EMAIL
+from tests.e2e.conftest import Reader, Server, free_port, login
 from tests.e2e.reference import bound
 
 pytestmark = pytest.mark.slow
@@ -123,3 +128,44 @@ def test_simulated_session_end_to_end(server: Server) -> None:
         assert c["beep_period_s"] == pytest.approx(1.0 / c["er_target"])
         assert "hr" not in c  # the subject never sees HR
     assert cues.of("end")
+
+
+def test_demo_prints_credentials_once_and_runs_a_live_session(tmp_path: Path) -> None:
+    """``cardiopace serve --demo`` (what ``make run`` starts): a demo clinician whose password
+    is printed once, and a live simulated session with the loop on."""
+    port = free_port()
+    log = tmp_path / "demo.log"
+    cmd = [sys.executable, "-m", "cardiopace.cli", "serve", "--demo", "--port", str(port)]
+    cmd += ["--data-dir", str(tmp_path)]
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        while "Application startup complete" not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+        text = log.read_text()
+        match = re.search(r"password\s+(\S+)\s+\(shown once", text)
+        assert match, text
+        srv = Server(tmp_path, port)
+        api = login(srv, DEMO_EMAIL, match.group(1))
+        sessions = api.get("/api/sessions")
+        assert len(sessions) == 1
+        live = sessions[0]
+        assert live["state"] == "running" and live["loop_on"] is True
+        assert "/cue/cps_" in text and f"http://127.0.0.1:{port}/" in text
+    finally:
+        proc.terminate()
+        proc.wait(20)
+    # a second start does not print the password again
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        while "Application startup complete" not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+        assert "shown once" not in log.read_text()
+    finally:
+        proc.terminate()
+        proc.wait(20)
