@@ -33,6 +33,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
 
 from cardiopace.api.deps import (
+    audit,
     check_ws_origin,
     clinician_from_token,
     device_from_token,
@@ -140,8 +141,6 @@ async def live(ws: WebSocket, session_id: int) -> None:
             row = db.get(m.ExerciseSession, session_id)
             if row is None or row.owner_id != clinician.id:
                 return clinician.id, None
-            from cardiopace.api.deps import audit
-
             audit(db, clinician, "session.live", "session", session_id)
             db.commit()
             cols = [getattr(m.ControlLogEntry, c) for c in _LOG_COLUMNS]

@@ -236,6 +236,12 @@ class SignalPipeline:
                 hist.popleft()
         return out
 
+    @property
+    def last_er_input_t(self) -> float | None:
+        """Session time of the latest accelerometer or cadence record (None if none)."""
+        times = [x for x in (self.last_acc_t, self._last_cad) if x is not None]
+        return max(times) if times else None
+
     # -- control samples ---------------------------------------------------------------
 
     @staticmethod

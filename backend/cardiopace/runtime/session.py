@@ -231,10 +231,7 @@ class SessionRunner:
         self._flush_inflight: asyncio.Future[None] | None = None
         # set once the session's last data are stored (also after a cancellation)
         self.finished = asyncio.Event()
-        self._tick_k = 0
         self._design_events = 0
-        self._device_lost = False
-        self.started_wall = time.time()
 
     # -- the device sink ---------------------------------------------------------------
 
@@ -281,7 +278,6 @@ class SessionRunner:
         _log.warning("session %s device fault (%s): %s", self.sid, fault.kind, fault.message)
         t = self.clock.now()
         if fault.fatal:
-            self._device_lost = True
             self._raise("device_lost", "high", f"device stopped: {fault.message}", t)
         elif t - self._last_fault_alarm >= _FAULT_ALARM_EVERY_S:
             self._last_fault_alarm = t
@@ -588,10 +584,7 @@ class SessionRunner:
         _, phase, _ = self.config.protocol.phase_at(now)
         if phase.target_bpm is None:
             return
-        last = max(
-            (x for x in (self.pipeline.last_acc_t, self.pipeline._last_cad) if x is not None),
-            default=None,
-        )
+        last = self.pipeline.last_er_input_t
         if last is None or now - last > _ER_MISSING_S:
             self._raise("er_missing", "medium", "no cadence data for 5 s: ER unknown", now)
         else:
