@@ -59,6 +59,12 @@ _RECORD_ER = """() => {
 
 _STATE = "() => document.getElementById('cue').dataset.state"
 
+_NUMBER_AND_CUE = """() => {
+  const el = document.getElementById("cue");
+  return {state: el.dataset.state, er: el.dataset.erTarget,
+          number: document.getElementById("target-number").textContent};
+}"""
+
 
 def _is(states: tuple[str, ...]) -> str:
     names = ", ".join(f"'{s}'" for s in states)
@@ -168,10 +174,11 @@ def test_cue_screen_follows_a_live_session(server: Server, context: Any) -> None
     assert re.fullmatch(r"\d+:\d\d left", page.locator("#phase-left").inner_text())
 
     _check_metronome(page)
-    shown = page.evaluate(_METRONOME)
-    if shown["state"] in COMMANDS:  # the screen's number is the cue shown, rounded
-        per_min = int(page.locator("#target-number").inner_text())
-        assert abs(per_min - float(shown["er"]) * 60) <= 1.0
+    # the screen's number is the cue shown, rounded: read both in one evaluate, since at
+    # time_scale 60 the cue changes 6 times per wall second
+    shown = page.evaluate(_NUMBER_AND_CUE)
+    if shown["state"] in COMMANDS:
+        assert abs(int(shown["number"]) - float(shown["er"]) * 60) <= 1.0, shown
 
     # the subject never sees HR
     text = page.locator("body").inner_text()
