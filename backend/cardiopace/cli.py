@@ -151,9 +151,37 @@ def _split_bouts(
     return ys, us
 
 
+def _cmd_identify_session(args: argparse.Namespace) -> int:
+    from cardiopace.serve import identify_session_command
+
+    if args.csv or args.input or args.output:
+        raise CliError("--session reads the service's database: leave out --csv/--input/--output")
+    try:
+        models = identify_session_command(args.session, args.data_dir)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    lines = [f"session {args.session}: {len(models)} personal model(s) stored"]
+    for pm in models:
+        fit = ", ".join(f"{k} {v}" for k, v in (pm["fit"] or {}).items())
+        lines.append(
+            f"  #{pm['id']} {pm['kind']} ({pm['exercise']}), subject {pm['subject_id']}: {fit}"
+        )
+    _emit({"models": models}, args.json, "\n".join(lines))
+    return 0
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     from cardiopace.science.arx import fit_orders
 
+    if args.session is not None:
+        return _cmd_identify_session(args)
+    missing = [
+        o
+        for o, v in (("--csv", args.csv), ("--input", args.input), ("--output", args.output))
+        if not v
+    ]
+    if missing:
+        raise CliError(f"give {', '.join(missing)} (or --session ID)")
     cols = [args.input, args.output]
     has_bout = "bout" in _header(args.csv)
     data = _read_columns(args.csv, [*cols, "bout"] if has_bout else cols)
@@ -489,10 +517,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"cardiopace {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    s = sub.add_parser("identify", help="fit ARX models of several orders to a CSV record")
-    s.add_argument("--csv", required=True, help="CSV file with a header row")
-    s.add_argument("--input", required=True, help="input column (e.g. ER in Hz)")
-    s.add_argument("--output", required=True, help="output column (e.g. ΔHR in bpm)")
+    s = sub.add_parser(
+        "identify",
+        help="fit ARX models of several orders to a CSV record, or a subject's personal "
+        "models to a recorded session (--session)",
+    )
+    s.add_argument("--session", type=int, help="a recorded session of the service's database")
+    s.add_argument("--data-dir", default=None, help="with --session: the service's data directory")
+    s.add_argument("--csv", help="CSV file with a header row")
+    s.add_argument("--input", help="input column (e.g. ER in Hz)")
+    s.add_argument("--output", help="output column (e.g. ΔHR in bpm)")
     s.add_argument("--orders", default="1-5", help="orders p of ARX(p,p,nk): 1-5 or 1,2,3")
     s.add_argument("--nk", type=int, default=1, help="input delay in samples (default 1)")
     s.add_argument("--ts", type=float, default=10.0, help="sample time in s (default 10)")
@@ -513,7 +547,13 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_cmd_design)
 
-    s = sub.add_parser("simulate", help="run a controller on a virtual subject (closed loop)")
+    s = sub.add_parser(
+        "simulate",
+        help="run a controller on a virtual subject (closed loop); with --protocol, a VO2 "
+        "protocol on a VO2 virtual subject",
+    )
+    # with --protocol, the options are parsed by cardiopace.simulate.main (see main below)
+    s.add_argument("--protocol", choices=["vo2-sbf", "vo2-control"], help="a VO2 protocol")
     s.add_argument("--subject", default="S1", choices=["S1", "S2"])
     s.add_argument("--exercise", default="cycling", choices=["walking", "cycling", "rowing"])
     s.add_argument(
@@ -597,6 +637,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from cardiopace.loadbench import main as load_main
 
         return load_main(raw[1:])
+    if raw[:1] == ["simulate"] and any(
+        a == "--protocol" or a.startswith("--protocol=") for a in raw
+    ):
+        from cardiopace.simulate import main as simulate_main
+
+        return simulate_main(raw[1:])
     parser = _parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else argv))
     if not getattr(args, "func", None):

@@ -62,6 +62,46 @@ def create_clinician_command(email: str, password: str, data_dir: str | None) ->
     return 0
 
 
+def identify_session_command(session_id: int, data_dir: str | None) -> list[dict[str, Any]]:
+    """Fit and store the personal models of a recorded session (``cardiopace identify
+    --session``), on the service's database; returns the stored models.
+
+    Raises
+    ------
+    ValueError
+        No such session, or the session cannot give a model (the message says why).
+    """
+    from cardiopace.api.deps import audit
+    from cardiopace.runtime.personal import IdentifyError, identify_session, model_out
+    from cardiopace.store import models as m
+    from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
+
+    settings = make_settings(data_dir=data_dir)
+    upgrade_to_head(settings.database_url)
+    engine = make_engine(settings.database_url)
+    try:
+        with make_sessionmaker(engine)() as db:
+            row = db.get(m.ExerciseSession, session_id)
+            if row is None:
+                raise ValueError(f"session {session_id} does not exist")
+            try:
+                models = identify_session(db, row)
+            except IdentifyError as exc:
+                raise ValueError(str(exc)) from exc
+            audit(
+                db,
+                "cli",
+                "subject.model.identify",
+                "session",
+                session_id,
+                {"models": [p.id for p in models]},
+            )
+            db.commit()
+            return [model_out(p) for p in models]
+    finally:
+        engine.dispose()
+
+
 def _demo_setup(app: FastAPI) -> dict[str, Any]:
     from cardiopace.api.accounts import create_clinician
     from cardiopace.api.security import new_share_token

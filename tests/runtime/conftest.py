@@ -53,6 +53,8 @@ def run_session(
     time_scale: float = 50.0,
     during: Callable[[Any], Any] | None = None,
     hr_ceiling_bpm: float | None = None,
+    protocol: str = "custom",
+    subject: dict[str, Any] | None = None,
 ) -> Run:
     url = f"sqlite:///{tmp_path / 'runtime.db'}"
     upgrade_to_head(url)
@@ -62,14 +64,18 @@ def run_session(
         c = m.Clinician(email="rt@example.org", password_hash="not-a-login")
         db.add(c)
         db.flush()
-        s = m.Subject(owner_id=c.id, name="rt", age=40, sex="male", mass_kg=75, height_cm=178)
+        s = m.Subject(
+            owner_id=c.id,
+            name="rt",
+            **(subject or {"age": 40, "sex": "male", "mass_kg": 75, "height_cm": 178}),
+        )
         db.add(s)
         db.flush()
         row = m.ExerciseSession(
             subject_id=s.id,
             owner_id=c.id,
             exercise=exercise,
-            protocol="custom",
+            protocol=protocol,
             controller=controller,
             params={
                 "device": device,

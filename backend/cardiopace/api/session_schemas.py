@@ -27,11 +27,20 @@ class _In(BaseModel):
 
 
 class PhaseIn(_In):
-    """One row of a protocol's phase table (the first is the rest phase, target null)."""
+    """One row of a protocol's phase table (the first is the rest phase, every target null).
+
+    An HR protocol's phases take ``target_bpm``, a VO2 protocol's (``vo2-sbf``,
+    ``vo2-control``) ``target_vo2``, a PRBS protocol's ``er_hz`` and ``bit``.
+    """
 
     name: PhaseName
     duration_s: Annotated[float, Field(strict=True, ge=10, le=7200, allow_inf_nan=False)]
-    target_bpm: Annotated[float, Field(strict=True, ge=40, le=220, allow_inf_nan=False)] | None
+    target_bpm: Annotated[float, Field(strict=True, ge=40, le=220, allow_inf_nan=False)] | None = (
+        None
+    )
+    target_vo2: Annotated[float, Field(strict=True, ge=3, le=80, allow_inf_nan=False)] | None = None
+    er_hz: Annotated[float, Field(strict=True, gt=0, le=5, allow_inf_nan=False)] | None = None
+    bit: Literal[0, 1] | None = None
 
 
 class DeviceSpec(BaseModel):
@@ -70,6 +79,12 @@ class SessionIn(_In):
         None
     )
     loop_on_at_start: bool = False
+    initial_model: Literal["auto", "personal", "thesis"] = Field(
+        "auto",
+        description="what the RLS, the first H∞ design and the VO2 estimator start from: "
+        "the subject's personal models for this exercise ('personal': required), the "
+        "thesis's mean models ('thesis'), or personal when the subject has them ('auto')",
+    )
 
     @field_validator("device")
     @classmethod
@@ -113,6 +128,11 @@ class SessionOut(BaseModel):
     device_id: int | None
     device_kind: str
     time_scale: float
+    initial_model: str = Field(
+        "thesis", description="what the session starts from: auto, personal or thesis"
+    )
+    hr_model_id: int | None = Field(None, description="the personal HR model it starts from")
+    vo2_model_id: int | None = Field(None, description="the personal VO2 model it uses")
     live: dict[str, Any] | None = None
     alarms: list[dict[str, Any]] = []
     created_at: str

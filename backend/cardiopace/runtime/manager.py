@@ -21,10 +21,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from cardiopace.devices.base import DeviceClient
 from cardiopace.runtime.bus import Bus
 from cardiopace.runtime.protocols import get_protocol
-from cardiopace.runtime.session import RunnerConfig, SessionRunner
+from cardiopace.runtime.session import RunnerConfig, SessionRunner, SubjectInfo
 from cardiopace.runtime.writer import StoreWriter
 from cardiopace.science.controllers import Controller
-from cardiopace.science.presets import MEAN_MODEL
+from cardiopace.science.identify import PersonalHrModel, PersonalVo2Model
 from cardiopace.store import models as m
 
 __all__ = ["SessionError", "SessionManager"]
@@ -140,7 +140,7 @@ class SessionManager:
     ) -> tuple[RunnerConfig, Mapping[str, Any]]:
         params = dict(row.params or {})
         device_cfg = dict(params.get("device") or {"kind": "simulated"})
-        protocol = get_protocol(row.protocol, params.get("phases"))
+        protocol = get_protocol(row.protocol, params.get("phases"), exercise=row.exercise)
         band = params.get("band")
         cfg = RunnerConfig(
             session_id=row.id,
@@ -154,7 +154,16 @@ class SessionManager:
             loop_on=bool(params.get("loop_on_at_start", False)),
             flush_s=self.flush_s,
             device_id=row.device_id,
+            subject=SubjectInfo(
+                age=float(subject.age),
+                sex=subject.sex,
+                mass_kg=float(subject.mass_kg),
+                height_cm=float(subject.height_cm),
+                vo2max=subject.vo2max,
+                vo2rest=subject.vo2rest,
+            ),
         )
+        self._personal(cfg, row, params)
         if device_cfg.get("kind") == "simulated":
             # the virtual subject lives on the session's clock
             device_cfg["time_scale"] = cfg.time_scale
@@ -166,9 +175,26 @@ class SessionManager:
             theta = resume.get("theta")
             if theta is not None and all(x is not None and math.isfinite(x) for x in theta):
                 cfg.theta0 = (float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3]))
-            else:
-                cfg.theta0 = MEAN_MODEL
+            # else: the start model (personal or the thesis mean) as at the first start
         return cfg, device_cfg
+
+    def _personal(
+        self, cfg: RunnerConfig, row: m.ExerciseSession, params: Mapping[str, Any]
+    ) -> None:
+        """Start from the personal models the session was created with (by id): the HR
+        model's ARX(2,2) for the RLS and first design, the VO2 model for the estimator."""
+        db = Session.object_session(row)
+        assert db is not None
+        hr_id, vo2_id = params.get("hr_model_id"), params.get("vo2_model_id")
+        if hr_id is not None:
+            pm = db.get(m.PersonalModel, int(hr_id))
+            if pm is not None:
+                theta = PersonalHrModel.from_dict(pm.params).theta
+                cfg.theta0 = (float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3]))
+        if vo2_id is not None:
+            pm = db.get(m.PersonalModel, int(vo2_id))
+            if pm is not None:
+                cfg.vo2_model = PersonalVo2Model.from_dict(pm.params).model
 
     async def start(self, session_id: int, *, resume: bool = False) -> SessionRunner:
         """Start (or resume an interrupted) session.

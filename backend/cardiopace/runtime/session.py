@@ -28,6 +28,20 @@ Alarms: those of the safety rules, plus the runtime's own technical alarms:
 transport stopped), ``design_rejected`` (a controller redesign failed, timed out or was
 unstable; the last good controller stays in charge), ``controller_late`` (the controller
 did not answer within its deadline), ``store_error``.
+
+VO2 (issue #6): once the rest phase has given HR_rest and RespR_rest, a streaming
+Hammerstein estimator (:class:`~cardiopace.science.vo2.Vo2Estimator`, the exercise's thesis
+preset as printed, the model the thesis ran in real time, or the subject's personal
+model) turns each tick's HR, ER_est and RespR into VO2_est, logged beside the HR log in
+every protocol (walking has no thesis preset: no VO2_est without a personal model). The
+protocol's mode chooses ER_T: the HR controller (``hr``), the PRBS bit's level (``prbs``, open loop), the self-biofeedback rule
+(``vo2-sbf``) or the model-based VO2 controller (``vo2-control``); every ER_T goes through
+the same safety supervisor (band, rate limit, HR ceiling, stale data). The logged VO2_est
+is floored at VO2rest: the printed rowing preset reads Δ%VO2 = -0.134 at rest inputs
+(outside its exercise-only identification data), which would give a VO2 below rest, or
+below zero, in the first ticks of exercise. Zeroing the preset's rest output instead
+would shift every exercising value up by 0.134 VO2max and put the thesis's 10 ml/min/kg
+low target out of the band's reach, which the thesis's own rowing sessions contradict.
 """
 
 from __future__ import annotations
@@ -58,17 +72,28 @@ from cardiopace.devices.samples import (
 from cardiopace.runtime.bus import Bus, cues_topic, live_topic
 from cardiopace.runtime.clock import SessionClock
 from cardiopace.runtime.pipeline import SignalPipeline
-from cardiopace.runtime.protocols import Protocol
+from cardiopace.runtime.protocols import Phase, Protocol
 from cardiopace.runtime.writer import StoreWriter
 from cardiopace.science import safety as sf
 from cardiopace.science.controllers import ControlContext, Controller
 from cardiopace.science.cues import Cue
+from cardiopace.science.hammerstein import HammersteinModel
 from cardiopace.science.hinf import start_worker
 from cardiopace.science.presets import MEAN_MODEL, TS, exercise_spec
+from cardiopace.science.vo2 import (
+    SbfController,
+    Vo2Baseline,
+    Vo2ControlContext,
+    Vo2Estimator,
+    Vo2ModelController,
+    vo2_baseline,
+    vo2_inputs,
+)
+from cardiopace.science.vo2_presets import vo2_preset
 from cardiopace.store import models as m
 from cardiopace.store.db import insert_samples
 
-__all__ = ["RunnerConfig", "SessionRunner"]
+__all__ = ["RunnerConfig", "SessionRunner", "SubjectInfo"]
 
 _log = logging.getLogger(__name__)
 
@@ -80,6 +105,28 @@ _HR_LATENCY_S = 1.5
 _DATA_LATENCY_S = 2.0
 _WALL_SLACK_S = 0.1
 _START_GRACE_S = 5.0
+
+
+@dataclass(frozen=True, slots=True)
+class SubjectInfo:
+    """What the VO2 estimator needs to know about the subject.
+
+    Attributes
+    ----------
+    age : float, years
+    sex : str
+    mass_kg : float, kg
+    height_cm : float, cm
+    vo2max, vo2rest : float or None, ml/min/kg
+        Measured values; they replace the formulas when given.
+    """
+
+    age: float
+    sex: str
+    mass_kg: float
+    height_cm: float
+    vo2max: float | None = None
+    vo2rest: float | None = None
 
 
 @dataclass(slots=True)
@@ -113,6 +160,10 @@ class RunnerConfig:
         Longest wait for one controller update (an H∞ redesign has its own 2-s deadline).
     device_id : int or None
         The registered device the session reads (None for an ad-hoc simulator).
+    subject : SubjectInfo or None
+        For the VO2 estimator (None: no VO2_est).
+    vo2_model : HammersteinModel or None
+        The subject's personal VO2 model; None for the exercise's thesis preset.
     """
 
     session_id: int
@@ -131,6 +182,8 @@ class RunnerConfig:
     flush_s: float = 0.5
     controller_deadline_s: float = 5.0
     device_id: int | None = None
+    subject: SubjectInfo | None = None
+    vo2_model: HammersteinModel | None = None
 
 
 @dataclass(slots=True)
@@ -232,6 +285,11 @@ class SessionRunner:
         # set once the session's last data are stored (also after a cancellation)
         self.finished = asyncio.Event()
         self._design_events = 0
+        self.vo2_baseline: Vo2Baseline | None = None
+        self._vo2: Vo2Estimator | None = None
+        self._vo2_controller: SbfController | Vo2ModelController | None = None
+        self._vo2_last: float | None = None
+        self._control_started = False
 
     # -- the device sink ---------------------------------------------------------------
 
@@ -582,7 +640,7 @@ class SessionRunner:
 
     def _check_er(self, now: float) -> None:
         _, phase, _ = self.config.protocol.phase_at(now)
-        if phase.target_bpm is None:
+        if phase.is_rest:
             return
         last = self.pipeline.last_er_input_t
         if last is None or now - last > _ER_MISSING_S:
@@ -628,30 +686,34 @@ class SessionRunner:
             if done:
                 await self._final_tick(k, t, phase.name)
                 return "finished"
-            if phase.target_bpm is None:
+            if phase.is_rest:
                 await self._rest_tick(k, t, phase.name, left)
             else:
-                if self.controller is None:
+                if not self._control_started:
                     await self._start_control(t)
-                await self._control_tick(k, t, phase.name, left, t - proto.rest_s)
+                await self._control_tick(k, t, phase, left, t - proto.rest_s)
             k += 1
 
     def _period_target(self, t_prof: float) -> float | None:
         """HR_T of the period (t - 10, t] that a tick logs (None in the rest phase)."""
-        if t_prof - TS < -1e-9:
+        if t_prof - TS < -1e-9 or self.config.protocol.mode != "hr":
             return None
         return self.config.protocol.profile.target(t_prof - TS)
 
     async def _final_tick(self, k: int, t: float, phase: str) -> None:
         t_prof = t - self.config.protocol.rest_s
+        hr, er, resp = self.pipeline.hr_mean(t), self.pipeline.er_mean(t), self.pipeline.resp_last()
         row = self._log_row(
             k,
             t,
             phase,
-            hr=self.pipeline.hr_mean(t),
-            resp=self.pipeline.resp_last(),
+            hr=hr,
+            resp=resp,
             target=self._period_target(t_prof),
-            er=self.pipeline.er_mean(t),
+            er=er,
+            vo2=self._vo2_update(hr, er, resp),
+            vo2_target=self._period_vo2_target(t_prof),
+            prbs_bit=self._prbs_bit_logged(t_prof) if self.config.protocol.mode == "prbs" else None,
         )
         await self._store_tick(row)
 
@@ -693,6 +755,35 @@ class SessionRunner:
                     t,
                 )
             self._spawn(self._store_session())
+        self._control_started = True
+        self._start_vo2(t)
+        mode = self.config.protocol.mode
+        if mode in ("vo2-sbf", "vo2-control"):
+            if self._vo2 is None or self.vo2_baseline is None:
+                self._raise(
+                    "vo2_unavailable",
+                    "high",
+                    "no VO2 estimate for this exercise or subject: the VO2 protocol holds "
+                    "ER_T at the band's midpoint",
+                    t,
+                )
+                return
+            vctx = Vo2ControlContext(
+                band=self.band,
+                ts=TS,
+                target=self._vo2_target_fn,
+                max_step_hz=_MAX_STEP_HZ,
+                model=self._vo2.model,
+                baseline=self.vo2_baseline,
+            )
+            vctl: SbfController | Vo2ModelController = (
+                SbfController() if mode == "vo2-sbf" else Vo2ModelController()
+            )
+            vctl.reset(vctx)
+            self._vo2_controller = vctl
+            return
+        if mode == "prbs":
+            return  # open loop: ER_T is the bit's level
         ctx = ControlContext(
             band=self.band,
             hr_rest=self.hr_rest or 70.0,
@@ -704,6 +795,59 @@ class SessionRunner:
         controller = self._controller_factory(self.config.controller)
         await asyncio.to_thread(controller.reset, ctx)
         self.controller = controller
+
+    def _vo2_target_fn(self, t_prof: float) -> float:
+        v = self.config.protocol.vo2_target(t_prof)
+        return float(v) if v is not None else math.nan
+
+    def _start_vo2(self, t: float) -> None:
+        """Build the VO2 estimator once HR_rest is known (no subject, no model: none)."""
+        info = self.config.subject
+        if info is None or self.hr_rest is None:
+            return
+        model = self.config.vo2_model
+        if model is None:
+            try:
+                model = vo2_preset(self.config.exercise)
+            except Exception:
+                return  # walking: the thesis has no VO2 model
+        try:
+            self.vo2_baseline = vo2_baseline(
+                age=info.age,
+                sex=info.sex,
+                mass_kg=info.mass_kg,
+                height_cm=info.height_cm,
+                hr_rest=self.hr_rest,
+                resp_rest=self.resp_rest if self.resp_rest is not None else 12.0,
+                vo2max_measured=info.vo2max,
+                vo2rest_measured=info.vo2rest,
+            )
+            self._vo2 = Vo2Estimator(model, self.vo2_baseline)
+        except Exception as exc:
+            _log.warning("session %s: no VO2 estimator: %s", self.sid, exc)
+            self._raise("vo2_unavailable", "low", f"no VO2 estimate: {exc}", t)
+
+    def _vo2_update(self, hr: float, er: float, resp: float) -> float | None:
+        if self._vo2 is None:
+            return None
+        try:
+            v = self._vo2.update(
+                hr=hr if math.isfinite(hr) else None,
+                er_hz=er if math.isfinite(er) else None,
+                resp=resp if math.isfinite(resp) else None,
+            )
+        except Exception:
+            _log.exception("session %s: the VO2 estimator failed", self.sid)
+            return None
+        if self.vo2_baseline is not None and math.isfinite(v):
+            v = max(v, self.vo2_baseline.vo2_rest)  # see the module docstring
+        self._vo2_last = _f(v)
+        return self._vo2_last
+
+    def _period_vo2_target(self, t_prof: float) -> float | None:
+        if t_prof - TS < -1e-9:
+            return None
+        return self.config.protocol.vo2_target(t_prof - TS)
 
     async def _controller_update(self, hr: float, er: float, t_prof: float) -> float | None:
         ctrl = self.controller
@@ -734,21 +878,69 @@ class SessionRunner:
         self._clear("controller_late", "controller answering again", self.clock.now())
         return float(u)
 
-    async def _control_tick(self, k: int, t: float, phase: str, left: float, t_prof: float) -> None:
+    async def _control_tick(
+        self, k: int, t: float, phase: Phase, left: float, t_prof: float
+    ) -> None:
         hr = self.pipeline.hr_mean(t)
         er = self.pipeline.er_mean(t)
         resp = self.pipeline.resp_last()
+        vo2 = self._vo2_update(hr, er, resp)
+        mode = self.config.protocol.mode
         hr_usable = sf.hr_is_usable(self.safety, t) and math.isfinite(hr)
-        u = await self._controller_update(hr if hr_usable else math.nan, er, t_prof)
+        u: float | None
+        if mode == "prbs":
+            u = phase.er_hz
+        elif mode in ("vo2-sbf", "vo2-control"):
+            u = self._vo2_control(vo2, er, t_prof, hr, resp)
+        else:
+            u = await self._controller_update(hr if hr_usable else math.nan, er, t_prof)
         self.safety, cue = sf.supervise(
             self.safety, t, u, er_est=er if math.isfinite(er) else None, hr_ok=True
         )
         self._safety_events(cue.events)
         self._check_designs(t)
-        self._send_cue(cue, t, phase=phase, left=left)
-        target = self._period_target(t_prof)
-        row = self._log_row(k, t, phase, hr=hr, resp=resp, target=target, er=er, cue=cue)
+        bit = phase.bit if mode == "prbs" else None
+        self._send_cue(cue, t, phase=phase.name, left=left, prbs_bit=bit)
+        target = self._period_target(t_prof) if mode == "hr" else None
+        row = self._log_row(
+            k,
+            t,
+            phase.name,
+            hr=hr,
+            resp=resp,
+            target=target,
+            er=er,
+            cue=cue,
+            vo2=vo2,
+            vo2_target=self._period_vo2_target(t_prof),
+            prbs_bit=self._prbs_bit_logged(t_prof) if mode == "prbs" else None,
+        )
         await self._store_tick(row)
+
+    def _prbs_bit_logged(self, t_prof: float) -> int | None:
+        """The bit of the period (t - 10, t] a tick logs."""
+        if t_prof - TS < -1e-9:
+            return None
+        proto = self.config.protocol
+        _, phase, _ = proto.phase_at(proto.rest_s + t_prof - TS)
+        return phase.bit
+
+    def _vo2_control(
+        self, vo2: float | None, er: float, t_prof: float, hr: float, resp: float
+    ) -> float | None:
+        ctl = self._vo2_controller
+        if ctl is None:
+            lo, hi = self.band
+            return 0.5 * (lo + hi)
+        if vo2 is None or self.vo2_baseline is None:
+            return None  # the supervisor holds the last ER_T
+        try:
+            inputs = vo2_inputs(self.vo2_baseline, hr=hr, er_hz=er, resp=resp)
+            return float(ctl.update(vo2, er, t_prof, inputs=inputs))
+        except Exception as exc:
+            _log.exception("session %s VO2 controller failed", self.sid)
+            self._raise("controller_error", "medium", f"VO2 controller failed: {exc}", t_prof)
+            return None
 
     def _check_designs(self, t: float) -> None:
         events = getattr(self.controller, "events", None)
@@ -767,7 +959,13 @@ class SessionRunner:
                 )
 
     def _send_cue(
-        self, cue: sf.SupervisedCue, t: float, *, phase: str | None = None, left: float = 0.0
+        self,
+        cue: sf.SupervisedCue,
+        t: float,
+        *,
+        phase: str | None = None,
+        left: float = 0.0,
+        prbs_bit: int | None = None,
     ) -> None:
         self.cue = cue
         deliver = cue.deliver_to_subject or cue.cue is Cue.STOP
@@ -789,6 +987,8 @@ class SessionRunner:
             "expires_in_s": ttl_wall,
             "issued_at_unix": time.time(),
         }
+        if prbs_bit is not None:
+            msg["prbs_bit"] = prbs_bit if deliver else None
         self.bus.publish(cues_topic(self.sid), msg)
 
     def _log_row(
@@ -802,6 +1002,9 @@ class SessionRunner:
         target: float | None = None,
         er: float = math.nan,
         cue: sf.SupervisedCue | None = None,
+        vo2: float | None = None,
+        vo2_target: float | None = None,
+        prbs_bit: int | None = None,
     ) -> dict[str, Any]:
         row: dict[str, Any] = {
             "session_id": self.sid,
@@ -817,6 +1020,9 @@ class SessionRunner:
             "cue": cue.cue.value if cue else None,
             "delivered": (cue.deliver_to_subject or cue.cue is Cue.STOP) if cue else None,
             "reason": cue.reason.value if cue else None,
+            "vo2_est": _f(vo2),
+            "vo2_target": vo2_target,
+            "prbs_bit": prbs_bit,
         }
         ctrl = self.controller
         theta = getattr(ctrl, "theta", None) if ctrl is not None else None

@@ -46,11 +46,13 @@ __all__ = [
     "ExerciseSession",
     "HrSample",
     "Marker",
+    "PersonalModel",
     "RespSample",
     "RrSample",
     "SampleMixin",
     "Subject",
     "UTCDateTime",
+    "Vo2Measurement",
     "utcnow",
 ]
 
@@ -368,6 +370,8 @@ class ControlLogEntry(Base):
     gamma: Mapped[float | None]
     cue: Mapped[str | None] = mapped_column(sa.String(16))
     vo2_est: Mapped[float | None]  # ml/min/kg
+    vo2_target: Mapped[float | None]  # ml/min/kg, in a VO2 protocol
+    prbs_bit: Mapped[int | None]  # 0 or 1, in a PRBS identification protocol
     phase: Mapped[str | None] = mapped_column(sa.String(32))
     resp_rate: Mapped[float | None]  # breaths/min
     delivered: Mapped[bool | None]  # cue shown to the subject (loop on), not advisory only
@@ -433,3 +437,49 @@ class AuditLogEntry(Base):
     object_id: Mapped[str | None] = mapped_column(sa.String(64))
     at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
     detail: Mapped[dict[str, Any] | None]
+
+
+class Vo2Measurement(Base):
+    """One breath of a gas analyser's breath-by-breath VO2, attached to a session.
+
+    ``t`` is on the session's clock (the import's time offset applied); the 10-s averages
+    the reports show are computed from these rows, so nothing of the file is lost.
+    """
+
+    __tablename__ = "vo2_measurements"
+    __table_args__ = (sa.CheckConstraint("vo2 >= 0", name="vo2_nonnegative"),)
+
+    id: Mapped[int] = mapped_column(_BigId, primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("sessions.id", ondelete="CASCADE"), index=True
+    )
+    t: Mapped[float]  # s since the session start
+    vo2: Mapped[float]  # ml/min/kg
+
+
+class PersonalModel(Base):
+    """A model identified from a subject's recorded session (``cardiopace identify``).
+
+    ``kind`` is ``hr-arx`` (the ARX HR model: the next session's RLS and first H∞ design may
+    start from it) or ``vo2-hammerstein`` (the VO2 estimator's model). ``params`` holds the
+    model as the science core serialises it, ``fit`` its fit figures.
+    """
+
+    __tablename__ = "personal_models"
+    __table_args__ = (
+        sa.CheckConstraint(_in("kind", ("hr-arx", "vo2-hammerstein")), name="kind"),
+        sa.CheckConstraint(_in("exercise", EXERCISES), name="exercise"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    subject_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("subjects.id", ondelete="CASCADE"), index=True
+    )
+    source_session_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("sessions.id", ondelete="SET NULL")
+    )
+    kind: Mapped[str] = mapped_column(sa.String(32))
+    exercise: Mapped[str] = mapped_column(sa.String(16))
+    params: Mapped[dict[str, Any]]
+    fit: Mapped[dict[str, Any]]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

@@ -8,10 +8,10 @@ Every read and every action is written to the audit log.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Annotated, Any
 
 import sqlalchemy as sa
-from fastapi import APIRouter, HTTPException, Request, status
+from fastapi import APIRouter, HTTPException, Query, Request, status
 
 from cardiopace.api.deps import (
     CurrentClinician,
@@ -34,6 +34,12 @@ from cardiopace.api.session_schemas import (
     SessionOut,
 )
 from cardiopace.runtime.manager import SessionError, SessionManager
+from cardiopace.runtime.measurements import (
+    GasImportError,
+    attach_gas_analyser,
+    measured_vo2_grid,
+    vo2_comparison,
+)
 from cardiopace.runtime.protocols import ProtocolError, get_protocol
 from cardiopace.science.physiology import hr_max
 from cardiopace.science.presets import exercise_spec
@@ -69,6 +75,8 @@ _LOG_COLUMNS = (
     "controller_den",
     "gamma",
     "vo2_est",
+    "vo2_target",
+    "prbs_bit",
 )
 
 
@@ -107,10 +115,43 @@ def _check_device(spec: dict[str, Any]) -> None:
         raise HTTPException(status_code=422, detail=f"device: {exc}") from exc
 
 
+_MODE_CONTROLLERS = {"prbs": "prbs-open-loop", "vo2-sbf": "vo2-sbf", "vo2-control": "vo2-model"}
+
+
+def _start_models(
+    db: DbSession, subject_id: int, exercise: str, body: SessionIn
+) -> tuple[int | None, int | None]:
+    """The ids of the personal models (HR, VO2) the session starts from, by
+    ``initial_model``; 422 when ``personal`` is asked and the subject has none."""
+    if body.initial_model == "thesis":
+        return None, None
+    ids: list[int | None] = []
+    for kind in ("hr-arx", "vo2-hammerstein"):
+        ids.append(
+            db.scalar(
+                sa.select(m.PersonalModel.id)
+                .where(
+                    m.PersonalModel.subject_id == subject_id,
+                    m.PersonalModel.exercise == exercise,
+                    m.PersonalModel.kind == kind,
+                )
+                .order_by(m.PersonalModel.id.desc())
+                .limit(1)
+            )
+        )
+    if body.initial_model == "personal" and ids[0] is None:
+        raise HTTPException(
+            422,
+            f"initial_model is personal but subject {subject_id} has no personal HR model for "
+            f"{exercise}: identify one from a recorded session first",
+        )
+    return ids[0], ids[1]
+
+
 def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) -> SessionOut:
     """The response body of one session (live values when it runs)."""
     params = row.params or {}
-    protocol = get_protocol(row.protocol, params.get("phases"))
+    protocol = get_protocol(row.protocol, params.get("phases"), exercise=row.exercise)
     band = params.get("band") or exercise_spec(row.exercise).band
     runner = manager.get(row.id)
     live = runner.snapshot() if runner is not None else None
@@ -137,6 +178,9 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
         device_id=row.device_id,
         device_kind=str((params.get("device") or {}).get("kind", "simulated")),
         time_scale=float(params.get("time_scale") or 1.0),
+        initial_model=str(params.get("initial_model") or "thesis"),
+        hr_model_id=params.get("hr_model_id"),
+        vo2_model_id=params.get("vo2_model_id"),
         live=live,
         alarms=alarms,
         created_at=row.created_at.isoformat(),
@@ -162,9 +206,12 @@ def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> Sess
         band = [b_lo, b_hi]
     phases = [p.model_dump() for p in body.phases] if body.phases else None
     try:
-        get_protocol(body.protocol, phases)
+        protocol = get_protocol(body.protocol, phases, exercise=body.exercise)
     except ProtocolError as exc:
         raise HTTPException(422, str(exc)) from exc
+    # the phases' mode chooses who sets ER_T: the HR controller only in an HR protocol
+    controller = _MODE_CONTROLLERS.get(protocol.mode, body.controller)
+    hr_model_id, vo2_model_id = _start_models(db, body.subject_id, body.exercise, body)
     device_id = None
     if body.device_id is not None:
         dev = owned_device(db, me, body.device_id)
@@ -201,10 +248,13 @@ def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> Sess
         device_id=device_id,
         exercise=body.exercise,
         protocol=body.protocol,
-        controller=body.controller,
+        controller=controller,
         params={
             "device": device,
             "phases": phases,
+            "initial_model": body.initial_model,
+            "hr_model_id": hr_model_id,
+            "vo2_model_id": vo2_model_id,
             "band": band,
             "hr_ceiling_bpm": body.hr_ceiling_bpm,
             "time_scale": float(time_scale),
@@ -409,3 +459,52 @@ def new_share_link(
     buf = io.BytesIO()
     segno.make(url, error="m").save(buf, kind="svg", scale=6, border=2, xmldecl=False)
     return {"share_token": token, "cue_url": url, "qr_svg": buf.getvalue().decode()}
+
+
+@router.post("/{session_id}/vo2-measurements")
+async def import_vo2(
+    session_id: IdPath,
+    request: Request,
+    db: DbSession,
+    me: CurrentClinician,
+    t_offset_s: Annotated[float, Query(ge=-86400, le=86400, allow_inf_nan=False)] = 0.0,
+) -> dict[str, Any]:
+    """Attach a gas analyser's breath-by-breath VO2 export (the request body: a COSMED
+    K4b2/K5 style CSV, or ``t_s,vo2_ml_min_kg``) to the session; ``t_offset_s`` is the
+    analyser's time at the session's start. Replaces an earlier import; answers the
+    comparison of the 10-s averages with the logged VO2_est. A malformed file is a 422
+    naming the line."""
+    row = owned_session(db, me, session_id)
+    raw = await request.body()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise HTTPException(422, f"the file is not UTF-8 text ({exc})") from exc
+    try:
+        summary = attach_gas_analyser(db, row, text, t_offset_s=t_offset_s)
+    except GasImportError as exc:
+        db.rollback()
+        raise HTTPException(422, str(exc)) from exc
+    audit(
+        db,
+        me,
+        "session.vo2.import",
+        "session",
+        session_id,
+        {"breaths": summary["breaths"], "t_offset_s": t_offset_s},
+    )
+    db.commit()
+    return summary
+
+
+@router.get("/{session_id}/vo2-measurements")
+def get_vo2(session_id: IdPath, db: DbSession, me: CurrentClinician) -> dict[str, Any]:
+    """The attached VO2 averaged on the session's 10-s ticks (``t``, ``vo2`` with null
+    where no breath) and its comparison with VO2_est."""
+    owned_session(db, me, session_id)
+    t, vo2 = measured_vo2_grid(db, session_id)
+    return {
+        "t": [float(x) for x in t],
+        "vo2": [float(x) if math.isfinite(x) else None for x in vo2],
+        "comparison": vo2_comparison(db, session_id),
+    }

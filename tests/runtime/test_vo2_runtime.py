@@ -1,0 +1,148 @@
+"""The VO2 and PRBS protocols in the session runtime: a real SQLite file, the real
+simulator, the real runner (in-process, time_scale 50).
+
+Independent references: the protocol's phase table (targets, PRBS bits and levels), the
+exercise's band, the thesis's SBF rule (``cues.sbf_cue`` re-derived here from the ±5 %
+thresholds) and, for VO2_est, the Hammerstein preset run offline on the logged inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cardiopace.science.physiology import hr_max, vo2_max, vo2_rest
+from cardiopace.science.presets import exercise_spec
+from cardiopace.science.vo2_presets import vo2_preset
+from tests.runtime.conftest import run_session
+
+pytestmark = pytest.mark.slow
+
+SIM = {"kind": "simulated", "subject": "S1", "exercise": "cycling"}
+SUBJECT = {"age": 40, "sex": "male", "mass_kg": 75.0, "height_cm": 178.0}
+VO2_PHASES = [
+    {"name": "rest", "duration_s": 120.0},
+    {"name": "high", "duration_s": 400.0, "target_vo2": 20.0},
+    {"name": "low", "duration_s": 400.0, "target_vo2": 10.0},
+]
+
+
+def _exercising(log: list[dict[str, object]]) -> list[dict[str, object]]:
+    return [r for r in log if r["phase"] != "rest" and r["cue"] is not None]
+
+
+@pytest.mark.parametrize("protocol", ["vo2-sbf", "vo2-control"])
+def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol: str) -> None:
+    run = run_session(
+        tmp_path, SIM, phases=VO2_PHASES, protocol=protocol, subject=SUBJECT, time_scale=50
+    )
+    assert run.final == "finished"
+    lo, hi = exercise_spec("cycling").band
+    rows = _exercising(run.log)
+    assert len(rows) >= 75
+    # the rest logs no VO2 (HR_rest is not known yet); every tick after it does
+    assert all(r["vo2_est"] is None for r in run.log if r["phase"] == "rest")
+    assert all(r["vo2_est"] is not None and math.isfinite(r["vo2_est"]) for r in rows)
+    for r in rows:
+        assert lo - 1e-9 <= r["er_target"] <= hi + 1e-9
+        # the tick at t logs the period (t - 10, t]: its target is that period's phase
+        t_prof = r["t"] - 120.0
+        # (the first control tick logs the rest's last period: no target)
+        expected = None if t_prof - 10 < 0 else 20.0 if t_prof - 10 < 400 else 10.0
+        assert r["vo2_target"] == expected, r
+        assert r["hr_target"] is None
+    # VO2_est is the Hammerstein preset on the logged inputs (offline replay)
+    hr_rest = run.snapshot["hr_rest"]
+    resp_rest = run.snapshot["resp_rest"]
+    assert hr_rest is not None and resp_rest is not None
+    hmax = hr_max(40)
+    v_rest = vo2_rest("male", 40, 75.0, 178.0)
+    v_max = vo2_max(40, hr_rest)
+    ctl = [r for r in run.log if r["phase"] != "rest"]
+    u = np.array(
+        [[r["er_est"], r["resp_rate"] - resp_rest, (r["hr"] - hr_rest) / hmax] for r in ctl],
+        dtype=float,
+    )
+    assert np.isfinite(u).all()
+    d_pct = vo2_preset("cycling").simulate(u, initial=np.zeros(3))
+    # floored at VO2rest (runtime/session.py docstring)
+    expected = np.maximum(v_rest + v_max * d_pct, v_rest)
+    np.testing.assert_allclose([r["vo2_est"] for r in ctl], expected, rtol=1e-6, atol=1e-6)
+    if protocol == "vo2-sbf":
+        # the thesis's rule: speed up below 95 % of the target, slow down above 105 %;
+        # the cue of tick t follows the VO2_est of that tick. The rate limit (0.1 Hz per
+        # tick) may soften a command to MAINTAIN, never turn it into its opposite.
+        opposite = 0
+        for r in rows:
+            if r["reason"] != "control":
+                continue
+            v, target = r["vo2_est"], 20.0 if r["t"] - 120.0 < 400 else 10.0
+            rule = (
+                "speed_up"
+                if v < 0.95 * target
+                else "slow_down"
+                if v > 1.05 * target
+                else "maintain"
+            )
+            pair = {rule, r["cue"]}
+            opposite += pair == {"speed_up", "slow_down"}
+        assert opposite == 0
+
+
+def test_walking_has_no_vo2_preset_so_no_vo2_estimate(tmp_path: Path) -> None:
+    phases = [
+        {"name": "rest", "duration_s": 60.0, "target_bpm": None},
+        {"name": "exercise", "duration_s": 120.0, "target_bpm": 100.0},
+    ]
+    sim = {**SIM, "exercise": "walking"}
+    run = run_session(tmp_path, sim, exercise="walking", phases=phases, subject=SUBJECT)
+    assert run.final == "finished"
+    assert all(r["vo2_est"] is None for r in run.log)
+
+
+def test_hr_protocol_logs_vo2_beside_hr(tmp_path: Path) -> None:
+    phases = [
+        {"name": "rest", "duration_s": 60.0, "target_bpm": None},
+        {"name": "exercise", "duration_s": 200.0, "target_bpm": 105.0},
+    ]
+    run = run_session(tmp_path, SIM, phases=phases, subject=SUBJECT)
+    rows = _exercising(run.log)
+    assert rows and all(r["vo2_est"] is not None for r in rows)
+    assert all(r["vo2_target"] is None and r["hr_target"] == 105.0 for r in rows[1:])
+
+
+def test_prbs_cues_the_bits_levels_open_loop(tmp_path: Path) -> None:
+    bits = [1, 0, 0, 1, 1, 0]
+    low, high = 48 / 60, 60 / 60
+    phases = [{"name": "rest", "duration_s": 60.0}] + [
+        {"name": f"bit {i + 1}", "duration_s": 40.0, "er_hz": high if b else low, "bit": b}
+        for i, b in enumerate(bits)
+    ]
+    run = run_session(tmp_path, SIM, phases=phases, protocol="prbs", subject=SUBJECT)
+    assert run.final == "finished"
+    rows = _exercising(run.log)
+    assert len(rows) == 6 * 4
+    for r in rows:
+        k = int((r["t"] - 60.0 - 10.0) // 40)  # the bit of the period (t - 10, t]
+        assert r["prbs_bit"] == (bits[k] if k >= 0 else None), r
+    # the cue of tick t is for the next period: ER_T moves to the next bit's level at
+    # most 0.1 Hz per tick (the supervisor's rate limit), then holds it exactly
+    for r in rows:
+        k_next = int((r["t"] - 60.0) // 40)
+        if k_next >= len(bits):
+            continue
+        level = high if bits[k_next] else low
+        held = abs(r["er_target"] - level) < 1e-9
+        one_step = abs(r["er_target"] - level) <= 0.2 + 1e-9
+        assert held or one_step
+    settled = [r for r in rows if (r["t"] - 60.0) % 40 >= 20 and r["t"] - 60 < 240]
+    assert settled and all(
+        abs(r["er_target"] - (high if bits[int((r["t"] - 60) // 40)] else low)) < 1e-9
+        for r in settled
+    )
+    cue_bits = [c.get("prbs_bit") for c in run.cues if c.get("cue") not in ("rest", None)]
+    assert {0, 1} <= set(cue_bits)
+    assert all(r["vo2_target"] is None and r["hr_target"] is None for r in rows)
