@@ -31,17 +31,18 @@ did not answer within its deadline), ``store_error``.
 
 VO2 (issue #6): once the rest phase has given HR_rest and RespR_rest, a streaming
 Hammerstein estimator (:class:`~cardiopace.science.vo2.Vo2Estimator`, the exercise's thesis
-preset as printed, the model the thesis ran in real time, or the subject's personal
-model) turns each tick's HR, ER_est and RespR into VO2_est, logged beside the HR log in
-every protocol (walking has no thesis preset: no VO2_est without a personal model). The
-protocol's mode chooses ER_T: the HR controller (``hr``), the PRBS bit's level (``prbs``, open loop), the self-biofeedback rule
-(``vo2-sbf``) or the model-based VO2 controller (``vo2-control``); every ER_T goes through
-the same safety supervisor (band, rate limit, HR ceiling, stale data). The logged VO2_est
-is floored at VO2rest: the printed rowing preset reads Δ%VO2 = -0.134 at rest inputs
-(outside its exercise-only identification data), which would give a VO2 below rest, or
-below zero, in the first ticks of exercise. Zeroing the preset's rest output instead
-would shift every exercising value up by 0.134 VO2max and put the thesis's 10 ml/min/kg
-low target out of the band's reach, which the thesis's own rowing sessions contradict.
+preset as printed, the model the thesis ran in real time, or the subject's personal model)
+turns each tick's HR, ER_est and RespR into VO2_est, logged beside the HR log in every
+protocol (walking has no thesis preset: no VO2_est without a personal model). The protocol's
+mode chooses ER_T: the HR controller (``hr``), the PRBS bit's level (``prbs``, open loop),
+the self-biofeedback rule (``vo2-sbf``) or the model-based VO2 controller (``vo2-control``);
+every ER_T goes through the same safety supervisor (band, rate limit, HR ceiling, stale
+data). The logged VO2_est is floored at VO2rest: the printed rowing preset reads Δ%VO2 =
+-0.134 at rest inputs (outside its exercise-only identification data), which would give a
+VO2 below rest, or below zero, in the first ticks of exercise. Zeroing the preset's rest
+output instead would shift every exercising value up by 0.134 VO2max and put the thesis's 10
+ml/min/kg low target out of the band's reach, which the thesis's own rowing sessions
+contradict.
 """
 
 from __future__ import annotations
