@@ -18,12 +18,11 @@ from scipy.signal import ss2tf
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.hammerstein import (
     HammersteinModel,
-    HammersteinStructure,
     LinearBlock,
     PiecewiseLinear,
     SigmoidNet,
-    fit_hammerstein,
 )
+from cardiopace.science.hammerstein_fit import HammersteinStructure, fit_hammerstein
 from cardiopace.science.metrics import quality_of_fit
 from cardiopace.science.vo2_presets import vo2_preset
 

@@ -59,13 +59,12 @@ from cardiopace.science.arx import ArxFit, ArxModel, fit_arx, fit_orders
 from cardiopace.science.errors import IdentificationError, InvalidInputError
 from cardiopace.science.hammerstein import (
     HammersteinModel,
-    HammersteinStructure,
     LinearBlock,
     Nonlinearity,
     PiecewiseLinear,
     SigmoidNet,
-    fit_hammerstein,
 )
+from cardiopace.science.hammerstein_fit import HammersteinStructure, fit_hammerstein
 from cardiopace.science.metrics import quality_of_fit
 from cardiopace.science.presets import TS
 from cardiopace.science.vo2_presets import VO2_INPUTS, vo2_preset

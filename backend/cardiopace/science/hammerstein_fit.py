@@ -1,0 +1,619 @@
+"""Identification of multi-input Hammerstein models by output-error minimisation.
+
+:func:`fit_hammerstein` minimises the simulation error (the output-error criterion
+``V_N = sum_t (y_meas[t] - y_sim[t])^2`` of the thesis's Eq. "Eq6", which is what MATLAB's
+``pem`` minimises for an ``idnlhw`` model with output-error linear blocks) over the
+nonlinearity parameters and the ``B_i``, ``F_i`` coefficients of a
+:class:`~cardiopace.science.hammerstein.HammersteinModel`, with
+:func:`scipy.optimize.least_squares`, started from an ARX fit. There is no maintained
+Python equivalent of ``idnlhw``/``pem``, so this is written by hand. Only the product of
+the gain of ``f_i`` and the gain of ``B_i`` is identifiable, so the first free coefficient
+of every ``B_i`` is fixed to 1 (as the cycling rows of the thesis's Table "Estimated G(z)"
+show). The sigmoid's regressor mean ``r`` is the mean of the input over all experiments
+and is not fitted (as in the toolbox). The constant offsets of the nonlinearities are
+only identifiable through their sum, which the trust-region solver copes with.
+
+References
+----------
+Thesis, section "System Identification for Δ%VO2" (chapter "Estimation and Control of
+Oxygen Consumption"). L. Ljung, *System Identification: Theory for the User*, 2nd ed.,
+Prentice Hall 1999, section 10.2. MathWorks, System Identification Toolbox: ``idnlhw``,
+``pem``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+from scipy.signal import lfilter, lfiltic
+
+from cardiopace.science._checks import check_positive
+from cardiopace.science.errors import IdentificationError, InvalidInputError
+from cardiopace.science.hammerstein import (
+    _STABILITY_MARGIN,
+    HammersteinModel,
+    LinearBlock,
+    Nonlinearity,
+    PiecewiseLinear,
+    SigmoidNet,
+    _apply_nl,
+    _as_float_array,
+)
+from cardiopace.science.metrics import quality_of_fit
+
+__all__ = ["HammersteinFit", "HammersteinStructure", "fit_hammerstein"]
+
+
+_KINDS = ("sigmoid", "pwlinear")
+
+
+@dataclass(frozen=True, slots=True)
+class HammersteinStructure:
+    """The structure to identify: a nonlinearity kind and linear orders per input.
+
+    Attributes
+    ----------
+    kinds : tuple of str
+        ``"sigmoid"`` (:class:`SigmoidNet`) or ``"pwlinear"`` (:class:`PiecewiseLinear`)
+        per input.
+    units : tuple of int
+        ``r`` per input: sigmoid units (>= 1) or breakpoints (>= 2).
+    nb : tuple of int
+        Number of ``B_i`` coefficients from the delay on (>= 1), MATLAB's ``nb``.
+    nf : tuple of int
+        Order of ``F_i`` (>= 0), MATLAB's ``nf``.
+    nk : tuple of int
+        Delay of ``B_i`` in samples (>= 0), MATLAB's ``nk``.
+
+    Examples
+    --------
+    The thesis's VO2 structure (Tables "Estimated G(z)" and "Estimated coefficient f(u)"):
+
+    >>> s = HammersteinStructure(("sigmoid", "pwlinear", "pwlinear"), (4, 3, 3),
+    ...                          (3, 3, 1), (4, 3, 3), (2, 1, 3))
+    >>> s.nu
+    3
+    """
+
+    kinds: tuple[str, ...]
+    units: tuple[int, ...]
+    nb: tuple[int, ...]
+    nf: tuple[int, ...]
+    nk: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        kinds = tuple(self.kinds)
+        n = len(kinds)
+        if n == 0:
+            raise InvalidInputError("kinds must name at least one input")
+        for i, k in enumerate(kinds):
+            if k not in _KINDS:
+                raise InvalidInputError(f"kinds[{i}] must be 'sigmoid' or 'pwlinear', got {k!r}")
+        object.__setattr__(self, "kinds", kinds)
+        for name, lo in (("units", 1), ("nb", 1), ("nf", 0), ("nk", 0)):
+            vals = tuple(getattr(self, name))
+            if len(vals) != n:
+                raise InvalidInputError(
+                    f"{name} must have one entry per input ({n}), got {len(vals)}"
+                )
+            for i, v in enumerate(vals):
+                if isinstance(v, bool) or not isinstance(v, int | np.integer) or not lo <= v <= 30:
+                    raise InvalidInputError(
+                        f"{name}[{i}] must be an integer in [{lo}, 30], got {v!r}"
+                    )
+            object.__setattr__(self, name, tuple(int(v) for v in vals))
+        for i, (k, r) in enumerate(zip(kinds, self.units, strict=True)):
+            if k == "pwlinear" and r < 2:
+                raise InvalidInputError(f"units[{i}] of a pwlinear input must be >= 2, got {r}")
+
+    @property
+    def nu(self) -> int:
+        """Number of inputs."""
+        return len(self.kinds)
+
+
+@dataclass(frozen=True, slots=True)
+class HammersteinFit:
+    """The result of :func:`fit_hammerstein`.
+
+    Attributes
+    ----------
+    model : HammersteinModel
+        The identified model, every ``B_i`` normalised so its first free coefficient is 1.
+    fit_pct : tuple of float, %
+        Quality of fit ``(1 - NRMSE) 100`` of the simulation (not the one-step
+        prediction), one per experiment.
+    cost : float
+        ``0.5 * sum of squared simulation errors`` at the solution (least_squares' cost).
+    nfev : int
+        Residual evaluations of the best start.
+    success : bool
+        The solver converged and every ``F_i`` is stable.
+    message : str
+        The solver's message, plus any note on stability.
+    init_fit_pct : tuple of float, %
+        Quality of fit of the initial model, per experiment.
+    """
+
+    model: HammersteinModel
+    fit_pct: tuple[float, ...]
+    cost: float
+    nfev: int
+    success: bool
+    message: str
+    init_fit_pct: tuple[float, ...] = field(default=())
+
+
+Experiment = tuple[NDArray[np.float64], NDArray[np.float64]]
+
+
+def _check_experiments(
+    experiments: Sequence[tuple[ArrayLike, ArrayLike]], nu: int
+) -> list[Experiment]:
+    if (
+        isinstance(experiments, tuple)
+        and len(experiments) == 2
+        and not isinstance(experiments[0], tuple)
+    ):
+        try:
+            first = np.asarray(experiments[0], dtype=np.float64)
+        except (TypeError, ValueError):
+            first = np.empty(0)
+        if first.ndim == 2:
+            raise InvalidInputError(
+                "experiments must be a sequence of (u, y) pairs; wrap one experiment in a list"
+            )
+    try:
+        exps = list(experiments)
+    except TypeError as exc:
+        raise InvalidInputError("experiments must be a sequence of (u, y) pairs") from exc
+    if not exps:
+        raise InvalidInputError("experiments must hold at least one (u, y) pair")
+    out: list[Experiment] = []
+    for j, e in enumerate(exps):
+        try:
+            u_raw, y_raw = e
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"experiments[{j}] must be a pair (u, y)") from exc
+        u = _as_float_array(u_raw, f"u of experiment {j}")
+        y = _as_float_array(y_raw, f"y of experiment {j}")
+        if u.ndim == 1 and nu == 1:
+            u = u[:, None]
+        if u.ndim == 1 and y.ndim == 2:
+            raise InvalidInputError(
+                f"experiment {j} looks like (y, u): each experiment is (u, y) with u of shape "
+                f"(N, {nu}) and y of shape (N,)"
+            )
+        if u.ndim != 2 or u.shape[1] != nu:
+            raise InvalidInputError(
+                f"u of experiment {j} must have shape (N, {nu}), got shape {u.shape}"
+            )
+        if y.ndim != 1:
+            raise InvalidInputError(f"y of experiment {j} must be 1-D, got shape {y.shape}")
+        if y.size != u.shape[0]:
+            raise InvalidInputError(
+                f"u and y of experiment {j} must have the same length, got {u.shape[0]} "
+                f"and {y.size}"
+            )
+        if y.size < 10:
+            raise InvalidInputError(f"experiment {j} needs at least 10 samples, got {y.size}")
+        out.append((u, y))
+    return out
+
+
+# ---- parameter vector <-> model --------------------------------------------------------
+
+
+def _nl_size(kind: str, r: int) -> int:
+    return 2 + 3 * r if kind == "sigmoid" else 2 * r
+
+
+def _pack_nl(f: Nonlinearity) -> list[float]:
+    if isinstance(f, SigmoidNet):
+        return [f.linear, f.offset, *f.dilation, *f.translation, *f.output]
+    dx = np.diff(np.asarray(f.x))
+    return [f.x[0], *np.log(dx).tolist(), *f.y]
+
+
+def _unpack_nl(kind: str, r: int, p: NDArray[np.float64], mean: float) -> Nonlinearity:
+    if kind == "sigmoid":
+        return SigmoidNet(
+            mean,
+            float(p[0]),
+            tuple(p[2 : 2 + r].tolist()),
+            tuple(p[2 + r : 2 + 2 * r].tolist()),
+            tuple(p[2 + 2 * r : 2 + 3 * r].tolist()),
+            float(p[1]),
+        )
+    x = float(p[0]) + np.concatenate([[0.0], np.cumsum(np.exp(np.clip(p[1:r], -50, 50)))])
+    return PiecewiseLinear(tuple(x.tolist()), tuple(p[r : 2 * r].tolist()))
+
+
+def _scale_nl(f: Nonlinearity, g: float) -> Nonlinearity:
+    """``g * f``."""
+    if isinstance(f, SigmoidNet):
+        return SigmoidNet(
+            f.mean,
+            f.linear * g,
+            f.dilation,
+            f.translation,
+            tuple(a * g for a in f.output),
+            f.offset * g,
+        )
+    return PiecewiseLinear(f.x, tuple(v * g for v in f.y))
+
+
+def _normalise(f: Nonlinearity, blk: LinearBlock, nk: int) -> tuple[Nonlinearity, LinearBlock]:
+    """Move the gain of ``B`` into ``f`` so that ``b[nk] == 1``."""
+    g = blk.b[nk] if nk < len(blk.b) else 0.0
+    if g == 0.0 or not math.isfinite(g):
+        return f, blk
+    return _scale_nl(f, g), LinearBlock(tuple(v / g for v in blk.b), blk.f)
+
+
+class _Layout:
+    """Where each input's parameters sit in the vector."""
+
+    def __init__(self, s: HammersteinStructure, means: NDArray[np.float64]):
+        self.s = s
+        self.means = means
+        self.slices: list[tuple[slice, slice, slice]] = []
+        k = 0
+        for i in range(s.nu):
+            m = _nl_size(s.kinds[i], s.units[i])
+            nl = slice(k, k + m)
+            k += m
+            bs = slice(k, k + s.nb[i] - 1)
+            k += s.nb[i] - 1
+            fs = slice(k, k + s.nf[i])
+            k += s.nf[i]
+            self.slices.append((nl, bs, fs))
+        self.size = k
+
+    def pack(self, model: HammersteinModel) -> NDArray[np.float64]:
+        p = np.zeros(self.size)
+        for i, (nl, bs, fs) in enumerate(self.slices):
+            f, blk = _normalise(model.nonlinearities[i], model.blocks[i], self.s.nk[i])
+            p[nl] = _pack_nl(f)
+            b = np.zeros(self.s.nk[i] + self.s.nb[i])
+            b[: min(b.size, len(blk.b))] = blk.b[: b.size]
+            p[bs] = b[self.s.nk[i] + 1 :]
+            ff = np.zeros(self.s.nf[i] + 1)
+            ff[: min(ff.size, len(blk.f))] = blk.f[: ff.size]
+            p[fs] = ff[1:]
+        return p
+
+    def nls(self, p: NDArray[np.float64]) -> list[Nonlinearity]:
+        return [
+            _unpack_nl(self.s.kinds[i], self.s.units[i], p[nl], float(self.means[i]))
+            for i, (nl, _, _) in enumerate(self.slices)
+        ]
+
+    def polys(
+        self, p: NDArray[np.float64]
+    ) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        out = []
+        for i, (_, bs, fs) in enumerate(self.slices):
+            b = np.concatenate([np.zeros(self.s.nk[i]), [1.0], p[bs]])
+            f = np.concatenate([[1.0], p[fs]])
+            out.append((b, f))
+        return out
+
+    def model(self, p: NDArray[np.float64], names: tuple[str, ...], ts: float) -> HammersteinModel:
+        blocks = tuple(LinearBlock(tuple(b.tolist()), tuple(f.tolist())) for b, f in self.polys(p))
+        return HammersteinModel(tuple(self.nls(p)), blocks, names, ts)
+
+
+# ---- initial model ---------------------------------------------------------------------
+
+
+def _stabilise(f: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Reflect roots outside the unit circle to ``1/conj(z)`` (shrunk a little)."""
+    if f.size <= 1:
+        return f
+    r = np.roots(f)
+    big = np.abs(r) >= 0.99
+    if not np.any(big):
+        return f
+    r[big] = 0.98 / np.conj(r[big])
+    return np.real(np.poly(r)).astype(np.float64)
+
+
+def _arx_init(
+    exps: list[Experiment], s: HammersteinStructure, na: int
+) -> tuple[NDArray[np.float64], list[NDArray[np.float64]]]:
+    """Least squares ``A(q) y = sum_i B_i(q) u_i`` on the raw inputs, rows per experiment.
+
+    (:func:`cardiopace.science.arx.fit_arx` takes one input only, hence this small fit.)
+    """
+    start = max([na, *[s.nk[i] + s.nb[i] - 1 for i in range(s.nu)]])
+    rows, targets = [], []
+    for u, y in exps:
+        t = np.arange(start, y.size)
+        if t.size == 0:
+            continue
+        cols = [-y[t - k] for k in range(1, na + 1)]
+        for i in range(s.nu):
+            cols += [u[t - s.nk[i] - j, i] for j in range(s.nb[i])]
+        rows.append(np.column_stack(cols))
+        targets.append(y[start:])
+    if not rows:
+        raise IdentificationError("the experiments are too short for the requested orders")
+    phi = np.vstack(rows)
+    theta = np.linalg.lstsq(phi, np.concatenate(targets), rcond=None)[0]
+    a = _stabilise(np.concatenate([[1.0], theta[:na]]))
+    bs: list[NDArray[np.float64]] = []
+    k = na
+    for i in range(s.nu):
+        bs.append(np.asarray(theta[k : k + s.nb[i]], dtype=np.float64))
+        k += s.nb[i]
+    return a, bs
+
+
+def _initial_model(
+    exps: list[Experiment],
+    s: HammersteinStructure,
+    means: NDArray[np.float64],
+    names: tuple[str, ...],
+    ts: float,
+) -> HammersteinModel:
+    u_all = np.vstack([u for u, _ in exps])
+    nls: list[Nonlinearity] = []
+    for i in range(s.nu):
+        lo, hi = float(np.min(u_all[:, i])), float(np.max(u_all[:, i]))
+        span = hi - lo if hi > lo else 1.0
+        r = s.units[i]
+        if s.kinds[i] == "pwlinear":
+            q = np.quantile(u_all[:, i], np.linspace(0.05, 0.95, r))
+            q = np.maximum.accumulate(q + np.arange(r) * 1e-6 * span)  # strictly increasing
+            nls.append(PiecewiseLinear(tuple(q.tolist()), tuple(q.tolist())))
+        else:
+            centres = lo + (np.arange(r) + 0.5) / r * span
+            dil = np.full(r, 4.0 * r / span)
+            nls.append(
+                SigmoidNet(
+                    float(means[i]),
+                    1.0,
+                    tuple(dil.tolist()),
+                    tuple((-(centres - means[i]) * dil).tolist()),
+                    tuple(np.full(r, 0.05 * span).tolist()),
+                    float(means[i]),
+                )
+            )
+    blocks: list[LinearBlock] = []
+    cache: dict[int, tuple[NDArray[np.float64], list[NDArray[np.float64]]]] = {}
+    for i in range(s.nu):
+        na = s.nf[i]
+        if na not in cache:
+            cache[na] = _arx_init(exps, s, na)
+        a, bs = cache[na]
+        b = np.concatenate([np.zeros(s.nk[i]), bs[i]])
+        if b[s.nk[i]] == 0.0 or not np.any(b):
+            b[s.nk[i]] = 1e-6
+        blocks.append(LinearBlock(tuple(b.tolist()), tuple(a.tolist())))
+    return HammersteinModel(tuple(nls), tuple(blocks), names, ts)
+
+
+# ---- residuals and the fit -------------------------------------------------------------
+
+
+def _residuals(
+    p: NDArray[np.float64],
+    layout: _Layout,
+    exps: list[Experiment],
+    steady: bool,
+    penalty: float,
+) -> NDArray[np.float64]:
+    n_total = sum(y.size for _, y in exps)
+    polys = layout.polys(p)
+    for _, f in polys:
+        if f.size > 1 and np.max(np.abs(np.roots(f))) >= _STABILITY_MARGIN:
+            return np.full(n_total, penalty)
+    try:
+        nls = layout.nls(p)
+    except InvalidInputError:
+        return np.full(n_total, penalty)
+    out = []
+    for u, y in exps:
+        w = _apply_nl(nls, u)
+        ysim = np.zeros(y.size)
+        for i, (b, f) in enumerate(polys):
+            if steady:
+                n = max(b.size, f.size) - 1
+                fsum = float(np.sum(f))
+                if n and fsum != 0.0:
+                    w0 = w[0, i]
+                    zi = lfiltic(b, f, np.full(n, float(np.sum(b)) / fsum * w0), np.full(n, w0))
+                    ysim += lfilter(b, f, w[:, i], zi=zi)[0]
+                    continue
+            ysim += lfilter(b, f, w[:, i])
+        out.append(y - ysim)
+    r = np.concatenate(out)
+    if not np.all(np.isfinite(r)):
+        return np.full(n_total, penalty)
+    return r
+
+
+def _fit_pct(model: HammersteinModel, exps: list[Experiment], steady: bool) -> tuple[float, ...]:
+    pct = []
+    for u, y in exps:
+        ysim = model.simulate(u, initial=u[0] if steady else None)
+        try:
+            pct.append(quality_of_fit(y, ysim))
+        except InvalidInputError:
+            pct.append(math.nan)
+    return tuple(pct)
+
+
+def fit_hammerstein(
+    experiments: Sequence[tuple[ArrayLike, ArrayLike]],
+    structure: HammersteinStructure,
+    *,
+    init: HammersteinModel | None = None,
+    input_names: Sequence[str] | None = None,
+    ts: float = 10.0,
+    max_nfev: int = 2000,
+    initial: Literal["steady", "zero"] = "steady",
+    n_starts: int = 1,
+    seed: int = 0,
+) -> HammersteinFit:
+    """Identify a Hammerstein model by minimising the simulation error (output error).
+
+    Parameters
+    ----------
+    experiments : sequence of (u, y)
+        One pair per experiment (bout): ``u`` of shape ``(N, nu)`` in the inputs' units,
+        ``y`` of shape ``(N,)``. The simulation restarts for each experiment; the
+        residuals of all experiments are concatenated.
+    structure : HammersteinStructure
+        Nonlinearity kinds and units, linear orders ``nb``, ``nf``, ``nk`` per input.
+    init : HammersteinModel, optional
+        Initial model with this structure (e.g. the thesis preset, or ARX blocks from
+        Table "Estimated ARX model"); its ``B_i`` are renormalised to a first free
+        coefficient of 1. When omitted: the linear blocks come from a least-squares ARX
+        fit on the raw inputs (common ``A`` of order ``nf_i`` as every ``F_i``, unstable
+        roots reflected into the unit circle), the pwlinear breakpoints sit at the
+        5-95 % quantiles of the input on the identity line, and the sigmoid units are
+        spread over the input range with small output weights on an identity linear term.
+    input_names : sequence of str, optional
+        Default ``("u0", "u1", ...)``, or the names of ``init``.
+    ts : float, s
+        Sample time recorded in the model.
+    max_nfev : int
+        Residual evaluations allowed per start (the Jacobian is by finite differences).
+    initial : {"steady", "zero"}
+        How each experiment's simulation starts: in the steady state of its first input
+        sample (the subject has been resting at it), or from the zero state (MATLAB's
+        default for ``idnlhw``).
+    n_starts : int
+        Starts in all: the first from the initial model, the others from it with the
+        nonlinearity parameters perturbed by a seeded generator; the best cost wins.
+    seed : int
+        Seed of those perturbations (the fit is deterministic).
+
+    Returns
+    -------
+    HammersteinFit
+
+    Raises
+    ------
+    InvalidInputError
+        Bad shapes, non-finite data, an ``init`` of another structure.
+    IdentificationError
+        The data are too short for the orders.
+
+    Notes
+    -----
+    The solver is :func:`scipy.optimize.least_squares` (``method="trf"``,
+    ``x_scale="jac"``). A parameter vector with an unstable ``F_i`` (a root of modulus
+    >= 1) gets a large constant residual, so the trust region steps back; ``success`` is
+    False and the message says so if the solution is nonetheless unstable.
+
+    References
+    ----------
+    Thesis, sections "Hammerstein System" (Eq. "Eq6") and "Initialisation and Estimation of
+    the Hammerstein Model"; Ljung (1999), section 10.2; MathWorks ``idnlhw``, ``pem``.
+    """
+    s = structure
+    if not isinstance(s, HammersteinStructure):
+        raise InvalidInputError(f"structure must be a HammersteinStructure, got {type(s).__name__}")
+    exps = _check_experiments(experiments, s.nu)
+    check_positive(ts, "ts", unit="s")
+    if isinstance(max_nfev, bool) or not isinstance(max_nfev, int) or max_nfev < 1:
+        raise InvalidInputError(f"max_nfev must be a positive integer, got {max_nfev!r}")
+    if initial not in ("steady", "zero"):
+        raise InvalidInputError(f"initial must be 'steady' or 'zero', got {initial!r}")
+    if isinstance(n_starts, bool) or not isinstance(n_starts, int) or not 1 <= n_starts <= 50:
+        raise InvalidInputError(f"n_starts must be an integer in [1, 50], got {n_starts!r}")
+    steady = initial == "steady"
+
+    if input_names is not None:
+        names = tuple(input_names)
+    elif init is not None:
+        names = init.input_names
+    else:
+        names = tuple(f"u{i}" for i in range(s.nu))
+    if len(names) != s.nu:
+        raise InvalidInputError(
+            f"input_names must have one name per input ({s.nu}), got {len(names)}"
+        )
+
+    if init is not None:
+        _check_init(init, s)
+        means = np.array(
+            [f.mean if isinstance(f, SigmoidNet) else 0.0 for f in init.nonlinearities]
+        )
+        model0 = HammersteinModel(init.nonlinearities, init.blocks, names, ts)
+    else:
+        means = np.mean(np.vstack([u for u, _ in exps]), axis=0)
+        model0 = _initial_model(exps, s, means, names, ts)
+
+    layout = _Layout(s, means)
+    p0 = layout.pack(model0)
+    y_all = np.concatenate([y for _, y in exps])
+    penalty = 10.0 * (float(np.max(np.abs(y_all))) + 1.0)
+    init_pct = _fit_pct(layout.model(p0, names, ts), exps, steady)
+
+    rng = np.random.default_rng(seed)
+    best = None
+    for k in range(n_starts):
+        p_start = p0.copy()
+        if k:
+            for nl, _, _ in layout.slices:
+                scale = 0.3 * (np.abs(p_start[nl]) + 0.1)
+                p_start[nl] += rng.normal(0.0, 1.0, p_start[nl].size) * scale
+            if np.all(_residuals(p_start, layout, exps, steady, penalty) == penalty):
+                continue
+        res = least_squares(
+            _residuals,
+            p_start,
+            method="trf",
+            x_scale="jac",
+            max_nfev=max_nfev,
+            args=(layout, exps, steady, penalty),
+        )
+        if best is None or res.cost < best.cost:
+            best = res
+    if best is None:  # pragma: no cover - the first start always runs
+        raise IdentificationError("no start could be evaluated")
+
+    model = layout.model(best.x, names, ts)
+    stable = model.is_stable()
+    message = str(best.message)
+    if not stable:
+        radii = [float(np.max(np.abs(b.poles()), initial=0.0)) for b in model.blocks]
+        message += f"; unstable F: largest pole radius per input {radii}"
+    return HammersteinFit(
+        model=model,
+        fit_pct=_fit_pct(model, exps, steady),
+        cost=float(best.cost),
+        nfev=int(best.nfev),
+        success=bool(best.success) and stable,
+        message=message,
+        init_fit_pct=init_pct,
+    )
+
+
+def _check_init(init: HammersteinModel, s: HammersteinStructure) -> None:
+    if not isinstance(init, HammersteinModel):
+        raise InvalidInputError(f"init must be a HammersteinModel, got {type(init).__name__}")
+    if init.nu != s.nu:
+        raise InvalidInputError(f"init must have {s.nu} inputs, got {init.nu}")
+    for i, (f, blk) in enumerate(zip(init.nonlinearities, init.blocks, strict=True)):
+        kind = "sigmoid" if isinstance(f, SigmoidNet) else "pwlinear"
+        if kind != s.kinds[i] or f.units != s.units[i]:
+            raise InvalidInputError(
+                f"init input {i} is {kind} with {f.units} units; the structure asks for "
+                f"{s.kinds[i]} with {s.units[i]}"
+            )
+        if blk.nk != s.nk[i] or len(blk.b) > s.nk[i] + s.nb[i] or len(blk.f) > s.nf[i] + 1:
+            raise InvalidInputError(
+                f"init block {i} (nk={blk.nk}, len(b)={len(blk.b)}, len(f)={len(blk.f)}) does "
+                f"not fit nb={s.nb[i]}, nf={s.nf[i]}, nk={s.nk[i]}"
+            )
