@@ -8,8 +8,13 @@
 // A cue not followed by another within its expires_in_s (wall seconds from its arrival)
 // is stale and gives way to a neutral "waiting for data"; a STOP holds until the end.
 //
+// In a PRBS session each cue also carries prbs_bit (0 or 1; null while the subject gets no
+// cue): a lamp, the thesis's LED, is ON for bit 1 (the high level) and OFF for bit 0, in
+// words as well as light; it stays hidden in other sessions (no prbs_bit in their cues).
+//
 // For tests, #cue carries data-state (what is shown), data-cue (the last cue), data-er-target
-// (Hz of the cue shown, empty when none) and data-changed-at (Date.now() when the shown
+// (Hz of the cue shown, empty when none), data-prbs-bit (the lamp's bit, empty when it shows
+// none) and data-changed-at (Date.now() when the shown
 // state last changed).
 
 import { Metronome } from "./metronome.js";
@@ -52,7 +57,11 @@ const els = {
   phaseName: $("phase-name"),
   phaseLeft: $("phase-left"),
   connection: $("connection"),
+  lamp: $("lamp"),
+  lampText: $("lamp-text"),
 };
+
+const LAMP_TEXT = { 1: "ON · high pace", 0: "OFF · low pace" };
 
 const state = {
   shown: "connecting",
@@ -109,6 +118,25 @@ function showTarget(perMin) {
   setText(els.unit, state.unit);
 }
 
+// bit: 0 or 1 (the lamp shows it), null (a PRBS session, no level now), undefined (leave
+// the lamp as it is: not a PRBS cue)
+function showBit(bit) {
+  if (bit === undefined) {
+    return;
+  }
+  const b = bit === 0 || bit === 1 ? bit : null;
+  els.lamp.hidden = false;
+  els.lamp.dataset.bit = b === null ? "" : String(b);
+  els.root.dataset.prbsBit = els.lamp.dataset.bit;
+  setText(els.lampText, b === null ? "–" : LAMP_TEXT[b]);
+}
+
+function clearBit() {
+  if (!els.lamp.hidden) {
+    showBit(null);
+  }
+}
+
 function formatLeft(seconds) {
   const s = Math.max(0, Math.floor(seconds));
   const h = Math.floor(s / 3600);
@@ -150,6 +178,7 @@ function goStale() {
   state.live = false;
   show("waiting");
   showTarget(null);
+  clearBit();
   renderPhase();
 }
 
@@ -177,11 +206,13 @@ function onCue(msg) {
     state.live = false;
     show("stop");
     showTarget(null);
+    clearBit();
     renderPhase();
     return;
   }
   state.staleTimer = setTimeout(goStale, ttl * 1000);
   state.live = true;
+  showBit(Object.prototype.hasOwnProperty.call(msg, "prbs_bit") ? msg.prbs_bit : undefined);
   if (COMMANDS.has(cue) && Number.isFinite(msg.er_target) && msg.er_target > 0) {
     show(cue, { erTarget: msg.er_target });
     const perMin = Number.isFinite(msg.er_target_per_min) ? msg.er_target_per_min : msg.er_target * 60;
@@ -208,6 +239,7 @@ function onEnd(msg) {
     show("ended");
   }
   showTarget(null);
+  clearBit();
   renderPhase();
   setConnection("Session ended");
 }

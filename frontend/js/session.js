@@ -4,6 +4,8 @@
 // marker, and the links of the subject screen and the phone page.
 //
 // The traces live in the plot divs' `.data`, so a test can read what the page shows.
+// The VO2 plot (VO2_est and its target, ml/min/kg) shows once a tick carries either; a
+// PRBS session's current bit shows in the facts line.
 
 import {
   ApiError,
@@ -48,6 +50,9 @@ const view = {
   lastTick: null,
   lastHr: null,
   lastResp: null,
+  hasVo2: false, // a tick carried vo2_est or vo2_target: the VO2 plot is shown
+  vo2Ready: false, // the VO2 plot is drawn (its points wait in `pending` until then)
+  prbs: false, // a PRBS session (by its protocol, or a tick carrying prbs_bit)
   wholeSession: false,
   ticksSeen: new Set(),
   hrLastT: -Infinity,
@@ -66,9 +71,15 @@ const view = {
 
 // -- plots ---------------------------------------------------------------------------
 
-const pending = { hr: null, er: null, resp: null, params: null };
-const TRACE_COUNT = { hr: 4, er: 4, resp: 2, params: 4 };
-const PLOT_IDS = { hr: "hr-plot", er: "er-plot", resp: "resp-plot", params: "params-plot" };
+const pending = { hr: null, er: null, resp: null, vo2: null, params: null };
+const TRACE_COUNT = { hr: 4, er: 4, resp: 2, vo2: 2, params: 4 };
+const PLOT_IDS = { hr: "hr-plot", er: "er-plot", resp: "resp-plot", vo2: "vo2-plot", params: "params-plot" };
+// the controllers the server names in the modes without an HR controller
+const MODE_CONTROLLERS = {
+  "prbs-open-loop": "none (PRBS, open loop)",
+  "vo2-sbf": "VO2 self-biofeedback (±5 %)",
+  "vo2-model": "VO2 model-based control",
+};
 
 function push(plot, trace, t, y) {
   if (!pending[plot]) {
@@ -178,6 +189,21 @@ async function makePlots() {
   );
 }
 
+// drawn only once shown: plotly sizes a plot from its card, which has no size while hidden
+async function makeVo2Plot() {
+  await Plotly.newPlot(
+    "vo2-plot",
+    [
+      line("VO2_est", "#bf3989", { mode: "lines+markers", marker: { size: 4 } }),
+      line("VO2 target", "#1b1f24", { line: { color: "#1b1f24", width: 2, dash: "dash", shape: "hv" } }),
+    ],
+    baseLayout("ml/min/kg"),
+    PLOT_CONFIG,
+  );
+  view.vo2Ready = true;
+  flush();
+}
+
 function xRange() {
   const now = (view.sessionT ?? 0) / 60;
   return [Math.max(0, now - WINDOW_MIN), Math.max(WINDOW_MIN, now + 0.2)];
@@ -186,7 +212,7 @@ function xRange() {
 function flush() {
   if (!view.plotsReady) return;
   for (const [plot, data] of Object.entries(pending)) {
-    if (!data) continue;
+    if (!data || (plot === "vo2" && !view.vo2Ready)) continue;
     pending[plot] = null;
     const idx = [];
     const xs = [];
@@ -201,7 +227,8 @@ function flush() {
     if (idx.length) Plotly.extendTraces(PLOT_IDS[plot], { x: xs, y: ys }, idx);
   }
   const range = xRange();
-  for (const id of Object.values(PLOT_IDS)) {
+  for (const [plot, id] of Object.entries(PLOT_IDS)) {
+    if (plot === "vo2" && !view.vo2Ready) continue;
     const div = $(id);
     if (view.wholeSession) {
       if (!div.layout.xaxis.autorange) Plotly.relayout(div, { "xaxis.autorange": true });
@@ -253,6 +280,12 @@ function onTick(row) {
   push("er", 0, t, row.er_target);
   push("er", 1, t, row.er_est);
   push("resp", 1, t, row.resp_rate);
+  if (!view.hasVo2 && (Number.isFinite(row.vo2_est) || Number.isFinite(row.vo2_target))) showVo2();
+  if (view.hasVo2) {
+    push("vo2", 0, t, row.vo2_est);
+    push("vo2", 1, t, row.vo2_target);
+  }
+  if (row.prbs_bit === 0 || row.prbs_bit === 1) view.prbs = true;
   if (row.a1 !== undefined && row.a1 !== null) {
     push("params", 0, t, row.a1);
     push("params", 1, t, row.a2);
@@ -267,6 +300,14 @@ function onTick(row) {
   if (!view.lastTick || t >= view.lastTick.t) view.lastTick = row;
   if (view.sessionT === null || t > view.sessionT) view.sessionT = t;
   if (row.loop_on !== undefined) view.loopOn = row.loop_on;
+}
+
+function showVo2() {
+  view.hasVo2 = true;
+  $("vo2-card").hidden = false;
+  $("n-vo2-label").hidden = false;
+  $("n-vo2").hidden = false;
+  if (view.plotsReady) makeVo2Plot();
 }
 
 function onSamples(msg) {
@@ -630,6 +671,17 @@ function renderCue(stale) {
   $("cue-note").textContent = note;
 }
 
+function renderBit(tick) {
+  $("f-bit-wrap").hidden = !view.prbs;
+  if (!view.prbs) return;
+  const bit = tick.prbs_bit;
+  const node = $("f-bit");
+  const text = bit === 1 ? "1 · high" : bit === 0 ? "0 · low" : "–";
+  if (node.textContent !== text) node.textContent = text;
+  node.dataset.bit = bit === 0 || bit === 1 ? String(bit) : "";
+  node.className = `chip bit-chip${bit === 1 ? " bit-on" : ""}`;
+}
+
 function renderControls() {
   const st = view.state;
   $("btn-start").disabled = st !== "created";
@@ -685,6 +737,8 @@ function render() {
   $("n-ert").textContent = fmtEr(tick.er_target, view.exercise);
   $("n-ere").textContent = fmtEr(tick.er_est, view.exercise);
   $("n-resp").textContent = Number.isFinite(view.lastResp) ? `${view.lastResp.toFixed(1)} /min` : "–";
+  if (view.hasVo2) $("n-vo2").textContent = `${fmt(tick.vo2_est, 1)} / ${fmt(tick.vo2_target, 1)} ml/min/kg`;
+  renderBit(tick);
 
   renderCue(stale);
   renderControls();
@@ -793,6 +847,25 @@ function toggleWindow() {
   flush();
 }
 
+function phaseText(p) {
+  let target = "";
+  if (Number.isFinite(p.target_bpm)) target = ` @${p.target_bpm}`;
+  else if (Number.isFinite(p.target_vo2)) target = ` @${p.target_vo2} ml/min/kg`;
+  else if (Number.isFinite(p.er_hz)) target = ` @${(p.er_hz * 60).toFixed(0)}/min bit ${p.bit ?? "–"}`;
+  return `${p.name} ${fmtDuration(p.duration_s)}${target}`;
+}
+
+function protocolText(s) {
+  const bits = s.phases.slice(1).filter((p) => Number.isFinite(p.er_hz));
+  if (bits.length > 4) {
+    // a PRBS table is long: the rest, then the bits in one summary
+    const levels = [...new Set(bits.map((p) => (p.er_hz * 60).toFixed(0)))].join("/");
+    const total = bits.reduce((a, p) => a + p.duration_s, 0);
+    return `${s.protocol}: ${phaseText(s.phases[0])}, ${bits.length} bits (${fmtDuration(total)}) at ${levels} /min`;
+  }
+  return `${s.protocol}: ${s.phases.map(phaseText).join(", ")}`;
+}
+
 // -- start ---------------------------------------------------------------------------
 
 async function main() {
@@ -829,10 +902,9 @@ async function main() {
   $("title").textContent = `Session ${s.id}: ${name}`;
   document.title = `cardiopace · session ${s.id} · ${name}`;
   $("f-exercise").textContent = `${ex ? ex.label : s.exercise} (${s.band[0]}–${s.band[1]} Hz)`;
-  $("f-controller").textContent = CONTROLLERS[s.controller] || s.controller;
-  $("f-protocol").textContent = `${s.protocol}: ${s.phases
-    .map((p) => `${p.name} ${fmtDuration(p.duration_s)}${p.target_bpm ? ` @${p.target_bpm}` : ""}`)
-    .join(", ")}`;
+  $("f-controller").textContent = CONTROLLERS[s.controller] || MODE_CONTROLLERS[s.controller] || s.controller;
+  view.prbs = s.protocol === "prbs" || s.phases.some((p) => p.bit === 0 || p.bit === 1);
+  $("f-protocol").textContent = protocolText(s);
 
   await makePlots();
   view.plotsReady = true;

@@ -195,9 +195,10 @@ def _create_session(w: Watched, server: Server, api: Any, subject_id: int) -> in
         "adaptive-hinf",
     )
     assert s["protocol"] == "custom"
+    none = {"target_vo2": None, "er_hz": None, "bit": None}  # an HR protocol's phases
     assert s["phases"] == [
-        {"name": "rest", "duration_s": 60.0, "target_bpm": None},
-        {"name": "exercise", "duration_s": 900.0, "target_bpm": 105.0},
+        {"name": "rest", "duration_s": 60.0, "target_bpm": None, **none},
+        {"name": "exercise", "duration_s": 900.0, "target_bpm": 105.0, **none},
     ]
     assert s["band"] == [0.36, 1.4]
     return sid
