@@ -283,7 +283,11 @@ def test_simulate_with_a_user_plant(
 
 def test_argparse_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
-        main(["identify", "--input", "er"])  # --csv and --output missing
+        main(["design"])  # --model missing
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "the following arguments are required" in err and err.count("\n") == 1
+    # identify takes --csv/--input/--output or --session: checked after parsing
+    assert main(["identify", "--input", "er"]) == 2
+    err = capsys.readouterr().err
+    assert "give --csv, --output (or --session ID)" in err and err.count("\n") == 1

@@ -494,6 +494,70 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
+def _seed_list(text: str) -> list[int]:
+    try:
+        if "-" in text:
+            a, b = (int(x) for x in text.split("-", 1))
+            seeds = list(range(a, b + 1))
+        else:
+            seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError as exc:
+        raise CliError(f"--seeds must look like 0-4 or 0,3,7, got {text!r}") from exc
+    if not seeds or any(x < 0 for x in seeds) or len(seeds) > 1000:
+        raise CliError(f"--seeds must give 1 to 1000 seeds >= 0, got {text!r}")
+    return seeds
+
+
+def _cmd_bench_vo2(args: argparse.Namespace) -> int:
+    from cardiopace.sim.vo2 import run_vo2_bench, summarise_vo2_bench
+
+    seeds = _seed_list(args.seeds)
+    t0 = time.perf_counter()
+    summary = summarise_vo2_bench(run_vo2_bench(seeds=seeds))
+
+    def fmt(x: Any, spec: str) -> str:
+        return "   -  " if x is None else format(x, spec)
+
+    lines = [
+        f"VO2 self-biofeedback against model-based VO2 control, {len(seeds)} virtual "
+        f"subjects per exercise ({time.perf_counter() - t0:.1f} s)",
+        "exercise protocol     RMSE1  RMSE2  RMSE1true RMSE2true   TS_s  THL_s  unsettled",
+    ]
+    for r in summary:
+        lines.append(
+            f"{r['exercise']:8s} {r['protocol']:11s} {fmt(r['rmse_high'], '6.2f')} "
+            f"{fmt(r['rmse_low'], '6.2f')}    {fmt(r['rmse_true_high'], '6.2f')}    "
+            f"{fmt(r['rmse_true_low'], '6.2f')} {fmt(r['ts_s'], '6.0f')} "
+            f"{fmt(r['thl_s'], '6.0f')}   {r['not_settled']}/{r['n']}"
+        )
+    _emit({"seeds": seeds, "rows": summary}, args.json, "\n".join(lines))
+    return 0
+
+
+def _cmd_bench_personal(args: argparse.Namespace) -> int:
+    from cardiopace.sim.personal import run_personal_bench, summarise_personal
+
+    if not 1 <= args.subjects <= 200:
+        raise CliError(f"--subjects must satisfy 1 <= subjects <= 200, got {args.subjects}")
+    t0 = time.perf_counter()
+    rows = run_personal_bench(args.subjects, seed=args.seed, exercise=args.exercise)
+    s = summarise_personal(rows)
+    m, p = s["mean_start"], s["personal_start"]
+    lines = [
+        f"adaptive-hinf on {s['n']} {args.exercise} cohort subjects ({s['identified']} "
+        f"identified), {time.perf_counter() - t0:.1f} s",
+        "start        RMSE first 5 min   RMSE whole (bpm)",
+        f"thesis mean  {m['rmse_first_bpm']:8.2f}           {m['rmse_bpm']:8.2f}",
+        f"personal     {p['rmse_first_bpm']:8.2f}           {p['rmse_bpm']:8.2f}",
+        f"personal better: {s['personal_better_first']} (first 5 min), "
+        f"{s['personal_better_whole']} (whole) of {s['n']}",
+        f"static gain error: personal {s['gain_abs_err_personal']:.2f}, mean model "
+        f"{s['gain_abs_err_mean']:.2f} bpm/Hz",
+    ]
+    _emit({"summary": s, "rows": rows}, args.json, "\n".join(lines))
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from cardiopace.serve import serve
 
@@ -578,6 +642,22 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")
     s.set_defaults(func=_cmd_bench)
+
+    s = sub.add_parser(
+        "bench-vo2", help="VO2 benchmark: self-biofeedback against model-based VO2 control"
+    )
+    s.add_argument("--seeds", default="0-4", help="virtual subjects' seeds: 0-4 or 0,3,7")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_cmd_bench_vo2)
+
+    s = sub.add_parser(
+        "bench-personal", help="personal-model start against the thesis mean-model start"
+    )
+    s.add_argument("--subjects", type=int, default=5, help="cohort subjects (default 5)")
+    s.add_argument("--exercise", default="cycling", choices=["walking", "cycling", "rowing"])
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_cmd_bench_personal)
 
     s = sub.add_parser("serve", help="run the service (API, WebSockets, session runtime)")
     s.add_argument("--host", default=None, help="interface (default CARDIOPACE_HOST or 127.0.0.1)")
