@@ -59,6 +59,21 @@ def test_create_subject(client: TestClient, clinician_a: Account, db: Session) -
     assert "Ada" not in json.dumps(row.detail)
 
 
+def test_measured_vo2_is_stored_and_can_be_cleared(
+    client: TestClient, clinician_a: Account
+) -> None:
+    out = client.post(
+        "/api/subjects",
+        json={**SUBJECT_BODY, "vo2max": 48.5, "vo2rest": 3.6},
+        headers=clinician_a.headers,
+    ).json()
+    assert (out["vo2max"], out["vo2rest"]) == (48.5, 3.6)
+    patched = client.patch(
+        f"/api/subjects/{out['id']}", json={"vo2max": None}, headers=clinician_a.headers
+    ).json()
+    assert (patched["vo2max"], patched["vo2rest"]) == (None, 3.6)
+
+
 def test_read_subject_is_audited(
     client: TestClient, clinician_a: Account, subject_a: int, db: Session
 ) -> None:
@@ -244,7 +259,11 @@ _BAD_CREATE = [
     ({"name": ["x"]}, "name"),
     ({"owner_id": 2}, "Extra inputs are not permitted"),
     ({"id": 99}, "Extra inputs are not permitted"),
-    ({"vo2max": 50}, "Extra inputs are not permitted"),
+    ({"vo2max": 9.9}, "greater than or equal to 10"),
+    ({"vo2max": 96}, "less than or equal to 95"),
+    ({"vo2rest": 1.4}, "greater than or equal to 1.5"),
+    ({"vo2rest": 8.1}, "less than or equal to 8"),
+    ({"vo2_max": 50}, "Extra inputs are not permitted"),
 ]
 
 

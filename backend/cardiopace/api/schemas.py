@@ -55,6 +55,9 @@ MassKg = Annotated[float, Field(strict=True, ge=20, le=300, allow_inf_nan=False)
 HeightCm = Annotated[float, Field(strict=True, ge=100, le=250, allow_inf_nan=False)]
 HrRest = Annotated[float, Field(strict=True, ge=30, le=120, allow_inf_nan=False)]
 RespRest = Annotated[float, Field(strict=True, ge=4, le=40, allow_inf_nan=False)]
+# measured VO2 (gas analyser), the ranges science.vo2.vo2_baseline accepts
+Vo2Max = Annotated[float, Field(strict=True, ge=10, le=95, allow_inf_nan=False)]
+Vo2Rest = Annotated[float, Field(strict=True, ge=1.5, le=8, allow_inf_nan=False)]
 
 
 class _In(BaseModel):
@@ -107,6 +110,9 @@ class SubjectIn(_In):
         30-120, when already measured.
     resp_rest : float, breaths/min, optional
         4-40, when already measured.
+    vo2max, vo2rest : float, ml/min/kg, optional
+        10-95 and 1.5-8, when measured (a gas analyser); they then replace the formulas
+        (Uth, Harris-Benedict) in the VO2 estimator.
     """
 
     name: Name
@@ -116,16 +122,18 @@ class SubjectIn(_In):
     height_cm: HeightCm
     hr_rest: HrRest | None = None
     resp_rest: RespRest | None = None
+    vo2max: Vo2Max | None = None
+    vo2rest: Vo2Rest | None = None
 
 
 class SubjectPatch(_In):
     """A partial update of a subject: the fields given replace the stored ones.
 
-    ``hr_rest`` and ``resp_rest`` may be set to null (not measured); the other fields may
-    be left out but not nulled.
+    ``hr_rest``, ``resp_rest``, ``vo2max`` and ``vo2rest`` may be set to null (not
+    measured); the other fields may be left out but not nulled.
     """
 
-    _NULLABLE: ClassVar[frozenset[str]] = frozenset({"hr_rest", "resp_rest"})
+    _NULLABLE: ClassVar[frozenset[str]] = frozenset({"hr_rest", "resp_rest", "vo2max", "vo2rest"})
 
     name: Name | None = None
     age: Age | None = None
@@ -134,6 +142,8 @@ class SubjectPatch(_In):
     height_cm: HeightCm | None = None
     hr_rest: HrRest | None = None
     resp_rest: RespRest | None = None
+    vo2max: Vo2Max | None = None
+    vo2rest: Vo2Rest | None = None
 
     @model_validator(mode="after")
     def _no_null_required(self) -> SubjectPatch:
