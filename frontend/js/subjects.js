@@ -21,6 +21,8 @@ const FIELDS = {
   sex: { id: "s-sex", label: "Sex" },
   mass_kg: { id: "s-mass", label: "Mass", min: 20, max: 300, unit: "kg" },
   height_cm: { id: "s-height", label: "Height", min: 100, max: 250, unit: "cm" },
+  vo2max: { id: "s-vo2max", label: "Measured VO2max", min: 10, max: 95, unit: "ml/min/kg", optional: true },
+  vo2rest: { id: "s-vo2rest", label: "Measured VO2rest", min: 1.5, max: 8, unit: "ml/min/kg", optional: true },
 };
 
 let subjects = [];
@@ -57,6 +59,22 @@ function readForm() {
     }
     out[key] = v;
   }
+  // measured by a gas analyser: optional, empty = not measured (the formulas are used)
+  for (const key of ["vo2max", "vo2rest"]) {
+    const spec = FIELDS[key];
+    const raw = input(key).value.trim();
+    if (!raw) {
+      out[key] = null;
+      continue;
+    }
+    const v = Number(raw);
+    if (!Number.isFinite(v) || v < spec.min || v > spec.max) {
+      input(key).setAttribute("aria-invalid", "true");
+      input(key).focus();
+      throw new Error(`${spec.label} must be from ${spec.min} to ${spec.max} ${spec.unit}, got ${raw}.`);
+    }
+    out[key] = v;
+  }
   const sex = input("sex").value;
   if (sex !== "male" && sex !== "female") {
     input("sex").setAttribute("aria-invalid", "true");
@@ -73,6 +91,8 @@ function setForm(subject) {
   input("sex").value = subject ? subject.sex : "";
   input("mass_kg").value = subject ? String(subject.mass_kg) : "";
   input("height_cm").value = subject ? String(subject.height_cm) : "";
+  input("vo2max").value = subject && subject.vo2max != null ? String(subject.vo2max) : "";
+  input("vo2rest").value = subject && subject.vo2rest != null ? String(subject.vo2rest) : "";
   for (const f of Object.keys(FIELDS)) input(f).removeAttribute("aria-invalid");
   document.getElementById("form-title").textContent = subject
     ? `Edit subject: ${subject.name}`

@@ -144,13 +144,21 @@ def _create_and_edit_subject(w: Watched, server: Server, api: Any) -> int:
     page.get_by_role("button", name=f"Edit {SUBJECT}").click()
     expect(page.locator("#form-title")).to_have_text(f"Edit subject: {SUBJECT}")
     expect(page.locator("#s-mass")).to_have_value("64.5")
+    assert (subject["vo2max"], subject["vo2rest"]) == (None, None)  # left empty
     page.fill("#s-mass", "66")
     page.fill("#s-height", "167.5")
+    page.fill("#s-vo2max", "120")
+    page.click("#save-subject")
+    expect(page.locator("#form-error")).to_contain_text(
+        "Measured VO2max must be from 10 to 95 ml/min/kg"
+    )
+    page.fill("#s-vo2max", "41.5")  # measured by a gas analyser
     page.click("#save-subject")
     expect(row).to_contain_text("66.0")
     expect(row).to_contain_text("167.5")
     edited = api.get(f"/api/subjects/{subject['id']}")
     assert (edited["mass_kg"], edited["height_cm"], edited["age"]) == (66.0, 167.5, 52)
+    assert (edited["vo2max"], edited["vo2rest"]) == (41.5, None)
     return int(subject["id"])
 
 
