@@ -15,17 +15,19 @@ import pytest
 from cardiopace.science.cues import Cue, has_cue
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.vo2 import (
-    SbfController,
     Vo2Baseline,
-    Vo2ControlContext,
     Vo2Estimator,
-    Vo2ModelController,
-    er_path_tuning,
-    invert_er,
     vo2_baseline,
     vo2_from_fraction,
     vo2_inputs,
     vo2_to_fraction,
+)
+from cardiopace.science.vo2_control import (
+    SbfController,
+    Vo2ControlContext,
+    Vo2ModelController,
+    er_path_tuning,
+    invert_er,
 )
 from cardiopace.science.vo2_presets import vo2_preset
 

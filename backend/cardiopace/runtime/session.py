@@ -82,13 +82,15 @@ from cardiopace.science.hammerstein import HammersteinModel
 from cardiopace.science.hinf import start_worker
 from cardiopace.science.presets import MEAN_MODEL, TS, exercise_spec
 from cardiopace.science.vo2 import (
-    SbfController,
     Vo2Baseline,
-    Vo2ControlContext,
     Vo2Estimator,
-    Vo2ModelController,
     vo2_baseline,
     vo2_inputs,
+)
+from cardiopace.science.vo2_control import (
+    SbfController,
+    Vo2ControlContext,
+    Vo2ModelController,
 )
 from cardiopace.science.vo2_presets import vo2_preset
 from cardiopace.store import models as m

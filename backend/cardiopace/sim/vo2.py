@@ -72,17 +72,19 @@ from cardiopace.science.hammerstein import HammersteinModel
 from cardiopace.science.physiology import hr_max, vo2_max, vo2_rest
 from cardiopace.science.presets import TS, exercise_spec
 from cardiopace.science.vo2 import (
-    THESIS_VO2_PROFILE,
-    SbfController,
     Vo2Baseline,
-    Vo2ControlContext,
     Vo2Estimator,
     Vo2EstimatorState,
-    Vo2ModelController,
-    Vo2Profile,
     vo2_baseline,
     vo2_estimator_init,
     vo2_estimator_step,
+)
+from cardiopace.science.vo2_control import (
+    THESIS_VO2_PROFILE,
+    SbfController,
+    Vo2ControlContext,
+    Vo2ModelController,
+    Vo2Profile,
 )
 from cardiopace.science.vo2_presets import vo2_preset
 from cardiopace.sim.cohort import ArxSubject, sample_cohort
