@@ -31,7 +31,7 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1
 # and leaves pip's build trees behind.
 RUN python -m venv /opt/venv \
     && if [ "$BUILD_FROM_SOURCE" != "1" ]; then export PIP_ONLY_BINARY=numpy,scipy,slycot,osqp; fi \
-    && /opt/venv/bin/pip install --no-cache-dir .
+    && /opt/venv/bin/pip install --no-cache-dir '.[pdf]'
 
 # ---------------------------------------------------------------- runtime stage
 FROM python:3.11-slim
@@ -40,12 +40,14 @@ ARG BUILD_FROM_SOURCE=0
 # /data is created and owned by the service's user before VOLUME: a new named volume takes
 # this ownership when first mounted, so the non-root service can write its database and
 # secret key there. A bind-mounted host directory keeps its own owner: chown it to 10001.
+# Debian's chromium renders the PDF reports (Playwright drives it; no browser download).
 # hadolint ignore=DL3008
-RUN if [ "$BUILD_FROM_SOURCE" = "1" ]; then \
-        apt-get update \
-        && apt-get install -y --no-install-recommends libgfortran5 liblapack3 libopenblas0 \
-        && rm -rf /var/lib/apt/lists/*; \
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends chromium fonts-dejavu-core \
+    && if [ "$BUILD_FROM_SOURCE" = "1" ]; then \
+        apt-get install -y --no-install-recommends libgfortran5 liblapack3 libopenblas0; \
     fi \
+    && rm -rf /var/lib/apt/lists/* \
     && useradd --system --user-group --uid 10001 --create-home --home-dir /home/cardiopace \
         --shell /usr/sbin/nologin cardiopace \
     && mkdir -p /data \
@@ -68,6 +70,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     CARDIOPACE_DATA_DIR=/data \
     CARDIOPACE_HOST=0.0.0.0 \
     CARDIOPACE_ALEMBIC_DIR=/app/alembic \
+    CARDIOPACE_CHROMIUM=/usr/bin/chromium \
     CARDIOPACE_ALLOWED_ORIGINS=http://localhost:8000,http://127.0.0.1:8000
 
 VOLUME /data

@@ -550,7 +550,9 @@ def test_dockerfile_installs_the_project_without_pip_cache(
     instructions: list[_Instruction],
 ) -> None:
     runs = " ".join(i.args for i in _named(instructions, "RUN"))
-    assert re.search(r"\bpip install --no-cache-dir \.(\s|$)", runs)
+    # the project with its PDF extra (Playwright, driving the image's chromium)
+    assert re.search(r"\bpip install --no-cache-dir '\.\[pdf\]'(\s|$)", runs)
+    assert re.search(r"apt-get install -y --no-install-recommends chromium\b", runs)
     assert "--editable" not in runs and " -e " not in runs
     # The runtime stage gets the installed environment from the build stage.
     final = _final_stage(instructions)

@@ -459,6 +459,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             )
         except OSError as exc:
             raise CliError(f"--json {args.json}: cannot write ({exc})") from exc
+    if args.html:
+        from cardiopace.reports import bench_report_html
+
+        page = bench_report_html(
+            obj["cases"], cohort_summary=obj.get("cohort", {}).get("summary") or None
+        )
+        try:
+            Path(args.html).write_text(page, encoding="utf-8")
+        except OSError as exc:
+            raise CliError(f"--html {args.html}: cannot write ({exc})") from exc
     head = (
         f"{'case':<13} {'variant':<8} {'controller':<14} {'RMSE':>6} {'/floor':>7} "
         f"{'/causal':>8} {'over%':>6} {'dER_T':>7} {'ER range (Hz)':>14} {'rej':>4}"
@@ -558,6 +568,23 @@ def _cmd_bench_personal(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from cardiopace.serve import report_command
+
+    try:
+        data = report_command(args.session_id, args.format, args.data_dir)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    try:
+        Path(args.out).write_bytes(data)
+    except OSError as exc:
+        raise CliError(f"--out {args.out}: cannot write ({exc})") from exc
+    print(
+        f"session {args.session_id}: {args.format} report written to {args.out} ({len(data)} bytes)"
+    )
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from cardiopace.serve import serve
 
@@ -641,7 +668,15 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--oracle-budget", type=float, default=10.0, help="s per case's floor search")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")
+    s.add_argument("--html", metavar="FILE", help="write the benchmark as a page to FILE")
     s.set_defaults(func=_cmd_bench)
+
+    s = sub.add_parser("report", help="export a recorded session: html, pdf, csv (zip) or tcx")
+    s.add_argument("session_id", type=int, metavar="SESSION_ID")
+    s.add_argument("--format", required=True, choices=["html", "pdf", "csv", "tcx"])
+    s.add_argument("--out", required=True, metavar="FILE", help="the file to write")
+    s.add_argument("--data-dir", default=None, help="the service's data directory")
+    s.set_defaults(func=_cmd_report)
 
     s = sub.add_parser(
         "bench-vo2", help="VO2 benchmark: self-biofeedback against model-based VO2 control"

@@ -102,6 +102,60 @@ def identify_session_command(session_id: int, data_dir: str | None) -> list[dict
         engine.dispose()
 
 
+def report_command(session_id: int, fmt: str, data_dir: str | None) -> bytes:
+    """A recorded session's report (``cardiopace report``) as bytes: ``html``, ``pdf``,
+    ``csv`` (a zip) or ``tcx``; the export is written to the audit log as ``cli``.
+
+    Raises
+    ------
+    ValueError
+        No such session, a live one, or a report that cannot be made (the message says
+        why).
+    """
+    from cardiopace.api.deps import audit
+    from cardiopace.reports import (
+        ReportError,
+        build_report,
+        report_html,
+        report_pdf,
+        report_tcx,
+        session_csv_zip,
+    )
+    from cardiopace.store import models as m
+    from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
+
+    settings = make_settings(data_dir=data_dir)
+    upgrade_to_head(settings.database_url)
+    engine = make_engine(settings.database_url)
+    try:
+        with make_sessionmaker(engine)() as db:
+            row = db.get(m.ExerciseSession, session_id)
+            if row is None:
+                raise ValueError(f"session {session_id} does not exist")
+            if row.state not in ("finished", "stopped", "interrupted"):
+                raise ValueError(f"session {session_id} is {row.state}: it has not ended")
+            try:
+                if fmt == "csv":
+                    data = session_csv_zip(db, session_id)
+                else:
+                    report = build_report(db, session_id)
+                    if fmt == "html":
+                        data = report_html(report).encode("utf-8")
+                    elif fmt == "pdf":
+                        data = report_pdf(report)
+                    elif fmt == "tcx":
+                        data = report_tcx(report)
+                    else:
+                        raise ValueError(f"format must be html, pdf, csv or tcx, got {fmt!r}")
+            except ReportError as exc:
+                raise ValueError(str(exc)) from exc
+            audit(db, "cli", "session.report", "session", session_id, {"format": fmt})
+            db.commit()
+            return data
+    finally:
+        engine.dispose()
+
+
 def _demo_setup(app: FastAPI) -> dict[str, Any]:
     from cardiopace.api.accounts import create_clinician
     from cardiopace.api.security import new_share_token

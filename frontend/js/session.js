@@ -690,6 +690,21 @@ function renderControls() {
   $("btn-loop-on").disabled = st !== "running" || view.loopOn;
   $("btn-loop-off").disabled = st !== "running" || !view.loopOn;
   $("btn-stop").disabled = !(st === "created" || st === "running" || st === "interrupted");
+  renderReports(st);
+}
+
+// the exports exist once the session has ended (finished, stopped or interrupted)
+function renderReports(st) {
+  const ready = ENDED.has(st) || st === "interrupted";
+  const nav = $("reports");
+  if (nav.hidden === !ready) return;
+  nav.hidden = !ready;
+  if (!ready) return;
+  const base = `/api/sessions/${sid}/report`;
+  $("report-html").href = `${base}.html`;
+  $("report-pdf").href = `${base}.pdf`;
+  $("report-csv").href = `${base}.csv.zip`;
+  $("report-tcx").href = `${base}.tcx`;
 }
 
 function render() {

@@ -154,6 +154,27 @@ async function load() {
   renderList();
 }
 
+const REPORT_READY = new Set(["finished", "stopped", "interrupted"]);
+
+// the exports of an ended session: HTML and PDF open, CSV and TCX download
+function reportLinks(r) {
+  if (!REPORT_READY.has(r.state)) return el("span", { class: "muted" }, "–");
+  const base = `/api/sessions/${r.id}/report`;
+  const link = (ext, text, attrs) =>
+    el("a", { href: `${base}.${ext}`, "aria-label": `Session ${r.id} report, ${text}`, ...attrs }, text);
+  return el(
+    "span",
+    { class: "report-links" },
+    link("html", "HTML", { target: "_blank", rel: "noopener" }),
+    " · ",
+    link("pdf", "PDF", { target: "_blank", rel: "noopener" }),
+    " · ",
+    link("csv.zip", "CSV", { download: "" }),
+    " · ",
+    link("tcx", "TCX", { download: "" }),
+  );
+}
+
 async function showHistory(subject) {
   selected = subject;
   renderList();
@@ -175,6 +196,7 @@ async function showHistory(subject) {
           el("td", {}, el("span", { class: `chip state-${r.state}` }, STATE_TEXT[r.state] || r.state)),
           el("td", {}, fmtDate(r.created_at)),
           el("td", {}, fmtDate(r.ended_at)),
+          el("td", {}, reportLinks(r)),
         ),
       ),
     );

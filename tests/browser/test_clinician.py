@@ -212,6 +212,14 @@ def _create_session(w: Watched, server: Server, api: Any, subject_id: int) -> in
     return sid
 
 
+def _page_of(request: Any) -> Any:
+    """The page that made ``request``, or None for a new tab's first navigation."""
+    try:
+        return request.frame.page
+    except Exception:  # playwright: "Frame for this navigation request is not available"
+        return None
+
+
 def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     api = login(srv)
     w = watch(context, srv)
@@ -356,6 +364,38 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     )
     assert page.evaluate(width) >= 15.9  # the 16-min protocol: the ceiling line spans it
 
+    # the ended session's reports: the HTML report opens in a new tab, draws its figures
+    # from the session's data under its own CSP, and fetches nothing
+    expect(page.locator("#reports")).to_be_visible()
+    expect(page.locator("#report-pdf")).to_have_attribute("href", f"/api/sessions/{sid}/report.pdf")
+    requests: list[tuple[Any, str]] = []
+    errors: list[tuple[Any, str]] = []
+    # on the context, so that the new tab's first requests and messages are seen too
+    context.on("request", lambda r: requests.append((_page_of(r), r.url)))
+    context.on("console", lambda m: errors.append((m.page, m.text)) if m.type == "error" else None)
+    with context.expect_page() as opened:
+        page.click("#report-html")
+    report = opened.value
+    report.wait_for_load_state("load")
+    report.wait_for_function(
+        "() => [...document.querySelectorAll('.js-plotly-plot')].some(p => (p.data || []).length)",
+        timeout=20_000,
+    )
+    n_hr = report.evaluate(
+        """() => {
+            const p = [...document.querySelectorAll('.js-plotly-plot')]
+                .find(p => (p.data || []).some(t => t.name === 'HR'));
+            return p ? p.data.find(t => t.name === 'HR').x.length : 0;
+        }"""
+    )
+    assert n_hr > 100  # the session's 1-Hz HR, not an empty figure
+    expect(report.locator("body")).to_contain_text(SUBJECT)
+    # the new tab's navigation comes before its frame exists (no page: None)
+    mine = [u for pg, u in requests if pg is report or pg is None]
+    assert mine == [f"{srv.base}/api/sessions/{sid}/report.html"], mine  # the page, no more
+    assert [t for pg, t in errors if pg is report] == []
+    report.close()
+
     # the subject screen's link and QR code
     page.click("#btn-share")
     expect(page.locator("#share-link")).to_have_attribute("href", re.compile(r"/cue/cps_"))
@@ -367,6 +407,9 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     history = page.locator(f"#history-body tr[data-session-id='{sid}']")
     expect(history).to_contain_text("stopped")
     expect(history).to_contain_text("Cycling")
+    expect(history.get_by_role("link", name=f"Session {sid} report, PDF")).to_have_attribute(
+        "href", f"/api/sessions/{sid}/report.pdf"
+    )
     _shot(w, "clinician-subjects")
     w.check()
 

@@ -18,6 +18,7 @@ from cardiopace.api.app import create_app
 from cardiopace.api.pages import install_pages
 from cardiopace.api.routes import personal as personal_routes
 from cardiopace.api.routes import protocols as protocol_routes
+from cardiopace.api.routes import reports as report_routes
 from cardiopace.api.routes import sessions as session_routes
 from cardiopace.api.ws import router as ws_router
 from cardiopace.devices.base import DeviceClient
@@ -50,6 +51,7 @@ def create_service_app(
     app.include_router(session_routes.router)
     app.include_router(protocol_routes.router)
     app.include_router(personal_routes.router)
+    app.include_router(report_routes.router)
     app.include_router(ws_router)
     install_pages(app)
 

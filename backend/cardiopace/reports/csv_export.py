@@ -1,0 +1,252 @@
+"""The CSV export: a zip of the control log, every raw stream, alarms and markers.
+
+Files (UTF-8, comma-separated, a header row, ``.`` as decimal point, empty cells for
+missing values, rows in time order):
+
+- ``control_log.csv``: the 10-s control log;
+- ``hr_samples.csv``, ``rr_samples.csv``, ``acc_samples.csv``, ``resp_samples.csv``,
+  ``er_samples.csv``: the raw streams as stored;
+- ``vo2_measured.csv``: the gas analyser's breaths, when a file is attached;
+- ``alarms.csv``, ``markers.csv``;
+- ``README.txt``: every column with its unit (:data:`COLUMNS`).
+
+Rows are read from the store in batches, so an hour of 50 Hz data does not sit in memory
+as ORM objects.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import zipfile
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from cardiopace.reports.model import ReportNotFoundError
+from cardiopace.store import models as m
+
+__all__ = ["COLUMNS", "session_csv_zip"]
+
+COLUMNS: dict[str, list[tuple[str, str]]] = {
+    "control_log.csv": [
+        ("tick", "control tick number (0, 1, ...), one per 10 s"),
+        ("t", "s since the session start; the row holds the period (t - 10, t]"),
+        ("phase", "protocol phase"),
+        ("hr", "beats/min, mean HR of the period"),
+        ("d_hr", "beats/min, HR - HR_rest"),
+        ("hr_target", "beats/min, HR_T (HR protocols)"),
+        ("vo2_target", "ml/min/kg, VO2 target (VO2 protocols)"),
+        ("er_target", "Hz, ER_T chosen at t (the cue for the next 10 s)"),
+        ("er_est", "Hz, ER_est of the period"),
+        ("resp_rate", "breaths/min, RespR"),
+        ("vo2_est", "ml/min/kg, VO2 estimated from HR, ER and RespR"),
+        ("prbs_bit", "0 or 1, the PRBS bit (identification protocols)"),
+        ("a1", "ARX parameter a1 (RLS estimate; A(q) y = B(q) u, y = dHR bpm, u = ER Hz)"),
+        ("a2", "ARX parameter a2"),
+        ("b1", "ARX parameter b1, bpm/Hz"),
+        ("b2", "ARX parameter b2, bpm/Hz"),
+        ("p11", "RLS covariance diagonal, a1"),
+        ("p22", "RLS covariance diagonal, a2"),
+        ("p33", "RLS covariance diagonal, b1"),
+        ("p44", "RLS covariance diagonal, b2"),
+        ("gamma", "H-infinity level of a redesign (set only on a redesign tick)"),
+        ("controller_num", "JSON list, controller numerator (redesign ticks)"),
+        ("controller_den", "JSON list, controller denominator (redesign ticks)"),
+        ("cue", "cue shown: speed_up, slow_down, maintain, stop, ..."),
+        ("delivered", "true if the cue reached the subject (loop on), false if advisory"),
+        ("reason", "which rule chose the cue (control, hr_ceiling, ...)"),
+    ],
+    "hr_samples.csv": [("t", "s since the session start"), ("bpm", "beats/min, 1-Hz HR")],
+    "rr_samples.csv": [("t", "s since the session start"), ("rr_s", "s, R-R interval")],
+    "acc_samples.csv": [
+        ("t", "s since the session start"),
+        ("ax", "m/s², accelerometer x (50 Hz)"),
+        ("ay", "m/s², accelerometer y"),
+        ("az", "m/s², accelerometer z"),
+    ],
+    "resp_samples.csv": [
+        ("t", "s since the session start"),
+        ("value", "respiratory belt signal, arbitrary units"),
+    ],
+    "er_samples.csv": [("t", "s since the session start"), ("er_hz", "Hz, ER_est")],
+    "vo2_measured.csv": [
+        ("t", "s since the session start (the import's time offset applied)"),
+        ("vo2", "ml/min/kg, one breath of the gas analyser"),
+    ],
+    "alarms.csv": [
+        ("t", "s since the session start, raised"),
+        ("priority", "high, medium or low"),
+        ("kind", "alarm kind"),
+        ("message", "text shown to the clinician"),
+        ("cleared_t", "s since the session start, when the condition ended"),
+        ("acknowledged_by", "clinician id who acknowledged it"),
+        ("acknowledged_at", "UTC time of the acknowledgement (ISO 8601)"),
+    ],
+    "markers.csv": [
+        ("t", "s since the session start"),
+        ("note", "text"),
+        ("author", "who placed it, e.g. clinician:3"),
+    ],
+}
+"""The columns of every file, with their units, as written in ``README.txt``."""
+
+_STREAMS: dict[str, type[m.Base]] = {
+    "hr_samples.csv": m.HrSample,
+    "rr_samples.csv": m.RrSample,
+    "acc_samples.csv": m.AccSample,
+    "resp_samples.csv": m.RespSample,
+    "er_samples.csv": m.ErSample,
+}
+_BATCH = 20_000
+
+
+def _cell(v: Any) -> Any:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else repr(v)
+    if isinstance(v, list | dict):
+        return json.dumps(v)
+    if hasattr(v, "isoformat"):
+        return v.isoformat()
+    return v
+
+
+def _write(
+    zf: zipfile.ZipFile, name: str, header: Sequence[str], rows: Iterator[Sequence[Any]]
+) -> int:
+    n = 0
+    with zf.open(name, "w") as raw, io.TextIOWrapper(raw, encoding="utf-8", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(header)
+        for r in rows:
+            w.writerow([_cell(v) for v in r])
+            n += 1
+    return n
+
+
+def _rows(db: Session, stmt: Any) -> Iterator[Sequence[Any]]:
+    for part in db.execute(stmt.execution_options(yield_per=_BATCH)).partitions():
+        yield from part
+
+
+def _readme(session: m.ExerciseSession, counts: dict[str, int]) -> str:
+    lines = [
+        f"cardiopace session {session.id}: {session.exercise}, protocol {session.protocol}, "
+        f"controller {session.controller}, state {session.state}",
+        f"started {session.started_at.isoformat() if session.started_at else '-'}, "
+        f"ended {session.ended_at.isoformat() if session.ended_at else '-'} (UTC)",
+        "",
+        "CSV files: UTF-8, comma-separated, one header row, '.' decimal point, empty cell =",
+        "missing value, rows in time order. Times t are seconds of session time since the",
+        "session's start.",
+        "",
+    ]
+    for name, cols in COLUMNS.items():
+        if name not in counts:
+            continue
+        lines.append(f"{name} ({counts[name]} rows)")
+        lines.extend(f"  {c}: {u}" for c, u in cols)
+        lines.append("")
+    return "\n".join(lines)
+
+
+def session_csv_zip(db: Session, session_id: int) -> bytes:
+    """The session's data as a zip of CSV files (see the module docstring).
+
+    Parameters
+    ----------
+    db : Session
+        Read only.
+    session_id : int
+
+    Returns
+    -------
+    bytes
+        The zip archive.
+
+    Raises
+    ------
+    ReportNotFoundError
+        No such session.
+    """
+    row = db.get(m.ExerciseSession, session_id)
+    if row is None:
+        raise ReportNotFoundError(f"session_id {session_id} does not exist")
+    buf = io.BytesIO()
+    counts: dict[str, int] = {}
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        cl = [c for c, _ in COLUMNS["control_log.csv"]]
+        cols = [getattr(m.ControlLogEntry, c) for c in cl]
+        counts["control_log.csv"] = _write(
+            zf,
+            "control_log.csv",
+            cl,
+            _rows(
+                db,
+                sa.select(*cols)
+                .where(m.ControlLogEntry.session_id == session_id)
+                .order_by(m.ControlLogEntry.tick),
+            ),
+        )
+        for name, model in _STREAMS.items():
+            names = [c for c, _ in COLUMNS[name]]
+            mcols = [getattr(model, c) for c in names]
+            counts[name] = _write(
+                zf,
+                name,
+                names,
+                _rows(
+                    db,
+                    sa.select(*mcols)
+                    .where(model.session_id == session_id)  # type: ignore[attr-defined]
+                    .order_by(model.t, model.id),  # type: ignore[attr-defined]
+                ),
+            )
+        has_vo2 = db.scalar(
+            sa.select(sa.func.count()).where(m.Vo2Measurement.session_id == session_id)
+        )
+        if has_vo2:
+            counts["vo2_measured.csv"] = _write(
+                zf,
+                "vo2_measured.csv",
+                ["t", "vo2"],
+                _rows(
+                    db,
+                    sa.select(m.Vo2Measurement.t, m.Vo2Measurement.vo2)
+                    .where(m.Vo2Measurement.session_id == session_id)
+                    .order_by(m.Vo2Measurement.t, m.Vo2Measurement.id),
+                ),
+            )
+        alarm_cols = [getattr(m.Alarm, c) for c, _ in COLUMNS["alarms.csv"]]
+        counts["alarms.csv"] = _write(
+            zf,
+            "alarms.csv",
+            [c for c, _ in COLUMNS["alarms.csv"]],
+            _rows(
+                db,
+                sa.select(*alarm_cols)
+                .where(m.Alarm.session_id == session_id)
+                .order_by(m.Alarm.t, m.Alarm.id),
+            ),
+        )
+        counts["markers.csv"] = _write(
+            zf,
+            "markers.csv",
+            ["t", "note", "author"],
+            _rows(
+                db,
+                sa.select(m.Marker.t, m.Marker.note, m.Marker.author)
+                .where(m.Marker.session_id == session_id)
+                .order_by(m.Marker.t, m.Marker.id),
+            ),
+        )
+        zf.writestr("README.txt", _readme(row, counts))
+    return buf.getvalue()
