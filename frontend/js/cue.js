@@ -345,8 +345,9 @@ els.sound.addEventListener("click", async () => {
     metronome.mute(true);
     return;
   }
+  let on = false;
   try {
-    await metronome.enableSound();
+    on = await metronome.enableSound();
   } catch {
     // resume() refused: the button stays "Tap to start sound" for another try
   }
@@ -357,6 +358,10 @@ els.sound.addEventListener("click", async () => {
   }
   keepAwake();
   renderSound();
+  if (!on && !metronome.sound) {
+    // the audio output did not start (no sound device?): the beat light still flashes
+    els.sound.textContent = "No sound output · tap to try again";
+  }
 });
 
 document.addEventListener("visibilitychange", () => {

@@ -14,6 +14,8 @@
 // (re)starts or changes clock, so consecutive entries are always one period apart), and
 // `sound` (audio enabled) and `clock()` (the current time on that clock, s).
 
+// how long a tap waits for the audio output to start (resume()) before giving up, ms
+const RESUME_TIMEOUT_MS = 3000;
 const LOOK_AHEAD_S = 0.1;
 const TIMER_MS = 25;
 const KEEP = 20;
@@ -98,7 +100,17 @@ export class Metronome {
     }
     this.mute(false);
     if (this.ctx.state !== "running") {
-      await this.ctx.resume();
+      // without an audio output (no sound card, none selected) resume() may never settle:
+      // give up after a while and let the beat go on, silent, on the page clock
+      let timer = null;
+      const late = new Promise((resolve) => {
+        timer = setTimeout(resolve, RESUME_TIMEOUT_MS);
+      });
+      try {
+        await Promise.race([this.ctx.resume(), late]);
+      } finally {
+        clearTimeout(timer);
+      }
     }
     this.followAudio();
     return this.onAudio;
