@@ -142,7 +142,9 @@ def _check_metronome(page: Any) -> None:
             if b in matched or b in played_at_once or b - 0.3 < history[0][0] or b > m["now"]:
                 continue
             shown = _shown_between(history, b - 0.3, b + 0.2)
-            changes = [t for t, _ in history[1:] if 0 <= b - t <= 0.05]
+            # the observer stamps a change after the metronome took it (a few ms late):
+            # a change within 50 ms either side of the click made it due
+            changes = [t for t, _ in history[1:] if abs(b - t) <= 0.05]
             if any(abs((b - a) * er - 1) <= 0.02 for er in shown):
                 matched[b] = b - a
             elif changes:

@@ -74,14 +74,30 @@ def test_prbs_session(server: Server) -> None:
     assert [p["bit"] for p in out["phases"][1:]] == list(PRBS_BITS)
     items = _log(api, sid)
     low, high = 48 / 60, 60 / 60  # thesis: 48 and 60 pedals/min
+    prev = None
     for r in items:
         k = int((r["t"] - 300 - 10) // 60)  # the bit of the logged period (t - 10, t]
         if 0 <= k < 20:
             assert r["prbs_bit"] == PRBS_BITS[k], r
         k_next = int((r["t"] - 300) // 60)  # the bit the tick's cue is for
-        # (a safety rule may override: with HR missing a moment, the fallback holds)
-        if 0 <= k_next < 20 and (r["t"] - 300) % 60 >= 20 and r["reason"] == "control":
-            assert r["er_target"] == pytest.approx(high if PRBS_BITS[k_next] else low), r
+        if 0 <= k_next < 20 and r["reason"] == "control" and prev is not None:
+            # open loop at the bit's level, through the supervisor's rate limit (0.1 Hz per
+            # tick from the last ER_T, which a safety fallback may have moved): the level
+            # once it is one step away, else one step toward it
+            level = high if PRBS_BITS[k_next] else low
+            gap = abs(prev - level)
+            expected = level if gap <= 0.1 + 1e-9 else prev + 0.1 * np.sign(level - prev)
+            assert r["er_target"] == pytest.approx(expected, abs=1e-9), (prev, r)
+        if r["er_target"] is not None:
+            prev = r["er_target"]
+    held = [
+        r
+        for r in items
+        if r["reason"] == "control"
+        and 0 <= (k := int((r["t"] - 300) // 60)) < 20
+        and r["er_target"] == pytest.approx(high if PRBS_BITS[k] else low)
+    ]
+    assert len(held) >= 100  # of 120 cued ticks: most of the time at the bit's level
     # the cue screen got the bit with each cue
     bits = [c.get("prbs_bit") for c in cues.of("cue") if c["cue"] != "rest"]
     assert bits and set(bits) == {0, 1}

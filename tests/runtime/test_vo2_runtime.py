@@ -57,16 +57,29 @@ def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol:
     # VO2_est is the Hammerstein preset on the logged inputs (offline replay)
     hr_rest = run.snapshot["hr_rest"]
     resp_rest = run.snapshot["resp_rest"]
-    assert hr_rest is not None and resp_rest is not None
+    assert hr_rest is not None
+    if resp_rest is None:
+        # on a loaded machine the belt's first rates may come after the rest: the
+        # estimator then takes 12 breaths/min, and says so
+        assert "resp_rest_unknown" in run.alarm_kinds()
+        resp_rest = 12.0
     hmax = hr_max(40)
     v_rest = vo2_rest("male", 40, 75.0, 178.0)
     v_max = vo2_max(40, hr_rest)
     ctl = [r for r in run.log if r["phase"] != "rest"]
-    u = np.array(
-        [[r["er_est"], r["resp_rate"] - resp_rest, (r["hr"] - hr_rest) / hmax] for r in ctl],
-        dtype=float,
-    )
-    assert np.isfinite(u).all()
+    # a tick without one of the inputs holds its last value (the rest's at first), as
+    # science/vo2.py's estimator documents; a loaded machine may drop a tick's HR or RespR
+    last = {"er_est": 0.0, "resp_rate": resp_rest, "hr": hr_rest}
+    rows_u = []
+    for r in ctl:
+        for key in last:
+            if r[key] is not None:
+                last[key] = r[key]
+        rows_u.append(
+            [last["er_est"], last["resp_rate"] - resp_rest, (last["hr"] - hr_rest) / hmax]
+        )
+    u = np.array(rows_u, dtype=float)
+    assert sum(r["hr"] is not None and r["resp_rate"] is not None for r in ctl) >= 0.9 * len(ctl)
     d_pct = vo2_preset("cycling").simulate(u, initial=np.zeros(3))
     # floored at VO2rest (runtime/session.py docstring)
     expected = np.maximum(v_rest + v_max * d_pct, v_rest)

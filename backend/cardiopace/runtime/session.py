@@ -108,6 +108,7 @@ _HR_LATENCY_S = 1.5
 _DATA_LATENCY_S = 2.0
 _WALL_SLACK_S = 0.1
 _START_GRACE_S = 5.0
+_RESP_REST_DEFAULT = 12.0  # breaths/min, a resting adult's typical rate (12-20)
 
 
 @dataclass(frozen=True, slots=True)
@@ -750,6 +751,14 @@ class SessionRunner:
             self.hr_rest = float(np.mean(vals)) if len(vals) >= 10 else None
             resp = [v for tt, v in self.pipeline.resp_hist if t - _REST_WINDOW_S < tt <= t]
             self.resp_rest = float(np.mean(resp)) if resp else None
+            if self.resp_rest is None and self.config.subject is not None:
+                self._raise(
+                    "resp_rest_unknown",
+                    "low",
+                    f"no respiratory rate in the rest phase: RespR_rest taken as "
+                    f"{_RESP_REST_DEFAULT:g} breaths/min for the VO2 estimate",
+                    t,
+                )
             if self.hr_rest is None:
                 self._raise(
                     "hr_rest_unknown",
@@ -821,7 +830,7 @@ class SessionRunner:
                 mass_kg=info.mass_kg,
                 height_cm=info.height_cm,
                 hr_rest=self.hr_rest,
-                resp_rest=self.resp_rest if self.resp_rest is not None else 12.0,
+                resp_rest=self.resp_rest if self.resp_rest is not None else _RESP_REST_DEFAULT,
                 vo2max_measured=info.vo2max,
                 vo2rest_measured=info.vo2rest,
             )
