@@ -10,7 +10,7 @@ Conventions
   are deterministic and can drop or alter constraints on SQLite (batch mode) and PostgreSQL.
 - Timestamps are timezone-aware UTC (:class:`UTCDateTime`); a naive datetime is refused.
 - Sample times ``t`` are seconds since the session's start (float), the clock of the runtime.
-- Units: heart rate in beats/min, R-R intervals in s, acceleration in g, respiration belt in
+- Units: heart rate in beats/min, R-R intervals in s, acceleration in m/s², respiration belt in
   arbitrary units, exercise rate in Hz, respiration rate in breaths/min, VO2 in ml/min/kg.
 - Raw samples are stored as received (out-of-range values included: the safety rules decide
   what counts as missing), so the sample tables carry no range checks.
