@@ -11,15 +11,17 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import urlsplit
 
+import numpy as np
 import pytest
 
 from tests.browser.bidi import FIREFOX, Firefox
 from tests.browser.conftest import SCREENSHOTS
-from tests.e2e.conftest import EMAIL, PASSWORD, Server, login
+from tests.e2e.conftest import EMAIL, PASSWORD, Reader, Server, login
 
 pytestmark = pytest.mark.slow
 
@@ -137,5 +139,53 @@ def test_pages_in_firefox(server: Server, firefox: Firefox) -> None:
     host = urlsplit(server.base).netloc
     foreign = [u for u in ff.requested() if urlsplit(u).scheme in ("http", "https", "ws", "wss")]
     assert [u for u in foreign if urlsplit(u).netloc != host] == []
+    assert ff.console_errors() == []
+    api.post(f"/api/sessions/{sid}/stop")
+
+
+def test_phone_page_in_firefox(server: Server, firefox: Firefox) -> None:
+    """The phone page streams a known cadence (synthetic ``devicemotion`` at 50 Hz, as in
+    ``test_sensor``) and the session's ER estimate converges to it; every sample arrives.
+    Firefox has no Web Bluetooth: the page must say so, not fail."""
+    from tests.browser.test_sensor import _DISPATCH, CADENCE_HZ, _start_session
+
+    api, sid, token = _start_session(server)
+    live = Reader(f"{server.ws_base}/ws/sessions/{sid}/live?token={api.token}")
+    live.start()
+    assert live.connected.wait(20)
+    ff = firefox
+    ff.viewport(390, 844)
+    ff.navigate(f"{server.base}/sensor/{token}")
+    assert ff.js("() => document.getElementById('connection-text').textContent") == "Not started"
+    ff.js("() => document.getElementById('start').click()", gesture=True)
+    ff.wait_for("() => window.cardiopaceSensor.stats().connection === 'open'", timeout_s=10)
+    ff.js(f"() => ({_DISPATCH})({CADENCE_HZ})")
+    stream_s = 20.0
+    time.sleep(stream_s)
+    # the ER estimates made while the phone streamed (1 per 0.2 s once locked)
+    er = [v for m in live.of("samples") for _, v in m["er"]]
+    ff.js("() => clearInterval(window.__motion)")
+    ff.wait_for(
+        "() => { const s = window.cardiopaceSensor.stats();"
+        " return s.queued + s.inFlight + s.pending === 0; }",
+        timeout_s=10,
+    )
+    stats = ff.js("() => window.cardiopaceSensor.stats()")
+    assert stats["dropped"] == 0 and stats["rejected"] == 0, stats
+    made = stats["generated"]["acc"]
+    assert made >= 0.9 * stream_s * 50, stats
+    deadline = time.monotonic() + 10
+    while api.get(f"/api/sessions/{sid}")["live"]["received"]["acc"] < made:
+        assert time.monotonic() < deadline
+        time.sleep(0.2)
+    assert api.get(f"/api/sessions/{sid}")["live"]["received"]["acc"] == made
+    live.stop_flag.set()
+    live.join(5)
+    assert len(er) >= 10, er
+    last = np.asarray(er[-5:])
+    assert np.all(np.abs(last - CADENCE_HZ) <= 0.05 * CADENCE_HZ), er[-10:]
+    ble = ff.js("() => document.body.innerText")
+    assert "Bluetooth" in ble
+    ff.screenshot(SCREENSHOTS / "firefox-sensor-390x844.png")
     assert ff.console_errors() == []
     api.post(f"/api/sessions/{sid}/stop")
