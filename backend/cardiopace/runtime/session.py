@@ -717,7 +717,7 @@ class SessionRunner:
             er=er,
             vo2=self._vo2_update(hr, er, resp),
             vo2_target=self._period_vo2_target(t_prof),
-            prbs_bit=self._prbs_bit_logged(t_prof) if self.config.protocol.mode == "prbs" else None,
+            prbs_bit=self._prbs_bit_logged(t_prof),
         )
         await self._store_tick(row)
 
@@ -925,15 +925,16 @@ class SessionRunner:
             cue=cue,
             vo2=vo2,
             vo2_target=self._period_vo2_target(t_prof),
-            prbs_bit=self._prbs_bit_logged(t_prof) if mode == "prbs" else None,
+            prbs_bit=self._prbs_bit_logged(t_prof),
         )
         await self._store_tick(row)
 
     def _prbs_bit_logged(self, t_prof: float) -> int | None:
-        """The bit of the period (t - 10, t] a tick logs."""
-        if t_prof - TS < -1e-9:
-            return None
+        """The PRBS bit of the period (t - 10, t] a tick logs (None outside a PRBS
+        protocol and for the rest's last period)."""
         proto = self.config.protocol
+        if proto.mode != "prbs" or t_prof - TS < -1e-9:
+            return None
         _, phase, _ = proto.phase_at(proto.rest_s + t_prof - TS)
         return phase.bit
 

@@ -56,6 +56,7 @@ VO2", Table ``table11a``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -510,18 +511,17 @@ class Vo2BenchRow:
     ts_s: float
     thl_s: float
 
+    @classmethod
+    def from_result(cls, r: Vo2Result) -> Vo2BenchRow:
+        """The benchmark's metrics of one run."""
+        return cls(*(getattr(r, f.name) for f in dataclasses.fields(cls)))
+
     def as_dict(self) -> dict[str, Any]:
-        f = finite_or_none
+        """JSON-ready (NaN and inf as None)."""
         return {
-            "protocol": self.protocol,
-            "exercise": self.exercise,
-            "seed": self.seed,
-            "rmse_high": f(self.rmse_high),
-            "rmse_low": f(self.rmse_low),
-            "rmse_true_high": f(self.rmse_true_high),
-            "rmse_true_low": f(self.rmse_true_low),
-            "ts_s": f(self.ts_s),
-            "thl_s": f(self.thl_s),
+            f.name: finite_or_none(v) if isinstance(v, float) else v
+            for f in dataclasses.fields(self)
+            for v in (getattr(self, f.name),)
         }
 
 
@@ -534,20 +534,7 @@ def run_vo2_bench(
     for ex in exercises:
         for proto in PROTOCOLS:
             for s in seeds:
-                r = run_vo2(proto, ex, s)
-                rows.append(
-                    Vo2BenchRow(
-                        proto,
-                        ex,
-                        s,
-                        r.rmse_high,
-                        r.rmse_low,
-                        r.rmse_true_high,
-                        r.rmse_true_low,
-                        r.ts_s,
-                        r.thl_s,
-                    )
-                )
+                rows.append(Vo2BenchRow.from_result(run_vo2(proto, ex, s)))
     return rows
 
 
