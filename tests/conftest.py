@@ -1,1 +1,73 @@
-"""Shared test configuration."""
+"""Shared test configuration: the throwaway PostgreSQL and Redis servers.
+
+``make test`` runs the store, end-to-end and scale-out tests against a real PostgreSQL and a
+real Redis (started once per test run by :mod:`cardiopace.localservers`) as well as against
+SQLite and the in-process bus. Where the server binaries are missing the tests that need them
+skip, saying what to install; ``CARDIOPACE_REQUIRE_SERVERS=1`` (set by ``.ci/run``) turns that
+skip into a failure, so CI can never pass by skipping them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import NoReturn
+
+import pytest
+
+from cardiopace.localservers import (
+    LocalServerError,
+    PostgresServer,
+    RedisServer,
+    postgres_server,
+    redis_server,
+)
+
+_REQUIRE = os.environ.get("CARDIOPACE_REQUIRE_SERVERS", "") == "1"
+_db_names = itertools.count(1)
+
+
+def _unavailable(what: str, exc: Exception) -> NoReturn:
+    if _REQUIRE:
+        pytest.fail(f"{what} is required (CARDIOPACE_REQUIRE_SERVERS=1): {exc}")
+    pytest.skip(f"{what} not available: {exc}")
+
+
+@pytest.fixture(scope="session")
+def pg_server() -> Iterator[PostgresServer]:
+    """One throwaway PostgreSQL cluster for the whole run."""
+    with contextlib.ExitStack() as stack:
+        try:
+            server = stack.enter_context(postgres_server())
+        except LocalServerError as exc:
+            _unavailable("PostgreSQL", exc)
+        yield server
+
+
+@pytest.fixture(scope="session")
+def redis() -> Iterator[RedisServer]:
+    """One throwaway Redis server for the whole run."""
+    with contextlib.ExitStack() as stack:
+        try:
+            server = stack.enter_context(redis_server())
+        except LocalServerError as exc:
+            _unavailable("Redis", exc)
+        yield server
+
+
+@pytest.fixture
+def pg_url(pg_server: PostgresServer) -> str:
+    """The URL of a new, empty PostgreSQL database (one per test)."""
+    return pg_server.create_database(f"t{os.getpid()}_{next(_db_names)}")
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def any_db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """A new, empty database on each backend: a SQLite file that does not exist yet (in a
+    directory that does not either), then a PostgreSQL database."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'data' / 'cardiopace.db'}"
+    return str(request.getfixturevalue("pg_url"))

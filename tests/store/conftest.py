@@ -1,4 +1,4 @@
-"""Fixtures of the store tests: a fresh, migrated SQLite file per test."""
+"""Fixtures of the store tests: a fresh, migrated database per test, on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
@@ -24,8 +24,15 @@ def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 @pytest.fixture
-def db_url(tmp_path: Path) -> str:
-    """URL of a SQLite file that does not exist yet (in a directory that does not either)."""
+def db_url(any_db_url: str) -> str:
+    """URL of a new database: a SQLite file that does not exist yet (in a directory that does
+    not either), then an empty PostgreSQL database (``tests/conftest.py``)."""
+    return any_db_url
+
+
+@pytest.fixture
+def sqlite_url(tmp_path: Path) -> str:
+    """URL of a SQLite file that does not exist yet, for the SQLite-only tests."""
     return f"sqlite:///{tmp_path / 'data' / 'cardiopace.db'}"
 
 

@@ -12,7 +12,7 @@ from sqlalchemy import Engine, event
 from sqlalchemy.exc import IntegrityError, StatementError
 from sqlalchemy.orm import Session
 
-from cardiopace.store.db import insert_samples, make_engine
+from cardiopace.store.db import check_integrity, insert_samples, make_engine, upgrade_to_head
 from cardiopace.store.models import (
     AccSample,
     Alarm,
@@ -23,7 +23,9 @@ from cardiopace.store.models import (
 )
 
 
-def test_pragmas_on_every_connection(engine: Engine) -> None:
+def test_pragmas_on_every_connection(sqlite_url: str) -> None:
+    upgrade_to_head(sqlite_url)
+    engine = make_engine(sqlite_url)
     for _ in range(2):
         with engine.connect() as conn:
             assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
@@ -51,7 +53,8 @@ def test_foreign_keys_enforced(session: Session, exercise_session: ExerciseSessi
             controller="pi",
         )
     )
-    with pytest.raises(IntegrityError, match="FOREIGN KEY"):
+    # SQLite: "FOREIGN KEY constraint failed"; PostgreSQL: "violates foreign key constraint"
+    with pytest.raises(IntegrityError, match=r"(?i)foreign key"):
         session.commit()
 
 
@@ -60,7 +63,7 @@ def test_clinician_email_unique_and_normalised(
 ) -> None:
     assert exercise_session.owner.email == "dr.who@example.org"
     session.add(Clinician(email="dr.who@example.org ", password_hash="x"))
-    with pytest.raises(IntegrityError, match="UNIQUE"):
+    with pytest.raises(IntegrityError, match=r"(?i)unique"):
         session.commit()
 
 
@@ -163,3 +166,21 @@ def test_samples_cascade_with_their_session(
     session.delete(exercise_session)
     session.commit()
     assert session.scalar(sa.select(sa.func.count()).select_from(sa.table("rr_samples"))) == 0
+
+
+def test_check_integrity_finds_a_dangling_foreign_key(db_url: str) -> None:
+    upgrade_to_head(db_url)
+    engine = make_engine(db_url, foreign_keys=False)
+    try:
+        assert check_integrity(engine) == []
+        with engine.begin() as conn:
+            if engine.dialect.name == "postgresql":
+                # the superuser's way round the foreign-key triggers, as a bad restore would do
+                conn.exec_driver_sql("SET session_replication_role = replica")
+            conn.execute(
+                sa.insert(HrSample.__table__), [{"session_id": 4242, "t": 1.0, "bpm": 70.0}]
+            )
+        problems = check_integrity(engine)
+        assert any("hr_samples" in p and "dangling" in p for p in problems), problems
+    finally:
+        engine.dispose()

@@ -10,7 +10,7 @@ import textwrap
 
 import sqlalchemy as sa
 
-from cardiopace.store.db import make_engine, upgrade_to_head
+from cardiopace.store.db import check_integrity, make_engine, upgrade_to_head
 
 WRITER = textwrap.dedent(
     """
@@ -55,8 +55,8 @@ def test_acknowledged_samples_survive_kill_9(db_url: str) -> None:
         proc.wait(timeout=10)
     engine = make_engine(db_url)
     try:
+        assert check_integrity(engine) == []
         with engine.connect() as conn:
-            assert conn.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
             stored = conn.scalar(sa.text("SELECT count(*) FROM acc_samples"))
     finally:
         engine.dispose()

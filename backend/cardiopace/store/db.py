@@ -46,6 +46,7 @@ __all__ = [
     "ALEMBIC_DIR_ENV",
     "StoreError",
     "alembic_config",
+    "check_integrity",
     "find_alembic_dir",
     "insert_samples",
     "make_engine",
@@ -267,3 +268,86 @@ def insert_samples(
     batch = [dict(row) for row in rows]
     session.execute(sa.insert(target), batch)
     return len(batch)
+
+
+def _orphans(conn: sa.Connection) -> list[str]:
+    """Rows whose foreign key names no row, for every foreign key of the models."""
+    problems: list[str] = []
+    for table in Base.metadata.sorted_tables:
+        for fk in table.foreign_key_constraints:
+            cols = list(fk.columns)
+            ref = fk.referred_table
+            ref_cols = [e.column for e in fk.elements]
+            child = table.alias("child")
+            parent = ref.alias("parent")
+            on = sa.and_(
+                *(child.c[c.name] == parent.c[r.name] for c, r in zip(cols, ref_cols, strict=True))
+            )
+            stmt = (
+                sa.select(sa.func.count())
+                .select_from(child.outerjoin(parent, on))
+                .where(
+                    sa.and_(*(child.c[c.name].is_not(None) for c in cols)),
+                    parent.c[ref_cols[0].name].is_(None),
+                )
+            )
+            n = int(conn.execute(stmt).scalar_one())
+            if n:
+                problems.append(f"{table.name}: {n} row(s) with a dangling {fk.name or 'fk'}")
+    return problems
+
+
+def check_integrity(engine: Engine) -> list[str]:
+    """Check the database's physical and referential integrity; the problems found.
+
+    - SQLite: ``PRAGMA integrity_check`` (pages, indexes, constraints) and
+      ``PRAGMA foreign_key_check``;
+    - PostgreSQL: every B-tree index of the public schema with ``amcheck``'s
+      ``bt_index_check`` (the extension is created if missing, which needs a role allowed to
+      create it; without one, that part is reported as not checked, not as a fault);
+    - both: every foreign key of the models is followed (no row names a missing row).
+
+    Returns
+    -------
+    list of str
+        Empty when the database is sound; otherwise one line per problem.
+    """
+    problems: list[str] = []
+    with engine.connect() as conn:
+        if engine.dialect.name == "sqlite":
+            rows = [str(r[0]) for r in conn.exec_driver_sql("PRAGMA integrity_check")]
+            if rows != ["ok"]:
+                problems += [f"integrity_check: {r}" for r in rows]
+            broken = conn.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+            problems += [f"foreign_key_check: {tuple(r)}" for r in broken]
+        elif engine.dialect.name == "postgresql":
+            try:
+                conn.exec_driver_sql("CREATE EXTENSION IF NOT EXISTS amcheck")
+                conn.commit()
+            except sa.exc.DBAPIError as exc:
+                conn.rollback()
+                _log.warning("amcheck unavailable, indexes not checked: %s", exc.orig)
+            else:
+                indexes = (
+                    conn.exec_driver_sql(
+                        "SELECT c.oid::regclass::text FROM pg_index i "
+                        "JOIN pg_class c ON c.oid = i.indexrelid "
+                        "JOIN pg_am a ON a.oid = c.relam "
+                        "JOIN pg_namespace n ON n.oid = c.relnamespace "
+                        "WHERE a.amname = 'btree' AND n.nspname = 'public'"
+                    )
+                    .scalars()
+                    .all()
+                )
+                for name in indexes:
+                    try:
+                        conn.execute(
+                            sa.text("SELECT bt_index_check(CAST(:i AS regclass), true)"),
+                            {"i": name},
+                        )
+                    except sa.exc.DBAPIError as exc:
+                        conn.rollback()
+                        problems.append(f"bt_index_check {name}: {exc.orig}")
+        problems += _orphans(conn)
+        conn.rollback()
+    return problems
