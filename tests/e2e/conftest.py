@@ -18,7 +18,10 @@ from typing import Any
 
 import httpx
 import pytest
+import sqlalchemy as sa
 from websockets.sync.client import connect
+
+from cardiopace.store.db import make_engine
 
 PASSWORD = "e2e-" + secrets.token_urlsafe(12)
 EMAIL = "e2e@example.org"
@@ -38,6 +41,8 @@ class Server:
     port: int
     proc: subprocess.Popen[bytes] | None = None
     log: Path | None = None
+    database_url: str | None = None  # None: the SQLite file under data_dir
+    extra_env: dict[str, str] = field(default_factory=dict)
 
     @property
     def base(self) -> str:
@@ -51,10 +56,30 @@ class Server:
     def db_file(self) -> Path:
         return self.data_dir / "cardiopace.db"
 
+    @property
+    def db_url(self) -> str:
+        """The store's SQLAlchemy URL (SQLite or PostgreSQL)."""
+        return self.database_url or f"sqlite:///{self.db_file}"
+
+    def sql(self, query: str, **params: Any) -> list[tuple[Any, ...]]:
+        """Rows of ``query`` (named ``:params``) on the server's store, read from outside."""
+        engine = make_engine(self.db_url)
+        try:
+            with engine.connect() as conn:
+                return [tuple(r) for r in conn.execute(sa.text(query), params)]
+        finally:
+            engine.dispose()
+
+    def env(self) -> dict[str, str]:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.extra_env}
+        env.pop("CARDIOPACE_DATABASE_URL", None)
+        if self.database_url:
+            env["CARDIOPACE_DATABASE_URL"] = self.database_url
+        return env
+
     def start(self) -> None:
         self.log = self.data_dir / f"server-{time.time_ns()}.log"
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        env.pop("CARDIOPACE_DATABASE_URL", None)
+        env = self.env()
         with self.log.open("wb") as out:
             self.proc = subprocess.Popen(
                 [
@@ -96,7 +121,16 @@ class Server:
         self.proc.wait(10)
 
 
-def create_clinician(data_dir: Path, email: str = EMAIL, password: str = PASSWORD) -> None:
+def create_clinician(
+    data_dir: Path,
+    email: str = EMAIL,
+    password: str = PASSWORD,
+    database_url: str | None = None,
+) -> None:
+    env = {**os.environ}
+    env.pop("CARDIOPACE_DATABASE_URL", None)
+    if database_url:
+        env["CARDIOPACE_DATABASE_URL"] = database_url
     subprocess.run(
         [
             sys.executable,
@@ -112,6 +146,7 @@ def create_clinician(data_dir: Path, email: str = EMAIL, password: str = PASSWOR
         ],
         check=True,
         capture_output=True,
+        env=env,
     )
 
 
@@ -119,6 +154,19 @@ def create_clinician(data_dir: Path, email: str = EMAIL, password: str = PASSWOR
 def server(tmp_path: Path) -> Iterator[Server]:
     create_clinician(tmp_path)
     srv = Server(tmp_path, free_port())
+    srv.start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def any_db_server(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Server]:
+    """A server on SQLite, then on a fresh PostgreSQL database (``tests/conftest.py``)."""
+    url = None if request.param == "sqlite" else str(request.getfixturevalue("pg_url"))
+    create_clinician(tmp_path, database_url=url)
+    srv = Server(tmp_path, free_port(), database_url=url)
     srv.start()
     try:
         yield srv

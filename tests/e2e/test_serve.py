@@ -1,5 +1,7 @@
 """End to end: ``cardiopace serve`` as a subprocess, a simulated session at time_scale 60.
 
+The session test runs on SQLite and on PostgreSQL (``any_db_server``).
+
 The test logs in, creates a subject and a session, starts it, switches the loop on, reads
 ``/ws/sessions/{id}/live`` and ``/ws/sessions/{id}/cues`` until the session ends, and
 checks every phase ran, HR followed the profile (within the in-process reference of
@@ -10,7 +12,6 @@ the database, and the 10-s log has one row per tick.
 from __future__ import annotations
 
 import re
-import sqlite3
 import subprocess
 import sys
 import time
@@ -42,7 +43,8 @@ def _rmse(items: list[dict[str, object]]) -> float:
     return float(np.sqrt(np.mean(np.square(err))))
 
 
-def test_simulated_session_end_to_end(server: Server) -> None:
+def test_simulated_session_end_to_end(any_db_server: Server) -> None:
+    server = any_db_server
     api = login(server)
     subject = api.post(
         "/api/subjects",
@@ -106,20 +108,15 @@ def test_simulated_session_end_to_end(server: Server) -> None:
     emitted = final["device"]
     assert emitted["acc"] > 0.95 * PROTOCOL_S * 50 and emitted["rr"] > 0
     # every emitted raw sample is stored, and was acknowledged
-    with sqlite3.connect(server.db_file) as db:
-        for stream, table in (
-            ("rr", "rr_samples"),
-            ("acc", "acc_samples"),
-            ("resp", "resp_samples"),
-        ):
-            n = db.execute(f"SELECT count(*) FROM {table} WHERE session_id = ?", (sid,)).fetchone()[
-                0
-            ]
-            assert n == emitted[stream] == final["acknowledged"][stream], stream
-        n_log = db.execute(
-            "SELECT count(*) FROM control_log WHERE session_id = ?", (sid,)
-        ).fetchone()
-        assert n_log[0] == TICKS
+    for stream, table in (
+        ("rr", "rr_samples"),
+        ("acc", "acc_samples"),
+        ("resp", "resp_samples"),
+    ):
+        [(n,)] = server.sql(f"SELECT count(*) FROM {table} WHERE session_id = :sid", sid=sid)
+        assert n == emitted[stream] == final["acknowledged"][stream], stream
+    [(n_log,)] = server.sql("SELECT count(*) FROM control_log WHERE session_id = :sid", sid=sid)
+    assert n_log == TICKS
     # the subject's screen got cues with an expiry and the beep period 1 / ER_T
     shown = [c for c in cues.of("cue") if c["cue"] in ("speed_up", "slow_down", "maintain")]
     assert len(shown) >= 150
