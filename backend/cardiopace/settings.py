@@ -87,6 +87,14 @@ class Settings(BaseSettings):
     allowed_origins : list of str
         Browser origins (``scheme://host[:port]``) accepted on WebSocket handshakes and CORS.
         Default: the service's own origin (and its ``localhost`` alias on a loopback host).
+    redis_url : str
+        ``redis://host:port/db`` to run as one of several processes sharing the database:
+        the live bus goes through Redis and sessions are held by leases there (see
+        :mod:`cardiopace.runtime.cluster`). Empty (the default): one process, the
+        in-process bus.
+    lease_ttl_s : float, s
+        With ``redis_url``: how long a dead process's sessions stay held before another
+        takes them over (renewed every quarter of it). Default 8, range 2-60.
     """
 
     model_config = SettingsConfigDict(
@@ -103,6 +111,8 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=1, le=65535)
     secret_key: SecretStr | None = None
     allowed_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    redis_url: str = ""
+    lease_ttl_s: float = Field(default=8.0, ge=2.0, le=60.0)
 
     _secret_cache: SecretStr | None = PrivateAttr(default=None)
 
@@ -134,6 +144,17 @@ class Settings(BaseSettings):
                 "unset it to have one generated, or use secrets.token_urlsafe(48)"
             )
         return SecretStr(value.get_secret_value().strip())
+
+    @field_validator("redis_url", mode="after")
+    @classmethod
+    def _check_redis_url(cls, value: str) -> str:
+        value = value.strip()
+        if value and urlsplit(value).scheme not in ("redis", "rediss", "unix"):
+            raise ValueError(
+                "redis_url must be a redis://host:port/db, rediss:// or unix:// URL "
+                "(or empty for a single process)"
+            )
+        return value
 
     @field_validator("allowed_origins", mode="before")
     @classmethod

@@ -78,6 +78,7 @@ class Server:
         return env
 
     def start(self) -> None:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
         self.log = self.data_dir / f"server-{time.time_ns()}.log"
         env = self.env()
         with self.log.open("wb") as out:

@@ -5,10 +5,15 @@ WebSockets, ``/api/health`` and the lifespan hooks that start the
 :class:`~cardiopace.runtime.manager.SessionManager` once the database is migrated (marking
 sessions a dead process left running as interrupted) and interrupt the live sessions at
 shutdown, their data flushed.
+
+With ``redis_url`` set, the bus is a :class:`~cardiopace.runtime.redis_bus.RedisBus` and the
+manager a member of a :class:`~cardiopace.runtime.cluster.Cluster`: several processes then
+share the sessions (leases, takeover, forwarded commands, every session live everywhere).
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -23,11 +28,15 @@ from cardiopace.api.routes import sessions as session_routes
 from cardiopace.api.ws import router as ws_router
 from cardiopace.devices.base import DeviceClient
 from cardiopace.runtime.bus import Bus
+from cardiopace.runtime.cluster import Cluster
 from cardiopace.runtime.manager import SessionManager
+from cardiopace.runtime.redis_bus import RedisBus
 from cardiopace.science.controllers import Controller
 from cardiopace.settings import Settings
 
 __all__ = ["create_service_app"]
+
+_log = logging.getLogger(__name__)
 
 
 def create_service_app(
@@ -61,11 +70,24 @@ def create_service_app(
         return {"status": "ok"}
 
     async def start_runtime(app: FastAPI) -> None:
+        settings = app.state.settings
+        bus: Bus
+        cluster: Cluster | None = None
+        if settings.redis_url:
+            cluster = Cluster(settings.redis_url, ttl_s=settings.lease_ttl_s)
+            await cluster.start()
+            bus = RedisBus(settings.redis_url, cluster.instance_id)
+            await bus.start()
+            app.state.redis_bus = bus
+            _log.info("cluster member %s on %s", cluster.instance_id, settings.redis_url)
+        else:
+            bus = Bus()
         manager = SessionManager(
             app.state.sessionmaker,
-            Bus(),
+            bus,
             device_factory=device_factory,
             controller_factory=controller_factory,
+            cluster=cluster,
         )
         app.state.manager = manager
         await manager.startup()
@@ -78,6 +100,9 @@ def create_service_app(
         manager = getattr(app.state, "manager", None)
         if manager is not None:
             await manager.shutdown()
+        redis_bus = getattr(app.state, "redis_bus", None)
+        if redis_bus is not None:
+            await redis_bus.close()
 
     app.state.startup_hooks.append(start_runtime)
     app.state.shutdown_hooks.append(stop_runtime)

@@ -164,8 +164,8 @@ async def live(ws: WebSocket, session_id: int) -> None:
     # subscribe before the backfill is sent, so nothing falls between the two
     sub = manager.bus.subscribe(live_topic(session_id))
     await ws.accept()
-    runner = manager.get(session_id)
-    snapshot = runner.snapshot() if runner is not None else None
+    view = await run_in_threadpool(manager.live_view, session_id)
+    snapshot = view.snapshot if view is not None else None
     try:
         await _send(ws, {"type": "backfill", "session": snapshot, **backfill})
     except (WebSocketDisconnect, RuntimeError):
@@ -207,11 +207,11 @@ async def _cues(ws: WebSocket, wanted: int | None) -> None:
     session_id = found
     sub = manager.bus.subscribe(cues_topic(session_id), maxsize=50)
     await ws.accept()
-    runner = manager.get(session_id)
+    view = await run_in_threadpool(manager.live_view, session_id)
     first: dict[str, Any] = {"type": "hello", "session_id": session_id}
-    if runner is not None:
-        first["state"] = runner.state
-        first["unit"] = runner.unit
+    if view is not None:
+        first["state"] = view.state
+        first["unit"] = view.unit
     await _send(ws, first)
 
     async def on_message(text: str) -> None:
@@ -221,9 +221,8 @@ async def _cues(ws: WebSocket, wanted: int | None) -> None:
             await _send(ws, {"type": "error", "message": "messages must be JSON"})
             return
         if isinstance(msg, dict) and msg.get("type") == "stop":
-            live_runner = manager.get(session_id)
-            if live_runner is not None:
-                live_runner.stop("subject")
+            # here or in another server process; a session not running is left alone
+            await manager.stop_running(session_id, "subject")
             await _send(ws, {"type": "stopped"})
         else:
             await _send(ws, {"type": "error", "message": 'the only command is {"type": "stop"}'})

@@ -4,6 +4,14 @@ It is the runtime's entry point for the API. At start-up it marks every session 
 ``running`` when the last process died as ``interrupted`` (its data stay as they were).
 An interrupted session can be resumed (a new runner continues from its last logged
 time, with its measured HR_rest and the last identified model) or ended.
+
+With a :class:`~cardiopace.runtime.cluster.Cluster` (several processes on one database and
+one Redis), a session runs in the process holding its lease. Nothing is interrupted at
+start-up: a session left ``running`` by a dead process is *taken over* by a member that
+finds it without a lease (resumed from its last logged tick, as above, with no clinician
+needed), and a graceful shutdown hands its sessions over the same way. Commands to a
+session another process runs (stop, loop on/off) are forwarded to it, and its live view
+(:meth:`SessionManager.live_view`) is read from the cluster.
 """
 
 from __future__ import annotations
@@ -12,7 +20,9 @@ import asyncio
 import contextlib
 import logging
 import math
+import time
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import sqlalchemy as sa
@@ -20,6 +30,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from cardiopace.devices.base import DeviceClient
 from cardiopace.runtime.bus import Bus
+from cardiopace.runtime.cluster import Cluster, RemoteCallError
 from cardiopace.runtime.protocols import get_protocol
 from cardiopace.runtime.session import RunnerConfig, SessionRunner, SubjectInfo
 from cardiopace.runtime.writer import StoreWriter
@@ -27,7 +38,7 @@ from cardiopace.science.controllers import Controller
 from cardiopace.science.identify import PersonalHrModel, PersonalVo2Model
 from cardiopace.store import models as m
 
-__all__ = ["SessionError", "SessionManager"]
+__all__ = ["LiveView", "SessionError", "SessionManager"]
 
 _log = logging.getLogger(__name__)
 
@@ -44,6 +55,43 @@ class SessionError(RuntimeError):
     def __init__(self, code: str, message: str) -> None:
         super().__init__(message)
         self.code = code
+
+
+@dataclass(frozen=True)
+class LiveView:
+    """What a running session looks like now, wherever it runs.
+
+    Attributes
+    ----------
+    state : str
+    loop_on : bool
+    unit : str
+        The exercise's cadence unit.
+    snapshot : dict
+        :meth:`SessionRunner.snapshot`.
+    now : float, s
+        The session clock now (extrapolated from the owner's last view when remote).
+    remote : bool
+        The session runs in another process.
+    """
+
+    state: str
+    loop_on: bool
+    unit: str
+    snapshot: dict[str, Any]
+    now: float
+    remote: bool = False
+
+
+def _view_of(runner: SessionRunner) -> dict[str, Any]:
+    return {
+        "state": runner.state,
+        "loop_on": runner.loop_is_on,
+        "unit": runner.unit,
+        "snapshot": runner.snapshot(),
+        "now": runner.clock.now(),
+        "time_scale": runner.config.time_scale,
+    }
 
 
 def _default_device_factory(config: Mapping[str, Any]) -> DeviceClient:
@@ -71,6 +119,9 @@ class SessionManager:
         ``factory(name) -> Controller``; tests inject failing controllers.
     flush_s : float, s
         Raw-sample batch period.
+    cluster : Cluster, optional
+        Membership of a cluster of processes (leases, takeover, forwarded commands); None
+        for a process on its own.
     """
 
     def __init__(
@@ -81,7 +132,11 @@ class SessionManager:
         device_factory: Callable[[Mapping[str, Any]], DeviceClient] | None = None,
         controller_factory: Callable[[str], Controller] | None = None,
         flush_s: float = 0.5,
+        cluster: Cluster | None = None,
     ) -> None:
+        self.cluster = cluster
+        self._cluster_task: asyncio.Task[None] | None = None
+        self.takeovers = 0
         self.sessionmaker = sessionmaker
         self.bus = bus
         self.writer = StoreWriter(sessionmaker)
@@ -95,7 +150,12 @@ class SessionManager:
 
     async def startup(self) -> int:
         """Mark sessions left ``running`` by a dead process as ``interrupted``; returns how
-        many."""
+        many. In a cluster, interrupt nothing: start the lease loop, which takes over the
+        sessions no live process holds, and answer forwarded commands; returns 0."""
+        if self.cluster is not None:
+            self.cluster.serve(self._remote_command)
+            self._cluster_task = asyncio.ensure_future(self._cluster_loop())
+            return 0
 
         def job(db: Session) -> int:
             res = db.execute(
@@ -111,7 +171,15 @@ class SessionManager:
         return n
 
     async def shutdown(self) -> None:
-        """Interrupt every live session (their data are flushed first)."""
+        """Interrupt every live session (their data are flushed first). In a cluster, hand
+        them over instead: their leases are released, and another member (or this one at
+        its next start) resumes them."""
+        if self._cluster_task is not None:
+            self._cluster_task.cancel()
+            await asyncio.gather(self._cluster_task, return_exceptions=True)
+        if self.cluster is not None:
+            for runner in self.runners.values():
+                runner.abandoned = True
         tasks = list(self._tasks.values())
         runners = list(self.runners.values())
         for task in tasks:
@@ -122,6 +190,11 @@ class SessionManager:
         waits = [asyncio.ensure_future(r.finished.wait()) for r in runners]
         if waits:
             await asyncio.wait(waits, timeout=15.0)
+        if self.cluster is not None:
+            for runner in runners:
+                with contextlib.suppress(Exception):
+                    await self.cluster.release(runner.sid)
+            await self.cluster.close()
         self.writer.close()
 
     # -- actions -----------------------------------------------------------------------
@@ -196,21 +269,39 @@ class SessionManager:
             if pm is not None:
                 cfg.vo2_model = PersonalVo2Model.from_dict(pm.params).model
 
-    async def start(self, session_id: int, *, resume: bool = False) -> SessionRunner:
-        """Start (or resume an interrupted) session.
+    async def start(
+        self, session_id: int, *, resume: bool = False, takeover: bool = False
+    ) -> SessionRunner:
+        """Start (or resume an interrupted) session; in a cluster, take its lease first.
+
+        ``takeover`` (the cluster's own use) resumes a session left ``running`` by a dead
+        process, whose lease this process has just taken.
 
         Raises
         ------
         SessionError
-            ``not_found``; ``conflict`` when it is not in a state that can start;
-            ``invalid`` when its device or protocol cannot be built.
+            ``not_found``; ``conflict`` when it is not in a state that can start, or another
+            process holds it; ``invalid`` when its device or protocol cannot be built.
         """
         if session_id in self.runners:
             raise SessionError("conflict", f"session {session_id} is already running")
+        taken = takeover or self.cluster is None or await self.cluster.acquire(session_id)
+        if not taken:
+            raise SessionError(
+                "conflict", f"session {session_id} is running in another server process"
+            )
+        try:
+            return await self._start(session_id, resume=resume or takeover, takeover=takeover)
+        except BaseException:
+            if self.cluster is not None:
+                with contextlib.suppress(Exception):
+                    await self.cluster.release(session_id)
+            raise
 
+    async def _start(self, session_id: int, *, resume: bool, takeover: bool) -> SessionRunner:
         def load(db: Session) -> tuple[RunnerConfig, Mapping[str, Any]]:
             row, subject = self._load(db, session_id)
-            want = "interrupted" if resume else "created"
+            want = "running" if takeover else "interrupted" if resume else "created"
             if row.state != want:
                 verb = "resume" if resume else "start"
                 raise SessionError(
@@ -248,8 +339,129 @@ class SessionManager:
         return runner
 
     def _forget(self, session_id: int) -> None:
-        self.runners.pop(session_id, None)
+        runner = self.runners.pop(session_id, None)
         self._tasks.pop(session_id, None)
+        if self.cluster is not None and runner is not None and not runner.abandoned:
+            # the final state is stored: the lease can go
+            task = asyncio.ensure_future(self.cluster.release(session_id))
+            task.add_done_callback(lambda t: t.cancelled() or t.exception())
+
+    # -- the cluster -------------------------------------------------------------------
+
+    async def _cluster_loop(self) -> None:
+        """Renew our leases, publish our views, take over the sessions nobody holds."""
+        assert self.cluster is not None
+        cluster = self.cluster
+        while True:
+            try:
+                await self._cluster_pass(cluster)
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                _log.exception("cluster pass failed")
+            await asyncio.sleep(cluster.period_s)
+
+    async def _cluster_pass(self, cluster: Cluster) -> None:
+        lost = await cluster.renew(list(self.runners))
+        for sid in lost:
+            runner = self.runners.get(sid)
+            if runner is None:
+                continue
+            _log.error("session %s: lease lost to another process; this process lets go", sid)
+            runner.abandoned = True
+            task = self._tasks.get(sid)
+            if task is not None:
+                task.cancel()
+        await cluster.put_views(
+            {sid: _view_of(r) for sid, r in self.runners.items() if sid not in lost}
+        )
+
+        def running(db: Session) -> list[int]:
+            return [
+                int(i)
+                for i in db.scalars(
+                    sa.select(m.ExerciseSession.id).where(m.ExerciseSession.state == "running")
+                )
+            ]
+
+        ids = [sid for sid in await self.writer.submit(running) if sid not in self.runners]
+        for sid, owner in (await cluster.owners(ids)).items():
+            if owner is not None or not await cluster.acquire(sid):
+                continue
+            _log.warning("session %s has no live owner: taking it over", sid)
+            try:
+                await self.start(sid, takeover=True)
+                self.takeovers += 1
+            except SessionError as exc:
+                _log.warning("cannot take over session %s: %s", sid, exc)
+
+    async def _remote_command(self, session_id: int, op: str, args: dict[str, Any]) -> Any:
+        """A command forwarded by another member to a session this process runs."""
+        runner = self.runners.get(session_id)
+        if runner is None:
+            raise SessionError("conflict", f"session {session_id} is not running here")
+        who = str(args.get("who") or "unknown")
+        if op == "stop":
+            return await self.stop(session_id, who)
+        if op == "loop":
+            await self.loop(session_id, bool(args.get("on")), who)
+            # the caller answers from the shared view: bring it up to date first
+            if self.cluster is not None:
+                await self.cluster.put_views({session_id: _view_of(runner)})
+            return runner.loop_is_on
+        raise SessionError("invalid", f"unknown command {op!r}")
+
+    def live_view(self, session_id: int) -> LiveView | None:
+        """The live view of a running session, here or in another member; None when no
+        process runs it. Blocking for a remote session (one loopback round trip)."""
+        runner = self.runners.get(session_id)
+        if runner is not None:
+            v = _view_of(runner)
+            return LiveView(v["state"], v["loop_on"], v["unit"], v["snapshot"], v["now"])
+        if self.cluster is None:
+            return None
+        view = self.cluster.get_view(session_id)
+        if view is None:
+            return None
+        try:
+            age = max(0.0, time.time() - float(view["written"]))
+            now = float(view["now"]) + age * float(view.get("time_scale") or 1.0)
+            return LiveView(
+                str(view["state"]),
+                bool(view["loop_on"]),
+                str(view["unit"]),
+                dict(view["snapshot"]),
+                now,
+                remote=True,
+            )
+        except (KeyError, TypeError, ValueError):
+            return None
+
+    async def loop(self, session_id: int, on: bool, who: str) -> None:
+        """Switch the loop on or off, here or in the member that runs the session.
+
+        Raises
+        ------
+        SessionError
+            ``conflict`` when no process runs the session.
+        """
+        runner = self.runners.get(session_id)
+        if runner is not None:
+            if on:
+                runner.loop_on(who)
+            else:
+                runner.loop_off(who)
+            return
+        await self._forward(session_id, "loop", {"on": on, "who": who})
+
+    async def _forward(self, session_id: int, op: str, args: dict[str, Any]) -> Any:
+        if self.cluster is None:
+            raise SessionError("conflict", f"session {session_id} is not running")
+        try:
+            return await self.cluster.call(session_id, op, args)
+        except RemoteCallError as exc:
+            code = "conflict" if exc.code == "unavailable" else exc.code
+            raise SessionError(code, str(exc)) from exc
 
     def get(self, session_id: int) -> SessionRunner | None:
         """The live runner of a session, if any."""
@@ -273,6 +485,8 @@ class SessionManager:
                 with contextlib.suppress(asyncio.CancelledError):
                     await asyncio.shield(task)
             return "stopped"
+        if self.cluster is not None and await self.cluster.owner(session_id) is not None:
+            return str(await self._forward(session_id, "stop", {"who": who}))
 
         def job(db: Session) -> str:
             row = db.get(m.ExerciseSession, session_id)
@@ -284,6 +498,21 @@ class SessionManager:
             return "stopped"
 
         return await self.writer.submit(job)
+
+    async def stop_running(self, session_id: int, who: str) -> bool:
+        """Stop the session if a process runs it (here or in another member); True if one
+        did. Unlike :meth:`stop`, never ends a created or interrupted session."""
+        runner = self.runners.get(session_id)
+        if runner is not None:
+            runner.stop(who)
+            return True
+        if self.cluster is None or await self.cluster.owner(session_id) is None:
+            return False
+        try:
+            await self._forward(session_id, "stop", {"who": who})
+        except SessionError:
+            return False
+        return True
 
     async def wait(self, session_id: int) -> str | None:
         """Wait for a live session to end; its final state (None if none is live)."""

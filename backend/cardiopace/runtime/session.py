@@ -288,6 +288,9 @@ class SessionRunner:
         self._flush_inflight: asyncio.Future[None] | None = None
         # set once the session's last data are stored (also after a cancellation)
         self.finished = asyncio.Event()
+        # another server process took the session over (its lease was lost): end here
+        # without storing a final state or announcing the end, which belong to the new owner
+        self.abandoned = False
         self._design_events = 0
         self.vo2_baseline: Vo2Baseline | None = None
         self._vo2: Vo2Estimator | None = None
@@ -508,6 +511,9 @@ class SessionRunner:
         await self._flush()
         if self._tasks:
             await asyncio.gather(*tuple(self._tasks), return_exceptions=True)
+        if self.abandoned:
+            self.finished.set()
+            return
         await self._store_session(state=final, ended=True)
         self.bus.publish(live_topic(self.sid), {"type": "state", **self.snapshot()})
         self.bus.publish(live_topic(self.sid), {"type": "end", "state": final})

@@ -153,8 +153,8 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
     params = row.params or {}
     protocol = get_protocol(row.protocol, params.get("phases"), exercise=row.exercise)
     band = params.get("band") or exercise_spec(row.exercise).band
-    runner = manager.get(row.id)
-    live = runner.snapshot() if runner is not None else None
+    view = manager.live_view(row.id)
+    live = view.snapshot if view is not None else None
     alarms = [
         _alarm_out(a).model_dump()
         for a in db.scalars(
@@ -167,9 +167,9 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
         exercise=row.exercise,
         protocol=row.protocol,
         controller=row.controller,
-        state=runner.state if runner is not None else row.state,  # type: ignore[arg-type]
+        state=view.state if view is not None else row.state,  # type: ignore[arg-type]
         phase=(live or {}).get("phase") or row.phase,
-        loop_on=runner.loop_is_on if runner is not None else row.loop_on,
+        loop_on=view.loop_on if view is not None else row.loop_on,
         band=(float(band[0]), float(band[1])),
         phases=protocol.as_table(),
         hr_rest=row.hr_rest,
@@ -348,10 +348,8 @@ async def _action(
             await manager.start(session_id, resume=True)
         elif action == "stop":
             await manager.stop(session_id, who)
-        elif action == "loop-on":
-            manager.require(session_id).loop_on(who)
-        elif action == "loop-off":
-            manager.require(session_id).loop_off(who)
+        elif action in ("loop-on", "loop-off"):
+            await manager.loop(session_id, action == "loop-on", who)
     except SessionError as exc:
         raise _http(exc) from exc
     audit(db, me, f"session.{action}", "session", session_id)
@@ -411,8 +409,8 @@ def add_marker(
 ) -> dict[str, Any]:
     """Put a note on the session's timeline (at the current session time when it runs)."""
     owned_session(db, me, session_id)
-    runner = _manager(request).get(session_id)
-    t = runner.clock.now() if runner is not None else 0.0
+    view = _manager(request).live_view(session_id)
+    t = view.now if view is not None else 0.0
     marker = m.Marker(session_id=session_id, t=t, note=body.note, author=actor_name(me))
     db.add(marker)
     db.flush()

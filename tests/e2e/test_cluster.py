@@ -1,0 +1,166 @@
+"""Two real ``cardiopace serve`` processes on one PostgreSQL and one Redis (issue #8).
+
+A session runs in exactly one process (its Redis lease); a clinician connected to the other
+process sees it live, and commands given there reach the owner. After a ``kill -9`` of the
+owner, the other process takes the session over within 15 s, resumes it from its last
+logged tick, and no sample the dead owner acknowledged is lost.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import redis as redis_lib
+
+from cardiopace.localservers import RedisServer
+from tests.e2e.conftest import Reader, Server, create_clinician, free_port, login
+
+pytestmark = pytest.mark.slow
+
+TAKEOVER_LIMIT_S = 15.0  # the issue's bound
+
+
+def _lease(r: redis_lib.Redis, sid: int) -> str | None:
+    value = r.get(f"cardiopace:lease:{sid}")
+    return value.decode() if isinstance(value, bytes) else None
+
+
+@pytest.fixture
+def pair(tmp_path: Path, pg_url: str, redis: RedisServer) -> Iterator[tuple[Server, Server]]:
+    env = {
+        "CARDIOPACE_REDIS_URL": redis.url,
+        "CARDIOPACE_SECRET_KEY": secrets.token_urlsafe(48),
+        "CARDIOPACE_LEASE_TTL_S": "8",
+    }
+    create_clinician(tmp_path / "a", database_url=pg_url)
+    servers = [
+        Server(tmp_path / name, free_port(), database_url=pg_url, extra_env=dict(env))
+        for name in ("a", "b")
+    ]
+    try:
+        for s in servers:
+            s.start()
+        yield servers[0], servers[1]
+    finally:
+        for s in servers:
+            s.stop()
+
+
+def _wait(pred: Any, timeout: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = pred()
+        if got:
+            return got
+        time.sleep(0.05)
+    pytest.fail(f"timed out after {timeout} s waiting for {what}")
+
+
+def test_two_processes_share_sessions_and_take_over_after_kill9(
+    pair: tuple[Server, Server], redis: RedisServer
+) -> None:
+    a, b = pair
+    r = redis_lib.Redis.from_url(redis.url)
+    api_a = login(a)
+    api_b = login(b)  # one database, one key: a token works on either process
+    subject = api_a.post(
+        "/api/subjects",
+        {"name": "Cluster", "age": 45, "sex": "male", "mass_kg": 80.0, "height_cm": 178.0},
+        expect=201,
+    )
+    sid = api_a.post(
+        "/api/sessions",
+        {
+            "subject_id": subject["id"],
+            "exercise": "cycling",
+            "controller": "adaptive-hinf",
+            "device": {"kind": "simulated", "subject": "S1", "time_scale": 20},
+        },
+        expect=201,
+    )["id"]
+    live_a = Reader(f"{a.ws_base}/ws/sessions/{sid}/live?token={api_a.token}")
+    live_b = Reader(f"{b.ws_base}/ws/sessions/{sid}/live?token={api_b.token}")
+    live_a.start()
+    live_b.start()
+    assert live_a.connected.wait(20) and live_b.connected.wait(20)
+
+    assert api_a.post(f"/api/sessions/{sid}/start")["state"] == "running"
+    owner = _lease(r, sid)
+    assert owner is not None
+    # the session runs in exactly one process: starting it again anywhere is a conflict
+    again = api_b.client.post(f"/api/sessions/{sid}/start")
+    assert again.status_code == 409, again.text
+
+    # the other process sees it live (through Redis) and forwards commands to the owner
+    _wait(lambda: live_b.of("samples"), 20, "samples on the non-owner's socket")
+    viewed = _wait(
+        lambda: (v := api_b.get(f"/api/sessions/{sid}"))["phase"] == "rest" and v,
+        20,
+        "the live view on the non-owner",
+    )
+    assert viewed["state"] == "running"
+    assert api_b.post(f"/api/sessions/{sid}/loop-on")["loop_on"] is True
+    assert api_a.get(f"/api/sessions/{sid}")["loop_on"] is True
+    _wait(lambda: [t for t in live_b.of("tick") if t["t"] >= 100], 30, "ticks on both sockets")
+    seen_a = {t["tick"] for t in live_a.of("tick")}
+    seen_b = {t["tick"] for t in live_b.of("tick")}
+    assert seen_a and seen_b and len(seen_a & seen_b) >= 5
+
+    # kill -9 the owner
+    killed = a if owner == _owner_of(a, r, sid) else b
+    survivor = b if killed is a else a
+    api_s = api_b if survivor is b else api_a
+    live_s = live_b if survivor is b else live_a
+    live_k = live_a if killed is a else live_b
+    acked = [m["acknowledged"] for m in live_k.of("stored")]
+    assert acked, "no stored message before the kill"
+    ticks_before = max(t["t"] for t in live_s.of("tick"))
+    t_kill = time.monotonic()
+    killed.kill9()
+    live_k.stop_flag.set()
+
+    new_owner = _wait(
+        lambda: (o := _lease(r, sid)) is not None and o != owner and o,
+        TAKEOVER_LIMIT_S + 5,
+        "the takeover",
+    )
+    assert new_owner != owner
+    _wait(
+        lambda: [t for t in live_s.of("tick") if t["t"] > ticks_before],
+        TAKEOVER_LIMIT_S + 5,
+        "a tick of the resumed session",
+    )
+    took = time.monotonic() - t_kill
+    print(f"\ntakeover after kill -9: new owner's first tick {took:.1f} s after the kill")
+    assert took <= TAKEOVER_LIMIT_S, took
+
+    # everything the dead owner acknowledged is stored
+    last = acked[-1]
+    for stream, n in last.items():
+        [(count,)] = survivor.sql(
+            f"SELECT count(*) FROM {stream}_samples WHERE session_id = :sid", sid=sid
+        )
+        assert count >= n, (stream, count, n)
+    assert survivor.sql("SELECT state FROM sessions WHERE id = :sid", sid=sid) == [("running",)]
+
+    stopped = api_s.post(f"/api/sessions/{sid}/stop")
+    assert stopped["state"] == "stopped"
+    log = api_s.get(f"/api/sessions/{sid}/log?offset=0&limit=5000")["items"]
+    ticks = [row["tick"] for row in log]
+    assert len(ticks) == len(set(ticks))  # the takeover continued the tick numbers
+    assert _lease(r, sid) is None  # released at the end
+    with httpx.Client(timeout=10) as c:
+        assert c.get(f"{survivor.base}/api/health").status_code == 200
+
+
+def _owner_of(server: Server, r: redis_lib.Redis, sid: int) -> str | None:
+    """The instance id of ``server`` if it owns ``sid``: instance ids carry the pid."""
+    owner = _lease(r, sid)
+    assert server.proc is not None
+    return owner if owner is not None and f"-{server.proc.pid}-" in owner else None
