@@ -1,41 +1,67 @@
-"""A ``kill -9`` of the server mid-session, then a restart.
+"""The kill campaign: ``kill -9`` of the server at 20 random moments of one session.
 
-Every raw sample the server announced as stored (its ``stored`` messages are sent after
-the commit, with ``synchronous=FULL``) must be in the database after the kill; the
-database must pass ``PRAGMA integrity_check``; the restarted server marks the session
-interrupted, with its data intact, and it can be resumed and then stopped.
+On SQLite and on PostgreSQL, a simulated session (time_scale 60) is started, and the server
+is killed at a random moment; it is restarted, the session resumed, and the server killed
+again, 20 times, from the first seconds of rest into the exercise phases. After every kill:
+
+- every raw sample the server announced as stored (its ``stored`` messages are sent after
+  the commit, with ``synchronous=FULL`` on SQLite) is in the database;
+- the database passes :func:`~cardiopace.store.db.check_integrity` (SQLite's
+  ``integrity_check`` / PostgreSQL's ``amcheck``, and every foreign key);
+- the restarted server marks the session interrupted and touches none of its data, and the
+  session resumes.
+
+At the end the session is stopped: its 10-s log has no tick twice, and the stop is audited
+with who stopped it. The moments come from a fixed seed (printed), so a failure replays.
 """
 
 from __future__ import annotations
 
-import sqlite3
+import random
 import time
 
 import pytest
 
+from cardiopace.store.db import check_integrity, make_engine
 from tests.e2e.conftest import Reader, Server, login
 
 pytestmark = pytest.mark.slow
 
-
-def _counts(db_file: object, sid: int) -> dict[str, int]:
-    with sqlite3.connect(db_file) as db:  # type: ignore[arg-type]
-        return {
-            k: db.execute(
-                f"SELECT count(*) FROM {k}_samples WHERE session_id = ?", (sid,)
-            ).fetchone()[0]
-            for k in ("rr", "acc", "resp", "hr", "er")
-        }
+KILLS = 20
+SEED = 20261213
+STREAMS = ("rr", "acc", "resp", "hr", "er")
 
 
-def test_kill9_loses_nothing_acknowledged_and_session_resumes(server: Server) -> None:
+def _counts(server: Server, sid: int) -> dict[str, int]:
+    return {
+        k: server.sql(f"SELECT count(*) FROM {k}_samples WHERE session_id = :sid", sid=sid)[0][0]
+        for k in STREAMS
+    }
+
+
+def _integrity(server: Server) -> list[str]:
+    engine = make_engine(server.db_url)
+    try:
+        return check_integrity(engine)
+    finally:
+        engine.dispose()
+
+
+def test_kill9_at_20_random_moments_loses_nothing_acknowledged(any_db_server: Server) -> None:
+    server = any_db_server
+    rng = random.Random(SEED)
+    # wall seconds of running before each kill: the first ones fall before the first
+    # flush (0.5 s) and before the first tick; at time_scale 60 the whole campaign runs
+    # about 25 min of the 35-min protocol
+    moments = [rng.uniform(0.1, 2.5) for _ in range(KILLS)]
+    print(f"\nkill campaign seed {SEED}: moments (wall s) {[round(x, 2) for x in moments]}")
     api = login(server)
     subject = api.post(
         "/api/subjects",
         {"name": "Kill", "age": 50, "sex": "male", "mass_kg": 82.0, "height_cm": 176.0},
         expect=201,
     )
-    created = api.post(
+    sid = api.post(
         "/api/sessions",
         {
             "subject_id": subject["id"],
@@ -45,58 +71,50 @@ def test_kill9_loses_nothing_acknowledged_and_session_resumes(server: Server) ->
             "loop_on_at_start": True,
         },
         expect=201,
-    )
-    sid = created["id"]
-    live = Reader(f"{server.ws_base}/ws/sessions/{sid}/live?token={api.token}")
-    live.start()
-    assert live.connected.wait(20)
-    api.post(f"/api/sessions/{sid}/start")
-    # run into the warm-up (t > 300 s), past the first control ticks
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        ticks = live.of("tick")
-        if ticks and ticks[-1]["t"] >= 400:
-            break
-        time.sleep(0.05)
-    else:
-        pytest.fail("the session did not reach t = 400 s")
-    server.kill9()
-    live.stop_flag.set()
-    live.join(5)
-    acked = [m["acknowledged"] for m in live.of("stored")]
-    assert acked, "no stored message before the kill"
-    last = acked[-1]
-    counts = _counts(server.db_file, sid)
-    for stream, n in last.items():
-        assert counts[stream] >= n, (stream, counts[stream], n)
-    with sqlite3.connect(server.db_file) as db:
-        assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-        rows = db.execute(
-            "SELECT count(*), max(t) FROM control_log WHERE session_id = ?", (sid,)
-        ).fetchone()
-    # a tick is published as it is computed and committed just after: the one seen last
-    # (t >= 400 s) may not be in the file yet, the one before it is
-    assert rows[0] >= 39 and rows[1] >= 390
+    )["id"]
+    checked = 0
+    max_t = 0.0
+    for i, moment in enumerate(moments):
+        live = Reader(f"{server.ws_base}/ws/sessions/{sid}/live?token={api.token}")
+        live.start()
+        assert live.connected.wait(20)
+        action = "start" if i == 0 else "resume"
+        assert api.post(f"/api/sessions/{sid}/{action}")["state"] == "running"
+        time.sleep(moment)
+        server.kill9()
+        live.stop_flag.set()
+        live.join(5)
 
-    server.start()
-    api = login(server)
-    state = api.get(f"/api/sessions/{sid}")
-    assert state["state"] == "interrupted"
-    assert state["hr_rest"] is not None
-    assert _counts(server.db_file, sid) == counts  # nothing touched by the restart
-    resumed = api.post(f"/api/sessions/{sid}/resume")
-    assert resumed["state"] == "running"
-    time.sleep(1.5)  # 90 session seconds at time_scale 60
-    stopped = api.post(f"/api/sessions/{sid}/stop")
-    assert stopped["state"] == "stopped"
+        acked = [m["acknowledged"] for m in live.of("stored")]
+        counts = _counts(server, sid)
+        if acked:
+            checked += 1
+            for stream, n in acked[-1].items():
+                assert counts[stream] >= n, (i, stream, counts[stream], n)
+        assert _integrity(server) == [], i
+        ticks = server.sql("SELECT max(t) FROM control_log WHERE session_id = :sid", sid=sid)
+        max_t = max(max_t, float(ticks[0][0] or 0.0))
+
+        server.start()
+        api = login(server)
+        state = api.get(f"/api/sessions/{sid}")
+        assert state["state"] == "interrupted", (i, state["state"])
+        assert _counts(server, sid) == counts, i  # nothing touched by the restart
+
+    # kills before a run's first acknowledged batch check integrity and the restart only;
+    # half of them at least came later; the campaign reached the exercise phases
+    assert checked >= KILLS // 2, checked
+    assert max_t >= 900, max_t
+    assert api.post(f"/api/sessions/{sid}/resume")["state"] == "running"
+    time.sleep(1.0)
+    assert api.post(f"/api/sessions/{sid}/stop")["state"] == "stopped"
     log = api.get(f"/api/sessions/{sid}/log?offset=0&limit=5000")["items"]
     ticks = [r["tick"] for r in log]
-    assert len(ticks) == len(set(ticks))  # the resumed run continued the tick numbers
-    assert max(r["t"] for r in log) > rows[1]
-    # a stop while running is audited with who stopped it
-    with sqlite3.connect(server.db_file) as db:
-        who = db.execute(
-            "SELECT who FROM audit_log WHERE action = 'session.stop' AND object_id = ?",
-            (str(sid),),
-        ).fetchall()
+    assert len(ticks) == len(set(ticks))  # every resumed run continued the tick numbers
+    times = [r["t"] for r in log]
+    assert times == sorted(times)
+    who = server.sql(
+        "SELECT who FROM audit_log WHERE action = 'session.stop' AND object_id = :sid",
+        sid=str(sid),
+    )
     assert who and who[-1][0].startswith("clinician:")

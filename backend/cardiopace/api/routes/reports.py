@@ -9,19 +9,17 @@ fetch nothing.
 
 from __future__ import annotations
 
+import importlib
+from types import ModuleType
+from typing import TYPE_CHECKING
+
 from fastapi import APIRouter, HTTPException, Response
 from fastapi.concurrency import run_in_threadpool
 
 from cardiopace.api.deps import CurrentClinician, DbSession, IdPath, audit, owned_session
-from cardiopace.reports import (
-    Report,
-    ReportError,
-    build_report,
-    report_html,
-    report_pdf,
-    report_tcx,
-    session_csv_zip,
-)
+
+if TYPE_CHECKING:
+    from cardiopace.reports import Report
 
 __all__ = ["REPORT_CSP", "router"]
 
@@ -37,15 +35,23 @@ REPORT_CSP = (
 _READY = ("finished", "stopped", "interrupted")
 
 
+def _reports() -> ModuleType:
+    # imported at the first report, not at the server's start: plotly's figure classes
+    # take about a second to import, which every start (and every restart after a crash)
+    # would otherwise pay
+    return importlib.import_module("cardiopace.reports")
+
+
 def _report(db: DbSession, me: CurrentClinician, session_id: int, fmt: str) -> Report:
     row = owned_session(db, me, session_id)
     if row.state not in _READY:
         raise HTTPException(
             409, f"session {session_id} is {row.state}: a report is made once it has ended"
         )
+    rep = _reports()
     try:
-        report = build_report(db, session_id)
-    except ReportError as exc:
+        report: Report = rep.build_report(db, session_id)
+    except rep.ReportError as exc:
         raise HTTPException(409, str(exc)) from exc
     audit(db, me, "session.report", "session", session_id, {"format": fmt})
     db.commit()
@@ -60,7 +66,7 @@ def _disposition(session_id: int, ext: str, inline: bool) -> dict[str, str]:
 @router.get("/{session_id}/report.html", response_class=Response)
 def get_report_html(session_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
     """The self-contained HTML report (figures, metrics, timeline, protocol)."""
-    html = report_html(_report(db, me, session_id, "html"))
+    html = _reports().report_html(_report(db, me, session_id, "html"))
     headers = {**_disposition(session_id, "html", True), "Content-Security-Policy": REPORT_CSP}
     return Response(html, media_type="text/html; charset=utf-8", headers=headers)
 
@@ -69,10 +75,11 @@ def get_report_html(session_id: IdPath, db: DbSession, me: CurrentClinician) -> 
 async def get_report_pdf(session_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
     """The report on A4 pages (rendered by the system chromium); 503 without one."""
     report = _report(db, me, session_id, "pdf")
+    rep = _reports()
     try:
         # Playwright's sync API must not run on the event loop's thread
-        pdf = await run_in_threadpool(report_pdf, report)
-    except ReportError as exc:
+        pdf = await run_in_threadpool(rep.report_pdf, report)
+    except rep.ReportError as exc:
         raise HTTPException(503, f"cannot render the PDF here: {exc}") from exc
     return Response(
         pdf, media_type="application/pdf", headers=_disposition(session_id, "pdf", True)
@@ -83,7 +90,7 @@ async def get_report_pdf(session_id: IdPath, db: DbSession, me: CurrentClinician
 def get_report_csv(session_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
     """A zip of the 10-s control log and of each raw stream, with a README.txt."""
     _report(db, me, session_id, "csv")
-    data = session_csv_zip(db, session_id)
+    data = _reports().session_csv_zip(db, session_id)
     return Response(
         data, media_type="application/zip", headers=_disposition(session_id, "csv.zip", False)
     )
@@ -93,9 +100,10 @@ def get_report_csv(session_id: IdPath, db: DbSession, me: CurrentClinician) -> R
 def get_report_tcx(session_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
     """Training Center XML v2: HR and cadence per second, for training apps."""
     report = _report(db, me, session_id, "tcx")
+    rep = _reports()
     try:
-        data = report_tcx(report)
-    except ReportError as exc:
+        data = rep.report_tcx(report)
+    except rep.ReportError as exc:
         raise HTTPException(409, str(exc)) from exc
     return Response(
         data,
