@@ -31,7 +31,7 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1
 # and leaves pip's build trees behind.
 RUN python -m venv /opt/venv \
     && if [ "$BUILD_FROM_SOURCE" != "1" ]; then export PIP_ONLY_BINARY=numpy,scipy,slycot,osqp; fi \
-    && /opt/venv/bin/pip install --no-cache-dir '.[pdf]'
+    && /opt/venv/bin/pip install --no-cache-dir '.[pdf,postgres,redis]'
 
 # ---------------------------------------------------------------- runtime stage
 FROM python:3.11-slim

@@ -307,10 +307,12 @@ def _environment(service: Mapping[str, Any]) -> dict[str, str]:
     return {str(k): "" if v is None else str(v) for k, v in env.items()}
 
 
-def test_compose_has_the_one_service_built_from_the_repo(
+def test_compose_has_the_one_default_service_built_from_the_repo(
     compose: dict[str, Any], service: dict[str, Any]
 ) -> None:
-    assert list(compose["services"]) == [SERVICE]
+    # `docker compose up` starts only the SQLite service: the others are in the scale profile
+    default = [name for name, svc in compose["services"].items() if not svc.get("profiles")]
+    assert default == [SERVICE]
     build = service["build"]
     context = build if isinstance(build, str) else build["context"]
     assert context == "."
@@ -318,6 +320,40 @@ def test_compose_has_the_one_service_built_from_the_repo(
         assert build.get("dockerfile", "Dockerfile") == "Dockerfile"
     assert (ROOT / context / "Dockerfile").is_file()
     assert service["restart"] == "unless-stopped"
+
+
+SCALE = {"postgres", "redis", "cardiopace-a", "cardiopace-b"}
+
+
+def test_compose_scale_profile_runs_two_processes_on_postgres_and_redis(
+    compose: dict[str, Any], service: dict[str, Any]
+) -> None:
+    services = compose["services"]
+    scale = {name for name, svc in services.items() if "scale" in (svc.get("profiles") or [])}
+    assert scale == SCALE
+    mounts = set()
+    for name in ("cardiopace-a", "cardiopace-b"):
+        svc = services[name]
+        assert svc["image"] == service["image"]  # the same image as the default service
+        env = _environment(svc)
+        url = env["CARDIOPACE_DATABASE_URL"]
+        assert url.startswith("postgresql+psycopg://cardiopace:${CARDIOPACE_PG_PASSWORD:?")
+        assert url.endswith("@postgres:5432/cardiopace")
+        # with the password filled in, the service accepts the URL
+        Settings(database_url=re.sub(r"\$\{CARDIOPACE_PG_PASSWORD:\?[^}]*\}", "pw", url))
+        assert env["CARDIOPACE_REDIS_URL"] == "${CARDIOPACE_REDIS_URL:-redis://redis:6379/0}"
+        Settings(redis_url="redis://redis:6379/0")
+        assert svc["depends_on"] == {
+            "postgres": {"condition": "service_healthy"},
+            "redis": {"condition": "service_healthy"},
+        }
+        mounts |= {str(v) for v in svc["volumes"]}
+    # one shared volume: both processes sign and check tokens with the one generated key
+    assert mounts == {"cardiopace-scale-data:/data"}
+    assert services["cardiopace-a"]["ports"] != services["cardiopace-b"]["ports"]
+    pg_env = _environment(services["postgres"])
+    assert pg_env["POSTGRES_PASSWORD"].startswith("${CARDIOPACE_PG_PASSWORD:?")
+    assert "healthcheck" in services["postgres"] and "healthcheck" in services["redis"]
 
 
 def test_compose_publishes_port_8000(service: dict[str, Any]) -> None:
@@ -551,7 +587,8 @@ def test_dockerfile_installs_the_project_without_pip_cache(
 ) -> None:
     runs = " ".join(i.args for i in _named(instructions, "RUN"))
     # the project with its PDF extra (Playwright, driving the image's chromium)
-    assert re.search(r"\bpip install --no-cache-dir '\.\[pdf\]'(\s|$)", runs)
+    # ... and the scale-out extras (psycopg for PostgreSQL, redis-py for the bus and leases)
+    assert re.search(r"\bpip install --no-cache-dir '\.\[pdf,postgres,redis\]'(\s|$)", runs)
     assert re.search(r"apt-get install -y --no-install-recommends chromium\b", runs)
     assert "--editable" not in runs and " -e " not in runs
     # The runtime stage gets the installed environment from the build stage.
