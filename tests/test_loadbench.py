@@ -90,8 +90,8 @@ def test_no_sample_was_lost(bench: tuple[int, str, dict[str, Any]]) -> None:
 def test_table_is_printed(bench: tuple[int, str, dict[str, Any]]) -> None:
     _, text, doc = bench
     lines = text.splitlines()
-    assert lines[0].split()[:3] == ["N", "wall", "s"]
-    assert lines[1].split()[0] == "2"
+    assert lines[0].split()[:4] == ["setup", "N", "wall", "s"]
+    assert lines[1].split()[:2] == ["sqlite", "2"]
     (r,) = doc["runs"]
     assert str(r["samples_emitted"]) in lines[1]
     budget = f"p99 < {LATENCY_BUDGET_MS:g} ms"
@@ -109,6 +109,7 @@ def test_table_is_printed(bench: tuple[int, str, dict[str, Any]]) -> None:
         ({"n_sessions": 2, "duration_s": 30.0}, "duration_s"),
         ({"n_sessions": 2, "duration_s": 120.0, "full": True}, "duration_s"),
         ({"n_sessions": 2, "port": 70000}, "port"),
+        ({"n_sessions": 2, "setup": "mongodb"}, "setup"),
     ],
 )
 def test_bad_arguments_are_refused(kwargs: dict[str, Any], word: str, tmp_path: Path) -> None:
@@ -123,3 +124,21 @@ def test_bad_sessions_option_exits_2(value: str, capsys: pytest.CaptureFixture[s
         main(["--sessions", value])
     assert info.value.code == 2
     assert "--sessions" in capsys.readouterr().err
+
+
+def test_cluster_setup_runs_two_processes_and_loses_nothing(
+    pg_server: Any, redis: Any, tmp_path: Path
+) -> None:
+    # pg_server and redis only make sure the binaries are there (skip or fail as the suite
+    # requires): the benchmark starts servers of its own
+    r = run_load(2, duration_s=120.0, setup="cluster", data_dir=tmp_path / "data")
+    assert r["setup"] == "cluster" and r["processes"] == 2
+    assert r["states"] == {"finished": 2}, r["errors"]
+    assert r["samples_emitted"] > 0 and r["samples_lost"] == 0
+    # every sample was watched through the process that did not run its session
+    assert r["ws_rr_missing"] == 0 and r["latency_messages"] > 0
+    parts = r["cpu_by_part_pct"]
+    assert set(parts) == {"server-1", "server-2", "postgres", "redis"}
+    # both processes ran a session: each burnt CPU on its own, not only on the bus
+    assert parts["server-1"] > 1.0 and parts["server-2"] > 1.0
+    assert r["cpu_mean_pct"] == pytest.approx(parts["server-1"] + parts["server-2"])

@@ -53,7 +53,6 @@ import platform
 import secrets
 import shutil
 import socket
-import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -71,6 +70,7 @@ __all__ = [
     "DEFAULT_DURATION_S",
     "LATENCY_BUDGET_MS",
     "REST_S",
+    "SETUPS",
     "LoadBenchError",
     "main",
     "run_load",
@@ -80,6 +80,9 @@ DEFAULT_DURATION_S = 300.0
 """Session seconds of the default shortened protocol (rest and exercise), s."""
 REST_S = 60.0
 """Rest phase of the shortened protocol (the shortest a protocol may have), s."""
+SETUPS = ("sqlite", "cluster")
+"""The set-ups :func:`run_load` measures: one process on SQLite, or two processes on
+PostgreSQL and Redis."""
 LATENCY_BUDGET_MS = 250.0
 """The sample-to-websocket p99 latency the README's figure is quoted against, ms."""
 
@@ -124,33 +127,37 @@ def _free_port() -> int:
         return port
 
 
-def _env() -> dict[str, str]:
+def _env(extra: dict[str, str] | None = None) -> dict[str, str]:
     # The caller's CARDIOPACE_* variables (a database URL, a port) must not steer the
     # benchmark's server away from its own data directory.
-    return {k: v for k, v in os.environ.items() if not k.startswith("CARDIOPACE_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CARDIOPACE_")}
+    return {**env, **(extra or {})}
 
 
-def _create_clinician(data_dir: Path, email: str, password: str) -> None:
+def _create_clinician(
+    data_dir: Path, email: str, password: str, extra_env: dict[str, str] | None = None
+) -> None:
     cmd = [sys.executable, "-m", "cardiopace.cli", "create-clinician"]
     cmd += ["--email", email, "--password", password, "--data-dir", str(data_dir)]
     try:
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=_env())
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=_env(extra_env))
     except subprocess.TimeoutExpired as exc:
         raise LoadBenchError("create-clinician did not finish within 120 s") from exc
     if res.returncode != 0:
         raise LoadBenchError(f"create-clinician failed ({res.returncode}): {res.stderr.strip()}")
 
 
-def _start_server(data_dir: Path, port: int) -> _Server:
+def _start_server(data_dir: Path, port: int, extra_env: dict[str, str] | None = None) -> _Server:
     import httpx
 
+    data_dir.mkdir(parents=True, exist_ok=True)
     log_path = data_dir / "loadbench-server.log"
     cmd = [sys.executable, "-m", "cardiopace.cli", "serve"]
     cmd += ["--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir)]
     # a file, not a pipe: nobody reads a pipe during the run, and a full one would block
     # the server's logging
     with log_path.open("wb") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=_env())
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=_env(extra_env))
     server = _Server(proc, f"http://127.0.0.1:{port}", data_dir, log_path)
     deadline = time.monotonic() + _STARTUP_TIMEOUT_S
     while time.monotonic() < deadline:
@@ -360,18 +367,27 @@ async def _read_live(conn: Any, watch: _Watch) -> None:
 
 
 async def _drive(
-    server: _Server,
+    servers: Sequence[_Server],
     n: int,
     email: str,
     password: str,
     time_scale: float,
     duration_s: float | None,
     session_s: float,
+    extra_pids: Sequence[int] = (),
 ) -> dict[str, Any]:
+    """Create, watch and run the sessions. With several servers, session ``i`` is started
+    through server ``i mod k`` (which then runs it) and watched through the next one, so
+    that every measured sample crosses the bus between processes."""
     import httpx
     from websockets.asyncio.client import connect
 
-    async with httpx.AsyncClient(base_url=server.base_url, timeout=60.0) as http:
+    k = len(servers)
+    clients = [httpx.AsyncClient(base_url=s.base_url, timeout=60.0) for s in servers]
+    async with contextlib.AsyncExitStack() as stack:
+        for c in clients:
+            await stack.enter_async_context(c)
+        http = clients[0]
         token = (
             await _post(http, "/api/auth/login", {"email": email, "password": password}, {}, 200)
         )["access_token"]
@@ -390,17 +406,17 @@ async def _drive(
             sids.append(int((await _post(http, "/api/sessions", body, headers, 201))["id"]))
 
         # connected before the sessions start, so that every samples message is seen
-        ws_base = server.base_url.replace("http://", "ws://", 1)
+        ws_bases = [s.base_url.replace("http://", "ws://", 1) for s in servers]
         conns = await asyncio.gather(
             *(
                 # no client pings: a server that falls seconds behind must not have its
                 # sockets closed for a late pong, which would be an artefact of the client
                 connect(
-                    f"{ws_base}/ws/sessions/{sid}/live?token={token}",
+                    f"{ws_bases[(i + 1) % k]}/ws/sessions/{sid}/live?token={token}",
                     open_timeout=30,
                     ping_interval=None,
                 )
-                for sid in sids
+                for i, sid in enumerate(sids)
             )
         )
         try:
@@ -414,18 +430,24 @@ async def _drive(
             ]
             stop_health = asyncio.Event()
             health: list[float] = []
-            health_task = asyncio.ensure_future(_poll_health(server.base_url, stop_health, health))
-            sampler = _ProcSampler(server.proc.pid)
-            sampler.start()
+            health_tasks = [
+                asyncio.ensure_future(_poll_health(s.base_url, stop_health, health))
+                for s in servers
+            ]
+            samplers = [_ProcSampler(s.proc.pid) for s in servers]
+            others = [_ProcSampler(pid) for pid in extra_pids]
+            for smp in (*samplers, *others):
+                smp.start()
             t0 = time.time()
             cpu0 = time.process_time()
-            for w in watches:
-                await _post(http, f"/api/sessions/{w.session_id}/start", None, headers, 200)
+            for i, w in enumerate(watches):
+                owner = clients[i % k]
+                await _post(owner, f"/api/sessions/{w.session_id}/start", None, headers, 200)
                 # right after its start: an overloaded server can take seconds per request,
                 # and a loop-on sent after all N starts could find a session already ended.
                 # A refusal is a finding of the run, not a reason to abandon it.
                 try:
-                    await _post(http, f"/api/sessions/{w.session_id}/loop-on", None, headers, 200)
+                    await _post(owner, f"/api/sessions/{w.session_id}/loop-on", None, headers, 200)
                 except LoadBenchError as exc:
                     w.setup_errors.append(str(exc))
 
@@ -450,8 +472,9 @@ async def _drive(
             t1 = max(ended) if ended else time.time()
             client_cpu_s = time.process_time() - cpu0
             stop_health.set()
-            health_failures = await health_task
-            sampler.stop()
+            health_failures = sum(await asyncio.gather(*health_tasks))
+            for smp in (*samplers, *others):
+                smp.stop()
         finally:
             for conn in conns:
                 with contextlib.suppress(Exception):
@@ -460,30 +483,34 @@ async def _drive(
         "watches": watches,
         "health": health,
         "health_failures": health_failures,
-        "sampler": sampler,
+        "samplers": samplers,
+        "others": others,
         "wall_s": t1 - t0,
         "client_cpu_s": client_cpu_s,
         "timed_out": timed_out,
     }
 
 
-def _stored_counts(data_dir: Path, sids: Sequence[int]) -> dict[int, dict[str, int]]:
-    """Rows per session and stream in the SQLite file (read after the server stopped)."""
+def _stored_counts(database_url: str, sids: Sequence[int]) -> dict[int, dict[str, int]]:
+    """Rows per session and stream in the store (read after the servers stopped)."""
+    import sqlalchemy as sa
+
+    from cardiopace.store.db import make_engine
+
     out: dict[int, dict[str, int]] = {sid: dict.fromkeys(_STREAMS, 0) for sid in sids}
-    marks = ",".join("?" * len(sids))
-    con = sqlite3.connect(data_dir / "cardiopace.db")
+    engine = make_engine(database_url)
     try:
-        for stream, table in _TABLES.items():
-            # the table names are this module's constants, the ids are bound parameters
-            rows = con.execute(
-                f"SELECT session_id, COUNT(*) FROM {table} "
-                f"WHERE session_id IN ({marks}) GROUP BY session_id",
-                tuple(sids),
-            ).fetchall()
-            for sid, count in rows:
-                out[int(sid)][stream] = int(count)
+        with engine.connect() as con:
+            for stream, table in _TABLES.items():
+                # the table names are this module's constants, the ids are bound parameters
+                query = sa.text(
+                    f"SELECT session_id, COUNT(*) FROM {table} "
+                    "WHERE session_id IN :ids GROUP BY session_id"
+                ).bindparams(sa.bindparam("ids", expanding=True))
+                for sid, count in con.execute(query, {"ids": list(sids)}):
+                    out[int(sid)][stream] = int(count)
     finally:
-        con.close()
+        engine.dispose()
     return out
 
 
@@ -495,7 +522,9 @@ def _summarise(
     n: int, time_scale: float, session_s: float, protocol: str, run: dict[str, Any], stored: Any
 ) -> dict[str, Any]:
     watches: list[_Watch] = run["watches"]
-    sampler: _ProcSampler = run["sampler"]
+    samplers: list[_ProcSampler] = run["samplers"]
+    others: list[_ProcSampler] = run.get("others", [])
+    names: list[str] = run.get("other_names", [f"other-{i}" for i in range(len(others))])
     lat = [x for w in watches for x in w.latencies_ms]
     health: list[float] = run["health"]
     streams = {s: {"emitted": 0, "acknowledged": 0, "stored": 0} for s in _STREAMS}
@@ -526,7 +555,9 @@ def _summarise(
         ws_rr_missing += max(int(received.get("rr", 0)) - w.ws_rr, 0)
     emitted = sum(v["emitted"] for v in streams.values())
     in_db = sum(v["stored"] for v in streams.values())
-    cpu = sampler.cpu_mean_pct
+    cpu = sum(smp.cpu_mean_pct for smp in samplers)
+    cpu_by_part = {f"server-{i + 1}": smp.cpu_mean_pct for i, smp in enumerate(samplers)}
+    cpu_by_part.update({name: smp.cpu_mean_pct for name, smp in zip(names, others, strict=True)})
     acked_total = sum(v["acknowledged"] for v in streams.values())
     return {
         "sessions": n,
@@ -545,12 +576,16 @@ def _summarise(
         "latency_max_ms": max(lat) if lat else None,
         "latency_messages": len(lat),
         "cpu_mean_pct": cpu if math.isfinite(cpu) else None,
-        "cpu_max_pct": max(sampler.samples_pct) if sampler.samples_pct else None,
+        "cpu_max_pct": max(
+            (max(smp.samples_pct) for smp in samplers if smp.samples_pct), default=None
+        ),
+        "cpu_by_part_pct": {k: (v if math.isfinite(v) else None) for k, v in cpu_by_part.items()},
+        "cpu_total_pct": sum(v for v in cpu_by_part.values() if math.isfinite(v)),
         "client_cpu_pct": 100.0 * run["client_cpu_s"] / run["wall_s"]
         if run["wall_s"] > 0
         else None,
-        "peak_rss_mb": sampler.peak_rss / 2**20,
-        "server_peak_rss_mb": sampler.peak_root_rss / 2**20,
+        "peak_rss_mb": sum(smp.peak_rss for smp in samplers) / 2**20,
+        "server_peak_rss_mb": max(smp.peak_root_rss for smp in samplers) / 2**20,
         "samples_emitted": emitted,
         "samples_acknowledged": acked_total,
         "samples_stored": in_db,
@@ -576,8 +611,15 @@ def run_load(
     data_dir: str | os.PathLike[str] | None = None,
     port: int | None = None,
     full: bool = False,
+    setup: str = "sqlite",
 ) -> dict[str, Any]:
     """Run ``n_sessions`` simulated sessions in one fresh server and measure it.
+
+    With ``setup="cluster"``: two server processes on a throwaway PostgreSQL and a throwaway
+    Redis (:mod:`cardiopace.localservers`), sessions started alternately through each (so
+    each runs half) and every session watched through the *other* process, so every
+    measured sample crosses the Redis bus. CPU then counts both servers (``cpu_mean_pct``),
+    and ``cpu_by_part_pct`` adds PostgreSQL and Redis.
 
     Parameters
     ----------
@@ -596,6 +638,8 @@ def run_load(
         Loopback TCP port, 1-65535. Default: a free one.
     full : bool
         Run the 35-min ``hr-thesis`` protocol instead of the shortened one.
+    setup : str
+        ``"sqlite"`` (one process, the SQLite file, the in-process bus) or ``"cluster"``.
 
     Returns
     -------
@@ -629,6 +673,8 @@ def run_load(
         )
     if full and duration_s is not None:
         raise ValueError("duration_s must be None with full=True (the thesis protocol's own)")
+    if setup not in SETUPS:
+        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
     if port is not None and not 1 <= port <= 65535:
         raise ValueError(f"port must satisfy 1 <= port <= 65535, got {port}")
     if full:
@@ -660,19 +706,51 @@ def run_load(
         # a fresh account each run, so that a kept data directory can be used again
         email = f"load-{secrets.token_hex(4)}@example.org"
         password = secrets.token_urlsafe(18)
-        _create_clinician(root, email, password)
-        server = _start_server(root, port or _free_port())
-        try:
-            run = asyncio.run(
-                _drive(server, n_sessions, email, password, time_scale, short_s, session_s)
-            )
-        except LoadBenchError as exc:
-            raise LoadBenchError(f"{exc}\nserver log:\n{server.log_tail()}") from exc
-        finally:
-            _stop_server(server)
-        sids = [w.session_id for w in run["watches"]]
-        stored = _stored_counts(root, sids)
+        with contextlib.ExitStack() as stack:
+            extra: dict[str, str] = {}
+            pids: list[int] = []
+            names: list[str] = []
+            if setup == "cluster":
+                from cardiopace.localservers import LocalServerError, postgres_server, redis_server
+
+                try:
+                    pg = stack.enter_context(postgres_server())
+                    rd = stack.enter_context(redis_server())
+                except LocalServerError as exc:
+                    raise LoadBenchError(str(exc)) from exc
+                url = pg.create_database("loadbench")
+                extra = {
+                    "CARDIOPACE_DATABASE_URL": url,
+                    "CARDIOPACE_REDIS_URL": rd.url,
+                    "CARDIOPACE_SECRET_KEY": secrets.token_urlsafe(48),
+                }
+                pids = [pg.postmaster_pid(), rd.proc.pid]
+                names = ["postgres", "redis"]
+            else:
+                url = f"sqlite:///{root / 'cardiopace.db'}"
+            _create_clinician(root, email, password, extra)
+            dirs = [root] if setup == "sqlite" else [root / "a", root / "b"]
+            servers: list[_Server] = []
+            try:
+                for i, d in enumerate(dirs):
+                    servers.append(_start_server(d, (port + i) if port else _free_port(), extra))
+                run = asyncio.run(
+                    _drive(
+                        servers, n_sessions, email, password, time_scale, short_s, session_s, pids
+                    )
+                )
+            except LoadBenchError as exc:
+                tails = "\n".join(s.log_tail() for s in servers)
+                raise LoadBenchError(f"{exc}\nserver log:\n{tails}") from exc
+            finally:
+                for srv in servers:
+                    _stop_server(srv)
+            run["other_names"] = names
+            sids = [w.session_id for w in run["watches"]]
+            stored = _stored_counts(url, sids)
         report = _summarise(n_sessions, time_scale, session_s, protocol, run, stored)
+        report["setup"] = setup
+        report["processes"] = len(dirs)
         report["loadavg_1m_before"] = load_before
         return report
     finally:
@@ -700,7 +778,7 @@ def _fmt(x: float | None, spec: str = ".0f") -> str:
 
 def _table(reports: Sequence[dict[str, Any]]) -> str:
     head = (
-        f"{'N':>4} {'wall s':>7} {'health p50/p99 ms':>18} {'latency p50/p99 ms':>19} "
+        f"{'setup':>8} {'N':>4} {'wall s':>7} {'health p50/p99 ms':>18} {'latency p50/p99 ms':>19} "
         f"{'CPU %':>6} {'RSS MB':>7} {'emitted':>9} {'stored':>9} {'lost':>5} {'ws drop':>7}"
     )
     lines = [head]
@@ -708,7 +786,8 @@ def _table(reports: Sequence[dict[str, Any]]) -> str:
         health = f"{_fmt(r['health_p50_ms'], '.1f')}/{_fmt(r['health_p99_ms'], '.1f')}"
         lat = f"{_fmt(r['latency_p50_ms'])}/{_fmt(r['latency_p99_ms'])}"
         lines.append(
-            f"{r['sessions']:>4} {r['wall_s']:>7.1f} {health:>18} {lat:>19} "
+            f"{r.get('setup', 'sqlite'):>8} {r['sessions']:>4} {r['wall_s']:>7.1f} "
+            f"{health:>18} {lat:>19} "
             f"{_fmt(r['cpu_mean_pct']):>6} {_fmt(r['peak_rss_mb']):>7} "
             f"{r['samples_emitted']:>9} {r['samples_stored']:>9} {r['samples_lost']:>5} "
             f"{r['ws_rr_missing']:>7}"
@@ -750,7 +829,8 @@ def main(argv: list[str] | None = None) -> int:
     """
     p = argparse.ArgumentParser(
         prog="cardiopace bench-load",
-        description="N simulated sessions in one server: event-loop lag (health latency "
+        description="N simulated sessions in one server (or two, --setup cluster): event-loop "
+        "lag (health latency "
         "proxy), sample-to-websocket latency, CPU, memory and sample loss.",
     )
     p.add_argument(
@@ -768,6 +848,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{DEFAULT_DURATION_S:g})",
     )
     p.add_argument("--full", action="store_true", help="the 35-min hr-thesis protocol")
+    p.add_argument(
+        "--setup",
+        choices=SETUPS,
+        default="sqlite",
+        help="sqlite: one server on SQLite (default); cluster: two servers on a throwaway "
+        "PostgreSQL and Redis, each session watched through the other process",
+    )
     p.add_argument("--json", metavar="FILE", help="write the reports as JSON to FILE")
     args = p.parse_args(argv)
     if args.full and args.duration is not None:
@@ -777,7 +864,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench-load: {n} sessions ...", file=sys.stderr, flush=True)  # noqa: T201
         try:
             reports.append(
-                run_load(n, time_scale=args.time_scale, duration_s=args.duration, full=args.full)
+                run_load(
+                    n,
+                    time_scale=args.time_scale,
+                    duration_s=args.duration,
+                    full=args.full,
+                    setup=args.setup,
+                )
             )
         except ValueError as exc:
             p.error(str(exc))

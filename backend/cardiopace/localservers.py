@@ -124,6 +124,10 @@ class PostgresServer:
             return list(args)
         return ["runuser", "-u", self.run_as, "--", *args]
 
+    def postmaster_pid(self) -> int:
+        """The server's main process id (from ``postmaster.pid``)."""
+        return int((self.data_dir / "postmaster.pid").read_text().split()[0])
+
     def create_database(self, name: str) -> str:
         """Create an empty database ``name`` (letters, digits, ``_``); returns its URL."""
         if not name.replace("_", "").isalnum():
