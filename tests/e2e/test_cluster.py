@@ -164,3 +164,46 @@ def _owner_of(server: Server, r: redis_lib.Redis, sid: int) -> str | None:
     owner = _lease(r, sid)
     assert server.proc is not None
     return owner if owner is not None and f"-{server.proc.pid}-" in owner else None
+
+
+def test_a_graceful_shutdown_hands_the_sessions_over(
+    pair: tuple[Server, Server], redis: RedisServer
+) -> None:
+    a, b = pair
+    r = redis_lib.Redis.from_url(redis.url)
+    api_a, api_b = login(a), login(b)
+    subject = api_a.post(
+        "/api/subjects",
+        {"name": "Handover", "age": 60, "sex": "female", "mass_kg": 62.0, "height_cm": 160.0},
+        expect=201,
+    )
+    sid = api_a.post(
+        "/api/sessions",
+        {
+            "subject_id": subject["id"],
+            "exercise": "walking",
+            "controller": "pi",
+            "device": {"kind": "simulated", "subject": "S2", "time_scale": 20},
+        },
+        expect=201,
+    )["id"]
+    api_a.post(f"/api/sessions/{sid}/start")
+    owner = _lease(r, sid)
+    assert owner is not None and _owner_of(a, r, sid) == owner
+    live_b = Reader(f"{b.ws_base}/ws/sessions/{sid}/live?token={api_b.token}")
+    live_b.start()
+    assert live_b.connected.wait(20)
+    _wait(lambda: live_b.of("tick"), 20, "a tick through the other process")
+    t_stop = time.monotonic()
+    a.stop()  # SIGTERM: uvicorn shuts down gracefully
+    assert a.proc is not None and a.proc.returncode is not None
+    # the lease was released, not left to expire: the next scan (every ttl/4 = 2 s) adopts it
+    new_owner = _wait(lambda: _owner_of(b, r, sid), 10, "the handover")
+    assert new_owner != owner
+    assert time.monotonic() - t_stop < 8.0  # sooner than a dead owner's lease expiry
+    # never marked interrupted: the session went on, with no end announced to its viewers
+    assert b.sql("SELECT state FROM sessions WHERE id = :sid", sid=sid) == [("running",)]
+    assert not [m for m in live_b.of("end")]
+    last = max(t["t"] for t in live_b.of("tick"))
+    _wait(lambda: max(t["t"] for t in live_b.of("tick")) > last, 20, "ticks after the handover")
+    assert api_b.post(f"/api/sessions/{sid}/stop")["state"] == "stopped"

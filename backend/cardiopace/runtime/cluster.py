@@ -58,6 +58,8 @@ end
 return 0
 """
 
+_SOCKET_TIMEOUT_S = 30.0  # longer than any blocking read below (commands wait at most 10 s)
+
 Handler = Callable[[int, str, dict[str, Any]], Awaitable[Any]]
 
 
@@ -133,7 +135,10 @@ class Cluster:
         import redis
         import redis.asyncio as aioredis
 
-        self._client = aioredis.Redis.from_url(self.url, socket_connect_timeout=timeout)
+        # redis-py's socket timeout (5 s by default) must outlast the blocking reads
+        self._client = aioredis.Redis.from_url(
+            self.url, socket_connect_timeout=timeout, socket_timeout=_SOCKET_TIMEOUT_S
+        )
         try:
             await asyncio.wait_for(self._client.ping(), timeout)
         except Exception as exc:
@@ -236,6 +241,8 @@ class Cluster:
             ``unavailable`` when no process holds the session or none answers in time;
             otherwise the owner's SessionError code and message.
         """
+        if not 0 < timeout <= 20:
+            raise ValueError(f"timeout must be in (0, 20] s, got {timeout}")
         owner = await self.owner(session_id)
         if owner is None:
             raise RemoteCallError("unavailable", f"session {session_id} is not running")
@@ -263,10 +270,10 @@ class Cluster:
         queue = self._key("ctl", self.instance_id)
         backoff = 0.1
         while True:
-            client = aioredis.Redis.from_url(self.url)
+            client = aioredis.Redis.from_url(self.url, socket_timeout=_SOCKET_TIMEOUT_S)
             try:
                 while True:
-                    got = await client.blpop([queue], timeout=5)
+                    got = await client.blpop([queue], timeout=2)
                     if got is None:
                         continue
                     backoff = 0.1
