@@ -135,3 +135,32 @@ def test_late_beats_are_counted() -> None:
     s.push_beats([2.9])  # breaks the promise: its 1-Hz sample (t = 3 s) is out already
     s.push_beats([5.7])
     assert s.late_beats == 1
+
+
+def test_timed_rr_keeps_each_beats_own_interval_across_lost_beats() -> None:
+    # 75 bpm (0.8 s) for 60 s, every other beat lost in transport: time stamps 1.6 s apart.
+    # Differences of time stamps would read 37.5 bpm; the belt's intervals say 75.
+    times = np.arange(1, 76) * 0.8
+    kept = times[::2]
+    s = HeartRateStream()
+    s.push_timed_rr(kept, np.full(kept.size, 0.8))
+    _, hr = s.advance(float(kept[-1]))
+    valid = hr[np.isfinite(hr)]
+    assert valid.size > 40
+    np.testing.assert_allclose(valid, 75.0)
+    # the same beats by time stamps alone: the lost beats halve the rate (the defect avoided)
+    t = HeartRateStream()
+    t.push_beats(kept)
+    _, hr_t = t.advance(float(kept[-1]))
+    assert np.nanmax(hr_t) == pytest.approx(37.5)
+
+
+def test_timed_rr_refuses_bad_input() -> None:
+    s = HeartRateStream()
+    with pytest.raises(InvalidInputError, match="same length"):
+        s.push_timed_rr([1.0, 2.0], [0.8])
+    with pytest.raises(InvalidInputError, match="> 0"):
+        s.push_timed_rr([1.0], [0.0])
+    s.push_timed_rr([1.0, 1.8], [0.8, 0.8])
+    with pytest.raises(InvalidInputError, match="increasing"):
+        s.push_timed_rr([1.5], [0.8])

@@ -7,15 +7,26 @@ feeds them records already mapped to session time:
   1-Hz HR with the 2-s moving average). A beat whose instantaneous rate is outside the
   plausible range (30-230 bpm) is also reported as such to the safety rules, so that a
   belt that reports 250 bpm raises ``hr_implausible`` rather than looking like a silence.
+  Each beat keeps the belt's own interval (``rr_s``), so a record lost on the way leaves a
+  gap, not one long interval read as half the heart rate.
   Devices that send HR values only (CSAFE ergometers, some gateways) give the 1-Hz HR
   directly, the last value of each second.
 - 3-axis accelerometer → :class:`~cardiopace.science.exercise_rate.ErEstimator`; a gap of
-  more than ``acc_gap_s`` restarts the estimator, since it assumes a regular 50 Hz series.
+  more than ``acc_gap_s`` restarts the estimator, since it assumes a regular 50 Hz series
+  and stamps its outputs by sample count; so do records more than 2 s behind (lost
+  records) or ahead of that count (else the ER would be stamped late, and read as none).
   Ergometer cadence records are taken as ER estimates as they are.
-- respiratory belt → :class:`~cardiopace.science.respiration.RespRateEstimator`.
+- respiratory belt → :class:`~cardiopace.science.respiration.RespRateEstimator`; a gap of
+  more than 1 s, or a count 2 s off the records' times, restarts it (it too assumes a
+  regular series), and a rate older than 25 s
+  (2.5 of its 10-s updates) is no rate (:meth:`SignalPipeline.resp_last`).
 
-Records that go back in time on their stream are dropped from processing (they are still
-stored) and counted in :attr:`SignalPipeline.out_of_order`.
+Records that go back in time on their stream (a repeated time stamp included) are dropped
+from processing and counted in :attr:`SignalPipeline.out_of_order`; belt values beyond what
+the respiration estimator takes (``|v| > 1e100``) are dropped and counted in
+:attr:`SignalPipeline.out_of_range`. :meth:`SignalPipeline.add` says which records it
+dropped, and why, so that the runtime neither stores them as good values nor drops them
+silently.
 """
 
 from __future__ import annotations
@@ -40,9 +51,16 @@ from cardiopace.science.heart_rate import HeartRateStream
 from cardiopace.science.respiration import RespRateEstimator
 from cardiopace.science.safety import HR_VALID_RANGE
 
-__all__ = ["PipelineOutput", "SignalPipeline"]
+__all__ = ["OUT_OF_ORDER", "OUT_OF_RANGE", "PipelineOutput", "SignalPipeline"]
 
 _HISTORY_S = 120.0
+_RESP_MAX_ABS = 1e100  # RespRateEstimator.push refuses larger belt values
+_RESP_GAP_S = 1.0  # a longer gap between belt records restarts the estimator
+_DRIFT_S = 2.0  # an estimator's sample count this far off the records' times restarts it
+_RESP_MAX_AGE_S = 25.0  # an estimate older than this is no respiratory rate (10-s updates)
+
+OUT_OF_ORDER = "out-of-order"
+OUT_OF_RANGE = "out-of-range"
 
 
 @dataclass(slots=True)
@@ -110,6 +128,7 @@ class SignalPipeline:
         self._acc_last: float | None = None
         self._acc_n = 0
         self._resp_buf: list[float] = []
+        self._resp_pending: list[tuple[float, float]] = []
         self._resp_t_start: float | None = None
         self._resp_last: float | None = None
         self._resp_n = 0
@@ -121,6 +140,8 @@ class SignalPipeline:
         self._er_pending: list[tuple[float, float]] = []
         self._last_cad: float | None = None
         self.out_of_order = 0
+        self.out_of_range = 0
+        self.estimator_errors = 0
         # recent outputs, for 10-s control samples
         self.hr_hist: deque[tuple[float, float]] = deque()
         self.er_hist: deque[tuple[float, float]] = deque()
@@ -130,60 +151,99 @@ class SignalPipeline:
 
     # -- input -------------------------------------------------------------------------
 
-    def add(self, samples: Iterable[Sample], offset: float = 0.0) -> None:
+    def add(self, samples: Iterable[Sample], offset: float = 0.0) -> list[str | None]:
         """Take records stamped on a device clock; ``offset`` (s) maps them to session
-        time (``t + offset``)."""
-        beats: list[float] = []
+        time (``t + offset``).
+
+        Returns
+        -------
+        list of str or None
+            Per record, None if it was taken, else why it was dropped:
+            :data:`OUT_OF_ORDER` (not after the stream's previous record) or
+            :data:`OUT_OF_RANGE` (a belt value the estimator cannot take).
+        """
+        beats: list[tuple[float, float]] = []
+        verdicts: list[str | None] = []
         for s in samples:
-            t = s.t + offset
-            if isinstance(s, RrSample):
-                if self._last_beat is not None and t <= self._last_beat:
-                    self.out_of_order += 1
-                    continue
-                self._last_beat = t
-                self.last_rr_t = t
-                bpm = 60.0 / s.rr_s
-                if not HR_VALID_RANGE[0] <= bpm <= HR_VALID_RANGE[1]:
-                    self._implausible.append((t, bpm))
-                beats.append(t)
-            elif isinstance(s, AccSample):
-                if self._acc_last is not None and t <= self._acc_last:
-                    self.out_of_order += 1
-                    continue
-                if self._acc_last is not None and t - self._acc_last > self.acc_gap_s:
-                    self._er_pending.extend(self._flush_acc())
-                    self._er.reset()
-                    self._acc_t_start = None
-                if self._acc_t_start is None:
-                    self._acc_t_start = t
-                    self._acc_n = 0
-                self._acc_last = t
-                self.last_acc_t = t
-                self._acc_buf.append((s.ax, s.ay, s.az))
-            elif isinstance(s, RespSample):
-                if self._resp_last is not None and t <= self._resp_last:
-                    self.out_of_order += 1
-                    continue
-                if self._resp_t_start is None:
-                    self._resp_t_start = t
-                self._resp_last = t
-                self._resp_buf.append(s.value)
-            elif isinstance(s, HrSample):
-                sec = math.ceil(t)
-                if sec < self._direct_next:
-                    self.out_of_order += 1
-                    continue
-                self._direct_hr[sec] = s.bpm
-                if s.bpm > 0 and not HR_VALID_RANGE[0] <= s.bpm <= HR_VALID_RANGE[1]:
-                    self._implausible.append((t, s.bpm))
-            elif isinstance(s, CadenceSample):
-                if self._last_cad is not None and t <= self._last_cad:
-                    self.out_of_order += 1
-                    continue
-                self._last_cad = t
-                self._cadence.append((t, s.hz))
+            verdicts.append(self._add_one(s, s.t + offset, beats))
         if beats:
-            self._hr_stream.push_beats(beats)
+            # each beat with the belt's own R-R interval: a record lost on the way must not
+            # join two intervals into one (half the heart rate)
+            times, rrs = zip(*beats, strict=True)
+            self._hr_stream.push_timed_rr(times, rrs)
+        return verdicts
+
+    def _add_one(self, s: Sample, t: float, beats: list[tuple[float, float]]) -> str | None:
+        if isinstance(s, RrSample):
+            if self._last_beat is not None and t <= self._last_beat:
+                self.out_of_order += 1
+                return OUT_OF_ORDER
+            self._last_beat = t
+            self.last_rr_t = t
+            bpm = 60.0 / s.rr_s
+            if not HR_VALID_RANGE[0] <= bpm <= HR_VALID_RANGE[1]:
+                self._implausible.append((t, bpm))
+            beats.append((t, s.rr_s))
+        elif isinstance(s, AccSample):
+            if self._acc_last is not None and t <= self._acc_last:
+                self.out_of_order += 1
+                return OUT_OF_ORDER
+            # the estimator stamps its outputs by sample count: a gap, or lost samples
+            # that put the count behind the clock, restart it (else its ER would lag)
+            lag = 0.0
+            if self._acc_t_start is not None:
+                lag = t - (self._acc_t_start + self._acc_n / self.acc_fs)
+            if self._acc_last is not None and (
+                t - self._acc_last > self.acc_gap_s or abs(lag) > _DRIFT_S
+            ):
+                self._er_pending.extend(self._flush_acc())
+                self._er.reset()
+                self._acc_t_start = None
+            if self._acc_t_start is None:
+                self._acc_t_start = t
+                self._acc_n = 0
+            self._acc_last = t
+            self.last_acc_t = t
+            self._acc_n += 1
+            self._acc_buf.append((s.ax, s.ay, s.az))
+        elif isinstance(s, RespSample):
+            if self._resp_last is not None and t <= self._resp_last:
+                self.out_of_order += 1
+                return OUT_OF_ORDER
+            if abs(s.value) > _RESP_MAX_ABS:
+                self.out_of_range += 1
+                return OUT_OF_RANGE
+            lag = 0.0
+            if self._resp_t_start is not None:
+                lag = t - (self._resp_t_start + self._resp_n / self.resp_fs)
+            if self._resp_last is not None and (
+                t - self._resp_last > _RESP_GAP_S or abs(lag) > _DRIFT_S
+            ):
+                # the estimator assumes a regular series: after a gap its times would lag
+                self._resp_pending.extend(self._flush_resp())
+                self._resp = RespRateEstimator(fs=self.resp_fs)
+                self._resp_t_start = None
+            if self._resp_t_start is None:
+                self._resp_t_start = t
+                self._resp_n = 0
+            self._resp_n += 1
+            self._resp_last = t
+            self._resp_buf.append(s.value)
+        elif isinstance(s, HrSample):
+            sec = math.ceil(t)
+            if sec < self._direct_next:
+                self.out_of_order += 1
+                return OUT_OF_ORDER
+            self._direct_hr[sec] = s.bpm
+            if s.bpm > 0 and not HR_VALID_RANGE[0] <= s.bpm <= HR_VALID_RANGE[1]:
+                self._implausible.append((t, s.bpm))
+        elif isinstance(s, CadenceSample):
+            if self._last_cad is not None and t <= self._last_cad:
+                self.out_of_order += 1
+                return OUT_OF_ORDER
+            self._last_cad = t
+            self._cadence.append((t, s.hz))
+        return None
 
     def _flush_acc(self) -> list[tuple[float, float]]:
         if not self._acc_buf or self._acc_t_start is None:
@@ -195,6 +255,21 @@ class SignalPipeline:
         for est in self._er.push(arr):
             out.append((start + est.t, est.er_hz if est.locked else 0.0))
         return out
+
+    def _flush_resp(self) -> list[tuple[float, float]]:
+        if not self._resp_buf or self._resp_t_start is None:
+            return []
+        arr = np.asarray(self._resp_buf, dtype=np.float64)
+        self._resp_buf = []
+        start = self._resp_t_start
+        try:
+            ests = self._resp.push(arr)
+        except ValueError:  # never lose the HR and ER of this call to the belt
+            self.estimator_errors += 1
+            self._resp = RespRateEstimator(fs=self.resp_fs)
+            self._resp_t_start = None
+            return []
+        return [(start + e.t, e.breaths_per_min) for e in ests if e.valid]
 
     # -- output ------------------------------------------------------------------------
 
@@ -219,13 +294,8 @@ class SignalPipeline:
         out.er += self._flush_acc()
         out.er += self._cadence
         self._cadence = []
-        if self._resp_buf and self._resp_t_start is not None:
-            arr = np.asarray(self._resp_buf, dtype=np.float64)
-            self._resp_buf = []
-            start = self._resp_t_start
-            for est in self._resp.push(arr):
-                if est.valid:
-                    out.resp.append((start + est.t, est.breaths_per_min))
+        out.resp, self._resp_pending = self._resp_pending, []
+        out.resp += self._flush_resp()
         for hist, new in (
             (self.hr_hist, out.hr),
             (self.er_hist, out.er),
@@ -262,6 +332,12 @@ class SignalPipeline:
         accelerometer or cadence record came in it (ER unknown)."""
         return self._window_mean(self.er_hist, t_end - window_s, t_end)
 
-    def resp_last(self) -> float:
-        """The latest valid respiratory rate, breaths/min (NaN if none yet)."""
-        return self.resp_hist[-1][1] if self.resp_hist else math.nan
+    def resp_last(self, t_now: float | None = None, max_age_s: float = _RESP_MAX_AGE_S) -> float:
+        """The latest valid respiratory rate, breaths/min (NaN if none yet, or, given
+        ``t_now``, if it is older than ``max_age_s``: a belt that stopped has no rate)."""
+        if not self.resp_hist:
+            return math.nan
+        t, v = self.resp_hist[-1]
+        if t_now is not None and t_now - t > max_age_s:
+            return math.nan
+        return v

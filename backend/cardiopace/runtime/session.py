@@ -72,7 +72,7 @@ from cardiopace.devices.samples import (
 )
 from cardiopace.runtime.bus import Bus, cues_topic, live_topic
 from cardiopace.runtime.clock import SessionClock
-from cardiopace.runtime.pipeline import SignalPipeline
+from cardiopace.runtime.pipeline import OUT_OF_ORDER, SignalPipeline
 from cardiopace.runtime.protocols import Phase, Protocol
 from cardiopace.runtime.writer import StoreWriter
 from cardiopace.science import safety as sf
@@ -273,6 +273,7 @@ class SessionRunner:
         self.received: dict[str, int] = {"rr": 0, "acc": 0, "resp": 0, "hr": 0, "cadence": 0}
         self.acknowledged: dict[str, int] = {"rr": 0, "acc": 0, "resp": 0, "hr": 0, "er": 0}
         self.faults = 0
+        self.rejected: dict[str, int] = {}
         self.ticks = 0
         self.alarms: dict[str, dict[str, Any]] = {}
         self._buf = _Buffers()
@@ -301,38 +302,60 @@ class SessionRunner:
     # -- the device sink ---------------------------------------------------------------
 
     def on_samples(self, samples: Sequence[Sample]) -> None:
-        """Take a batch from the device (device clock), store and process it."""
+        """Take a batch from the device (device clock), store and process it.
+
+        Records the estimators drop (not after their stream's previous record, a repeated
+        time stamp included, or a value they cannot take) are not stored as good values:
+        they are counted in :attr:`rejected` and raise a ``device_fault`` alarm.
+        """
         if not samples:
             return
         now = self.clock.now()
         if self._offset is None:
             self._offset = now - max(s.t for s in samples)
         off = self._offset
+        try:
+            verdicts: Sequence[str | None] = self.pipeline.add(samples, off)
+        except ValueError as exc:  # a stream the estimators cannot take: keep the data
+            verdicts = [None] * len(samples)
+            self._fault(DeviceFault("invalid-sample", f"records not processed: {exc}"))
         sid = self.sid
         buf = self._buf
-        for s in samples:
+        dropped: dict[str, int] = {}
+        for s, why in zip(samples, verdicts, strict=True):
             t = s.t + off
+            if why is not None:
+                dropped[why] = dropped.get(why, 0) + 1
             if isinstance(s, AccSample):
-                buf.acc.append({"session_id": sid, "t": t, "ax": s.ax, "ay": s.ay, "az": s.az})
                 self.received["acc"] += 1
+                if why is None:
+                    buf.acc.append({"session_id": sid, "t": t, "ax": s.ax, "ay": s.ay, "az": s.az})
             elif isinstance(s, RrSample):
-                buf.rr.append({"session_id": sid, "t": t, "rr_s": s.rr_s})
                 self.received["rr"] += 1
-                self._new_rr.append((t, s.rr_s))
+                if why is None:
+                    buf.rr.append({"session_id": sid, "t": t, "rr_s": s.rr_s})
+                    self._new_rr.append((t, s.rr_s))
             elif isinstance(s, RespSample):
-                buf.resp.append({"session_id": sid, "t": t, "value": s.value})
                 self.received["resp"] += 1
+                if why is None:
+                    buf.resp.append({"session_id": sid, "t": t, "value": s.value})
             elif isinstance(s, HrSample):
-                buf.hr.append({"session_id": sid, "t": t, "bpm": s.bpm})
                 self.received["hr"] += 1
+                if why is None:
+                    buf.hr.append({"session_id": sid, "t": t, "bpm": s.bpm})
             elif isinstance(s, CadenceSample):
                 self.received["cadence"] += 1
+            if why is not None:
+                self.rejected[why] = self.rejected.get(why, 0) + 1
         if self._recv_wall is None:
             self._recv_wall = time.time()
-        try:
-            self.pipeline.add(samples, off)
-        except ValueError as exc:  # a stream the estimators cannot take: keep the data
-            self._fault(DeviceFault("invalid-sample", f"records not processed: {exc}"))
+        for why, n in dropped.items():
+            what = (
+                "not after their stream's previous record (repeated or backward time stamps)"
+                if why == OUT_OF_ORDER
+                else "with values the estimators cannot take"
+            )
+            self._fault(DeviceFault(why, f"{n} records {what}: not stored nor processed"))
 
     def on_fault(self, fault: DeviceFault) -> None:
         """Take a transport fault from the device."""
@@ -712,7 +735,8 @@ class SessionRunner:
 
     async def _final_tick(self, k: int, t: float, phase: str) -> None:
         t_prof = t - self.config.protocol.rest_s
-        hr, er, resp = self.pipeline.hr_mean(t), self.pipeline.er_mean(t), self.pipeline.resp_last()
+        hr, er = self.pipeline.hr_mean(t), self.pipeline.er_mean(t)
+        resp = self.pipeline.resp_last(t)
         row = self._log_row(
             k,
             t,
@@ -729,7 +753,7 @@ class SessionRunner:
 
     async def _rest_tick(self, k: int, t: float, phase: str, left: float) -> None:
         hr = self.pipeline.hr_mean(t)
-        resp = self.pipeline.resp_last()
+        resp = self.pipeline.resp_last(t)
         row = self._log_row(k, t, phase, hr=hr, resp=resp, er=self.pipeline.er_mean(t))
         self.bus.publish(
             cues_topic(self.sid),
@@ -901,7 +925,7 @@ class SessionRunner:
     ) -> None:
         hr = self.pipeline.hr_mean(t)
         er = self.pipeline.er_mean(t)
-        resp = self.pipeline.resp_last()
+        resp = self.pipeline.resp_last(t)
         vo2 = self._vo2_update(hr, er, resp)
         mode = self.config.protocol.mode
         hr_usable = sf.hr_is_usable(self.safety, t) and math.isfinite(hr)
@@ -1108,6 +1132,7 @@ class SessionRunner:
             "received": dict(self.received),
             "acknowledged": dict(self.acknowledged),
             "device_faults": self.faults,
+            "rejected": dict(self.rejected),
             "device": getattr(self.device, "emitted", None),
             "rejected_designs": int(getattr(self.controller, "rejected_designs", 0) or 0),
         }

@@ -158,6 +158,37 @@ class HeartRateStream:
             prev = bt
         self._last_beat = prev
 
+    def push_timed_rr(self, beat_times: ArrayLike, rr_s: ArrayLike) -> None:
+        """Add beats with their time stamps (s, increasing) and their own R-R intervals (s).
+
+        This is what a chest belt reports: each beat's interval is the device's measurement,
+        not the difference of two time stamps. So a record lost in transport (a beat that
+        never arrives) does not join two intervals into one, which would read as half the
+        heart rate, and arrival-time jitter does not reach the HR.
+
+        Raises
+        ------
+        InvalidInputError
+            If the arrays differ in length, hold non-finite values, the times do not
+            increase (also across pushes) or an interval is not > 0.
+        """
+        times = as_1d_finite(beat_times, "beat_times")
+        rr = as_1d_finite(rr_s, "rr_s")
+        if times.size != rr.size:
+            raise InvalidInputError(
+                f"beat_times and rr_s must have the same length, got {times.size} and {rr.size}"
+            )
+        if times.size == 0:
+            return
+        if np.any(rr <= 0):
+            raise InvalidInputError("rr_s must be > 0 s")
+        prev = self._last_beat
+        if np.any(np.diff(times) <= 0) or (prev is not None and times[0] <= prev):
+            raise InvalidInputError("beat_times must be strictly increasing across pushes")
+        for bt, r in zip(times.tolist(), rr.tolist(), strict=True):
+            self._accept_or_reject(bt, r)
+        self._last_beat = float(times[-1])
+
     def push_rr(self, rr_s: ArrayLike) -> None:
         """Add beats by their R-R intervals (s); beat times are accumulated from ``t0``.
 

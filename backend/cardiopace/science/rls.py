@@ -8,6 +8,9 @@ product φ φ^T is meant). One step::
 
     e = y - φ^T θ;  K = P φ / (R2 + φ^T P φ);  θ <- θ + K e;  P <- P - K φ^T P + R1
 
+(P's update clips the negative eigenvalues that rounding can leave, so P stays
+positive semi-definite in floating point.)
+
 The forgetting-factor variant (Ljung 1999, section 11.2) replaces the random walk by
 exponential discounting of old data::
 
@@ -254,8 +257,15 @@ def rls_update(
     denom = (lam if lam is not None else cfg.r2) + float(ph @ p_phi)
     k = p_phi / denom
     theta_new = theta + k * err
-    # Joseph-free form, then symmetrised: P - K φ^T P = P - (Pφ)(Pφ)^T / denom
+    # Short form, P - K φ^T P = P - (Pφ)(Pφ)^T / denom, then symmetrised; it cancels when
+    # φ^T P φ >> R2 and can leave P slightly indefinite (regressors of 1e7 made a diagonal
+    # entry -2e-14: tests/science/test_properties.py), so negative eigenvalues are clipped
+    # to 0 (the Joseph form overflows instead on regressors of 1e150).
     p_new = p - np.outer(k, p_phi)
+    p_new = 0.5 * (p_new + p_new.T)
+    w, v = np.linalg.eigh(p_new)
+    if float(np.min(w)) < 0.0:
+        p_new = (v * np.maximum(w, 0.0)) @ v.T
     if lam is not None:
         p_new = p_new / lam
         tr = float(np.trace(p_new))
