@@ -239,7 +239,8 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 async def _http_error(request: Request, exc: Exception) -> Response:
-    """FastAPI's usual HTTP error, with a clearer reason when the JSON parser gave up.
+    """FastAPI's usual HTTP error, with a clearer reason when the JSON parser gave up, and
+    every 422 in the documented ``HTTPValidationError`` shape (a list of ``loc, msg, type``).
 
     A number of more than 4300 digits or nesting deeper than the parser's recursion limit
     is valid JSON that :func:`json.loads` refuses; FastAPI reports that as a bare "error
@@ -257,6 +258,14 @@ async def _http_error(request: Request, exc: Exception) -> Response:
         reason = str(cause).split(";")[0]
         return JSONResponse(
             status_code=400, content={"detail": f"request body is not usable JSON: {reason}"}
+        )
+    if exc.status_code == 422 and isinstance(exc.detail, str):
+        # a route's own check (a band upside down, a file that does not parse): the same
+        # shape as a schema validation error, as the OpenAPI schema documents every 422
+        return JSONResponse(
+            status_code=422,
+            content={"detail": [{"loc": [], "msg": exc.detail, "type": "value_error"}]},
+            headers=getattr(exc, "headers", None),
         )
     return await http_exception_handler(request, exc)
 

@@ -14,6 +14,7 @@ import json
 from typing import Annotated, Any, ClassVar, Literal, Self
 
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -46,7 +47,20 @@ MAX_CONFIG_BYTES = 4096
 MAX_CONFIG_DEPTH = 8
 """Deepest nesting of lists and objects allowed in a device ``config``."""
 
-Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
+
+def _printable(value: str) -> str:
+    # a control character (NUL above all) is no part of a name: SQLite's length() stops at a
+    # NUL and PostgreSQL refuses one in text, so it would reach the database as an error
+    if any(ord(c) < 32 or ord(c) == 127 for c in value):
+        raise ValueError("must not contain control characters")
+    return value
+
+
+Name = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=200),
+    AfterValidator(_printable),
+]
 Email = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=320)]
 Password = Annotated[str, StringConstraints(min_length=1, max_length=1024)]
 Sex = Literal["male", "female"]

@@ -4,7 +4,22 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    field_validator,
+)
+
+
+def _no_nul(value: str) -> str:
+    # PostgreSQL refuses a NUL in text; line breaks and tabs are fine in a note
+    if "\x00" in value:
+        raise ValueError("must not contain a NUL character")
+    return value
+
 
 __all__ = [
     "AlarmOut",
@@ -118,7 +133,11 @@ class SessionOut(BaseModel):
     state: Literal["created", "running", "finished", "interrupted", "stopped"]
     phase: str | None
     loop_on: bool
-    band: tuple[float, float]
+    # a list of exactly two, not tuple[float, float]: the same JSON, but its schema is
+    # "items" + min/maxItems rather than "prefixItems", which schemathesis 4.32 mistranslates
+    # when it validates a response against an OpenAPI 3.1 schema (found by the campaign of
+    # tests/security/test_schemathesis.py)
+    band: Annotated[list[float], Field(min_length=2, max_length=2, description="lo, hi (Hz)")]
     phases: list[dict[str, Any]]
     hr_rest: float | None
     resp_rest: float | None
@@ -152,7 +171,11 @@ class ControlLogPage(BaseModel):
 class MarkerIn(_In):
     """A note on the session's timeline."""
 
-    note: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=2000)]
+    note: Annotated[
+        str,
+        StringConstraints(strip_whitespace=True, min_length=1, max_length=2000),
+        AfterValidator(_no_nul),
+    ]
 
 
 class AlarmOut(BaseModel):

@@ -2,11 +2,18 @@
 
 Access tokens are stateless JWTs: logging out clears the cookie of this browser, but a copy
 of the token stays valid until it expires (12 h).
+
+Failed logins are rate limited per e-mail and per client address
+(:mod:`cardiopace.api.ratelimit`): over the limit, a login is a 429 with ``Retry-After``,
+answered before the password is checked; the first refusal of each blocked period is
+audited as ``auth.login_throttled``.
 """
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response, status
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request, Response, status
 
 from cardiopace.api.accounts import MAX_EMAIL_LENGTH, authenticate, normalise_email
 from cardiopace.api.deps import (
@@ -18,6 +25,7 @@ from cardiopace.api.deps import (
     clinician_from_token,
     unauthorized,
 )
+from cardiopace.api.ratelimit import get_login_limiter
 from cardiopace.api.schemas import ClinicianOut, LoginIn, TokenOut
 from cardiopace.api.security import ACCESS_TOKEN_TTL, create_access_token
 
@@ -27,32 +35,67 @@ router = APIRouter(prefix="/api/auth", tags=["auth"])
 
 _BAD_CREDENTIALS = "incorrect email or password"
 
+_LOGIN_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"description": "Incorrect email or password"},
+    429: {
+        "description": "Too many failed logins for this e-mail or from this address; the "
+        "password was not checked",
+        "headers": {
+            "Retry-After": {
+                "description": "Seconds until a login may be tried again",
+                "schema": {"type": "integer", "minimum": 1},
+            }
+        },
+    },
+}
+
 
 def _cookie_secure(request: Request) -> bool:
     # Behind a TLS-terminating proxy, uvicorn's --proxy-headers makes the scheme https.
     return request.url.scheme == "https"
 
 
-@router.post(
-    "/login",
-    responses={401: {"description": "Incorrect email or password"}},
-)
+def _client_address(request: Request) -> str:
+    return request.client.host if request.client is not None else "unknown"
+
+
+@router.post("/login", responses=_LOGIN_RESPONSES)
 def login(
     body: LoginIn, request: Request, response: Response, db: DbSession, settings: SettingsDep
 ) -> TokenOut:
-    """Exchange an email and password for an access token (also set as an HttpOnly cookie)."""
+    """Exchange an email and password for an access token (also set as an HttpOnly cookie).
+
+    After 5 failed logins for one e-mail, or 20 from one address, within 5 minutes, a login
+    is a 429 with ``Retry-After`` until the oldest of those failures is 5 minutes old.
+    """
+    email = normalise_email(body.email)[:MAX_EMAIL_LENGTH]
+    address = _client_address(request)
+    limiter = get_login_limiter(request)
+    refusal = limiter.check(address, email)
+    if refusal is not None:
+        if refusal.first:
+            audit(
+                db,
+                "anonymous",
+                "auth.login_throttled",
+                "clinician",
+                None,
+                {"email": email, "limit": refusal.limit, "retry_after_s": refusal.retry_after_s},
+            )
+            db.commit()
+        raise HTTPException(
+            status_code=status.HTTP_429_TOO_MANY_REQUESTS,
+            detail=f"too many failed logins for this {refusal.limit}: try again in "
+            f"{refusal.retry_after_s} s",
+            headers={"Retry-After": str(refusal.retry_after_s)},
+        )
     clinician = authenticate(db, body.email, body.password)
     if clinician is None:
-        audit(
-            db,
-            "anonymous",
-            "auth.login_failed",
-            "clinician",
-            None,
-            {"email": normalise_email(body.email)[:MAX_EMAIL_LENGTH]},
-        )
+        limiter.record_failure(address, email)
+        audit(db, "anonymous", "auth.login_failed", "clinician", None, {"email": email})
         db.commit()
         raise unauthorized(_BAD_CREDENTIALS)
+    limiter.record_success(address, email)
     token = create_access_token(settings, clinician.id)
     audit(db, clinician, "auth.login", "clinician", clinician.id)
     db.commit()

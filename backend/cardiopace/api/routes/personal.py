@@ -52,4 +52,7 @@ def subject_models(subject_id: IdPath, db: DbSession, me: CurrentClinician) -> l
         .where(m.PersonalModel.subject_id == subject_id)
         .order_by(m.PersonalModel.id.desc())
     )
-    return [model_out(p) for p in rows]
+    out = [model_out(p) for p in rows]
+    audit(db, me, "subject.models.read", "subject", subject_id)
+    db.commit()
+    return out

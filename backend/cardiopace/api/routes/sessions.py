@@ -170,7 +170,7 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
         state=view.state if view is not None else row.state,  # type: ignore[arg-type]
         phase=(live or {}).get("phase") or row.phase,
         loop_on=view.loop_on if view is not None else row.loop_on,
-        band=(float(band[0]), float(band[1])),
+        band=[float(band[0]), float(band[1])],
         phases=protocol.as_table(),
         hr_rest=row.hr_rest,
         resp_rest=row.resp_rest,
@@ -501,8 +501,11 @@ def get_vo2(session_id: IdPath, db: DbSession, me: CurrentClinician) -> dict[str
     where no breath) and its comparison with VO2_est."""
     owned_session(db, me, session_id)
     t, vo2 = measured_vo2_grid(db, session_id)
-    return {
+    out = {
         "t": [float(x) for x in t],
         "vo2": [float(x) if math.isfinite(x) else None for x in vo2],
         "comparison": vo2_comparison(db, session_id),
     }
+    audit(db, me, "session.vo2.read", "session", session_id)
+    db.commit()
+    return out
