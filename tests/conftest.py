@@ -71,3 +71,12 @@ def any_db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'data' / 'cardiopace.db'}"
     return str(request.getfixturevalue("pg_url"))
+
+
+# Hypothesis: the suite is deterministic (a failure replays on every run, and CI cannot pass
+# or fail by luck); HYPOTHESIS_PROFILE=explore draws new examples for a longer hunt.
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("suite", derandomize=True, database=None)
+_hypothesis_settings.register_profile("explore", max_examples=2000, derandomize=False)
+_hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "suite"))

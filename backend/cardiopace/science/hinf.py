@@ -60,6 +60,10 @@ re-exported here). ``deadline_s`` bounds the whole call, the worker's start-up i
 call :func:`start_worker` first (e.g. at a session start) when the first design must
 succeed. ``in_process=True`` runs the synthesis in this process without a deadline.
 
+python-control is imported by the functions that use it, not with this module: it pulls in
+matplotlib (about half a second), which every server start would otherwise pay, while the
+service's designs run in the worker process.
+
 References
 ----------
 Thesis, section "Indirect Adaptive H∞ Controller" (Eq. "Eq16", the augmented plant) and
@@ -81,7 +85,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import control
 import numpy as np
 import scipy.linalg
 import scipy.signal
@@ -200,6 +203,7 @@ class HinfWeights:
 
     def transfer_functions(self) -> tuple[Any, Any, Any]:
         """Return ``(W1, W2, W3)`` as continuous-time ``control.TransferFunction`` objects."""
+        import control  # here, not at module import: see the module's note
         return (
             control.tf(list(self.w1_num), list(self.w1_den)),
             control.tf(list(self.w2_num), list(self.w2_den)),
@@ -448,6 +452,7 @@ def _residualise_fast(
 
 def _design_core(req: _Request) -> HinfDesign:
     """The synthesis proper; raises DesignError. Arguments already validated."""
+    import control  # here, not at module import: see the module's note
     theta, ts = req.theta, req.ts
     _check_design_model(theta)
     ac, bc, cc, dc = _inverse_tustin(*_plant_ss(theta), ts)
@@ -520,6 +525,7 @@ def _design_core(req: _Request) -> HinfDesign:
 def _margins(
     l_num: NDArray[np.float64], l_den: NDArray[np.float64], ts: float
 ) -> tuple[float, float]:
+    import control  # here, not at module import: see the module's note
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

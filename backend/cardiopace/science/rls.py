@@ -165,7 +165,8 @@ class RlsStep:
     error : float
         A-priori prediction error ``y - φ^T θ_old``.
     updated : bool
-        False when the excitation guard held θ.
+        False when θ was held: by the excitation guard, or because the products of a
+        regressor this large overflow (θ and P then stay finite).
     """
 
     state: RlsState
@@ -244,7 +245,8 @@ def rls_update(
     if not math.isfinite(y):
         raise InvalidInputError(f"y must be finite, got {y}")
     theta, p = state.theta, state.p
-    err = float(y - ph @ theta)
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = float(y - ph @ theta)
     lam = cfg.forgetting
     if cfg.r1.shape != (n, n) and lam is None:
         raise InvalidInputError(f"config.r1 must be {n} x {n}, got {cfg.r1.shape}")
@@ -253,16 +255,32 @@ def rls_update(
     if no_input or float(np.linalg.norm(ph)) < cfg.min_phi_norm:
         p_new = p if lam is not None else p + cfg.r1
         return RlsStep(RlsState(theta, p_new, state.n + 1, state.n_held + 1), err, False)
-    p_phi = p @ ph
-    denom = (lam if lam is not None else cfg.r2) + float(ph @ p_phi)
-    k = p_phi / denom
-    theta_new = theta + k * err
+    with np.errstate(over="ignore", invalid="ignore"):
+        p_phi = p @ ph
+        denom = (lam if lam is not None else cfg.r2) + float(ph @ p_phi)
+        k = p_phi / denom
+        theta_new = theta + k * err
+    if not (
+        math.isfinite(err)
+        and math.isfinite(denom)
+        and np.all(np.isfinite(theta_new))
+        and np.all(np.isfinite(p_phi))
+    ):
+        # regressors so large that the products overflow: no usable update can come of
+        # them, so θ and P are held, as the excitation guard holds them
+        p_held = p if lam is not None else p + cfg.r1
+        if not np.all(np.isfinite(p_held)):
+            p_held = p
+        return RlsStep(RlsState(theta, p_held, state.n + 1, state.n_held + 1), err, False)
     # Short form, P - K φ^T P = P - (Pφ)(Pφ)^T / denom, then symmetrised; it cancels when
     # φ^T P φ >> R2 and can leave P slightly indefinite (regressors of 1e7 made a diagonal
     # entry -2e-14: tests/science/test_properties.py), so negative eigenvalues are clipped
     # to 0 (the Joseph form overflows instead on regressors of 1e150).
-    p_new = p - np.outer(k, p_phi)
-    p_new = 0.5 * (p_new + p_new.T)
+    with np.errstate(over="ignore", invalid="ignore"):
+        p_new = p - np.outer(k, p_phi)
+        p_new = 0.5 * (p_new + p_new.T)
+    if not np.all(np.isfinite(p_new)):
+        return RlsStep(RlsState(theta, p, state.n + 1, state.n_held + 1), err, False)
     w, v = np.linalg.eigh(p_new)
     if float(np.min(w)) < 0.0:
         p_new = (v * np.maximum(w, 0.0)) @ v.T
