@@ -20,13 +20,12 @@ import os
 import socket
 import struct
 import time
-from collections.abc import Iterator
-from typing import Any
 
 import psutil
 import pytest
 
-from tests.e2e.conftest import Api, Reader, Server, create_clinician, free_port, login
+from tests.e2e import conftest as e2e_conftest
+from tests.e2e.conftest import Api, Reader, Server, login
 
 pytestmark = pytest.mark.slow
 
@@ -45,15 +44,8 @@ by RSS alone within 30 s at these message rates, which is why the drop log is ch
 too)."""
 
 
-@pytest.fixture
-def server(tmp_path: Any) -> Iterator[Server]:
-    create_clinician(tmp_path)
-    srv = Server(tmp_path, free_port())
-    srv.start()
-    try:
-        yield srv
-    finally:
-        srv.stop()
+# the e2e suite's fixture: a real ``cardiopace serve`` on a temporary data directory
+server = e2e_conftest.server
 
 
 def _session(api: Api, subject_id: int) -> int:

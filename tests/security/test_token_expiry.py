@@ -5,11 +5,13 @@ still works (so the refusals are about time, not about the way the token was mad
 from __future__ import annotations
 
 import datetime as dt
+import time
 
 import jwt
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
 
 from cardiopace.api.deps import COOKIE_NAME
 from cardiopace.api.security import ACCESS_TOKEN_TTL, create_access_token
@@ -93,3 +95,22 @@ def test_a_login_token_expires_after_the_documented_ttl(
     assert body["expires_in"] == int(ACCESS_TOKEN_TTL.total_seconds())
     cookie = response.headers["set-cookie"]
     assert f"Max-Age={int(ACCESS_TOKEN_TTL.total_seconds())}" in cookie
+
+
+def test_a_live_socket_closes_when_its_token_expires(
+    client: TestClient, settings: Settings, clinician_a: Account, app: FastAPI
+) -> None:
+    # an accepted socket was once never checked again: it streamed on past the token's end
+    world = make_world(client, clinician_a.headers, app.state.sessionmaker)
+    now = dt.datetime.now(dt.UTC)
+    short = create_access_token(
+        settings, clinician_a.id, ttl=TTL, now=now - TTL + dt.timedelta(seconds=3)
+    )
+    with client.websocket_connect(f"/ws/sessions/{world.session_id}/live?token={short}") as ws:
+        assert ws.receive_json()["type"] == "backfill"
+        t0 = time.monotonic()
+        with pytest.raises(WebSocketDisconnect) as info:
+            while True:
+                ws.receive_json()
+    assert info.value.code == 4401 and "expired" in info.value.reason
+    assert time.monotonic() - t0 < 15.0  # at the expiry (3 s, stamped to the second)

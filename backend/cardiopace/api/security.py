@@ -41,6 +41,7 @@ __all__ = [
     "SHARE_TOKEN_PREFIX",
     "TokenError",
     "TokenKind",
+    "access_token_expiry",
     "create_access_token",
     "decode_access_token",
     "dummy_password_hash",
@@ -179,6 +180,45 @@ def create_access_token(
     return jwt.encode(claims, _key(settings), algorithm=JWT_ALGORITHM)
 
 
+def _claims(settings: Settings, token: str) -> dict[str, Any]:
+    """The verified claims of an access token (see :func:`decode_access_token`)."""
+    if not isinstance(token, str) or not token:
+        raise TokenError("token must be a non-empty string")
+    if len(token) > MAX_TOKEN_LENGTH:
+        raise TokenError(f"token is longer than {MAX_TOKEN_LENGTH} characters")
+    kind = token_kind(token)
+    if kind != "access":
+        raise TokenError(f"a {kind} token is not an access token")
+    try:
+        claims = jwt.decode(
+            token,
+            _key(settings),
+            algorithms=[JWT_ALGORITHM],
+            options={"require": ["sub", "typ", "iat", "exp"]},
+        )
+    except jwt.ExpiredSignatureError as exc:
+        raise TokenError("access token has expired") from exc
+    except jwt.InvalidTokenError as exc:
+        raise TokenError(f"access token is invalid: {exc}") from exc
+    if claims.get("typ") != ACCESS_TOKEN_TYPE:
+        raise TokenError(f"token typ must be {ACCESS_TOKEN_TYPE!r}, got {claims.get('typ')!r}")
+    return dict(claims)
+
+
+def access_token_expiry(settings: Settings, token: str) -> float:
+    """When a valid access token expires (its ``exp`` claim, Unix seconds).
+
+    A WebSocket that an access token opened is closed at that moment: the token's lifetime
+    bounds the stream as it bounds each request.
+
+    Raises
+    ------
+    TokenError
+        As :func:`decode_access_token`.
+    """
+    return float(_claims(settings, token)["exp"])
+
+
 def decode_access_token(settings: Settings, token: str) -> int:
     """The clinician id carried by a valid access token.
 
@@ -201,26 +241,7 @@ def decode_access_token(settings: Settings, token: str) -> int:
         or algorithm, expired, lacks a claim, or has ``typ`` other than ``"access"``. The
         message says which, for the log; the HTTP layer answers with one generic 401.
     """
-    if not isinstance(token, str) or not token:
-        raise TokenError("token must be a non-empty string")
-    if len(token) > MAX_TOKEN_LENGTH:
-        raise TokenError(f"token is longer than {MAX_TOKEN_LENGTH} characters")
-    kind = token_kind(token)
-    if kind != "access":
-        raise TokenError(f"a {kind} token is not an access token")
-    try:
-        claims = jwt.decode(
-            token,
-            _key(settings),
-            algorithms=[JWT_ALGORITHM],
-            options={"require": ["sub", "typ", "iat", "exp"]},
-        )
-    except jwt.ExpiredSignatureError as exc:
-        raise TokenError("access token has expired") from exc
-    except jwt.InvalidTokenError as exc:
-        raise TokenError(f"access token is invalid: {exc}") from exc
-    if claims.get("typ") != ACCESS_TOKEN_TYPE:
-        raise TokenError(f"token typ must be {ACCESS_TOKEN_TYPE!r}, got {claims.get('typ')!r}")
+    claims = _claims(settings, token)
     sub = claims.get("sub")
     if not isinstance(sub, str) or not sub.isascii() or not sub.isdigit() or len(sub) > 18:
         raise TokenError(f"token sub must be a clinician id, got {sub!r}")

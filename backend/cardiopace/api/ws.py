@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import time
 from typing import Any
 
 import sqlalchemy as sa
@@ -41,6 +42,7 @@ from cardiopace.api.deps import (
     ws_token,
 )
 from cardiopace.api.routes.sessions import _LOG_COLUMNS
+from cardiopace.api.security import TokenError, access_token_expiry
 from cardiopace.runtime.bus import Subscription, cues_topic, live_topic
 from cardiopace.runtime.manager import SessionManager
 from cardiopace.settings import Settings
@@ -96,22 +98,34 @@ async def _reader(ws: WebSocket, on_message: Any) -> None:
         await on_message(text)
 
 
-async def _serve(ws: WebSocket, sub: Subscription, on_message: Any = None) -> None:
+async def _serve(
+    ws: WebSocket, sub: Subscription, on_message: Any = None, *, expires_at: float | None = None
+) -> None:
+    """Pump ``sub`` to the socket and feed what it sends to ``on_message`` until either side
+    ends; with ``expires_at`` (Unix s, the token's expiry), close with 4401 then."""
+
     async def ignore(_text: str) -> None:
         return None
 
+    async def expire(at: float) -> None:
+        await asyncio.sleep(max(0.0, at - time.time()))
+        await ws.close(code=4401, reason="token expired: sign in again")
+
     pump = asyncio.ensure_future(_pump_clean(ws, sub))
     read = asyncio.ensure_future(_reader(ws, on_message or ignore))
+    tasks = {pump, read}
+    if expires_at is not None:
+        tasks.add(asyncio.ensure_future(expire(expires_at)))
     try:
-        await asyncio.wait({pump, read}, return_when=asyncio.FIRST_COMPLETED)
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     finally:
         sub.close()
-        for task in (pump, read):
+        for task in tasks:
             task.cancel()
         # the handler itself may be cancelled (the server closing the connection): the two
         # tasks are cancelled already, and the cancellation must not escape the endpoint
         with contextlib.suppress(asyncio.CancelledError):
-            await asyncio.shield(asyncio.gather(pump, read, return_exceptions=True))
+            await asyncio.shield(asyncio.gather(*tasks, return_exceptions=True))
         with contextlib.suppress(Exception):
             await ws.close()
 
@@ -136,7 +150,7 @@ async def live(ws: WebSocket, session_id: int) -> None:
     def authorise() -> tuple[int | None, dict[str, Any] | None]:
         with sessionmaker() as db:
             clinician = clinician_from_token(db, settings, token)
-            if clinician is None:
+            if clinician is None or token is None:
                 return None, None
             row = db.get(m.ExerciseSession, session_id)
             if row is None or row.owner_id != clinician.id:
@@ -161,6 +175,13 @@ async def live(ws: WebSocket, session_id: int) -> None:
     if backfill is None:
         await _refuse(ws, 4404, "no such session")
         return
+    assert token is not None  # authorised by it
+    try:
+        # the token bounds the stream as it bounds each request
+        expires_at = access_token_expiry(settings, token)
+    except TokenError:  # expired in the meantime
+        await _refuse(ws, 4401, "a clinician token is required")
+        return
     # subscribe before the backfill is sent, so nothing falls between the two
     sub = manager.bus.subscribe(live_topic(session_id))
     await ws.accept()
@@ -171,7 +192,7 @@ async def live(ws: WebSocket, session_id: int) -> None:
     except (WebSocketDisconnect, RuntimeError):
         sub.close()
         return
-    await _serve(ws, sub)
+    await _serve(ws, sub, expires_at=expires_at)
 
 
 @router.websocket("/ws/sessions/{session_id}/cues")

@@ -204,6 +204,7 @@ class HinfWeights:
     def transfer_functions(self) -> tuple[Any, Any, Any]:
         """Return ``(W1, W2, W3)`` as continuous-time ``control.TransferFunction`` objects."""
         import control  # here, not at module import: see the module's note
+
         return (
             control.tf(list(self.w1_num), list(self.w1_den)),
             control.tf(list(self.w2_num), list(self.w2_den)),
@@ -453,6 +454,7 @@ def _residualise_fast(
 def _design_core(req: _Request) -> HinfDesign:
     """The synthesis proper; raises DesignError. Arguments already validated."""
     import control  # here, not at module import: see the module's note
+
     theta, ts = req.theta, req.ts
     _check_design_model(theta)
     ac, bc, cc, dc = _inverse_tustin(*_plant_ss(theta), ts)
@@ -526,6 +528,7 @@ def _margins(
     l_num: NDArray[np.float64], l_den: NDArray[np.float64], ts: float
 ) -> tuple[float, float]:
     import control  # here, not at module import: see the module's note
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
