@@ -23,11 +23,12 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 # pytest exits 5 when it collects no test: that is a failure of the suite, not a pass.
-# Two workers (pytest-xdist): most of the suite's time is end-to-end sessions on a sped-up
-# clock, which wait on the wall clock; PYTEST_WORKERS=0 runs it in one process.
-PYTEST_WORKERS ?= 2
+# Three workers (pytest-xdist) on this 2-core machine: most of the suite's time is end-to-end
+# sessions on a sped-up clock, which wait on the wall clock (two workers kept about one core
+# busy); worksteal evens out the long tests. PYTEST_WORKERS=0 runs it in one process.
+PYTEST_WORKERS ?= 3
 test: lint typecheck
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS); rc=$$?; \
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal; rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
 
 bench: $(STAMP)

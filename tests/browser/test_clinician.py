@@ -388,7 +388,10 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
             return p ? p.data.find(t => t.name === 'HR').x.length : 0;
         }"""
     )
-    assert n_hr > 100  # the session's 1-Hz HR, not an empty figure
+    # the session's 1-Hz HR, every stored sample (how many depends on how far the session
+    # got before its stop on a busy machine), and not an empty figure
+    [(stored_hr,)] = srv.sql("SELECT count(*) FROM hr_samples WHERE session_id = :sid", sid=sid)
+    assert n_hr == stored_hr > 0
     expect(report.locator("body")).to_contain_text(SUBJECT)
     # the new tab's navigation comes before its frame exists (no page: None)
     mine = [u for pg, u in requests if pg is report or pg is None]

@@ -59,7 +59,10 @@ def test_hr_faults_fall_back_to_maintain_and_alarm(
 ) -> None:
     run = run_session(tmp_path, _sim(fault))
     _common(run)
-    raised = [a for a in run.alarms if a["kind"] == alarm]
+    # the fault's alarm: on a loaded machine a late batch at time_scale 50 (0.1 s of wall
+    # time is 5 session seconds) can raise a short no_hr before the fault too; that one
+    # is the rule working, and it is not the one this test times
+    raised = [a for a in run.alarms if a["kind"] == alarm and a["t"] >= WINDOW[0]]
     assert raised, run.alarm_kinds()
     first = min(a["t"] for a in raised)
     # raised within the rule's time after the fault began, plus the 1.5-s HR latency and
