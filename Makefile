@@ -23,12 +23,12 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 # pytest exits 5 when it collects no test: that is a failure of the suite, not a pass.
-# Three workers (pytest-xdist) on this 2-core machine: most of the suite's time is end-to-end
-# sessions on a sped-up clock, which wait on the wall clock (two workers kept about one core
-# busy); worksteal evens out the long tests. PYTEST_WORKERS=0 runs it in one process.
-PYTEST_WORKERS ?= 3
+# Two workers (pytest-xdist), one per core; the longest test files go first
+# (tests/conftest.py), each worker taking the next test as it finishes one. Three overloaded this machine: the
+# sessions on a sped-up clock then fell behind it. PYTEST_WORKERS=0 runs one process.
+PYTEST_WORKERS ?= 2
 test: lint typecheck
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal; rc=$$?; \
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS); rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
 
 bench: $(STAMP)

@@ -80,3 +80,30 @@ from hypothesis import settings as _hypothesis_settings  # noqa: E402
 _hypothesis_settings.register_profile("suite", derandomize=True, database=None)
 _hypothesis_settings.register_profile("explore", max_examples=2000, derandomize=False)
 _hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "suite"))
+
+
+# The longest files first: the xdist workers start on them, and the many short tests fill
+# in at the end, so no worker is left with one long test while the other idles. A stable
+# sort by file keeps each module's tests together (and its fixtures set up once).
+_LONGEST_FIRST = (
+    "tests/e2e/test_kill.py",
+    "tests/e2e/test_serial.py",
+    "tests/e2e/test_serve.py",
+    "tests/e2e/test_protocols.py",
+    "tests/security/test_schemathesis.py",
+    "tests/e2e/",
+    "tests/faults/",
+    "tests/browser/",
+    "tests/test_loadbench.py",
+    "tests/reports/",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        path = item.nodeid.split("::", 1)[0]
+        return next(
+            (i for i, p in enumerate(_LONGEST_FIRST) if path.startswith(p)), len(_LONGEST_FIRST)
+        )
+
+    items.sort(key=rank)

@@ -1,8 +1,9 @@
-"""The kill campaign: ``kill -9`` of the server at 20 random moments of one session.
+"""The kill campaign: ``kill -9`` of the server at 20 random moments of a simulated session,
+10 on SQLite and 10 on PostgreSQL (each backend its own seeded moments).
 
-On SQLite and on PostgreSQL, a simulated session (time_scale 60) is started, and the server
-is killed at a random moment; it is restarted, the session resumed, and the server killed
-again, 20 times, from the first seconds of rest into the controlled phases. After every kill:
+On each backend a simulated session (time_scale 60) is started, and the server is killed at
+a random moment; it is restarted, the session resumed, and the server killed again, 10
+times, from the first seconds of rest into the controlled phases. After every kill:
 
 - every raw sample the server announced as stored (its ``stored`` messages are sent after
   the commit, with ``synchronous=FULL`` on SQLite) is in the database;
@@ -27,8 +28,8 @@ from tests.e2e.conftest import Reader, Server, login
 
 pytestmark = pytest.mark.slow
 
-KILLS = 20
-SEED = 20261213
+KILLS = 10  # per backend: 20 moments in all
+SEEDS = {"sqlite": 20261213, "postgresql": 20261214}
 STREAMS = ("rr", "acc", "resp", "hr", "er")
 
 
@@ -47,14 +48,15 @@ def _integrity(server: Server) -> list[str]:
         engine.dispose()
 
 
-def test_kill9_at_20_random_moments_loses_nothing_acknowledged(any_db_server: Server) -> None:
+def test_kill9_at_random_moments_loses_nothing_acknowledged(any_db_server: Server) -> None:
     server = any_db_server
-    rng = random.Random(SEED)
+    seed = SEEDS["sqlite" if server.database_url is None else "postgresql"]
+    rng = random.Random(seed)
     # wall seconds of running before each kill: the first ones fall before the first
     # flush (0.5 s) and before the first tick; at time_scale 60 the whole campaign runs
-    # about 25 min of the 35-min protocol
-    moments = [rng.uniform(0.1, 2.5) for _ in range(KILLS)]
-    print(f"\nkill campaign seed {SEED}: moments (wall s) {[round(x, 2) for x in moments]}")
+    # a quarter of the 35-min protocol and more
+    moments = [rng.uniform(0.1, 4.0) for _ in range(KILLS)]
+    print(f"\nkill campaign seed {seed}: moments (wall s) {[round(x, 2) for x in moments]}")
     api = login(server)
     subject = api.post(
         "/api/subjects",

@@ -4,8 +4,9 @@ files (``tests.runtime.conftest.run_session``), once per test run.
 - ``hr``: a short HR protocol (rest 2 min, 4 min at 105 bpm), a clinician's marker added;
 - ``vo2``: the ``vo2-sbf`` protocol (rest 2 min, 4 min at 20, 4 min at 10 ml/min/kg) with a
   breath-by-breath gas file attached through ``runtime.measurements.attach_gas_analyser``;
-- ``interrupted``: the short HR protocol whose runner task is cancelled at t = 200 s, as a
-  server shutdown does, so the runtime itself marks the session ``interrupted``.
+- ``interrupted``: an HR protocol (rest 2 min, 40 min at 105 bpm) whose runner task is
+  cancelled at t = 200 s, as a server shutdown does, so the runtime itself marks the session
+  ``interrupted``.
 
 The subject is renamed after the run so the report's text layer has a name to look for.
 Raw rows are read back with :mod:`sqlite3`, not through the code under test.
@@ -44,6 +45,12 @@ VO2_PHASES = [
     {"name": "low", "duration_s": 240.0, "target_vo2": 10.0},
 ]
 INTERRUPT_AT_S = 200.0
+# the interrupted session's protocol: long after the interruption, so that a busy machine
+# (a stalled event loop) cannot let the session finish before it is interrupted
+INTERRUPTED_PHASES = [
+    {"name": "rest", "duration_s": 120.0, "target_bpm": None},
+    {"name": "exercise", "duration_s": 2400.0, "target_bpm": 105.0},
+]
 MARKER = "subject reports mild calf pain"
 CHROMIUM = os.environ.get("CARDIOPACE_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 ROOT = Path(__file__).resolve().parents[2]
@@ -163,7 +170,12 @@ def cases(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Case]:
 
     d = tmp_path_factory.mktemp("report_interrupted")
     run = run_session(
-        d, SIM, phases=HR_PHASES, subject=SUBJECT, time_scale=50, during=_interrupt_during()
+        d,
+        SIM,
+        phases=INTERRUPTED_PHASES,
+        subject=SUBJECT,
+        time_scale=50,
+        during=_interrupt_during(),
     )
     path = d / "runtime.db"
     _rename(path)
