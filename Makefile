@@ -23,12 +23,13 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 # pytest exits 5 when it collects no test: that is a failure of the suite, not a pass.
-# Two workers (pytest-xdist), one per core; the longest test files go first
-# (tests/conftest.py), each worker taking the next test as it finishes one. Three overloaded this machine: the
-# sessions on a sped-up clock then fell behind it. PYTEST_WORKERS=0 runs one process.
-PYTEST_WORKERS ?= 2
+# Three pytest-xdist workers on this 2-core machine: much of the suite waits on the wall
+# clock. The tests that run whole sessions on a sped-up clock are one group, run on one
+# worker one after another (tests/conftest.py): several at once overload the machine.
+# PYTEST_WORKERS=0 runs one process.
+PYTEST_WORKERS ?= 3
 test: lint typecheck
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS); rc=$$?; \
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup; rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
 
 bench: $(STAMP)

@@ -82,28 +82,38 @@ _hypothesis_settings.register_profile("explore", max_examples=2000, derandomize=
 _hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "suite"))
 
 
-# The longest files first: the xdist workers start on them, and the many short tests fill
-# in at the end, so no worker is left with one long test while the other idles. A stable
-# sort by file keeps each module's tests together (and its fixtures set up once).
-_LONGEST_FIRST = (
-    "tests/e2e/test_kill.py",
-    "tests/e2e/test_serial.py",
-    "tests/e2e/test_serve.py",
-    "tests/e2e/test_protocols.py",
-    "tests/security/test_schemathesis.py",
-    "tests/e2e/",
-    "tests/faults/",
-    "tests/browser/",
-    "tests/test_loadbench.py",
-    "tests/reports/",
+# Scheduling on the xdist workers (``make test`` runs ``-n 3 --dist loadgroup``). Tests that
+# run sessions on a sped-up clock (time_scale 10-60) form two groups, each run one test after
+# another on one worker: several such sessions at once overload this 2-core machine, and
+# they then fall behind their clock. "servers" holds the server subprocesses and browsers,
+# "runtime" the in-process runners. Both go first, so two workers start on them at once;
+# the third runs everything else. A stable sort by file keeps each module's tests together
+# (and its fixtures set up once).
+_GROUPS = (
+    (
+        "servers",
+        (
+            "tests/e2e/",
+            "tests/browser/",
+            "tests/faults/test_slow_clients.py",
+            "tests/test_loadbench.py",
+        ),
+    ),
+    ("runtime", ("tests/runtime/", "tests/faults/", "tests/reports/")),
 )
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    def rank(item: pytest.Item) -> int:
-        path = item.nodeid.split("::", 1)[0]
-        return next(
-            (i for i, p in enumerate(_LONGEST_FIRST) if path.startswith(p)), len(_LONGEST_FIRST)
-        )
+def _group(item: pytest.Item) -> int:
+    path = item.nodeid.split("::", 1)[0]
+    return next(
+        (i for i, (_, prefixes) in enumerate(_GROUPS) if path.startswith(prefixes)), len(_GROUPS)
+    )
 
-    items.sort(key=rank)
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        g = _group(item)
+        if g < len(_GROUPS):
+            item.add_marker(pytest.mark.xdist_group(_GROUPS[g][0]))
+    # the servers first, then the runtime, interleaved by xdist across the workers
+    items.sort(key=_group)
