@@ -22,9 +22,16 @@ SIM = {"kind": "simulated", "subject": "S1", "exercise": "cycling"}
 
 
 def test_hr_above_the_ceiling_for_10_s_slows_down_with_a_high_alarm(tmp_path: Path) -> None:
-    # age 40: HRmax 180 bpm; a ceiling of 95 bpm (53 % HRmax, inside the 50-95 % guard rails)
-    # lies below the 105 bpm target, so the subject must cross it while following the cues
-    run = run_session(tmp_path, SIM, hr_ceiling_bpm=95.0)
+    # age 40: HRmax 180 bpm; a ceiling of 90 bpm (50 % HRmax, the lowest the guard rails allow)
+    # lies well below the 105 bpm target, so the subject must cross it while following the
+    # cues; S1 cycling climbs to 90 bpm about 3 min into the exercise, and the exercise phase
+    # lasts 6 min, so a loop slowed by a loaded machine still crosses it with minutes to spare
+    ceiling = 90.0
+    phases = [
+        {"name": "rest", "duration_s": 120.0, "target_bpm": None},
+        {"name": "exercise", "duration_s": 360.0, "target_bpm": 105.0},
+    ]
+    run = run_session(tmp_path, SIM, hr_ceiling_bpm=ceiling, phases=phases)
     assert run.final == "finished"
     raised = [a for a in run.alarms if a["kind"] == "hr_ceiling"]
     assert raised and all(a["priority"] == "high" for a in raised)
@@ -35,7 +42,7 @@ def test_hr_above_the_ceiling_for_10_s_slows_down_with_a_high_alarm(tmp_path: Pa
     u = [r["er_target"] for r in slowed]
     assert all(b <= a + 1e-12 for a, b in itertools.pairwise(u))
     # no tick above the ceiling for long goes on cueing by the controller
-    hr_high = [r for r in run.log if r["hr"] is not None and r["hr"] > 95.0 + 3.0]
+    hr_high = [r for r in run.log if r["hr"] is not None and r["hr"] > ceiling + 3.0]
     assert all(r["reason"] in ("hr_ceiling", None) for r in hr_high[2:])
 
 
