@@ -486,8 +486,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         lines.append(
             f"cohort {args.cohort} x 3 exercises, human+noisy, {c['controller']}: RMSE median "
             f"{c['rmse_median_bpm']:.2f}, p95 {c['rmse_p95_bpm']:.2f} bpm; unstable "
-            f"{c['unstable']}, out of band {c['out_of_band']}, rejected designs "
-            f"{c['rejected_designs']}"
+            f"{c['unstable']}, final law unstable on the subject {c['final_law_unstable']}, "
+            f"out of band {c['out_of_band']}, rejected designs {c['rejected_designs']}"
         )
     lines.append(f"wall time {time.perf_counter() - started:.1f} s")
     print("\n".join(lines))

@@ -88,3 +88,13 @@ def test_missing_hr_never_speeds_up() -> None:
     u1 = c.update(80.0, 1.0, 0.0)
     u2 = c.update(float("nan"), u1, 10.0)
     assert u2 <= u1 and u2 <= 0.5 * (BAND[0] + BAND[1])
+
+
+def test_first_cue_from_rest_is_not_held_by_the_rate_limit() -> None:
+    # From rest (ER = 0, below the band) a 0.1-Hz rate limit cannot be met by any cue in
+    # the band; the first cue has no previous cue to be limited against (as the safety
+    # supervisor treats it), so a 60-bpm error starts at the band's top, and the limit
+    # holds from the second cue on.
+    _, us = _run(MpcController(), 1.0, [130.0] * 30, max_step_hz=0.1)
+    assert us[0] == pytest.approx(BAND[1], abs=1e-6)
+    assert np.max(np.abs(np.diff(us))) <= 0.1 + 1e-9

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import BENCHMARK_FLOOR_BPM
-from cardiopace.sim.bench import run_bench, run_cohort, summarise_cohort
+from cardiopace.sim.bench import (
+    law_stable_on,
+    run_bench,
+    run_cohort,
+    summarise_cohort,
+    tail_stable,
+)
 
 
 def test_rows_carry_the_case_references_and_stay_in_band() -> None:
@@ -35,3 +42,60 @@ def test_cohort_summary() -> None:
     s = summarise_cohort(runs)
     assert s[0]["controller"] == "pi" and s[0]["runs"] == 6
     assert s[0]["out_of_band"] == 0
+
+
+def _trace(tail_before: np.ndarray, tail_last: np.ndarray) -> np.ndarray:
+    # 120 settled ticks, then the two 5-minute windows the verdict compares
+    return np.concatenate([np.zeros(120), tail_before, tail_last])
+
+
+def test_tail_stable_tells_growth_and_divergence_from_a_noisy_wander() -> None:
+    t = np.arange(30) * 10.0
+    rng = np.random.default_rng(7)
+
+    # the noisy variant's disturbance in both windows (thesis-facts: a 1-bpm sinusoid of
+    # period 120 s plus Gaussian noise of SD 1 bpm), and in the last a slow wander of 3 bpm
+    # on top, as cadence noise gives (cohort rowing #55 ended like this)
+    def noise() -> np.ndarray:
+        return np.sin(2 * np.pi * t / 120.0) + rng.normal(0.0, 1.0, 30)
+
+    assert tail_stable(_trace(noise(), noise() + 3.0 * np.sin(2 * np.pi * t / 100.0)))
+    # the same wander after a calm window is a swing that grew
+    assert not tail_stable(_trace(0.2 * noise(), noise() + 3.0 * np.sin(2 * np.pi * t / 100.0)))
+    # an oscillation whose amplitude doubles every 100 s: its last window swings far more
+    growing = np.exp(np.log(2.0) * np.arange(60) * 10.0 / 100.0) * 0.2
+    osc = growing * np.sin(2 * np.pi * np.arange(60) * 10.0 / 80.0)
+    assert np.max(np.abs(osc[-30:])) < 15.0  # it is the growth, not the bound, that counts
+    assert not tail_stable(_trace(osc[:30], osc[30:]))
+    # a run that ends 20 bpm off the target is not stable, however steady
+    assert not tail_stable(_trace(np.full(30, 20.0), np.full(30, 20.0)))
+    # NaN (a diverged simulation) is not stable
+    bad = np.zeros(30)
+    bad[-1] = np.nan
+    assert not tail_stable(_trace(np.zeros(30), bad))
+    with pytest.raises(InvalidInputError, match="ticks"):
+        tail_stable(np.zeros(59))
+
+
+def test_law_stable_on_agrees_with_the_closed_loop_poles_by_hand() -> None:
+    # first-order-like plant y[k] = 0.5 y[k-1] + u[k-1] (a1 = -0.5, a2 = 0, b1 = 1, b2 = 0)
+    # under a proportional law u = kp e: closed-loop pole 0.5 - kp (Åström and Wittenmark,
+    # Computer-Controlled Systems, 3rd ed., section 3.2), stable iff |0.5 - kp| < 1
+    theta = (-0.5, 0.0, 1.0, 0.0)
+    assert law_stable_on([1.0], [1.0], theta)  # pole -0.5
+    assert not law_stable_on([1.6], [1.0], theta)  # pole -1.1
+    assert not law_stable_on([-0.6], [1.0], theta)  # pole 1.1
+    # a discrete integrator u[k] = u[k-1] + ki e[k] on the same plant: the characteristic
+    # polynomial (z - 0.5)(z - 1) + ki z = z^2 + (ki - 1.5) z + 0.5, stable for 0 < ki < 3
+    assert law_stable_on([0.5, 0.0], [1.0, -1.0], theta)
+    assert not law_stable_on([3.2, 0.0], [1.0, -1.0], theta)
+
+
+def test_cohort_rows_carry_the_final_law_verdict() -> None:
+    runs = run_cohort(1, controllers=["adaptive-hinf", "mpc"], seed=2)
+    by = {r["controller"]: r for r in runs if r["exercise"] == "cycling"}
+    # the H∞ law is linear: it gets a verdict; the MPC has no fixed law
+    assert isinstance(by["adaptive-hinf"]["final_law_stable"], bool)
+    assert by["mpc"]["final_law_stable"] is None
+    s = {c["controller"]: c for c in summarise_cohort(runs)}
+    assert s["mpc"]["final_law_unstable"] == 0

@@ -262,6 +262,11 @@ class _LinearController:
         self._offset = 0.0
 
     @property
+    def law(self) -> PolyLaw | None:
+        """The control law in charge (None before ``reset``)."""
+        return self._law
+
+    @property
     def context(self) -> ControlContext:
         if self._ctx is None:
             raise InvalidInputError(f"{self.name}: call reset(context) before update()")

@@ -204,8 +204,9 @@ class MpcController:
 
         f, g = prediction_matrices(theta, self._ym[0], self._ym[1], u_last, self.horizon)
         r = self._targets(t) - self._d
-        u0 = self._applied if self._applied is not None else u_last
-        u_opt = self._solve(f, g, r, u0, (lo, hi), ctx.max_step_hz)
+        # the first cue of a session starts from rest: no previous cue to limit or
+        # penalise it against (the safety supervisor's rule, ``science/safety.py``)
+        u_opt = self._solve(f, g, r, self._applied, (lo, hi), ctx.max_step_hz)
         u = clamp_to_band(float(u_opt[0]), (lo, hi), self._applied, ctx.max_step_hz)
         self._applied = u
         return u
@@ -215,15 +216,20 @@ class MpcController:
         f: NDArray[np.float64],
         g: NDArray[np.float64],
         r: NDArray[np.float64],
-        u_prev: float,
+        u_prev: float | None,
         band: tuple[float, float],
         max_step: float | None,
     ) -> NDArray[np.float64]:
+        """The optimal ER sequence over the horizon; ``u_prev`` is the last cue (None
+        before the first: then the first move is neither penalised nor rate limited)."""
         n = self.horizon
         # Δ operator: (D U)[0] = U[0] - u_prev, (D U)[j] = U[j] - U[j-1]
         d = np.eye(n) - np.eye(n, k=-1)
         e0 = np.zeros(n)
-        e0[0] = u_prev
+        if u_prev is None:
+            d[0, 0] = 0.0  # no previous cue: the first move is free
+        else:
+            e0[0] = u_prev
         hess = 2.0 * (f.T @ f + self.lam * d.T @ d)
         grad = 2.0 * (f.T @ (g - r) - self.lam * d.T @ e0)
         rows = [np.eye(n)]
@@ -233,6 +239,8 @@ class MpcController:
             rows.append(d)
             lower.append(-max_step + e0)
             upper.append(max_step + e0)
+            if u_prev is None:
+                lower[-1][0], upper[-1][0] = -np.inf, np.inf
         a = sp.csc_matrix(np.vstack(rows))
         prob = osqp.OSQP()
         prob.setup(
@@ -251,7 +259,9 @@ class MpcController:
         res = prob.solve(raise_error=False)
         x = np.asarray(res.x, dtype=np.float64)
         if res.info.status_val not in (1, 2) or not np.all(np.isfinite(x)):
-            # not solved: hold the last move (inside the band by construction)
-            x = np.full(n, min(max(u_prev, band[0]), band[1]))
+            # not solved: hold the last move (inside the band by construction); before
+            # the first cue, the band's midpoint (the safety supervisor's fallback)
+            hold = 0.5 * (band[0] + band[1]) if u_prev is None else u_prev
+            x = np.full(n, min(max(hold, band[0]), band[1]))
         self._x_warm = x
         return x

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from cardiopace.science._checks import finite_or_none
 from cardiopace.science.errors import InvalidInputError
@@ -38,7 +39,16 @@ from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.loop import LoopResult, run_closed_loop
 from cardiopace.sim.registry import CONTROLLERS, make_controller, make_plant
 
-__all__ = ["CASES", "VARIANTS", "BenchRow", "run_bench", "run_cohort", "summarise_cohort"]
+__all__ = [
+    "CASES",
+    "VARIANTS",
+    "BenchRow",
+    "law_stable_on",
+    "run_bench",
+    "run_cohort",
+    "summarise_cohort",
+    "tail_stable",
+]
 
 CASES: tuple[tuple[str, str], ...] = tuple(
     (s, e) for s in ("S1", "S2") for e in ("walking", "cycling", "rowing")
@@ -199,6 +209,75 @@ def run_bench(
     return rows
 
 
+TAIL_TICKS = 30
+"""The window of the cohort's stability verdict: 5 minutes (30 ticks of 10 s)."""
+
+TAIL_MAX_BPM = 15.0
+"""Largest |HR - HR_T| in the last window of a stable run, bpm."""
+
+
+def tail_stable(error_bpm: NDArray[np.float64] | Sequence[float]) -> bool:
+    """Whether a closed-loop run ended stable, judged from its tracking error.
+
+    A run is stable when, over its last 5 minutes (:data:`TAIL_TICKS`), HR stays within
+    :data:`TAIL_MAX_BPM` of the target and the swing does not grow: the RMS error of the
+    last 5 minutes is at most twice that of the 5 minutes before, plus 1 bpm (so that a
+    loop already at the noise level is not judged on the ratio of two small numbers).
+    Windows of 5 minutes hold 2.5 periods of the noisy variant's 120-s disturbance; shorter
+    ones compare phases of it rather than swings.
+
+    Parameters
+    ----------
+    error_bpm : array_like, bpm
+        HR - HR_T per tick, at least ``2 * TAIL_TICKS`` values.
+
+    Raises
+    ------
+    InvalidInputError
+        Fewer than ``2 * TAIL_TICKS`` values.
+    """
+    e = np.asarray(error_bpm, dtype=np.float64).ravel()
+    if e.size < 2 * TAIL_TICKS:
+        raise InvalidInputError(
+            f"the stability verdict needs >= {2 * TAIL_TICKS} ticks of error, got {e.size}"
+        )
+    last, before = e[-TAIL_TICKS:], e[-2 * TAIL_TICKS : -TAIL_TICKS]
+    if not (np.all(np.isfinite(last)) and np.all(np.isfinite(before))):
+        return False
+    rms_last = float(np.sqrt(np.mean(last**2)))
+    rms_before = float(np.sqrt(np.mean(before**2)))
+    return bool(np.max(np.abs(last)) < TAIL_MAX_BPM and rms_last <= 2.0 * rms_before + 1.0)
+
+
+def law_stable_on(
+    num: NDArray[np.float64] | Sequence[float],
+    den: NDArray[np.float64] | Sequence[float],
+    theta: Sequence[float],
+) -> bool:
+    """Whether the linear law ``den(z) u = num(z) e`` stabilises the ARX(2,2) model ``theta``.
+
+    The closed loop of ``G(z) = (b1 z + b2) / (z^2 + a1 z + a2)`` (the convention of
+    ``thesis-facts.md``) and ``K(z) = num(z) / den(z)`` under unit negative feedback has
+    the characteristic polynomial ``(z^2 + a1 z + a2) den(z) + (b1 z + b2) num(z)``; the
+    loop is stable when all its roots lie strictly inside the unit circle.
+
+    Parameters
+    ----------
+    num, den : array_like
+        The law's coefficients in powers of ``z``, highest first (``len(num) <= len(den)``).
+    theta : sequence of 4 float
+        ``(a1, a2, b1, b2)``.
+    """
+    a1, a2, b1, b2 = (float(v) for v in theta)
+    n = np.asarray(num, dtype=np.float64)
+    d = np.asarray(den, dtype=np.float64)
+    char = np.polyadd(np.polymul([1.0, a1, a2], d), np.polymul([b1, b2], n))
+    char = np.trim_zeros(char, "f")
+    if char.size < 2 or not np.all(np.isfinite(char)):
+        return bool(char.size == 1 and np.isfinite(char[0]) and char[0] != 0.0)
+    return bool(np.max(np.abs(np.roots(char))) < 1.0)
+
+
 def run_cohort(
     n: int,
     *,
@@ -209,8 +288,11 @@ def run_cohort(
     """``n`` sampled subjects per exercise, human and noisy, each controller once.
 
     Returns one dict per run: exercise, subject index, controller, RMSE, ER range, whether
-    ER_T stayed in the band, and ``stable`` (the last 5 minutes' HR within 15 bpm of the
-    target and not growing: a loop that diverges or limit-cycles wildly is not stable).
+    ER_T stayed in the band, ``stable`` (:func:`tail_stable` on the tracking error: a loop
+    that diverges or whose swing grows is not stable) and, for a controller with a linear
+    law, ``final_law_stable``: whether its last law stabilises the subject's true ARX model
+    (:func:`law_stable_on`; the human's lag is left out, so this is a necessary condition
+    for the loop the run had, read off the model rather than the noisy trace).
     """
     if n < 1:
         raise InvalidInputError(f"cohort size must be >= 1, got {n}")
@@ -225,12 +307,14 @@ def run_cohort(
         for i, subj in enumerate(subjects):
             for name in names:
                 plant = HumanActuation.for_exercise(subj, exercise, seed=seed + i)
-                r = run_closed_loop(plant, make_controller(name), band=band, seed=seed + i)
-                tail = r.hr_true[-30:] - r.hr_target[-30:]
-                stable = bool(
-                    np.all(np.isfinite(tail))
-                    and np.max(np.abs(tail)) < 15.0
-                    and np.std(tail[-15:]) <= 2.0 * np.std(tail[:15]) + 1.0
+                controller = make_controller(name)
+                r = run_closed_loop(plant, controller, band=band, seed=seed + i)
+                stable = tail_stable(r.hr_true - r.hr_target)
+                law = getattr(controller, "law", None)
+                law_ok = (
+                    None
+                    if law is None
+                    else law_stable_on(law.num, law.den, tuple(float(v) for v in subj.theta))
                 )
                 out.append(
                     {
@@ -242,6 +326,7 @@ def run_cohort(
                         "er_max_hz": r.er_max_hz,
                         "in_band": bool(band[0] <= r.er_min_hz and r.er_max_hz <= band[1]),
                         "stable": stable,
+                        "final_law_stable": law_ok,
                         "rejected_designs": r.rejected_designs,
                     }
                 )
@@ -264,6 +349,7 @@ def summarise_cohort(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "rmse_median_bpm": float(np.median(rmse)),
                 "rmse_p95_bpm": float(np.percentile(rmse, 95)),
                 "unstable": sum(1 for r in sel if not r["stable"]),
+                "final_law_unstable": sum(1 for r in sel if r.get("final_law_stable") is False),
                 "out_of_band": sum(1 for r in sel if not r["in_band"]),
                 "rejected_designs": sum(int(r["rejected_designs"]) for r in sel),
             }
