@@ -91,16 +91,25 @@ def test_leases_are_exclusive_renewed_only_by_their_owner_and_expire(redis: Redi
             assert await b.renew([7]) == {7}  # b does not hold it
             await b.release(7)  # no effect on a's lease
             assert await a.owner(7) == "a"
-            for _ in range(4):  # renewed, it outlives its ttl
+            fence = a.fence(7)
+            assert fence is not None and fence.is_valid() and b.fence(7) is None
+            for _ in range(4):  # renewed (by a's thread and by hand), it outlives its ttl
                 await asyncio.sleep(0.4)
                 assert await a.renew([7]) == set()
+                assert await b.owner(7) == "a" and fence.is_valid()
             assert await b.owners([7, 8]) == {7: "a", 8: None}
-            await asyncio.sleep(1.3)  # not renewed: free again
-            assert await a.owner(7) is None
+            t_dead = time.monotonic()
+            await a.close()  # a dies without releasing: no more renewals
+            await _until(lambda: not fence.is_valid(), timeout=5.0)
+            while await b.owner(7) is not None:  # free again, ttl after the last renewal
+                assert time.monotonic() - t_dead < 5.0, "the lease did not expire"
+                await asyncio.sleep(0.05)
+            assert time.monotonic() - t_dead > 0.5  # not before the ttl (less a period)
             assert await b.acquire(7)
-            assert await a.renew([7]) == {7}
+            assert await b.renew([7]) == set()
             await b.release(7)
             assert await b.owner(7) is None
+            assert b.fence(7) is None
         finally:
             await a.close()
             await b.close()

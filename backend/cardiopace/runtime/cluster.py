@@ -5,19 +5,45 @@ and the Redis is one member of a cluster (each has a random :attr:`Cluster.insta
 
 - **Leases.** A session runs in exactly one process: the one holding the Redis key
   ``<prefix>lease:<session id>``, set with ``SET NX PX`` to its instance id. The owner renews
-  it every ``ttl_s / 4``; renewing and releasing are compare-and-set (a Lua script), so a
-  process can never extend or drop a lease it no longer holds. When the owner dies (even by
-  ``kill -9``), the key expires ``ttl_s`` after the last renewal, and another member, which
-  scans for sessions marked ``running`` in the database with no lease, takes the lease and
-  resumes the session from its last logged tick (the same path as *resume*, with the
-  session's measured HR_rest and last model). With the defaults (ttl 8 s, scan every 2 s)
-  a session is taken over within about 11 s of its owner's death.
+  it every ``ttl_s / 4`` from a thread of its own (a blocking redis-py client, so a saturated
+  event loop cannot make a renewal late); renewing and releasing are compare-and-set (a Lua
+  script), so a process can never extend or drop a lease it no longer holds. When the owner
+  dies (even by ``kill -9``), the key expires ``ttl_s`` after the last renewal, and another
+  member, which scans for sessions marked ``running`` in the database with no lease, takes
+  the lease and resumes the session from its last logged tick (the same path as *resume*,
+  with the session's measured HR_rest and last model). With the defaults (ttl 8 s, scan
+  every 2 s) a session is taken over within about 11 s of its owner's death.
+- **Fences.** Each lease this process holds has a :class:`Fence`, which says whether the
+  process may still act for the session. It is valid while the last *successful* renewal
+  (timed when it was sent) is younger than :attr:`Cluster.fence_margin_s` (``ttl_s / 2``),
+  and never again once the lease was found in another's hands or the margin passed. The
+  store writer consults it in its own thread right before each commit of the session's
+  rows (:meth:`~cardiopace.runtime.writer.StoreWriter.submit`): a fenced session's writes
+  are dropped, and its runner is abandoned, the session left ``running`` for a member
+  (another, or this one once its renewals succeed again) to take over.
 - **Views.** The owner writes each of its sessions' live view (state, loop, phase, the
   session clock) to ``<prefix>view:<session id>`` every scan, with the lease's expiry, so
   ``GET /api/sessions/{id}`` in another process shows the same live values.
 - **Commands.** Stop, loop on and loop off reach the owner through its request list
   ``<prefix>ctl:<instance id>`` (``BLPOP``); the owner answers on a one-off reply key. A
   command to a session no process holds fails as "not running".
+
+Why the old owner has stopped writing before the taker starts. Let ``s`` be the time
+(owner's monotonic clock) at which the owner *sent* its last successful renewal or its
+acquisition. Redis ran it at some time ``>= s`` and set the key to expire ``ttl_s`` later,
+so the key lives at least until ``s + ttl_s``; a taker's ``SET NX`` cannot succeed before,
+and it reads the last tick and writes only after that. The owner commits a write only if its
+fence is valid right before the commit, i.e. at a time ``c < s + ttl_s / 2``; the commit
+ends at ``c + d``. So the owner's last commit ends before the taker can start as long as a
+commit takes ``d < ttl_s / 2`` (4 s with the default ttl). This assumes only that the owner's
+monotonic clock and the clock Redis expires keys by run at the same rate (to far better than
+the 2:1 the margin allows) and that neither jumps; it assumes nothing about the taker's
+clock, which only waits for the key to be gone. A commit stalled in the database for longer
+than ``ttl_s / 2`` is the one case the fence cannot cover. The margin ``ttl_s / 2`` is two
+renewal periods: a healthy owner's last renewal is at most ``ttl_s / 4`` (plus a round trip)
+old, and a failed round is retried every ``ttl_s / 16``, so one lost or slow round trip does
+not fence a session; a longer outage does, which costs a takeover (a pause of about
+``ttl_s``), never data.
 
 Keys carry the prefix, so several services may share one Redis. The live samples and ticks
 travel on :class:`~cardiopace.runtime.redis_bus.RedisBus`; this module only coordinates.
@@ -32,11 +58,19 @@ import logging
 import os
 import secrets
 import socket
+import threading
 import time
 from collections.abc import Awaitable, Callable, Iterable
 from typing import Any
 
-__all__ = ["DEFAULT_LEASE_TTL_S", "Cluster", "ClusterError", "RemoteCallError", "new_instance_id"]
+__all__ = [
+    "DEFAULT_LEASE_TTL_S",
+    "Cluster",
+    "ClusterError",
+    "Fence",
+    "RemoteCallError",
+    "new_instance_id",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -81,6 +115,74 @@ def new_instance_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(6)}"
 
 
+class Fence:
+    """Whether this process may still act for one session it holds the lease of.
+
+    Thread-safe: the renewal thread keeps it up to date, the store writer's thread reads it
+    right before each commit, the event loop when it abandons a runner. Valid while the last
+    successful renewal was sent less than ``margin_s`` ago (monotonic clock) and the lease
+    was not found lost; once invalid, it stays so (a new acquisition makes a new fence).
+
+    Parameters
+    ----------
+    session_id : int
+    margin_s : float, s
+        How long after the last successful renewal the lease is still taken as ours.
+    renewed_at : float, s
+        ``time.monotonic()`` when the acquisition (or a renewal) was sent.
+    """
+
+    def __init__(self, session_id: int, margin_s: float, renewed_at: float) -> None:
+        self.session_id = int(session_id)
+        self.margin_s = float(margin_s)
+        self._renewed_at = float(renewed_at)
+        self._reason: str | None = None
+        self._lock = threading.Lock()
+
+    def _check(self, now: float) -> bool:
+        # with the lock held
+        if self._reason is not None:
+            return False
+        age = now - self._renewed_at
+        if age < self.margin_s:
+            return True
+        self._reason = f"no successful lease renewal for {age:.2f} s"
+        return False
+
+    def is_valid(self) -> bool:
+        """True while the lease is known to be ours (see the class docstring)."""
+        with self._lock:
+            return self._check(time.monotonic())
+
+    def renewed(self, sent_at: float) -> None:
+        """A renewal sent at ``sent_at`` (monotonic) succeeded; no effect once invalid."""
+        with self._lock:
+            if self._check(time.monotonic()):
+                self._renewed_at = max(self._renewed_at, float(sent_at))
+
+    def revoke(self, reason: str) -> None:
+        """Invalidate the fence for good (lease lost or released)."""
+        with self._lock:
+            if self._reason is None:
+                self._reason = reason
+
+    @property
+    def renewed_at(self) -> float:
+        """``time.monotonic()`` when the last successful renewal was sent."""
+        with self._lock:
+            return self._renewed_at
+
+    @property
+    def reason(self) -> str | None:
+        """Why the fence is invalid (None while it is valid)."""
+        with self._lock:
+            self._check(time.monotonic())
+            return self._reason
+
+    def __repr__(self) -> str:
+        return f"Fence(session={self.session_id}, invalid={self.reason!r})"
+
+
 class Cluster:
     """This process's membership of the cluster.
 
@@ -91,9 +193,16 @@ class Cluster:
     instance_id : str, optional
         Default :func:`new_instance_id`.
     ttl_s : float, s
-        Lease time to live; renewed every ``ttl_s / 4``.
+        Lease time to live; renewed every ``ttl_s / 4`` by the renewal thread.
     prefix : str
         Key prefix.
+
+    Attributes
+    ----------
+    on_fenced : callable or None
+        ``on_fenced(fence)``, called *from the renewal thread* when a held lease's fence
+        becomes invalid (lost, or not renewed within the margin); the lease is then no longer
+        renewed. The session manager hands it to its event loop.
     """
 
     def __init__(
@@ -110,22 +219,42 @@ class Cluster:
         self.instance_id = instance_id or new_instance_id()
         self.ttl_s = float(ttl_s)
         self.prefix = prefix
+        self.on_fenced: Callable[[Fence], None] | None = None
         self._client: Any = None
         self._sync: Any = None
         self._renew: Any = None
         self._release: Any = None
         self._serve_task: asyncio.Task[None] | None = None
+        self._held: dict[int, Fence] = {}
+        self._held_lock = threading.Lock()
+        self._stop_renewing = threading.Event()
+        self._renewer: threading.Thread | None = None
 
     @property
     def period_s(self) -> float:
         """How often leases are renewed and orphans looked for, s."""
         return self.ttl_s / 4
 
+    @property
+    def fence_margin_s(self) -> float:
+        """How long after its last successful renewal a lease is still taken as ours, s
+        (``ttl_s / 2``; see the module docstring)."""
+        return self.ttl_s / 2
+
+    @property
+    def _retry_s(self) -> float:
+        return self.ttl_s / 16
+
+    @property
+    def _renew_timeout_s(self) -> float:
+        # well under the margin: a renewal stuck on the network is given up and retried
+        return max(0.1, min(1.0, self.ttl_s / 8))
+
     def _key(self, kind: str, ident: int | str) -> str:
         return f"{self.prefix}{kind}:{ident}"
 
     async def start(self, timeout: float = 10.0) -> None:
-        """Connect.
+        """Connect and start the renewal thread.
 
         Raises
         ------
@@ -147,9 +276,19 @@ class Cluster:
         self._sync = redis.Redis.from_url(self.url, socket_timeout=2.0, socket_connect_timeout=2.0)
         self._renew = self._client.register_script(_RENEW)
         self._release = self._client.register_script(_RELEASE)
+        self._stop_renewing.clear()
+        self._renewer = threading.Thread(
+            target=self._renew_loop, name=f"cardiopace-lease-{self.instance_id}", daemon=True
+        )
+        self._renewer.start()
 
     async def close(self) -> None:
-        """Stop serving commands and disconnect (leases are left to the caller)."""
+        """Stop renewing and serving commands, and disconnect (leases are left to the
+        caller: those not released expire ``ttl_s`` after their last renewal)."""
+        self._stop_renewing.set()
+        if self._renewer is not None:
+            await asyncio.to_thread(self._renewer.join, 5.0)
+            self._renewer = None
         if self._serve_task is not None:
             self._serve_task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
@@ -163,27 +302,68 @@ class Cluster:
     # -- leases ------------------------------------------------------------------------
 
     async def acquire(self, session_id: int) -> bool:
-        """Take the session's lease if nobody holds it; True if it is now ours."""
-        ok = await self._client.set(
-            self._key("lease", session_id), self.instance_id, nx=True, px=int(self.ttl_s * 1000)
-        )
-        if ok:
-            return True
-        return bool(await self.owner(session_id) == self.instance_id)
+        """Take the session's lease if nobody holds it; True if it is now ours (then
+        :meth:`fence` gives its fence and the renewal thread keeps it).
+
+        A lease of ours whose fence was lost is not taken back: it is left to expire.
+        """
+        key, ttl_ms = self._key("lease", session_id), int(self.ttl_s * 1000)
+        sent = time.monotonic()
+        ok = await self._client.set(key, self.instance_id, nx=True, px=ttl_ms)
+        if not ok:
+            with self._held_lock:
+                mine = self._held.get(session_id)
+            if mine is None or not mine.is_valid():
+                return False
+            # already ours and held: extend it (compare-and-set), as a renewal
+            if not await self._renew(keys=[key], args=[self.instance_id, ttl_ms]):
+                return False
+            mine.renewed(sent)
+            return mine.is_valid()
+        fence = Fence(session_id, self.fence_margin_s, sent)
+        if not fence.is_valid():  # the answer came too late to be sure: let it expire
+            _log.error("session %s: lease taken too late to be sure of it; left", session_id)
+            return False
+        with self._held_lock:
+            self._held[session_id] = fence
+        return True
+
+    def fence(self, session_id: int) -> Fence | None:
+        """The fence of a lease this process holds (None: not held, or fenced)."""
+        with self._held_lock:
+            return self._held.get(session_id)
+
+    def held(self) -> dict[int, Fence]:
+        """The leases this process holds and renews, with their fences (a copy)."""
+        with self._held_lock:
+            return dict(self._held)
 
     async def renew(self, session_ids: Iterable[int]) -> set[int]:
-        """Renew our leases; the ids whose lease is no longer ours (lost)."""
+        """Renew our leases once, now (the renewal thread does it on its own); the ids
+        whose lease is no longer ours (lost: their fences are revoked)."""
         lost: set[int] = set()
         for sid in session_ids:
+            sent = time.monotonic()
             held = await self._renew(
                 keys=[self._key("lease", sid)], args=[self.instance_id, int(self.ttl_s * 1000)]
             )
-            if not held:
-                lost.add(sid)
+            fence = self.fence(sid)
+            if held:
+                if fence is not None:
+                    fence.renewed(sent)
+                continue
+            lost.add(sid)
+            if fence is not None:
+                fence.revoke("lease lost: another process holds it, or it expired")
+                self._drop(sid, fence)
         return lost
 
     async def release(self, session_id: int) -> None:
         """Drop our lease (no effect on a lease another process holds)."""
+        with self._held_lock:
+            fence = self._held.pop(session_id, None)
+        if fence is not None:
+            fence.revoke("lease released")
         await self._release(keys=[self._key("lease", session_id)], args=[self.instance_id])
         await self._client.delete(self._key("view", session_id))
 
@@ -201,6 +381,82 @@ class Cluster:
         return {
             s: (v.decode() if isinstance(v, bytes) else v) for s, v in zip(ids, values, strict=True)
         }
+
+    # -- the renewal thread ------------------------------------------------------------
+
+    def _drop(self, session_id: int, fence: Fence) -> None:
+        """Stop renewing a fenced lease (it expires on its own) and tell the owner."""
+        with self._held_lock:
+            if self._held.get(session_id) is not fence:
+                return  # released, or already dropped
+            del self._held[session_id]
+        _log.error(
+            "session %s: fenced (%s): this process stops acting for it; its lease is left to "
+            "expire",
+            session_id,
+            fence.reason,
+        )
+        callback = self.on_fenced
+        if callback is not None:
+            try:
+                callback(fence)
+            except Exception:
+                _log.exception("session %s: the fence callback failed", session_id)
+
+    def _renew_loop(self) -> None:
+        """The renewal thread: every ``ttl_s / 4`` (``ttl_s / 16`` after a failed round)
+        renew every held lease in one pipelined round trip."""
+        import redis
+
+        timeout = self._renew_timeout_s
+        client = redis.Redis.from_url(
+            self.url, socket_timeout=timeout, socket_connect_timeout=timeout
+        )
+        script = client.register_script(_RENEW)
+        failing = False
+        try:
+            next_at = time.monotonic()
+            while not self._stop_renewing.wait(max(0.0, next_at - time.monotonic())):
+                started = time.monotonic()
+                try:
+                    ok = self._renew_round(client, script)
+                except Exception:  # never let the thread die
+                    _log.exception("lease renewal round failed")
+                    ok = False
+                if not ok and not failing:
+                    _log.warning("lease renewal failed; retrying every %.2f s", self._retry_s)
+                elif ok and failing:
+                    _log.warning("lease renewal works again")
+                failing = not ok
+                next_at = started + (self.period_s if ok else self._retry_s)
+        finally:
+            client.close()
+
+    def _renew_round(self, client: Any, script: Any) -> bool:
+        """One renewal of every held lease; False when Redis could not be reached."""
+        held = self.held()
+        if not held:
+            return True
+        ttl_ms = int(self.ttl_s * 1000)
+        sent = time.monotonic()
+        results: list[Any] | None
+        try:
+            pipe = client.pipeline(transaction=False)
+            for sid in held:
+                script(keys=[self._key("lease", sid)], args=[self.instance_id, ttl_ms], client=pipe)
+            results = list(pipe.execute())
+        except Exception as exc:
+            _log.debug("lease renewal: %s", exc)
+            results = None
+        for i, (sid, fence) in enumerate(held.items()):
+            if results is not None:
+                if results[i] == 1:
+                    fence.renewed(sent)
+                else:
+                    fence.revoke("lease lost: another process holds it, or it expired")
+            if not fence.is_valid():
+                self._drop(sid, fence)
+        return results is not None
 
     # -- views -------------------------------------------------------------------------
 

@@ -12,6 +12,12 @@ finds it without a lease (resumed from its last logged tick, as above, with no c
 needed), and a graceful shutdown hands its sessions over the same way. Commands to a
 session another process runs (stop, loop on/off) are forwarded to it, and its live view
 (:meth:`SessionManager.live_view`) is read from the cluster.
+
+Each runner of a cluster session carries its lease's :class:`~cardiopace.runtime.cluster.Fence`:
+its store writes are committed only while the fence is valid (checked in the writer's
+thread), and once the fence fails (lease lost, or not renewed in time) the runner is
+abandoned: cancelled without storing an end, the session left ``running`` for a member to
+take over, this one included once its renewals succeed again.
 """
 
 from __future__ import annotations
@@ -30,10 +36,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from cardiopace.devices.base import DeviceClient
 from cardiopace.runtime.bus import Bus
-from cardiopace.runtime.cluster import Cluster, RemoteCallError
+from cardiopace.runtime.cluster import Cluster, Fence, RemoteCallError
 from cardiopace.runtime.protocols import get_protocol
 from cardiopace.runtime.session import RunnerConfig, SessionRunner, SubjectInfo
-from cardiopace.runtime.writer import StoreWriter
+from cardiopace.runtime.writer import FenceLike, StoreWriter
 from cardiopace.science.controllers import Controller
 from cardiopace.science.identify import PersonalHrModel, PersonalVo2Model
 from cardiopace.store import models as m
@@ -153,6 +159,13 @@ class SessionManager:
         many. In a cluster, interrupt nothing: start the lease loop, which takes over the
         sessions no live process holds, and answer forwarded commands; returns 0."""
         if self.cluster is not None:
+            loop = asyncio.get_running_loop()
+
+            def on_fenced(fence: Fence) -> None:  # from the renewal thread
+                with contextlib.suppress(RuntimeError):  # the loop is closed: nothing runs
+                    loop.call_soon_threadsafe(self._fenced, fence)
+
+            self.cluster.on_fenced = on_fenced
             self.cluster.serve(self._remote_command)
             self._cluster_task = asyncio.ensure_future(self._cluster_loop())
             return 0
@@ -192,6 +205,8 @@ class SessionManager:
             await asyncio.wait(waits, timeout=15.0)
         if self.cluster is not None:
             for runner in runners:
+                if runner.fence is not None and not runner.fence.is_valid():
+                    continue  # fenced: the lease may be another's by now; it expires anyway
                 with contextlib.suppress(Exception):
                     await self.cluster.release(runner.sid)
             await self.cluster.close()
@@ -290,15 +305,22 @@ class SessionManager:
             raise SessionError(
                 "conflict", f"session {session_id} is running in another server process"
             )
+        fence = self.cluster.fence(session_id) if self.cluster is not None else None
+        if self.cluster is not None and fence is None:
+            raise SessionError("conflict", f"session {session_id}: its lease was lost")
         try:
-            return await self._start(session_id, resume=resume or takeover, takeover=takeover)
+            return await self._start(
+                session_id, resume=resume or takeover, takeover=takeover, fence=fence
+            )
         except BaseException:
             if self.cluster is not None:
                 with contextlib.suppress(Exception):
                     await self.cluster.release(session_id)
             raise
 
-    async def _start(self, session_id: int, *, resume: bool, takeover: bool) -> SessionRunner:
+    async def _start(
+        self, session_id: int, *, resume: bool, takeover: bool, fence: Fence | None = None
+    ) -> SessionRunner:
         def load(db: Session) -> tuple[RunnerConfig, Mapping[str, Any]]:
             row, subject = self._load(db, session_id)
             want = "running" if takeover else "interrupted" if resume else "created"
@@ -331,7 +353,9 @@ class SessionManager:
             device = self.device_factory(device_cfg)
         except (ValueError, TypeError) as exc:
             raise SessionError("invalid", f"session {session_id}: device: {exc}") from exc
-        runner = SessionRunner(cfg, device, self.writer, self.bus, self.controller_factory)
+        runner = SessionRunner(
+            cfg, device, self.writer, self.bus, self.controller_factory, fence=fence
+        )
         self.runners[session_id] = runner
         task = asyncio.ensure_future(runner.run())
         self._tasks[session_id] = task
@@ -349,7 +373,8 @@ class SessionManager:
     # -- the cluster -------------------------------------------------------------------
 
     async def _cluster_loop(self) -> None:
-        """Renew our leases, publish our views, take over the sessions nobody holds."""
+        """Abandon our fenced sessions, publish our views, take over the sessions nobody
+        holds (the leases are renewed by the cluster's own thread)."""
         assert self.cluster is not None
         cluster = self.cluster
         while True:
@@ -361,19 +386,35 @@ class SessionManager:
                 _log.exception("cluster pass failed")
             await asyncio.sleep(cluster.period_s)
 
+    def _fenced(self, fence: FenceLike) -> None:
+        """The session's fence failed: abandon its runner (its writes are dropped already),
+        leaving the session ``running`` for whoever takes the lease next."""
+        runner = self.runners.get(fence.session_id)
+        if runner is None or runner.fence is not fence or runner.abandoned:
+            return
+        _log.error(
+            "session %s: this process can no longer be sure it holds the lease (%r); it "
+            "lets the session go, to be taken over",
+            fence.session_id,
+            fence,
+        )
+        runner.abandoned = True
+        task = self._tasks.get(fence.session_id)
+        if task is not None:
+            task.cancel()
+
     async def _cluster_pass(self, cluster: Cluster) -> None:
-        lost = await cluster.renew(list(self.runners))
-        for sid in lost:
-            runner = self.runners.get(sid)
-            if runner is None:
-                continue
-            _log.error("session %s: lease lost to another process; this process lets go", sid)
-            runner.abandoned = True
-            task = self._tasks.get(sid)
-            if task is not None:
-                task.cancel()
+        # the renewal thread reports fenced leases at once; this catches a fence that
+        # failed with the thread itself stuck or gone
+        for runner in list(self.runners.values()):
+            if runner.fence is not None and not runner.fence.is_valid():
+                self._fenced(runner.fence)
         await cluster.put_views(
-            {sid: _view_of(r) for sid, r in self.runners.items() if sid not in lost}
+            {
+                sid: _view_of(r)
+                for sid, r in self.runners.items()
+                if not r.abandoned and r.fence is not None and r.fence.is_valid()
+            }
         )
 
         def running(db: Session) -> list[int]:

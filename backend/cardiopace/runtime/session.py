@@ -55,7 +55,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import sqlalchemy as sa
@@ -74,7 +74,7 @@ from cardiopace.runtime.bus import Bus, cues_topic, live_topic
 from cardiopace.runtime.clock import SessionClock
 from cardiopace.runtime.pipeline import OUT_OF_ORDER, SignalPipeline
 from cardiopace.runtime.protocols import Phase, Protocol
-from cardiopace.runtime.writer import StoreWriter
+from cardiopace.runtime.writer import Fenced, FenceLike, StoreWriter
 from cardiopace.science import safety as sf
 from cardiopace.science.controllers import ControlContext, Controller
 from cardiopace.science.cues import Cue
@@ -99,6 +99,7 @@ from cardiopace.store.db import insert_samples
 __all__ = ["RunnerConfig", "SessionRunner", "SubjectInfo"]
 
 _log = logging.getLogger(__name__)
+_T = TypeVar("_T")
 
 _REST_WINDOW_S = 120.0
 _ER_MISSING_S = 5.0
@@ -223,6 +224,10 @@ class SessionRunner:
     bus : Bus
     controller_factory : callable
         ``factory(name) -> Controller``.
+    fence : FenceLike, optional
+        In a cluster, the session's lease fence: every store write of the session is
+        committed only while it holds (checked by the writer thread); a dropped write
+        is not retried. None (one process): nothing is fenced.
     """
 
     def __init__(
@@ -232,8 +237,11 @@ class SessionRunner:
         writer: StoreWriter,
         bus: Bus,
         controller_factory: Callable[[str], Controller],
+        *,
+        fence: FenceLike | None = None,
     ) -> None:
         self.config = config
+        self.fence = fence
         self.device = device
         self.writer = writer
         self.bus = bus
@@ -391,7 +399,9 @@ class SessionRunner:
 
     async def _store_alarm(self, kind: str, t: float, job: Callable[[Session], int]) -> None:
         try:
-            row_id = await self.writer.submit(job)
+            row_id = await self._submit(job)
+        except Fenced:
+            return
         except Exception:
             _log.exception("session %s: cannot store alarm %s", self.sid, kind)
             return
@@ -419,7 +429,7 @@ class SessionRunner:
                 .values(cleared_t=t)
             )
 
-        self._spawn(self.writer.submit(job))
+        self._spawn(self._submit_quiet(job))
 
     def _safety_events(self, events: Sequence[sf.SafetyEvent]) -> None:
         for ev in events:
@@ -456,7 +466,17 @@ class SessionRunner:
                 )
             )
 
-        self._spawn(self.writer.submit(job))
+        self._spawn(self._submit_quiet(job))
+
+    async def _submit(self, job: Callable[[Session], _T], *, rows: int = 1) -> _T:
+        """Every store write of the session: through the writer, behind its fence (raises
+        :class:`~cardiopace.runtime.writer.Fenced` when the write was dropped)."""
+        return await self.writer.submit(job, fence=self.fence, rows=rows)
+
+    async def _submit_quiet(self, job: Callable[[Session], None]) -> None:
+        """A write nobody awaits: a fenced one is dropped without an exception."""
+        with contextlib.suppress(Fenced):
+            await self._submit(job)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.ensure_future(coro)
@@ -590,7 +610,9 @@ class SessionRunner:
                     subj.resp_rest = resp_rest
 
         try:
-            await self.writer.submit(job)
+            await self._submit(job)
+        except Fenced:
+            pass
         except Exception:
             _log.exception("session %s: cannot store its state", self.sid)
 
@@ -614,7 +636,9 @@ class SessionRunner:
             return {k: insert_samples(db, k, v) for k, v in rows.items() if v}
 
         try:
-            counts = await self.writer.submit(job)
+            counts = await self._submit(job, rows=sum(len(v) for v in rows.values()))
+        except Fenced:
+            return  # dropped for good: the session's new owner stores its own
         except Exception as exc:
             self._buf.put_back(rows)
             self._raise("store_error", "high", f"cannot store samples: {exc}", self.clock.now())
@@ -1101,7 +1125,9 @@ class SessionRunner:
             db.execute(sa.insert(m.ControlLogEntry), [row])
 
         try:
-            await self.writer.submit(job)
+            await self._submit(job)
+        except Fenced:
+            pass
         except Exception as exc:
             self._raise("store_error", "high", f"cannot store the control log: {exc}", row["t"])
 
