@@ -119,6 +119,15 @@ def test_kill9_at_random_moments_loses_nothing_acknowledged(any_db_server: Serve
     assert len(ticks) == len(set(ticks))  # every resumed run continued the tick numbers
     times = [r["t"] for r in log]
     assert times == sorted(times)
+    # each resumed run replays from its last logged tick but stores no sample twice: one
+    # row per stream and time, however many runs stored samples past their last tick
+    for stream in STREAMS:
+        twins = server.sql(
+            f"SELECT t, count(*) FROM {stream}_samples WHERE session_id = :sid "
+            "GROUP BY t HAVING count(*) > 1",
+            sid=sid,
+        )
+        assert twins == [], (stream, twins[:5])
     who = server.sql(
         "SELECT who FROM audit_log WHERE action = 'session.stop' AND object_id = :sid",
         sid=str(sid),

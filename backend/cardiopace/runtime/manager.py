@@ -257,6 +257,7 @@ class SessionManager:
             device_cfg["time_scale"] = cfg.time_scale
         if resume is not None:
             cfg.t_start = float(resume["t"])
+            cfg.stored_until = dict(resume.get("stored_until") or {})
             cfg.hr_rest = row.hr_rest
             cfg.resp_rest = row.resp_rest
             cfg.loop_on = bool(row.loop_on)
@@ -346,6 +347,17 @@ class SessionManager:
                 info = {"t": 0.0, "theta": None}
                 if last is not None:
                     info = {"t": float(last[0]), "theta": list(last[1:])}
+                # the last stored sample of each stream: the runner before may have
+                # stored samples past its last logged tick, which this one replays
+                until: dict[str, float] = {}
+                for kind, model in m.SAMPLE_MODELS.items():
+                    tbl = sa.inspect(model).local_table
+                    t_max = db.execute(
+                        sa.select(sa.func.max(tbl.c.t)).where(tbl.c.session_id == session_id)
+                    ).scalar()
+                    if t_max is not None:
+                        until[kind] = float(t_max)
+                info["stored_until"] = until
             return self._config(row, subject, resume=info)
 
         cfg, device_cfg = await self.writer.submit(load)

@@ -169,6 +169,11 @@ class RunnerConfig:
         For the VO2 estimator (None: no VO2_est).
     vo2_model : HammersteinModel or None
         The subject's personal VO2 model; None for the exercise's thesis preset.
+    stored_until : dict of str to float, s
+        A resumed session's last stored sample time per stream (``hr``, ``rr``, ...):
+        the runner before may have stored samples past its last logged tick, and this
+        one starts from that tick, so its samples up to these times are not stored
+        again (one row per stream and time).
     """
 
     session_id: int
@@ -189,6 +194,7 @@ class RunnerConfig:
     device_id: int | None = None
     subject: SubjectInfo | None = None
     vo2_model: HammersteinModel | None = None
+    stored_until: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(slots=True)
@@ -629,6 +635,11 @@ class SessionRunner:
 
     async def _flush(self) -> None:
         rows = self._buf.take()
+        until = self.config.stored_until
+        if until:
+            rows = {
+                k: [r for r in v if r["t"] > until[k]] if k in until else v for k, v in rows.items()
+            }
         if not any(rows.values()):
             return
 
