@@ -291,3 +291,17 @@ def test_argparse_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["identify", "--input", "er"]) == 2
     err = capsys.readouterr().err
     assert "give --csv, --output (or --session ID)" in err and err.count("\n") == 1
+
+
+def test_bench_json_records_the_rate_limit(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--variants", "clean", "--controllers", "pi", "--no-oracle"]
+    assert main([*argv, "--max-step-hz", "0.1", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["max_step_hz"] == 0.1
+    assert len(data["cases"]) == 6  # the six thesis cases, one controller, one variant
+    assert "rate limited to 0.1 Hz per tick" in capsys.readouterr().out
+    assert main([*argv, "--max-step-hz", "0"]) == 2
+    assert "max_step_hz" in capsys.readouterr().err

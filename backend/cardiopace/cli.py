@@ -441,6 +441,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         oracle_budget_s=args.oracle_budget,
         seed=args.seed,
         progress=progress,
+        max_step_hz=args.max_step_hz,
     )
     cohort_runs = (
         run_cohort(args.cohort, controllers=controllers, seed=args.seed, progress=progress)
@@ -449,7 +450,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     )
     if tty:
         print(file=sys.stderr)
-    obj: dict[str, Any] = {"cases": [r.as_dict() for r in rows]}
+    obj: dict[str, Any] = {"max_step_hz": args.max_step_hz, "cases": [r.as_dict() for r in rows]}
     if cohort_runs:
         obj["cohort"] = {"n": args.cohort, "summary": summarise_cohort(cohort_runs)}
     if args.json:
@@ -489,6 +490,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             f"{c['unstable']}, final law unstable on the subject {c['final_law_unstable']}, "
             f"out of band {c['out_of_band']}, rejected designs {c['rejected_designs']}"
         )
+    if args.max_step_hz is not None:
+        lines.append(f"every cue after the first rate limited to {args.max_step_hz:g} Hz per tick")
     lines.append(f"wall time {time.perf_counter() - started:.1f} s")
     print("\n".join(lines))
     return 0
@@ -666,6 +669,13 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--cohort", type=int, default=0, help="also N sampled subjects per exercise")
     s.add_argument("--no-oracle", action="store_true", help="skip the floor search")
     s.add_argument("--oracle-budget", type=float, default=10.0, help="s per case's floor search")
+    s.add_argument(
+        "--max-step-hz",
+        type=float,
+        default=None,
+        help="rate limit of every cue after the first, Hz per tick, for every controller "
+        "and the floor (the service's safety supervisor uses 0.1); default none",
+    )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")
     s.add_argument("--html", metavar="FILE", help="write the benchmark as a page to FILE")

@@ -99,3 +99,30 @@ def test_cohort_rows_carry_the_final_law_verdict() -> None:
     assert by["mpc"]["final_law_stable"] is None
     s = {c["controller"]: c for c in summarise_cohort(runs)}
     assert s["mpc"]["final_law_unstable"] == 0
+
+
+def test_a_rate_limit_reaches_every_controller_and_bad_limits_are_refused() -> None:
+    # reference: the closed-loop runner itself, given the same rate limit
+    from cardiopace.science.presets import exercise_spec
+    from cardiopace.sim.loop import run_closed_loop
+    from cardiopace.sim.registry import make_controller
+    from cardiopace.sim.subjects import switch_model
+
+    case = ("S1", "cycling")
+    limited = run_bench(
+        controllers=["mpc"], variants=["clean"], cases=[case], oracle=False, max_step_hz=0.1
+    )
+    free = run_bench(controllers=["mpc"], variants=["clean"], cases=[case], oracle=False)
+    ref = run_closed_loop(
+        switch_model(*case),
+        make_controller("mpc"),
+        band=exercise_spec("cycling").band,
+        max_step_hz=0.1,
+        seed=0,
+    )
+    assert np.max(np.abs(np.diff(ref.er_target))) <= 0.1 + 1e-9
+    assert limited[0].rmse_bpm == pytest.approx(ref.rmse_bpm, abs=1e-12)
+    assert limited[0].rmse_bpm != pytest.approx(free[0].rmse_bpm, abs=1e-6)
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(InvalidInputError, match="max_step_hz"):
+            run_bench(controllers=["pi"], cases=[case], oracle=False, max_step_hz=bad)

@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.optimize import lsq_linear
+from scipy.optimize import lsq_linear, minimize
 
 from cardiopace.science.controllers import ControlContext, FixedHinfController
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import exercise_spec
 from cardiopace.sim.loop import run_closed_loop
 from cardiopace.sim.oracle import (
+    FloorProblem,
     OracleController,
     coordinate_sweep,
     floor_problem,
@@ -210,3 +211,117 @@ def test_bad_input_raises() -> None:
         OracleController(np.full(180, 0.7)).reset(ControlContext((lo, hi), 70.0))
     with pytest.raises(InvalidInputError, match="finite"):
         OracleController([0.5, math.nan])
+
+
+# -- the floor under a rate limit (the safety supervisor's 0.1 Hz per tick) -------------
+
+STEP = 0.1
+
+
+def _short_problem(subject: str, exercise: str, n: int, max_step: float | None = STEP):
+    p = floor_problem(subject, exercise, max_step_hz=max_step)
+    return FloorProblem(
+        p.theta_rows,
+        p.switch_lo,
+        p.switch_hi,
+        p.band,
+        p.target[:n],
+        p.hr_rest,
+        name=p.name,
+        max_step=max_step,
+    )
+
+
+def test_projection_is_feasible_and_leaves_feasible_sequences_alone() -> None:
+    p = floor_problem("S1", "cycling", max_step_hz=STEP)
+    u = _random_sequence("S1", "cycling", 5)
+    with pytest.raises(InvalidInputError, match="per tick"):
+        p.check_sequence(u)
+    v = p.project(u)
+    assert np.max(np.abs(np.diff(v))) <= STEP + 1e-12
+    assert np.all((v >= p.band[0]) & (v <= p.band[1]))
+    assert v[0] == u[0]  # the first ER after rest is free
+    np.testing.assert_array_equal(p.project(v), v)
+    p.check_sequence(v)
+
+
+@pytest.mark.parametrize(("subject", "exercise"), [("S1", "walking"), ("S2", "rowing")])
+def test_rate_limited_mode_qp_matches_an_independent_solver(subject: str, exercise: str) -> None:
+    # reference: scipy.optimize.minimize (SLSQP) on the same mode-fixed least squares with
+    # the rows' intervals as bounds and the rate limit as linear inequalities, M built
+    # from the forced-row unit responses; 40 ticks keep the reference quick
+    n = 40
+    p = _short_problem(subject, exercise, n)
+    u = p.project(_random_sequence(subject, exercise, 3)[:n])
+    u = coordinate_sweep(p, u)
+    modes = mode_sequence(u, p.switch_lo, p.switch_hi)
+    iv = p.intervals()
+    lower, upper = iv[modes, 0], iv[modes, 1]
+    m = np.empty((n, n))
+    for k in range(n):
+        m[:, k] = _forced_rows_response(p.theta_rows, modes, k)
+    d = np.eye(n - 1, n, k=1) - np.eye(n - 1, n)
+    scale = float(np.sum((m @ u - p.target) ** 2))  # SLSQP converges on a cost of order 1
+    ref = minimize(
+        lambda x: float(np.sum((m @ x - p.target) ** 2)) / scale,
+        u,
+        jac=lambda x: 2.0 * m.T @ (m @ x - p.target) / scale,
+        bounds=list(zip(lower, upper, strict=True)),
+        constraints=[
+            {"type": "ineq", "fun": lambda x: STEP - d @ x, "jac": lambda x: -d},
+            {"type": "ineq", "fun": lambda x: STEP + d @ x, "jac": lambda x: d},
+        ],
+        method="SLSQP",
+        options={"ftol": 1e-15, "maxiter": 5000},
+    )
+    assert ref.success
+    v = mode_qp(p, u)
+    p.check_sequence(v)  # inside the band and the rate limit
+    np.testing.assert_array_equal(mode_sequence(v, p.switch_lo, p.switch_hi), modes)
+    assert p.cost(v) <= p.cost(u)
+    assert p.cost(v) == pytest.approx(float(np.sum((m @ ref.x - p.target) ** 2)), rel=1e-7)
+
+
+@settings(max_examples=10, deadline=None)
+@given(case=st.sampled_from(CASES), seed=st.integers(0, 2**32 - 1))
+def test_rate_limited_sweep_stays_feasible_and_never_increases_the_cost(
+    case: tuple[str, str], seed: int
+) -> None:
+    p = floor_problem(*case, max_step_hz=STEP)
+    u = p.project(_random_sequence(*case, seed))
+    v = coordinate_sweep(p, u)
+    p.check_sequence(v)
+    assert p.cost(v) <= p.cost(u) * (1 + 1e-12)
+
+
+@pytest.mark.slow
+def test_rate_limited_floor_is_feasible_replays_and_bounds_a_limited_controller() -> None:
+    subject, exercise = "S1", "cycling"
+    band = exercise_spec(exercise).band
+    hinf = run_closed_loop(
+        switch_model(subject, exercise), FixedHinfController(), band=band, max_step_hz=STEP
+    )
+    res = optimise_floor(
+        subject,
+        exercise,
+        starts=[hinf.er_target],
+        max_step_hz=STEP,
+        n_random=0,
+        n_perturb=5,
+        time_budget_s=60.0,
+    )
+    assert "rate limit 0.1 Hz" in res.method
+    assert np.max(np.abs(np.diff(res.er))) <= STEP + 1e-9
+    # no controller under the same limit beats it (its sequence is one of the starts)
+    assert res.rmse_bpm <= hinf.rmse_bpm + 1e-9
+    # reference: the plant object, replayed through the runner with the same rate limit
+    replay = run_closed_loop(
+        switch_model(subject, exercise), OracleController(res.er), band=band, max_step_hz=STEP
+    )
+    assert replay.rmse_bpm == pytest.approx(res.rmse_bpm, rel=0, abs=1e-9)
+    # the limit costs something: started from the limited floor, the unlimited search
+    # finds a lower one (the switch model rewards cadence jumps between rows)
+    free = optimise_floor(
+        subject, exercise, starts=[res.er], n_random=0, n_perturb=5, time_budget_s=60.0
+    )
+    assert free.rmse_bpm < res.rmse_bpm

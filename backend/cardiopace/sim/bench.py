@@ -144,6 +144,7 @@ def run_bench(
     oracle_budget_s: float = 10.0,
     seed: int = 0,
     progress: Progress | None = None,
+    max_step_hz: float | None = None,
 ) -> list[BenchRow]:
     """Run every case x variant x controller (and the oracle) once.
 
@@ -159,7 +160,14 @@ def run_bench(
         Time budget of each case's floor search.
     progress : callable, optional
         ``progress(done, total, label)`` after each run.
+    max_step_hz : float, optional, Hz
+        Rate limit of every cue after the first (the safety supervisor's rule in the
+        service, 0.1 Hz per tick by default there), for every controller and for the
+        floor search (:func:`cardiopace.sim.oracle.optimise_floor`); None: the
+        thesis-facts scenario, without one.
     """
+    if max_step_hz is not None and not (math.isfinite(max_step_hz) and max_step_hz > 0):
+        raise InvalidInputError(f"max_step_hz must be > 0 Hz, got {max_step_hz}")
     names = list(controllers) if controllers is not None else list(CONTROLLERS)
     for v in variants:
         if v not in VARIANTS:
@@ -179,6 +187,7 @@ def run_bench(
                     make_controller(name),
                     band=band,
                     seed=seed,
+                    max_step_hz=max_step_hz,
                 )
                 rows.append(_row(subject, exercise, variant, name, r))
                 if variant == "clean":
@@ -190,7 +199,12 @@ def run_bench(
             from cardiopace.sim.oracle import OracleController, optimise_floor
 
             fl = optimise_floor(
-                subject, exercise, starts=clean_sequences, seed=seed, time_budget_s=oracle_budget_s
+                subject,
+                exercise,
+                starts=clean_sequences,
+                seed=seed,
+                time_budget_s=oracle_budget_s,
+                max_step_hz=max_step_hz,
             )
             done += 1
             if progress:
@@ -201,6 +215,7 @@ def run_bench(
                     OracleController(fl.er),
                     band=band,
                     seed=seed,
+                    max_step_hz=max_step_hz,
                 )
                 rows.append(_row(subject, exercise, variant, "oracle", r))
                 done += 1

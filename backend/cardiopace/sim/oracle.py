@@ -100,6 +100,9 @@ _OPEN_EPS = 1e-9
 _REL_TOL = 1e-10
 """Relative decrease of the cost below which a local search stops."""
 
+_RATE_TOL = 1e-9
+"""Hz: slack of the rate-limit check (the QP solver's sequences are held 1e-9 inside)."""
+
 _MARGIN_BEFORE = 8
 _MARGIN_AFTER = 24
 """Ticks around a perturbed window that the iterated local search re-optimises."""
@@ -226,6 +229,9 @@ class FloorProblem:
         ΔHR target of each tick, ``HR_T(k Ts) - hr_rest``.
     hr_rest : float, bpm
     name : str
+    max_step : float or None, Hz
+        Rate limit: ``|u[k] - u[k-1]| <= max_step`` for ``k >= 1`` (the first ER, after
+        rest, is free, as the safety supervisor treats the first cue). None: no limit.
     """
 
     theta_rows: NDArray[np.float64]
@@ -235,6 +241,7 @@ class FloorProblem:
     target: NDArray[np.float64]
     hr_rest: float
     name: str = "switch"
+    max_step: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "theta_rows", _check_rows(self.theta_rows))
@@ -242,6 +249,26 @@ class FloorProblem:
         check_band(self.band, "band")
         object.__setattr__(self, "target", as_1d_finite(self.target, "target", min_len=1))
         check_positive(self.hr_rest, "hr_rest", unit="bpm")
+        if self.max_step is not None:
+            check_positive(self.max_step, "max_step", unit="Hz")
+            object.__setattr__(self, "max_step", float(self.max_step))
+
+    def project(self, u: ArrayLike) -> NDArray[np.float64]:
+        """``u`` clipped into the band and then, tick by tick, into the rate limit.
+
+        A forward pass: each ER is moved to the nearest value within ``max_step`` of the
+        (already projected) previous one. The result is feasible; a feasible ``u`` is
+        returned unchanged.
+        """
+        lo_b, hi_b = self.band
+        arr = np.clip(as_1d_finite(u, "u", min_len=1), lo_b, hi_b)
+        s = self.max_step
+        if s is None:
+            return arr
+        out = arr.tolist()
+        for k in range(1, len(out)):
+            out[k] = min(max(out[k], out[k - 1] - s), out[k - 1] + s)
+        return np.array(out)
 
     @property
     def n(self) -> int:
@@ -268,10 +295,19 @@ class FloorProblem:
         )
 
     def check_sequence(self, u: ArrayLike, name: str = "u") -> NDArray[np.float64]:
-        """``u`` as an array, or :class:`InvalidInputError` if its length or band is wrong."""
+        """``u`` as an array, or :class:`InvalidInputError` if its length, band or rate is
+        wrong."""
         arr = _check_er(u, name, self.band)
         if arr.size != self.n:
             raise InvalidInputError(f"{name} must have {self.n} samples, got {arr.size}")
+        if self.max_step is not None and arr.size > 1:
+            steps = np.abs(np.diff(arr))
+            k = int(np.argmax(steps))
+            if steps[k] > self.max_step + _RATE_TOL:
+                raise InvalidInputError(
+                    f"{name} must change by at most {self.max_step} Hz per tick, got "
+                    f"{steps[k]:.6g} Hz from index {k} to {k + 1}"
+                )
         return arr
 
     def hr(self, u: ArrayLike) -> NDArray[np.float64]:
@@ -303,6 +339,7 @@ def floor_problem(
     hr_rest: float = 70.0,
     profile: HrProfile = THESIS_PROFILE,
     ts: float = TS,
+    max_step_hz: float | None = None,
 ) -> FloorProblem:
     """The benchmark case of a thesis subject ('S1', 'S2') and exercise.
 
@@ -315,6 +352,8 @@ def floor_problem(
         The benchmark uses 70 (noise-free, so the measured HR_rest equals it).
     profile : HrProfile
     ts : float, s
+    max_step_hz : float, optional, Hz
+        Rate limit of the ER per tick (see :class:`FloorProblem`); None: none.
 
     Raises
     ------
@@ -334,6 +373,7 @@ def floor_problem(
         target,
         hr_rest,
         name=plant.name,
+        max_step=max_step_hz,
     )
 
 
@@ -504,13 +544,80 @@ def _mode_qp(
     mw = m[:, a:b]
     # the response to the ERs outside the window is fixed: y = M_w u_w + (y - M_w u_w)
     rhs = problem.target - (m @ u - mw @ u[a:b])
-    vw = _box_lsq(_gram(mw), mw.T @ rhs, lower[a:b], upper[a:b], u[a:b], max_iter=4 * (b - a))
+    if problem.max_step is None:
+        vw = _box_lsq(
+            _gram(mw), mw.T @ rhs, lower[a:b], upper[a:b], u[a:b], max_iter=4 * (b - a)
+        )
+    else:
+        sol = _rate_lsq(_gram(mw), mw.T @ rhs, lower, upper, u, (a, b), problem.max_step)
+        if sol is None:
+            return u, cost
+        vw = sol
     v = u.copy()
     v[a:b] = np.clip(vw, lower[a:b], upper[a:b])
+    if problem.max_step is not None and np.any(
+        np.abs(np.diff(v)) > problem.max_step + _RATE_TOL
+    ):
+        return u, cost
     cv = problem._cost(v)
     if cv < cost and np.array_equal(problem._modes(v), modes):
         return v, cv
     return u, cost
+
+
+def _rate_lsq(
+    q: NDArray[np.float64],
+    c: NDArray[np.float64],
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    u: NDArray[np.float64],
+    window: tuple[int, int],
+    max_step: float,
+) -> NDArray[np.float64] | None:
+    """Minimise ``x'Qx/2 - c'x`` over ``u[a:b]`` within the rows' intervals and the rate
+    limit (also against the fixed neighbours ``u[a-1]`` and ``u[b]``), by OSQP.
+
+    The rate limit is imposed 1e-9 Hz tighter than ``max_step`` so that the solver's
+    tolerance cannot break it; None if OSQP does not solve the problem.
+    """
+    import osqp
+    import scipy.sparse as sp
+
+    a, b = window
+    n = b - a
+    s = max_step - _RATE_TOL
+    lo_x, hi_x = lower[a:b].copy(), upper[a:b].copy()
+    if a >= 1:  # the fixed ER before the window
+        lo_x[0] = max(lo_x[0], u[a - 1] - s)
+        hi_x[0] = min(hi_x[0], u[a - 1] + s)
+    if b < u.size:  # the fixed ER after it
+        lo_x[-1] = max(lo_x[-1], u[b] - s)
+        hi_x[-1] = min(hi_x[-1], u[b] + s)
+    if np.any(lo_x > hi_x):
+        return None
+    diff = np.eye(n - 1, n, k=1) - np.eye(n - 1, n)  # (D x)[k] = x[k+1] - x[k]
+    big_a = sp.csc_matrix(np.vstack([np.eye(n), diff]))
+    lo_c = np.concatenate([lo_x, np.full(n - 1, -s)])
+    hi_c = np.concatenate([hi_x, np.full(n - 1, s)])
+    prob = osqp.OSQP()
+    prob.setup(
+        sp.csc_matrix(np.triu(q)),
+        -c,
+        big_a,
+        lo_c,
+        hi_c,
+        verbose=False,
+        eps_abs=1e-10,
+        eps_rel=1e-10,
+        max_iter=50_000,
+        polishing=True,
+    )
+    prob.warm_start(x=np.clip(u[a:b], lo_x, hi_x))
+    res = prob.solve(raise_error=False)
+    x = np.asarray(res.x, dtype=np.float64)
+    if res.info.status_val not in (1, 2) or not np.all(np.isfinite(x)):
+        return None
+    return x
 
 
 def coordinate_sweep(problem: FloorProblem, u: ArrayLike) -> NDArray[np.float64]:
@@ -542,6 +649,7 @@ def _sweep(
     r = problem.target
     iv = problem.intervals().tolist()
     p = rows.tolist()
+    step = None if problem.max_step is None else problem.max_step - _RATE_TOL
     u = u0.copy()
     modes = problem._modes(u)
     y = _simulate(rows, problem.switch_lo, problem.switch_hi, u)
@@ -563,8 +671,15 @@ def _sweep(
         up = float(u[k - 1]) if k >= 1 else 0.0
         best_val, best_u, best_y = cost, uk, yk
         head = cost - float(e[k:] @ e[k:])  # cost of the ticks before k
+        lo_k, hi_k = -math.inf, math.inf
+        if step is not None:  # the rate limit against both neighbours
+            if k >= 1:
+                lo_k, hi_k = up - step, up + step
+            if k + 1 < n:
+                lo_k = max(lo_k, float(u[k + 1]) - step)
+                hi_k = min(hi_k, float(u[k + 1]) + step)
         for j in range(3):
-            lo_j, hi_j = iv[j]
+            lo_j, hi_j = max(iv[j][0], lo_k), min(iv[j][1], hi_k)
             if lo_j > hi_j:
                 continue
             a1, a2, b1, b2 = p[j]
@@ -687,10 +802,14 @@ def _greedy(problem: FloorProblem) -> NDArray[np.float64]:
     iv = problem.intervals().tolist()
     u = np.empty(problem.n)
     y1 = y2 = up = 0.0
+    step = problem.max_step
     for k, rk in enumerate(problem.target.tolist()):
         best = (math.inf, 0.0, 0.0)
+        lo_k, hi_k = -math.inf, math.inf
+        if step is not None and k >= 1:
+            lo_k, hi_k = up - step + _RATE_TOL, up + step - _RATE_TOL
         for j in range(3):
-            lo_j, hi_j = iv[j]
+            lo_j, hi_j = max(iv[j][0], lo_k), min(iv[j][1], hi_k)
             if lo_j > hi_j:
                 continue
             a1, a2, b1, b2 = p[j]
@@ -725,6 +844,13 @@ def _perturb(
         ok = np.flatnonzero(iv[:, 0] <= iv[:, 1])
         j = int(rng.choice(ok))
         v[k0 : k0 + length] = np.clip(v[k0 : k0 + length], iv[j, 0], iv[j, 1])
+    if problem.max_step is not None:
+        # back inside the rate limit; the projection can drag the ticks after the window
+        # until they catch up, so the re-optimised window reaches as far as it changed
+        w = problem.project(v)
+        changed = np.flatnonzero(np.abs(w - u) > 0.0)
+        end = int(changed[-1]) + 1 if changed.size else k0 + length
+        return w, (max(0, k0 - _MARGIN_BEFORE), min(n, max(end, k0 + length) + _MARGIN_AFTER))
     return v, (max(0, k0 - _MARGIN_BEFORE), min(n, k0 + length + _MARGIN_AFTER))
 
 
@@ -739,6 +865,7 @@ def optimise_floor(
     n_perturb: int = 800,
     hr_rest: float = 70.0,
     profile: HrProfile = THESIS_PROFILE,
+    max_step_hz: float | None = None,
 ) -> FloorResult:
     """The best open-loop ER sequence of a benchmark case (the floor).
 
@@ -762,6 +889,11 @@ def optimise_floor(
         Iterated-local-search steps, >= 0.
     hr_rest : float, bpm
     profile : HrProfile
+    max_step_hz : float, optional, Hz
+        A rate limit on the sequence (``|u[k] - u[k-1]| <= max_step_hz`` from the second
+        tick on, as the safety supervisor limits every cue after the first): the floor
+        of the controllers that run under it. Starts are projected into it
+        (:meth:`FloorProblem.project`). None: the benchmark's floor, without a limit.
 
     Returns
     -------
@@ -782,8 +914,16 @@ def optimise_floor(
     check_positive(time_budget_s, "time_budget_s", unit="s")
     if n_random < 0 or n_perturb < 0:
         raise InvalidInputError(f"n_random and n_perturb must be >= 0, got {n_random}, {n_perturb}")
-    problem = floor_problem(subject, exercise, hr_rest=hr_rest, profile=profile)
-    user = [problem.check_sequence(s, f"starts[{i}]") for i, s in enumerate(starts or ())]
+    problem = floor_problem(
+        subject, exercise, hr_rest=hr_rest, profile=profile, max_step_hz=max_step_hz
+    )
+    user = [
+        problem.project(_check_er(s, f"starts[{i}]", problem.band))
+        for i, s in enumerate(starts or ())
+    ]
+    for i, s in enumerate(user):
+        if s.size != problem.n:
+            raise InvalidInputError(f"starts[{i}] must have {problem.n} samples, got {s.size}")
     deadline = started + time_budget_s
     rng = np.random.default_rng(seed)
 
@@ -798,6 +938,7 @@ def optimise_floor(
     )
     labelled += [(f"constant {c:.4g} Hz", np.full(problem.n, c)) for c in constants]
     labelled += [(f"random[{i}]", rng.uniform(lo_b, hi_b, problem.n)) for i in range(n_random)]
+    labelled = [(label, problem.project(u0)) for label, u0 in labelled]
 
     best_u = labelled[0][1]
     best_c = math.inf
@@ -837,6 +978,7 @@ def optimise_floor(
         method=(
             "multi-start local search (exact coordinate sweeps + mode-fixed box QPs) "
             "and iterated local search"
+            + ("" if max_step_hz is None else f", rate limit {max_step_hz:g} Hz per tick")
         ),
         best_start=best_label,
         starts=tuple(report),
