@@ -472,7 +472,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             raise CliError(f"--html {args.html}: cannot write ({exc})") from exc
     head = (
         f"{'case':<13} {'variant':<8} {'controller':<14} {'RMSE':>6} {'/floor':>7} "
-        f"{'/causal':>8} {'over%':>6} {'dER_T':>7} {'ER range (Hz)':>14} {'rej':>4}"
+        f"{'/causal':>8} {'over%':>6} {'dER_T':>7} {'ER range (Hz)':>14} {'rej':>4} "
+        f"{'stable':>6}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -481,13 +482,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             f"{r.subject + ' ' + r.exercise:<13} {r.variant:<8} {r.controller:<14} "
             f"{r.rmse_bpm:6.2f} {d['ratio_floor']:7.2f} {d['ratio_causal_ref']:8.2f} "
             f"{r.overshoot_pct:6.1f} {r.d_er_rms:7.4f} "
-            f"{r.er_min_hz:6.3f}-{r.er_max_hz:<7.3f} {r.rejected_designs:4d}"
+            f"{r.er_min_hz:6.3f}-{r.er_max_hz:<7.3f} {r.rejected_designs:4d} "
+            f"{'yes' if r.stable else 'NO':>6}"
         )
     for c in obj.get("cohort", {}).get("summary", []):
         lines.append(
             f"cohort {args.cohort} x 3 exercises, human+noisy, {c['controller']}: RMSE median "
             f"{c['rmse_median_bpm']:.2f}, p95 {c['rmse_p95_bpm']:.2f} bpm; unstable "
-            f"{c['unstable']}, final law unstable on the subject {c['final_law_unstable']}, "
+            f"{c['unstable']}, final law unstable on the subject "
+            f"{'n/a' if c['final_law_unstable'] is None else c['final_law_unstable']}, "
             f"out of band {c['out_of_band']}, rejected designs {c['rejected_designs']}"
         )
     if args.max_step_hz is not None:

@@ -98,7 +98,8 @@ def test_cohort_rows_carry_the_final_law_verdict() -> None:
     assert isinstance(by["adaptive-hinf"]["final_law_stable"], bool)
     assert by["mpc"]["final_law_stable"] is None
     s = {c["controller"]: c for c in summarise_cohort(runs)}
-    assert s["mpc"]["final_law_unstable"] == 0
+    assert s["mpc"]["final_law_unstable"] is None  # not 0: there is no law to judge
+    assert s["adaptive-hinf"]["final_law_unstable"] in (0, 1)
 
 
 def test_a_rate_limit_reaches_every_controller_and_bad_limits_are_refused() -> None:
@@ -126,3 +127,14 @@ def test_a_rate_limit_reaches_every_controller_and_bad_limits_are_refused() -> N
     for bad in (0.0, -0.1, float("nan")):
         with pytest.raises(InvalidInputError, match="max_step_hz"):
             run_bench(controllers=["pi"], cases=[case], oracle=False, max_step_hz=bad)
+
+
+@pytest.mark.slow
+def test_every_controller_is_stable_on_every_thesis_case_with_a_human() -> None:
+    # issue #3's human-variant target, as a closed-loop property: whatever the RMSE, no
+    # controller may end a thesis case diverging or with a growing swing (tail_stable)
+    rows = run_bench(variants=["human"], oracle=False)
+    assert len(rows) == 6 * 5
+    unstable = [(r.subject, r.exercise, r.controller) for r in rows if not r.stable]
+    assert unstable == []
+    assert all(r.rejected_designs == 0 for r in rows)

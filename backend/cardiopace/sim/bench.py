@@ -76,6 +76,8 @@ class BenchRow:
     er_max_hz: float
     rejected_designs: int
     wall_s: float
+    stable: bool = True
+    """:func:`tail_stable` on the run's tracking error (true HR)."""
 
     @property
     def ratio_floor(self) -> float:
@@ -101,6 +103,7 @@ class BenchRow:
             "er_max_hz": f(self.er_max_hz),
             "rejected_designs": self.rejected_designs,
             "wall_s": self.wall_s,
+            "stable": self.stable,
         }
 
 
@@ -121,6 +124,7 @@ def _row(subject: str, exercise: str, variant: str, name: str, r: LoopResult) ->
         r.er_max_hz,
         r.rejected_designs,
         r.wall_s,
+        tail_stable(r.hr_true - r.hr_target),
     )
 
 
@@ -364,7 +368,12 @@ def summarise_cohort(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "rmse_median_bpm": float(np.median(rmse)),
                 "rmse_p95_bpm": float(np.percentile(rmse, 95)),
                 "unstable": sum(1 for r in sel if not r["stable"]),
-                "final_law_unstable": sum(1 for r in sel if r.get("final_law_stable") is False),
+                # None for a controller without a linear law (the MPC)
+                "final_law_unstable": (
+                    None
+                    if all(r.get("final_law_stable") is None for r in sel)
+                    else sum(1 for r in sel if r.get("final_law_stable") is False)
+                ),
                 "out_of_band": sum(1 for r in sel if not r["in_band"]),
                 "rejected_designs": sum(int(r["rejected_designs"]) for r in sel),
             }
