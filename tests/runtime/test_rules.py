@@ -41,9 +41,30 @@ def test_hr_above_the_ceiling_for_10_s_slows_down_with_a_high_alarm(tmp_path: Pa
     # ER_T falls tick by tick while the alarm holds
     u = [r["er_target"] for r in slowed]
     assert all(b <= a + 1e-12 for a, b in itertools.pairwise(u))
-    # no tick above the ceiling for long goes on cueing by the controller
-    hr_high = [r for r in run.log if r["hr"] is not None and r["hr"] > ceiling + 3.0]
-    assert all(r["reason"] in ("hr_ceiling", None) for r in hr_high[2:])
+    # no tick above the ceiling for long goes on cueing by the controller: within every
+    # run of consecutive ticks more than 3 bpm above it, the ticks after the first two
+    # (the 10-s hold, plus a tick of margin for the HR's latency) are the rule's
+    runs: list[list[dict[str, Any]]] = []
+    for r in run.log:
+        high = r["hr"] is not None and r["hr"] > ceiling + 3.0
+        if high and runs and runs[-1] and runs[-1][-1]["tick"] == r["tick"] - 1:
+            runs[-1].append(r)
+        elif high:
+            runs.append([r])
+    assert runs  # HR did go well above the ceiling
+    late = [r for episode in runs for r in episode[2:]]
+    # a 1-Hz sample at or below the ceiling clears the alarm, and the 10-s hold starts
+    # again: the controller may then cue for two ticks (20 s, plus 5 s for the HR's latency)
+    cleared = [a["cleared_t"] for a in raised if a.get("cleared_t") is not None]
+
+    def ruled(r: dict[str, Any]) -> bool:
+        # any rule but the controller's (hr_ceiling; hr_missing, when a loaded machine
+        # stalls the samples: MAINTAIN, never faster), or the controller just after a clear
+        return r["reason"] != "control" or any(0.0 <= r["t"] - c <= 25.0 for c in cleared)
+
+    assert late and all(ruled(r) for r in late), [
+        (r["t"], r["hr"], r["reason"], cleared) for r in late if not ruled(r)
+    ]
 
 
 def test_the_subjects_stop_ends_cues_at_once_and_is_logged(tmp_path: Path) -> None:
