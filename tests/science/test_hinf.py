@@ -19,6 +19,7 @@ from cardiopace.science.hinf import (
     THESIS_EQ18,
     HinfDesign,
     HinfWeights,
+    closed_loop_poles,
     design_hinf,
     is_stable_on,
     loop_checks,
@@ -577,3 +578,20 @@ def test_benchmark_design_reports_times() -> None:
     assert set(out) >= {"n", "startup_ms", "median_ms", "p95_ms"}
     assert out["n"] == 5 and 0 < out["median_ms"] <= out["p95_ms"] <= out["max_ms"]
     print(f"\nbenchmark (5 calls, not asserted): {out}")
+
+
+def test_closed_loop_poles_by_hand_and_against_python_control() -> None:
+    # by hand: y[k] = 0.5 y[k-1] + u[k-1] under u = 0.3 e has the pole 0.5 - 0.3; written
+    # as an ARX(2,2) model (a2 = b2 = 0) the loop keeps a second pole at z = 0
+    np.testing.assert_allclose(
+        closed_loop_poles((-0.5, 0.0, 1.0, 0.0), [0.3], [1.0]), [0.2, 0.0], atol=1e-12
+    )
+    # reference: python-control's feedback of the mean model and the thesis's Eq18 law
+    import control
+
+    a1, a2, b1, b2 = MEAN_MODEL
+    g = control.tf([b1, b2], [1.0, a1, a2], TS)
+    k = control.tf(THESIS_EQ18[0], THESIS_EQ18[1], TS)
+    ref = np.sort_complex(control.poles(control.feedback(g * k, 1)))
+    ours = np.sort_complex(closed_loop_poles(MEAN_MODEL, THESIS_EQ18[0], THESIS_EQ18[1]))
+    np.testing.assert_allclose(ours, ref, atol=1e-8)

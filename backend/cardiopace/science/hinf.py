@@ -105,6 +105,7 @@ __all__ = [
     "HinfWeights",
     "LoopChecks",
     "benchmark_design",
+    "closed_loop_poles",
     "design_hinf",
     "is_stable_on",
     "loop_checks",
@@ -543,12 +544,12 @@ def _margins(
     return gm_db, pm_f
 
 
-def _loop_checks_arrays(
+def _loop_polynomials(
     theta: tuple[float, float, float, float],
     k_num: NDArray[np.float64],
     k_den: NDArray[np.float64],
-    ts: float,
-) -> LoopChecks:
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The loop ``L = G K`` as ``(l_num, l_den)`` of equal length, powers of z."""
     a1, a2, b1, b2 = theta
     g_num = np.array([0.0, b1, b2])
     g_den = np.array([1.0, a1, a2])
@@ -557,6 +558,45 @@ def _loop_checks_arrays(
     n = max(l_num.size, l_den.size)
     l_num = np.concatenate([np.zeros(n - l_num.size), l_num])
     l_den = np.concatenate([np.zeros(n - l_den.size), l_den])
+    return l_num, l_den
+
+
+def closed_loop_poles(
+    theta: ArrayLike, k_num: ArrayLike, k_den: ArrayLike
+) -> NDArray[np.complex128]:
+    """Poles of the unit negative-feedback loop of an ARX(2,2) model and a discrete law.
+
+    ``G(z) = (b1 z + b2) / (z^2 + a1 z + a2)`` (the convention of ``thesis-facts.md``) and
+    ``K(z) = k_num(z) / k_den(z)``: the roots of ``den_G den_K + num_G num_K``.
+
+    Parameters
+    ----------
+    theta : array_like, shape (4,)
+        ``(a1, a2, b1, b2)``.
+    k_num, k_den : array_like
+        The law's coefficients in powers of ``z``, highest first; ``k_den`` monic or not.
+
+    Returns
+    -------
+    ndarray of complex
+        Sorted by decreasing radius.
+    """
+    th = _as_theta(theta, "theta")
+    l_num, l_den = _loop_polynomials(
+        th, np.asarray(k_num, dtype=np.float64), np.asarray(k_den, dtype=np.float64)
+    )
+    char = np.trim_zeros(l_den + l_num, "f")
+    poles = np.roots(char) if char.size > 1 else np.zeros(0, dtype=complex)
+    return np.asarray(poles[np.argsort(-np.abs(poles))], dtype=np.complex128)
+
+
+def _loop_checks_arrays(
+    theta: tuple[float, float, float, float],
+    k_num: NDArray[np.float64],
+    k_den: NDArray[np.float64],
+    ts: float,
+) -> LoopChecks:
+    l_num, l_den = _loop_polynomials(theta, k_num, k_den)
     # 1 + G K = 0  <=>  den_G den_K + num_G num_K = 0. den_G and den_K are monic and G is
     # strictly proper, so the leading coefficient is 1 and T = l_num / char.
     char = l_den + l_num

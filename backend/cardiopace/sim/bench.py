@@ -273,12 +273,9 @@ def law_stable_on(
     den: NDArray[np.float64] | Sequence[float],
     theta: Sequence[float],
 ) -> bool:
-    """Whether the linear law ``den(z) u = num(z) e`` stabilises the ARX(2,2) model ``theta``.
-
-    The closed loop of ``G(z) = (b1 z + b2) / (z^2 + a1 z + a2)`` (the convention of
-    ``thesis-facts.md``) and ``K(z) = num(z) / den(z)`` under unit negative feedback has
-    the characteristic polynomial ``(z^2 + a1 z + a2) den(z) + (b1 z + b2) num(z)``; the
-    loop is stable when all its roots lie strictly inside the unit circle.
+    """Whether the linear law ``den(z) u = num(z) e`` stabilises the ARX(2,2) model ``theta``:
+    every closed-loop pole (:func:`cardiopace.science.hinf.closed_loop_poles`) strictly
+    inside the unit circle, and the characteristic polynomial finite.
 
     Parameters
     ----------
@@ -287,14 +284,15 @@ def law_stable_on(
     theta : sequence of 4 float
         ``(a1, a2, b1, b2)``.
     """
-    a1, a2, b1, b2 = (float(v) for v in theta)
+    from cardiopace.science.hinf import closed_loop_poles
+
     n = np.asarray(num, dtype=np.float64)
     d = np.asarray(den, dtype=np.float64)
-    char = np.polyadd(np.polymul([1.0, a1, a2], d), np.polymul([b1, b2], n))
-    char = np.trim_zeros(char, "f")
-    if char.size < 2 or not np.all(np.isfinite(char)):
-        return bool(char.size == 1 and np.isfinite(char[0]) and char[0] != 0.0)
-    return bool(np.max(np.abs(np.roots(char))) < 1.0)
+    th = np.asarray(theta, dtype=np.float64)
+    if not (np.all(np.isfinite(n)) and np.all(np.isfinite(d)) and np.all(np.isfinite(th))):
+        return False
+    poles = closed_loop_poles(th, n, d)
+    return bool(poles.size == 0 or np.max(np.abs(poles)) < 1.0)
 
 
 def run_cohort(
