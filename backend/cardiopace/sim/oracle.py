@@ -545,9 +545,7 @@ def _mode_qp(
     # the response to the ERs outside the window is fixed: y = M_w u_w + (y - M_w u_w)
     rhs = problem.target - (m @ u - mw @ u[a:b])
     if problem.max_step is None:
-        vw = _box_lsq(
-            _gram(mw), mw.T @ rhs, lower[a:b], upper[a:b], u[a:b], max_iter=4 * (b - a)
-        )
+        vw = _box_lsq(_gram(mw), mw.T @ rhs, lower[a:b], upper[a:b], u[a:b], max_iter=4 * (b - a))
     else:
         sol = _rate_lsq(_gram(mw), mw.T @ rhs, lower, upper, u, (a, b), problem.max_step)
         if sol is None:
@@ -555,9 +553,7 @@ def _mode_qp(
         vw = sol
     v = u.copy()
     v[a:b] = np.clip(vw, lower[a:b], upper[a:b])
-    if problem.max_step is not None and np.any(
-        np.abs(np.diff(v)) > problem.max_step + _RATE_TOL
-    ):
+    if problem.max_step is not None and np.any(np.abs(np.diff(v)) > problem.max_step + _RATE_TOL):
         return u, cost
     cv = problem._cost(v)
     if cv < cost and np.array_equal(problem._modes(v), modes):
