@@ -7,6 +7,7 @@ References: scipy.signal.lfilter for the unsaturated polynomial law; the SIMC fo
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -183,3 +184,65 @@ def test_context_validation() -> None:
     c = PiController()
     with pytest.raises(InvalidInputError, match="reset"):
         c.update(80.0, 1.0, 0.0)
+
+
+def _switch_run() -> tuple[list[float], list[float], float | None]:
+    """Two adaptive controllers on the same measurements: one gets a very different design
+    at its tick-3 redesign (made for a third of the mean model's gain), the other never
+    redesigns. Returns both cue sequences and the new law's own proposal at the tick
+    after the switch."""
+    mean = design_hinf(MEAN_MODEL, in_process=True)
+    a1, a2, b1, b2 = MEAN_MODEL
+    hot = design_hinf((a1, a2, b1 / 3, b2 / 3), in_process=True)
+    seq = iter([mean, hot])
+    switching = AdaptiveHinfController(design_fn=lambda th, ts, dl: next(seq, hot))
+    switching._try_redesign = _accept_any(switching)  # type: ignore[method-assign]
+    steady = AdaptiveHinfController(first=10**6, design_fn=lambda th, ts, dl: mean)
+    for c in (switching, steady):
+        c.reset(_ctx(100.0))
+    hr = [70.0, 76.0, 81.0, 85.0, 88.0, 90.0, 92.0, 93.0]
+    out_s, out_f = [], []
+    new_alone = None
+    for k, h in enumerate(hr):
+        out_s.append(switching.update(h, 1.0, k * 10.0))
+        out_f.append(steady.update(h, 1.0, k * 10.0))
+        if k == 2:  # the update that redesigned (tick 3)
+            assert switching.events and switching.events[0].tick == 3
+            assert switching.law is not None
+            new_alone = switching.law.propose(100.0 - hr[k + 1])
+    return out_s, out_f, new_alone
+
+
+def test_a_new_design_takes_over_without_a_jump_at_the_switch() -> None:
+    out_s, out_f, new_alone = _switch_run()
+    # before and at the switch the cues are identical: the new law's different proposal
+    # is carried as an offset (module docstring)
+    np.testing.assert_allclose(out_s[:3], out_f[:3], rtol=0, atol=1e-12)
+    # the transfer had a difference to hide: the new law alone would cue otherwise
+    assert new_alone is not None and abs(new_alone - out_f[3]) > 0.02
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect: the new law, seeded with the old law's error history, swings "
+    "the cue by about 0.5 Hz in the two ticks after the switch (the offset only covers "
+    "the switch tick); in the service the supervisor's 0.1-Hz rate limit caps it",
+)
+def test_the_cue_does_not_swing_after_a_switch() -> None:
+    out_s, out_f, _ = _switch_run()
+    # no larger tick-to-tick change than the steady controller's, plus 0.1 Hz
+    assert np.max(np.abs(np.diff(out_s[2:]))) <= np.max(np.abs(np.diff(out_f[2:]))) + 0.1
+
+
+def _accept_any(c: AdaptiveHinfController) -> Callable[[float, float], None]:
+    """The redesign without the stability check on the estimate (the test's design is
+    made for another model on purpose)."""
+    from cardiopace.science.controllers import DesignEvent, _law_from_design
+
+    def redesign(hr_meas: float, t: float) -> None:
+        d = c._design_fn(c.theta, c.context.ts, c.deadline_s)
+        c.events.append(DesignEvent(c._tick, t, c.theta, True, "", float(d.gamma)))
+        c.design = d
+        c._switch_law(_law_from_design(d), hr_meas, t)
+
+    return redesign
