@@ -1,4 +1,4 @@
-"""End to end: ``cardiopace serve`` as a subprocess, a simulated session at time_scale 60.
+"""End to end: ``cardiopace serve`` as a subprocess, a simulated session at time_scale 40.
 
 The session test runs on SQLite and on PostgreSQL (``any_db_server``).
 
@@ -29,6 +29,10 @@ pytestmark = pytest.mark.slow
 
 PROTOCOL_S = 2100.0  # hr-thesis: 5 min rest + 3 x 10 min
 TICKS = int(PROTOCOL_S / 10)
+TIME_SCALE = 40
+"""Session s per wall s. A late event loop is late by time_scale times as many session
+seconds, and a tick lacks its HR when over half of its 1-Hz samples come too late: at 60,
+a loaded 2-core machine running the suite left 20 of 180 ticks without HR in one run."""
 
 
 def _rmse(items: list[dict[str, object]]) -> float:
@@ -58,7 +62,7 @@ def test_simulated_session_end_to_end(any_db_server: Server) -> None:
             "exercise": "cycling",
             "protocol": "hr-thesis",
             "controller": "adaptive-hinf",
-            "device": {"kind": "simulated", "subject": "S1", "time_scale": 60},
+            "device": {"kind": "simulated", "subject": "S1", "time_scale": TIME_SCALE},
         },
         expect=201,
     )
@@ -74,12 +78,12 @@ def test_simulated_session_end_to_end(any_db_server: Server) -> None:
     assert started["loop_on"] is False  # advisory until the clinician switches the loop on
     assert api.post(f"/api/sessions/{sid}/loop-on")["loop_on"] is True
     t0 = time.monotonic()
-    live.join(PROTOCOL_S / 60 + 60)
+    live.join(PROTOCOL_S / TIME_SCALE + 60)
     cues.join(10)
     assert not live.is_alive(), "the session did not end in time"
     assert live.error is None and cues.error is None
     wall = time.monotonic() - t0
-    assert wall < PROTOCOL_S / 60 + 30
+    assert wall < PROTOCOL_S / TIME_SCALE + 30
 
     state = api.get(f"/api/sessions/{sid}")
     assert state["state"] == "finished"
