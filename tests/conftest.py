@@ -85,11 +85,15 @@ _hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "suite"))
 # Scheduling on the xdist workers (``make test`` runs ``-n 3 --dist loadgroup``). Tests that
 # run sessions on a sped-up clock (time_scale 10-60) form two groups, each run one test after
 # another on one worker: several such sessions at once overload this 2-core machine, and
-# they then fall behind their clock. "servers" holds the server subprocesses and browsers,
-# "runtime" the in-process runners. Both go first, so two workers start on them at once;
-# the third runs everything else. A stable sort by file keeps each module's tests together
-# (and its fixtures set up once).
+# they then fall behind their clock. "servers" holds the browsers and most server
+# subprocesses, "runtime" the in-process runners plus two server-subprocess modules (the
+# kill campaign and the protocol sessions) that balance the two: measured with
+# ``--durations=0``, "servers" alone took 734 s of the suite's 753 s, "runtime" 289 s.
+# Both go first, so two workers start on them at once; the third runs everything else. A
+# stable sort by file keeps each module's tests together (and its fixtures set up once).
+# The first group whose prefixes match wins.
 _GROUPS = (
+    ("runtime", ("tests/e2e/test_kill.py", "tests/e2e/test_protocols.py")),
     (
         "servers",
         (
@@ -101,19 +105,20 @@ _GROUPS = (
     ),
     ("runtime", ("tests/runtime/", "tests/faults/", "tests/reports/")),
 )
+_ORDER = {"servers": 0, "runtime": 1}
 
 
 def _group(item: pytest.Item) -> int:
+    """Index into ``_ORDER`` of the item's group; ``len(_ORDER)`` for the ungrouped."""
     path = item.nodeid.split("::", 1)[0]
-    return next(
-        (i for i, (_, prefixes) in enumerate(_GROUPS) if path.startswith(prefixes)), len(_GROUPS)
-    )
+    name = next((n for n, prefixes in _GROUPS if path.startswith(prefixes)), None)
+    return _ORDER[name] if name is not None else len(_ORDER)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         g = _group(item)
-        if g < len(_GROUPS):
-            item.add_marker(pytest.mark.xdist_group(_GROUPS[g][0]))
+        if g < len(_ORDER):
+            item.add_marker(pytest.mark.xdist_group(list(_ORDER)[g]))
     # the servers first, then the runtime, interleaved by xdist across the workers
     items.sort(key=_group)

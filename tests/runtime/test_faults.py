@@ -71,8 +71,11 @@ def test_hr_faults_fall_back_to_maintain_and_alarm(
     assert WINDOW[0] <= first <= WINDOW[0] + settle_s + 1.5 + SLACK_S, first
     assert all(a["priority"] == "medium" for a in raised)
     assert any(a["cleared_t"] is not None and a["cleared_t"] > WINDOW[1] for a in raised)
-    # while HR is missing: MAINTAIN at most at the band's midpoint, never SPEED UP
-    during = _in_window(run, first + 10.0, WINDOW[1])
+    # while HR is missing: MAINTAIN at most at the band's midpoint, never SPEED UP. The
+    # window's end is on the device clock, which the session maps by the offset of the
+    # first batch: on a loaded machine that is off by a few session seconds, so the tick
+    # at the window's end may already see the HR back (it did once in CI, at t = 250 s)
+    during = _in_window(run, first + 10.0, WINDOW[1] - SLACK_S)
     assert during
     for r in during:
         assert r["cue"] == "maintain" and r["reason"] == "hr_missing"
@@ -88,7 +91,7 @@ def test_accelerometer_stop_raises_er_missing_and_maintains(tmp_path: Path) -> N
     raised = [a for a in run.alarms if a["kind"] == "er_missing"]
     assert raised and WINDOW[0] <= raised[0]["t"] <= WINDOW[0] + 5.0 + 2.0 + SLACK_S
     assert raised[0]["cleared_t"] is not None
-    during = _in_window(run, WINDOW[0] + 20.0, WINDOW[1])
+    during = _in_window(run, WINDOW[0] + 20.0, WINDOW[1] - SLACK_S)  # see above
     assert during and all(r["er_est"] is None for r in during)
     # ER unknown: the HAS rule cannot compare, so it never cues SPEED UP
     assert all(r["cue"] == "maintain" for r in during)
