@@ -53,8 +53,9 @@ def test_hr_above_the_ceiling_for_10_s_slows_down_with_a_high_alarm(tmp_path: Pa
             runs.append([r])
     assert runs  # HR did go well above the ceiling
     late = [r for episode in runs for r in episode[2:]]
-    # a 1-Hz sample at or below the ceiling clears the alarm, and the 10-s hold starts
-    # again: the controller may then cue for two ticks (20 s, plus 5 s for the HR's latency)
+    # 10 s at or below the ceiling clear the alarm, and the 10-s hold starts again on the
+    # next sample above: the controller may then cue for two ticks (20 s, plus 5 s for the
+    # HR's latency)
     cleared = [a["cleared_t"] for a in raised if a.get("cleared_t") is not None]
 
     def ruled(r: dict[str, Any]) -> bool:

@@ -246,13 +246,40 @@ def test_ceiling_breach_for_9_s_raises_nothing_and_10_s_cues_slow_down() -> None
     s, out2 = supervise(s, 51.0, 1.4, 0.5)
     assert out2.cue is Cue.SLOW_DOWN
     assert out2.er_target == pytest.approx(prev - 0.2, abs=1e-12)
-    # back at the ceiling: cleared by the first such sample
+    # back at the ceiling: cleared after 10 s at or below it (the same hold as on the way up)
     s, ev = on_hr_sample(s, 52.0, 153.0)
+    assert ev == () and s.has_alarm(EventKind.HR_CEILING)
+    s, ev = _feed(s, 53.0, 61.0, bpm=150.0)  # 9 s at or below
+    assert ev == () and s.has_alarm(EventKind.HR_CEILING)
+    s, ev = on_hr_sample(s, 62.0, 150.0)  # 10 s
     assert _kinds(ev, EventAction.CLEARED) == {"hr_ceiling"}
+    assert ev[0].t == 62.0
     assert not s.has_alarm(EventKind.HR_CEILING)
-    s, _ = _feed(s, 53.0, 61.0)
-    s, out3 = supervise(s, 61.0, 1.0, 1.0)
+    s, _ = _feed(s, 63.0, 71.0)
+    s, out3 = supervise(s, 71.0, 1.0, 1.0)
     assert out3.reason is CueReason.CONTROL
+
+
+def test_hr_hovering_at_the_ceiling_keeps_the_alarm_until_it_stays_below() -> None:
+    # one sample at the ceiling does not hand the cues back to the controller: a sample
+    # above it restarts the 10-s count, and the cue stays SLOW DOWN meanwhile
+    s = _running()
+    s, _ = _feed(s, 31.0, 41.0, bpm=160.0)
+    assert s.has_alarm(EventKind.HR_CEILING)
+    t = 42.0
+    for _ in range(3):  # 5 s at the ceiling, one sample above, over and over
+        s, ev = _feed(s, t, t + 4.0, bpm=153.0)
+        assert ev == ()
+        s, ev = on_hr_sample(s, t + 5.0, 154.0)
+        assert ev == ()
+        t += 6.0
+    assert s.has_alarm(EventKind.HR_CEILING)
+    s, out = supervise(s, t, 1.4, 0.5)
+    assert out.cue is Cue.SLOW_DOWN and out.reason is CueReason.HR_CEILING
+    s, ev = _feed(s, t + 1.0, t + 10.0, bpm=153.0)  # 10 s at the ceiling (from t + 1)
+    assert ev == () and s.has_alarm(EventKind.HR_CEILING)
+    s, ev = on_hr_sample(s, t + 11.0, 153.0)
+    assert _kinds(ev, EventAction.CLEARED) == {"hr_ceiling"}
 
 
 def test_a_dip_below_the_ceiling_restarts_the_10_s_count() -> None:

@@ -28,8 +28,12 @@ The rules (issue #4, part 5 "The safety supervisor", unless stated):
 2. **HR ceiling.** HR strictly above the ceiling on every plausible sample for
    ``ceiling_hold_s`` (10 s) raises the high-priority alarm ``hr_ceiling``; while it is
    active every cue is SLOW DOWN and ER_T falls by ``max_step_hz`` per tick (to the
-   band's lower edge at most). The alarm clears on the first sample at or below the
-   ceiling. Default ceiling 85 % of HRmax (``220 - age``): the top of the thesis's
+   band's lower edge at most). The alarm clears once every plausible sample for
+   ``ceiling_clear_s`` (10 s, one control tick) was at or below the ceiling: the same hold
+   as on the way up, so that HR hovering at the ceiling does not hand the cues back to
+   the controller after one sample, only to raise the alarm again 10 s later (alarm
+   chatter, a source of alarm fatigue).
+   Default ceiling 85 % of HRmax (``220 - age``): the top of the thesis's
    aerobic zone, 35-85 % HRmax (chapter "Modelling and Control of Heart Rate During
    Rhythmic Exercises", Introduction), and inside the "vigorous" class of the ACSM
    intensity table (77-95 % HRmax; ACSM's Guidelines for Exercise Testing and
@@ -183,6 +187,7 @@ _MISSING_KINDS = (
 _UNITS = {
     "max_step_hz": "Hz",
     "ceiling_hold_s": "s",
+    "ceiling_clear_s": "s",
     "no_hr_timeout_s": "s",
     "flatline_s": "s",
     "flatline_spread_bpm": "bpm",
@@ -282,6 +287,8 @@ class SafetyConfig:
         Largest rise (and ordinary fall) of ER_T per tick; default 0.1.
     ceiling_hold_s : float, s
         HR above the ceiling this long raises ``hr_ceiling``; default 10.
+    ceiling_clear_s : float, s
+        HR at or below the ceiling this long clears ``hr_ceiling``; default 10.
     no_hr_timeout_s : float, s
         No plausible HR this long raises ``no_hr``; default 5.
     flatline_s, flatline_spread_bpm : float, s and bpm
@@ -309,6 +316,7 @@ class SafetyConfig:
     hr_ceiling_bpm: float | None = None
     max_step_hz: float = 0.1
     ceiling_hold_s: float = 10.0
+    ceiling_clear_s: float = 10.0
     no_hr_timeout_s: float = 5.0
     flatline_s: float = 30.0
     flatline_spread_bpm: float = 0.5
@@ -389,6 +397,8 @@ class SafetyState:
         Plausible samples of the last ``flatline_s`` (plus the one just before).
     above_ceiling_since : float or None, s
         Start of the current run of samples above the ceiling.
+    below_ceiling_since : float or None, s
+        Start of the current run of samples at or below it.
     last_tick_t : float or None, s
     last_er_target : float or None, Hz
         Last supervised ER_T (the rate limit's reference).
@@ -409,6 +419,7 @@ class SafetyState:
     last_sample_t: float | None = None
     hr_history: tuple[tuple[float, float], ...] = ()
     above_ceiling_since: float | None = None
+    below_ceiling_since: float | None = None
     last_tick_t: float | None = None
     last_er_target: float | None = None
     last_cue: Cue | None = None
@@ -541,9 +552,9 @@ def on_hr_sample(
     missing: it raises ``hr_implausible`` and does not feed the watchdog, the flatline
     rule or the ceiling rule. A plausible value clears ``hr_implausible`` and ``no_hr``,
     then updates the flatline rule (raise or clear ``flatline``) and the ceiling rule
-    (raise ``hr_ceiling`` after ``ceiling_hold_s`` above the ceiling; clear at or below
-    it). A flat-lined value still counts for the ceiling: a reading above it is never
-    ignored.
+    (raise ``hr_ceiling`` after ``ceiling_hold_s`` above the ceiling; clear after
+    ``ceiling_clear_s`` at or below it). A flat-lined value still counts for the ceiling:
+    a reading above it is never ignored.
 
     Parameters
     ----------
@@ -587,16 +598,18 @@ def on_hr_sample(
     ceiling = cfg.ceiling_bpm
     if v > ceiling:
         since = state.above_ceiling_since if state.above_ceiling_since is not None else t
-        state = replace(state, above_ceiling_since=since)
+        state = replace(state, above_ceiling_since=since, below_ceiling_since=None)
         if t - since >= cfg.ceiling_hold_s:
             msg = (
                 f"HR {v:g} bpm above the ceiling {ceiling:.1f} bpm for {t - since:.0f} s: slow down"
             )
             state = _raise_alarm(state, EventKind.HR_CEILING, t, msg, events)
     else:
-        state = replace(state, above_ceiling_since=None)
-        msg = f"HR {v:g} bpm back at or below the ceiling {ceiling:.1f} bpm"
-        state = _clear_alarm(state, EventKind.HR_CEILING, t, msg, events)
+        below = state.below_ceiling_since if state.below_ceiling_since is not None else t
+        state = replace(state, above_ceiling_since=None, below_ceiling_since=below)
+        if t - below >= cfg.ceiling_clear_s:
+            msg = f"HR {v:g} bpm at or below the ceiling {ceiling:.1f} bpm for {t - below:.0f} s"
+            state = _clear_alarm(state, EventKind.HR_CEILING, t, msg, events)
     return state, tuple(events)
 
 
