@@ -222,16 +222,22 @@ def test_a_new_design_takes_over_without_a_jump_at_the_switch() -> None:
     assert new_alone is not None and abs(new_alone - out_f[3]) > 0.02
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: the new law, seeded with the old law's error history, swings "
-    "the cue by about 0.5 Hz in the two ticks after the switch (the offset only covers "
-    "the switch tick); in the service the supervisor's 0.1-Hz rate limit caps it",
-)
+def _backtrack(cues: list[float]) -> float:
+    """How far a cue sequence goes back on itself (Hz): half of its total variation less
+    its net change; 0 for a monotone sequence, the swing's size for a down-and-up."""
+    x = np.asarray(cues, dtype=np.float64)
+    return 0.5 * (float(np.sum(np.abs(np.diff(x)))) - abs(float(x[-1] - x[0])))
+
+
 def test_the_cue_does_not_swing_after_a_switch() -> None:
+    # the new law's transient from a history it did not make is faded in, not cued: from
+    # the switch tick on, the cue goes back on itself no more than the steady controller's
+    # does, plus 0.05 Hz (below the HAS dead band, 5 % of ER_T: no change of command).
+    # With the old offset transfer it went down 0.49 Hz and back up (0.54 Hz).
     out_s, out_f, _ = _switch_run()
-    # no larger tick-to-tick change than the steady controller's, plus 0.1 Hz
-    assert np.max(np.abs(np.diff(out_s[2:]))) <= np.max(np.abs(np.diff(out_f[2:]))) + 0.1
+    assert _backtrack(out_s[2:]) <= _backtrack(out_f[2:]) + 0.05, (out_s, out_f)
+    # and it does move to the new law: the blend is not the old law held on
+    assert abs(out_s[-1] - out_f[-1]) > 0.1
 
 
 def _accept_any(c: AdaptiveHinfController) -> Callable[[float, float], None]:

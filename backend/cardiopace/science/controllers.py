@@ -15,10 +15,15 @@ not wind up (Åström and Wittenmark, *Computer-Controlled Systems*, 3rd ed., 19
 section 9.4: the observer polynomial chosen as z^n). Missing HR (NaN) holds the last
 output and freezes the memory.
 
-**Bumpless transfer** when a new design takes over: the new controller's first output is
-computed from the same histories; the difference to what the old controller would have
-cued is kept as an offset that fades by a factor 0.5 per tick (gone to 1 % in 70 s),
-so the cue never jumps because the controller changed.
+**Bumpless transfer** when a new design takes over: the new law starts from the old law's
+histories, and for a while the cue is a blend of both laws' outputs, the old law's weight
+1 at the switch tick and halved at every tick after (below 1e-3, after 10 ticks, the old
+law is dropped). Every law in the blend remembers the output actually cued, so each
+stays consistent with what the plant received. The cue never jumps because the
+controller changed, and it does not swing either: the new law's own transient from a
+history it did not make is faded in rather than cued at once. (An earlier form carried
+only the switch tick's difference as a fading offset; the new law, seeded with the old
+law's error history, then swung the cue by about 0.5 Hz in the two ticks after.)
 
 References
 ----------
@@ -141,6 +146,7 @@ def clamp_to_band(
 
 
 _HANUS_MAX_ZERO = 0.95
+_FADE_DROP = 1e-3  # a fading law with less weight than this is dropped (10 ticks)
 
 
 @dataclass(slots=True)
@@ -259,7 +265,7 @@ class _LinearController:
         self._ctx: ControlContext | None = None
         self._law: PolyLaw | None = None
         self._u_prev: float | None = None
-        self._offset = 0.0
+        self._fading: list[tuple[PolyLaw, float]] = []  # older laws and their weights
 
     @property
     def law(self) -> PolyLaw | None:
@@ -284,24 +290,29 @@ class _LinearController:
             self._u_prev = hold_on_missing(self._u_prev, ctx.band)
             return self._u_prev
         e = self._error(hr_meas, t)
-        raw = law.propose(e) - self._offset
+        w_old = sum(w for _, w in self._fading)
+        raw = (1.0 - w_old) * law.propose(e) + sum(w * f.propose(e) for f, w in self._fading)
         u = clamp_to_band(raw, ctx.band, self._u_prev, ctx.max_step_hz)
-        law.commit(e, u + self._offset)
-        self._offset *= 0.5
-        if abs(self._offset) < 1e-9:
-            self._offset = 0.0
+        law.commit(e, u)
+        for f, _ in self._fading:
+            f.commit(e, u)
+        self._fading = [(f, 0.5 * w) for f, w in self._fading if 0.5 * w >= _FADE_DROP]
         self._u_prev = u
         return u
 
     def _switch_law(self, law: PolyLaw, hr_meas: float, t: float) -> None:
-        """Install ``law`` with bumpless transfer (see the module docstring)."""
+        """Install ``law`` with bumpless transfer (see the module docstring).
+
+        Hand-written: python-control has no bumpless transfer between discrete laws.
+        """
         old = self._law
         if old is not None:
             e_hist, u_hist = old.history()
             law.seed(e_hist, u_hist)
-            if math.isfinite(hr_meas):
-                e = self._error(hr_meas, t)
-                self._offset += law.propose(e) - old.propose(e)
+            # the old blend, as it stood, takes weight 1: the cue at the switch tick is
+            # exactly what it would have been without the switch
+            total = 1.0 - sum(w for _, w in self._fading)
+            self._fading = [(f, w) for f, w in self._fading] + [(old, total)]
         self._law = law
 
 
@@ -320,7 +331,7 @@ class PiController(_LinearController):
         # u[k] = u[k-1] + (kp + ki) e[k] - kp e[k-1]: PI in velocity (polynomial) form
         self._law = PolyLaw(np.array([self.kp + self.ki, -self.kp]), np.array([1.0, -1.0]))
         self._u_prev = None
-        self._offset = 0.0
+        self._fading = []
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float:
         return self._apply(hr_meas, t)
@@ -347,7 +358,7 @@ class FixedHinfController(_LinearController):
             self._design = design_hinf(context.theta0, ts=context.ts, deadline_s=self._deadline)
         self._law = _law_from_design(self._design)
         self._u_prev = None
-        self._offset = 0.0
+        self._fading = []
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float:
         return self._apply(hr_meas, t)
@@ -455,7 +466,7 @@ class AdaptiveHinfController(_LinearController):
         self.design = self._design_fn(context.theta0, context.ts, self.deadline_s)
         self._law = _law_from_design(self.design)
         self._u_prev = None
-        self._offset = 0.0
+        self._fading = []
 
     def _due(self) -> bool:
         k = self._tick
