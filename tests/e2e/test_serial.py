@@ -29,7 +29,7 @@ from cardiopace.devices.simulated import SimulatedDevice
 from cardiopace.science.presets import exercise_spec
 from tests.e2e.conftest import Reader, Server, login
 from tests.e2e.reference import bound
-from tests.e2e.test_serve import PROTOCOL_S, TICKS, _rmse
+from tests.e2e.test_serve import PROTOCOL_S, TICKS, TIME_SCALE, _rmse
 
 pytestmark = pytest.mark.slow
 
@@ -57,7 +57,7 @@ class Gateway(threading.Thread):
     def __init__(self, fd: int) -> None:
         super().__init__(daemon=True)
         self.sink = _PtySink(fd)
-        self.device = SimulatedDevice("S1", "cycling", time_scale=60, seed=0)
+        self.device = SimulatedDevice("S1", "cycling", time_scale=TIME_SCALE, seed=0)
         self.loop: asyncio.AbstractEventLoop | None = None
         self.ready = threading.Event()
 
@@ -124,7 +124,7 @@ def test_serial_gateway_session_end_to_end(server: Server) -> None:
                 "protocol": "hr-thesis",
                 "controller": "adaptive-hinf",
                 "device": {"kind": "serial-line", "url": path, "baudrate": 115200},
-                "time_scale": 60,
+                "time_scale": TIME_SCALE,
                 "loop_on_at_start": True,
             },
             expect=201,
@@ -137,7 +137,7 @@ def test_serial_gateway_session_end_to_end(server: Server) -> None:
         assert live.connected.wait(20) and cues.connected.wait(20)
         assert api.post(f"/api/sessions/{sid}/start")["loop_on"] is True
         gateway.start()
-        live.join(PROTOCOL_S / 60 + 60)
+        live.join(PROTOCOL_S / TIME_SCALE + 60)
         cues.stop_flag.set()
         assert not live.is_alive() and live.error is None
         items = api.get(f"/api/sessions/{sid}/log?offset=0&limit=5000")["items"]
