@@ -148,6 +148,13 @@ def test_commands_reach_the_owner_and_carry_its_errors(redis: RedisServer) -> No
             view = await asyncio.to_thread(caller.get_view, 3)
             assert view is not None and view["state"] == "running" and view["now"] == 12.0
             assert "written" in view
+            # a process without the lease cannot delete the owner's view; the owner can
+            await caller.release(3)
+            assert await asyncio.to_thread(caller.get_view, 3) is not None
+            assert await caller.owner(3) == "owner"
+            await owner.release(3)
+            assert await asyncio.to_thread(caller.get_view, 3) is None
+            assert await caller.owner(3) is None
         finally:
             await owner.close()
             await caller.close()

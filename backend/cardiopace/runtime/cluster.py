@@ -87,10 +87,12 @@ return 0
 
 _RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then
-  return redis.call('DEL', KEYS[1])
+  return redis.call('DEL', KEYS[1], KEYS[2])
 end
 return 0
 """
+# the lease (KEYS[1]) and the live view (KEYS[2]) go together, and only from their owner:
+# a process that lost the lease must not delete the view its taker publishes
 
 _SOCKET_TIMEOUT_S = 30.0  # longer than any blocking read below (commands wait at most 10 s)
 
@@ -359,13 +361,16 @@ class Cluster:
         return lost
 
     async def release(self, session_id: int) -> None:
-        """Drop our lease (no effect on a lease another process holds)."""
+        """Drop our lease and our live view (no effect on a lease another process holds,
+        or on its view)."""
         with self._held_lock:
             fence = self._held.pop(session_id, None)
         if fence is not None:
             fence.revoke("lease released")
-        await self._release(keys=[self._key("lease", session_id)], args=[self.instance_id])
-        await self._client.delete(self._key("view", session_id))
+        await self._release(
+            keys=[self._key("lease", session_id), self._key("view", session_id)],
+            args=[self.instance_id],
+        )
 
     async def owner(self, session_id: int) -> str | None:
         """The instance id holding the session's lease, or None."""
