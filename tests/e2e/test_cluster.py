@@ -8,6 +8,7 @@ logged tick, and no sample the dead owner acknowledged is lost.
 
 from __future__ import annotations
 
+import json
 import secrets
 import time
 from collections.abc import Iterator
@@ -207,3 +208,91 @@ def test_a_graceful_shutdown_hands_the_sessions_over(
     last = max(t["t"] for t in live_b.of("tick"))
     _wait(lambda: max(t["t"] for t in live_b.of("tick")) > last, 20, "ticks after the handover")
     assert api_b.post(f"/api/sessions/{sid}/stop")["state"] == "stopped"
+
+
+def test_a_phone_connected_to_the_other_process_feeds_the_session(
+    pair: tuple[Server, Server], redis: RedisServer, pg_url: str
+) -> None:
+    """A phone behind a load balancer may reach the process that does not run its
+    session: that process relays each message to the owner, which answers as a local
+    ingest would (accepted counts, errors), and the samples are stored."""
+    import sqlalchemy as sa
+    from websockets.sync.client import connect
+
+    a, b = pair
+    r = redis_lib.Redis.from_url(redis.url)
+    api_a = login(a)
+    subject = api_a.post(
+        "/api/subjects",
+        {"name": "Phone", "age": 45, "sex": "male", "mass_kg": 80.0, "height_cm": 178.0},
+        expect=201,
+    )
+    device = api_a.post(
+        "/api/devices", {"kind": "websocket", "name": "phone", "config": {}}, expect=201
+    )
+    sid = api_a.post(
+        "/api/sessions",
+        {
+            "subject_id": subject["id"],
+            "exercise": "cycling",
+            "controller": "adaptive-hinf",
+            "device": None,
+            "device_id": device["id"],
+        },
+        expect=201,
+    )["id"]
+    assert api_a.post(f"/api/sessions/{sid}/start")["state"] == "running"
+    other = b if _owner_of(a, r, sid) is not None else a
+    assert _owner_of(other, r, sid) is None  # the phone talks to the non-owner
+
+    n = 8
+    replies = []
+    with connect(f"{other.ws_base}/ws/ingest?token={device['token']}") as ws:
+        for i in range(n):
+            t = 1.0 + i
+            ws.send(json.dumps({"type": "samples", "hr": [[t, 72 + i]], "rr": [[t, 0.83]]}))
+            reply = json.loads(ws.recv(timeout=10))
+            while reply["type"] == "stored":
+                reply = json.loads(ws.recv(timeout=10))
+            replies.append(reply)
+        # the owner's checks answer through the relay: an invalid sample is refused
+        ws.send(json.dumps({"type": "samples", "hr": [[20.0, 720]]}))
+        bad = json.loads(ws.recv(timeout=10))
+        while bad["type"] == "stored":
+            bad = json.loads(ws.recv(timeout=10))
+    assert replies == [{"type": "accepted", "accepted": 2}] * n
+    assert bad["type"] == "error" and bad["code"].startswith("invalid-sample"), bad
+
+    engine = sa.create_engine(pg_url)
+    try:
+
+        def stored() -> tuple[int, int]:
+            with engine.connect() as db:
+                hr = db.execute(
+                    sa.text("SELECT count(*) FROM hr_samples WHERE session_id = :s"), {"s": sid}
+                ).scalar_one()
+                rr = db.execute(
+                    sa.text("SELECT count(*) FROM rr_samples WHERE session_id = :s"), {"s": sid}
+                ).scalar_one()
+            return int(hr), int(rr)
+
+        # every accepted record is stored by the owner (the writer flushes every second)
+        _wait(lambda: stored()[1] == n, 15, "the relayed R-R records in the store")
+
+        # the closed socket reached the owner as a device fault
+        def disconnected() -> bool:
+            with engine.connect() as db:
+                return bool(
+                    db.execute(
+                        sa.text(
+                            "SELECT count(*) FROM alarms WHERE session_id = :s"
+                            " AND kind = 'device_fault' AND message LIKE '%disconnected%'"
+                        ),
+                        {"s": sid},
+                    ).scalar_one()
+                )
+
+        _wait(disconnected, 15, "the owner's device_fault alarm for the closed socket")
+    finally:
+        engine.dispose()
+        api_a.post(f"/api/sessions/{sid}/stop")

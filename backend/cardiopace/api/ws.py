@@ -17,7 +17,10 @@ one of the allowed origins. A refused handshake is closed with a code that says 
 screen, share token): the current cue, then each new one; the screen may send
 ``{"type": "stop"}`` (the subject's stop button). ``/ws/ingest`` (device token): JSON
 messages of samples, each answered with ``{"type": "accepted", "accepted": n}`` or an
-error; ``{"type": "stored", ...}`` messages say what has been committed.
+error; ``{"type": "stored", ...}`` messages say what has been committed. With several
+processes (Redis), a device may connect to any of them: a process that does not run its
+session relays each message to the one that does, and closes with 1013 (try again later)
+when that one cannot be reached.
 """
 
 from __future__ import annotations
@@ -260,16 +263,35 @@ async def ingest(ws: WebSocket) -> None:
         return
     token = ws.query_params.get("token")
 
-    def authorise() -> int | None:
+    def authorise() -> tuple[int, int | None] | None:
         with sessionmaker() as db:
             device = device_from_token(db, token)
-            return None if device is None else int(device.id)
+            if device is None:
+                return None
+            running = db.scalars(
+                sa.select(m.ExerciseSession.id)
+                .where(m.ExerciseSession.device_id == device.id)
+                .where(m.ExerciseSession.state == "running")
+                .order_by(m.ExerciseSession.id.desc())
+            ).first()
+            return int(device.id), (None if running is None else int(running))
 
-    device_id = await run_in_threadpool(authorise)
-    if device_id is None:
+    found = await run_in_threadpool(authorise)
+    if found is None:
         await _refuse(ws, 4401, "a device token is required")
         return
+    device_id, running_sid = found
     runner = next((r for r in manager.runners.values() if r.config.device_id == device_id), None)
+    # another member runs the session: relay each message to it (the cluster's commands),
+    # so a phone may reach any process behind a load balancer
+    if (
+        runner is None
+        and running_sid is not None
+        and manager.cluster is not None
+        and await manager.cluster.owner(running_sid) is not None
+    ):
+        await _ingest_remote(ws, manager, running_sid, device_id)
+        return
     push = getattr(runner.device, "push_json", None) if runner is not None else None
     if runner is None or push is None:
         await _refuse(ws, 4404, "no live session uses this device")
@@ -287,7 +309,7 @@ async def ingest(ws: WebSocket) -> None:
             except IngestError as exc:
                 errors += 1
                 await _send(ws, {"type": "error", "code": exc.code, "message": str(exc)})
-                if errors >= 20:
+                if errors >= _MAX_INGEST_ERRORS:
                     await ws.close(code=1008, reason="too many invalid messages")
                     return
                 continue
@@ -302,6 +324,58 @@ async def ingest(ws: WebSocket) -> None:
         from cardiopace.devices.base import DeviceFault
 
         runner.on_fault(DeviceFault("disconnected", "the device's websocket closed"))
+        return
+    finally:
+        sub.close()
+
+
+_MAX_INGEST_ERRORS = 20  # refused messages in a row before an ingest socket is closed
+
+
+async def _ingest_remote(ws: WebSocket, manager: SessionManager, sid: int, device_id: int) -> None:
+    """Ingest for a session another member runs: each message is handed to the owner
+    (:meth:`SessionManager.forward_ingest`), which parses and takes it and answers as a
+    local ingest would. When the owner cannot be reached (it died; a member takes the
+    session over within the lease's ttl) the socket closes with 1013 (try again later):
+    the phone page keeps what was not accepted and reconnects."""
+    from cardiopace.devices.websocket import MAX_MESSAGE_BYTES
+    from cardiopace.runtime.manager import SessionError
+
+    sub = manager.bus.subscribe(live_topic(sid), maxsize=100)
+    await ws.accept()
+    errors = 0
+    try:
+        while True:
+            text = await ws.receive_text()
+            if len(text.encode()) > MAX_MESSAGE_BYTES:
+                reply: dict[str, Any] = {
+                    "error": "too-large",
+                    "message": f"message larger than {MAX_MESSAGE_BYTES} bytes",
+                }
+            else:
+                try:
+                    reply = await manager.forward_ingest(sid, device_id, text)
+                except SessionError as exc:
+                    _log.warning("ingest for session %s: the owner is unreachable: %s", sid, exc)
+                    await ws.close(code=1013, reason="the session's process is unreachable")
+                    return
+            if "error" in reply:
+                errors += 1
+                await _send(
+                    ws, {"type": "error", "code": reply["error"], "message": reply.get("message")}
+                )
+                if errors >= _MAX_INGEST_ERRORS:
+                    await ws.close(code=1008, reason="too many invalid messages")
+                    return
+                continue
+            errors = 0
+            await _send(ws, {"type": "accepted", "accepted": int(reply.get("accepted", 0))})
+            stored = _latest_stored(sub)
+            if stored is not None:
+                await _send(ws, stored)
+    except WebSocketDisconnect:
+        with contextlib.suppress(SessionError):
+            await manager.forward_ingest(sid, device_id, None)
         return
     finally:
         sub.close()

@@ -462,7 +462,49 @@ class SessionManager:
             if self.cluster is not None:
                 await self.cluster.put_views({session_id: _view_of(runner)})
             return runner.loop_is_on
+        if op in ("ingest", "ingest_closed"):
+            return self._remote_ingest(runner, op, args)
         raise SessionError("invalid", f"unknown command {op!r}")
+
+    @staticmethod
+    def _remote_ingest(runner: SessionRunner, op: str, args: dict[str, Any]) -> Any:
+        """A phone's message (or the close of its socket) that reached another member."""
+        from cardiopace.devices.base import DeviceFault
+        from cardiopace.devices.websocket import IngestError
+
+        # the forwarder authenticated the device token; the owner checks that this session
+        # uses that device, so that no message can land in another session
+        if runner.config.device_id is None or args.get("device_id") != runner.config.device_id:
+            raise SessionError("forbidden", "the session does not use this device")
+        push = getattr(runner.device, "push_json", None)
+        if push is None:
+            raise SessionError("conflict", "the session's device does not take ingest")
+        if op == "ingest_closed":
+            runner.on_fault(DeviceFault("disconnected", "the device's websocket closed"))
+            return True
+        try:
+            result = push(str(args.get("text", "")))
+        except IngestError as exc:
+            return {"error": exc.code, "message": str(exc)}
+        return {"accepted": int(result.accepted)}
+
+    async def forward_ingest(
+        self, session_id: int, device_id: int, text: str | None
+    ) -> dict[str, Any]:
+        """Hand a device message to the member that runs the session (``text`` None: the
+        device's socket closed). Returns ``{"accepted": n}`` or ``{"error", "message"}``.
+
+        Raises
+        ------
+        SessionError
+            ``conflict`` when no member runs the session or none answers in time.
+        """
+        op = "ingest" if text is not None else "ingest_closed"
+        args: dict[str, Any] = {"device_id": device_id}
+        if text is not None:
+            args["text"] = text
+        result = await self._forward(session_id, op, args)
+        return result if isinstance(result, dict) else {}
 
     def live_view(self, session_id: int) -> LiveView | None:
         """The live view of a running session, here or in another member; None when no
