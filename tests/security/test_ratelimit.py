@@ -3,16 +3,19 @@ sleeps) and wired into ``POST /api/auth/login``."""
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+import redis as redis_lib
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 import cardiopace.api.routes.auth as auth_routes
 from cardiopace.api.accounts import create_clinician
-from cardiopace.api.ratelimit import LoginRateLimiter, Refusal
+from cardiopace.api.ratelimit import LoginRateLimiter, Refusal, SharedLoginRateLimiter
 from tests.api.conftest import audit_rows
 from tests.security.conftest import Account
 
@@ -35,11 +38,40 @@ def _limiter(**kwargs: Any) -> tuple[LoginRateLimiter, Clock]:
     return LoginRateLimiter(clock=clock, **kwargs), clock
 
 
+Make = Callable[..., tuple[LoginRateLimiter, Clock]]
+
+
+@pytest.fixture(params=["in-process", "redis"])
+def make(request: pytest.FixtureRequest) -> Iterator[Make]:
+    """Both limiters, on the same rule: the in-process one, and the shared one on a real
+    Redis server (each test with its own key prefix)."""
+    if request.param == "in-process":
+        yield _limiter
+        return
+    redis_server = request.getfixturevalue("redis")
+    made: list[SharedLoginRateLimiter] = []
+
+    def shared(**kwargs: Any) -> tuple[LoginRateLimiter, Clock]:
+        clock = Clock()
+        prefix = f"t{next(_prefixes)}:"
+        made.append(SharedLoginRateLimiter(redis_server.url, prefix=prefix, clock=clock, **kwargs))
+        return made[-1], clock
+
+    yield shared
+    for limiter in made:
+        limiter.close()
+
+
+_prefixes = itertools.count()
+
+
 # --- the limiter -----------------------------------------------------------------------------
 
 
-def test_five_failures_per_email_then_refused_until_the_oldest_leaves_the_window() -> None:
-    limiter, clock = _limiter()
+def test_five_failures_per_email_then_refused_until_the_oldest_leaves_the_window(
+    make: Make,
+) -> None:
+    limiter, clock = make()
     for i in range(5):
         assert limiter.check(IP, EMAIL) is None, i
         limiter.record_failure(IP, EMAIL)
@@ -58,8 +90,8 @@ def test_five_failures_per_email_then_refused_until_the_oldest_leaves_the_window
     assert refusal.retry_after_s == 10  # the failure of 1010 leaves at 1310
 
 
-def test_a_success_clears_the_emails_failures_but_not_the_addresses() -> None:
-    limiter, _ = _limiter(max_per_address=6)
+def test_a_success_clears_the_emails_failures_but_not_the_addresses(make: Make) -> None:
+    limiter, _ = make(max_per_address=6)
     for _ in range(5):
         limiter.record_failure(IP, EMAIL)
     assert limiter.check(IP, EMAIL) is not None
@@ -71,8 +103,8 @@ def test_a_success_clears_the_emails_failures_but_not_the_addresses() -> None:
     assert limiter.check(OTHER_IP, EMAIL) is None
 
 
-def test_twenty_failures_per_address_whatever_the_emails() -> None:
-    limiter, clock = _limiter()
+def test_twenty_failures_per_address_whatever_the_emails(make: Make) -> None:
+    limiter, clock = make()
     for i in range(20):
         assert limiter.check(IP, f"user{i}@example.org") is None, i
         limiter.record_failure(IP, f"user{i}@example.org")
@@ -83,8 +115,8 @@ def test_twenty_failures_per_address_whatever_the_emails() -> None:
     assert limiter.check(IP, "fresh@example.org") is None
 
 
-def test_both_limits_reached_gives_the_longer_wait() -> None:
-    limiter, clock = _limiter(max_per_email=2, max_per_address=2)
+def test_both_limits_reached_gives_the_longer_wait(make: Make) -> None:
+    limiter, clock = make(max_per_email=2, max_per_address=2)
     limiter.record_failure(IP, "b@example.org")  # 1000
     clock.now = 1100
     limiter.record_failure(IP, EMAIL)  # the address is full: free again at 1300
@@ -121,6 +153,61 @@ def test_limits_can_be_changed_and_are_checked() -> None:
     for bad in ({"max_per_email": 0}, {"max_per_address": 0}, {"max_keys": 0}, {"window_s": 0}):
         with pytest.raises(ValueError):
             LoginRateLimiter(**bad)
+
+
+def test_the_shared_limit_holds_across_processes(redis: Any) -> None:
+    # two processes (two limiters on one Redis): 3 failures through one and 2 through the
+    # other reach the 5 per e-mail, and both refuse; the refusal is audited once in all
+    clock = Clock()
+    prefix = f"t{next(_prefixes)}:"
+    a = SharedLoginRateLimiter(redis.url, prefix=prefix, clock=clock)
+    b = SharedLoginRateLimiter(redis.url, prefix=prefix, clock=clock)
+    try:
+        for i in range(5):
+            (a if i < 3 else b).record_failure(IP if i % 2 else OTHER_IP, EMAIL)
+            clock.now += 10
+        first, second = a.check(IP, EMAIL), b.check(OTHER_IP, EMAIL)
+        assert first == Refusal("email", 250, True)
+        assert second == Refusal("email", 250, False)
+        # a success through either clears the e-mail for both
+        b.record_success(IP, EMAIL)
+        assert a.check(IP, EMAIL) is None
+        # what Redis holds names neither the e-mail nor the address
+        raw = redis_lib.Redis.from_url(redis.url)
+        keys = [k.decode() for k in raw.scan_iter(match=f"{prefix}*")]
+        assert keys and not any(EMAIL in k or IP in k for k in keys)
+        assert a.key_count() == (0, 2)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_without_redis_the_shared_limiter_still_limits_per_process() -> None:
+    clock = Clock()
+    limiter = SharedLoginRateLimiter("redis://127.0.0.1:1/0", clock=clock)  # nothing there
+    try:
+        for _ in range(5):
+            assert limiter.check(IP, EMAIL) is None
+            limiter.record_failure(IP, EMAIL)
+        assert limiter.check(IP, EMAIL) == Refusal("email", 300, True)
+    finally:
+        limiter.close()
+
+
+def test_the_app_shares_its_limit_when_it_has_redis(redis: Any) -> None:
+    from types import SimpleNamespace
+
+    from cardiopace.api.ratelimit import get_login_limiter
+
+    def request(url: str) -> Any:
+        return SimpleNamespace(
+            app=SimpleNamespace(state=SimpleNamespace(settings=SimpleNamespace(redis_url=url)))
+        )
+
+    shared = get_login_limiter(request(redis.url))
+    assert isinstance(shared, SharedLoginRateLimiter)
+    shared.close()
+    assert type(get_login_limiter(request(""))) is LoginRateLimiter
 
 
 # --- the login route -------------------------------------------------------------------------

@@ -26,15 +26,20 @@ O(1) per failure), and each table holds at most :attr:`~LoginRateLimiter.max_key
 flood of distinct keys forgets its failures; the other table (an address spraying many
 e-mails, or many addresses aiming at one e-mail) still limits the attack.
 
-Per process
------------
-The limiter lives in the memory of one server process (``app.state.login_limiter``,
-created on first use). Two server processes double the effective limit, ``n`` processes
-multiply it by ``n``, and a restart forgets all failures. That is acceptable here: the
-limit is there to make online guessing impractical, and 10 or 40 guesses per e-mail per
-5 minutes instead of 5 changes nothing against a password of at least 10 characters
-hashed with argon2id (the real defence); a deployment runs one or a few processes, not
-hundreds. A shared limiter (Redis) would be needed only for a large fleet.
+Several processes
+-----------------
+Without Redis the limiter lives in the memory of one server process
+(``app.state.login_limiter``, created on first use), and a restart forgets all failures.
+With ``CARDIOPACE_REDIS_URL`` (several processes behind a load balancer) it is
+:class:`SharedLoginRateLimiter`: the same rule and the same answers, with each key's
+failure times in a Redis sorted set, read and written by one Lua script per call (atomic,
+so two processes cannot both let a sixth guess through), on the wall clock that the
+processes share. The limits then hold for the whole service, not per process. Keys are
+SHA-256 digests of the e-mail and the address (no personal data in Redis) and expire with
+the window, so Redis memory is bounded by the failure rate times the window; the
+``max_keys`` bound applies to the in-process table only. If Redis cannot be reached, a
+call falls back to the process's own table (logged): the limit is then per process again,
+never absent.
 
 Known trade-off: anyone who knows a clinician's e-mail can keep that account refused for
 5 minutes at a time by failing 5 logins (the per-e-mail limit is what stops a guesser who
@@ -48,13 +53,16 @@ per-address limit then throttles them all together.
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import math
 import threading
 import time
+import uuid
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from starlette.requests import Request
 
@@ -65,6 +73,7 @@ __all__ = [
     "DEFAULT_WINDOW_S",
     "LoginRateLimiter",
     "Refusal",
+    "SharedLoginRateLimiter",
     "get_login_limiter",
 ]
 
@@ -263,8 +272,137 @@ class LoginRateLimiter:
             return len(self._emails.windows), len(self._addresses.windows)
 
 
+_log = logging.getLogger(__name__)
+
+# KEYS: e-mail log, address log, e-mail refused mark, address refused mark
+# ARGV: now, window_s, e-mail limit, address limit
+# returns, per limit reached: kind index (1 e-mail, 2 address), wait (s, string), first (0/1)
+_CHECK = """
+local now, window = tonumber(ARGV[1]), tonumber(ARGV[2])
+local out = {}
+for i = 1, 2 do
+  local key, mark, limit = KEYS[i], KEYS[i + 2], tonumber(ARGV[i + 2])
+  redis.call('ZREMRANGEBYSCORE', key, '-inf', now - window)
+  local n = redis.call('ZCARD', key)
+  if n >= limit then
+    local leaving = tonumber(redis.call('ZRANGE', key, n - limit, n - limit, 'WITHSCORES')[2])
+    local wait = math.max(1, math.ceil(leaving + window - now))
+    local first = redis.call('SET', mark, '1', 'NX', 'PX', wait * 1000) and 1 or 0
+    table.insert(out, i)
+    table.insert(out, tostring(wait))
+    table.insert(out, first)
+  else
+    redis.call('DEL', mark)
+  end
+end
+return out
+"""
+
+# KEYS: e-mail log, address log; ARGV: now, window_s, e-mail limit, address limit, member
+_FAIL = """
+local now, window = tonumber(ARGV[1]), tonumber(ARGV[2])
+for i = 1, 2 do
+  local key, limit = KEYS[i], tonumber(ARGV[i + 2])
+  redis.call('ZADD', key, now, ARGV[5])
+  redis.call('ZREMRANGEBYSCORE', key, '-inf', now - window)
+  redis.call('ZREMRANGEBYRANK', key, 0, -(limit + 1))
+  redis.call('PEXPIRE', key, math.ceil(window * 1000))
+end
+return 1
+"""
+
+
+class SharedLoginRateLimiter(LoginRateLimiter):
+    """The same limits across every server process, in Redis (see the module docstring).
+
+    Parameters
+    ----------
+    redis_url : str
+    prefix : str
+        Key prefix (several services may share one Redis).
+    clock : callable
+        Wall-clock seconds shared by the processes; default :func:`time.time`.
+    **limits
+        As for :class:`LoginRateLimiter`.
+    """
+
+    def __init__(
+        self,
+        redis_url: str,
+        *,
+        prefix: str = "cardiopace:login:",
+        clock: Callable[[], float] = time.time,
+        **limits: Any,
+    ) -> None:
+        import redis
+
+        super().__init__(clock=clock, **limits)
+        self.prefix = prefix
+        self._redis = redis.Redis.from_url(redis_url, socket_timeout=2.0)
+        self._check = self._redis.register_script(_CHECK)
+        self._fail = self._redis.register_script(_FAIL)
+
+    def _keys(self, address: str, email: str) -> list[str]:
+        def digest(kind: str, value: str) -> str:
+            return hashlib.sha256(f"{kind}\0{value}".encode()).hexdigest()
+
+        e, a = digest("email", email), digest("address", address)
+        p = self.prefix
+        return [
+            f"{p}email:{e}",
+            f"{p}address:{a}",
+            f"{p}refused:email:{e}",
+            f"{p}refused:address:{a}",
+        ]
+
+    def _args(self) -> list[float | int]:
+        return [self.clock(), self.window_s, self.max_per_email, self.max_per_address]
+
+    def check(self, address: str, email: str) -> Refusal | None:
+        try:
+            out = self._check(keys=self._keys(address, email), args=self._args())
+        except Exception as exc:  # Redis away: the process's own limit, never none
+            _log.warning("login limiter: Redis unreachable (%s): limiting per process", exc)
+            return super().check(address, email)
+        blocked: list[tuple[int, LimitKind, bool]] = []
+        for i in range(0, len(out), 3):
+            kind: LimitKind = "email" if int(out[i]) == 1 else "address"
+            blocked.append((int(out[i + 1]), kind, bool(int(out[i + 2]))))
+        if not blocked:
+            return None
+        wait, kind, _ = max(blocked)
+        return Refusal(kind, wait, any(first for _, _, first in blocked))
+
+    def record_failure(self, address: str, email: str) -> None:
+        try:
+            self._fail(keys=self._keys(address, email)[:2], args=[*self._args(), uuid.uuid4().hex])
+        except Exception as exc:
+            _log.warning("login limiter: Redis unreachable (%s): limiting per process", exc)
+            super().record_failure(address, email)
+
+    def record_success(self, address: str, email: str) -> None:
+        keys = self._keys(address, email)
+        try:
+            self._redis.delete(keys[0], keys[2])
+        except Exception as exc:
+            _log.warning("login limiter: Redis unreachable (%s): limiting per process", exc)
+        super().record_success(address, email)
+
+    def key_count(self) -> tuple[int, int]:
+        """How many e-mails and addresses Redis tracks now (a scan: for tests)."""
+        emails = sum(1 for _ in self._redis.scan_iter(match=f"{self.prefix}email:*"))
+        addresses = sum(1 for _ in self._redis.scan_iter(match=f"{self.prefix}address:*"))
+        return emails, addresses
+
+    def close(self) -> None:
+        """Close the Redis connection pool."""
+        self._redis.close()
+
+
 def get_login_limiter(request: Request) -> LoginRateLimiter:
-    """The app's limiter, ``request.app.state.login_limiter``, created on first use.
+    """The app's limiter, ``request.app.state.login_limiter``, created on first use: a
+    :class:`SharedLoginRateLimiter` when the settings name a Redis server, else a
+    :class:`LoginRateLimiter`.
 
     A test may set that attribute before the first login to inject its own limiter (a fake
     clock, other limits), or change the attributes of the one created here.
@@ -275,7 +413,9 @@ def get_login_limiter(request: Request) -> LoginRateLimiter:
         with _create_lock:
             limiter = getattr(state, _STATE_ATTR, None)
             if limiter is None:
-                limiter = LoginRateLimiter()
+                settings = getattr(state, "settings", None)
+                url = getattr(settings, "redis_url", "") if settings is not None else ""
+                limiter = SharedLoginRateLimiter(url) if url else LoginRateLimiter()
                 setattr(state, _STATE_ATTR, limiter)
     if not isinstance(limiter, LoginRateLimiter):
         raise TypeError(f"app.state.{_STATE_ATTR} must be a LoginRateLimiter, got {limiter!r}")
