@@ -356,6 +356,9 @@ async def _ingest_remote(ws: WebSocket, manager: SessionManager, sid: int, devic
                 try:
                     reply = await manager.forward_ingest(sid, device_id, text)
                 except SessionError as exc:
+                    if exc.code != "conflict":  # the owner refused: not a transient fault
+                        await ws.close(code=1008, reason=str(exc)[:120])
+                        return
                     _log.warning("ingest for session %s: the owner is unreachable: %s", sid, exc)
                     await ws.close(code=1013, reason="the session's process is unreachable")
                     return

@@ -475,10 +475,10 @@ class SessionManager:
         # the forwarder authenticated the device token; the owner checks that this session
         # uses that device, so that no message can land in another session
         if runner.config.device_id is None or args.get("device_id") != runner.config.device_id:
-            raise SessionError("forbidden", "the session does not use this device")
+            raise SessionError("invalid", "the session does not use this device")
         push = getattr(runner.device, "push_json", None)
         if push is None:
-            raise SessionError("conflict", "the session's device does not take ingest")
+            raise SessionError("invalid", "the session's device does not take ingest")
         if op == "ingest_closed":
             runner.on_fault(DeviceFault("disconnected", "the device's websocket closed"))
             return True
