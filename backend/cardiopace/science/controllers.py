@@ -311,8 +311,7 @@ class _LinearController:
             law.seed(e_hist, u_hist)
             # the old blend, as it stood, takes weight 1: the cue at the switch tick is
             # exactly what it would have been without the switch
-            total = 1.0 - sum(w for _, w in self._fading)
-            self._fading = [(f, w) for f, w in self._fading] + [(old, total)]
+            self._fading.append((old, 1.0 - sum(w for _, w in self._fading)))
         self._law = law
 
 
