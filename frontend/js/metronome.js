@@ -11,7 +11,8 @@
 //
 // For tests, `window.cardiopaceMetronome` mirrors the state: `running`, `period` (s),
 // `scheduled` (the last 20 click times, s, on the clock in use; cleared when the metronome
-// (re)starts or changes clock, so consecutive entries are always one period apart), and
+// (re)starts, changes clock or skips the clicks a stall missed, so consecutive entries are
+// always one period apart), and
 // `sound` (audio enabled) and `clock()` (the current time on that clock, s).
 
 // how long a tap waits for the audio output to start (resume()) before giving up, ms
@@ -187,14 +188,25 @@ export class Metronome {
     this.next = this.now() + START_DELAY_S;
   }
 
+  /** After a stall: the next click is the first on the old phase that is still ahead. */
+  skipMissed(now) {
+    const missed = Math.ceil((now + START_DELAY_S - this.next) / this.period);
+    this.next += missed * this.period;
+    // the gap is not one period: start the record again, so that its consecutive entries
+    // stay one period apart
+    this.scheduled = [];
+  }
+
   schedule() {
     if (!this.running || this.period === null || this.next === null) {
       return;
     }
     const now = this.now();
     if (this.next < now - 2 * LOOK_AHEAD_S) {
-      // the page slept (a hidden tab): start again rather than play the missed clicks
-      this.restart();
+      // the page stalled or slept (a busy tablet, a hidden tab): skip the missed clicks
+      // rather than play them late in a burst, and keep the beat's phase, so the subject
+      // who kept pedalling through the gap is still on the beat when it comes back
+      this.skipMissed(now);
     }
     const horizon = now + LOOK_AHEAD_S;
     let added = false;

@@ -300,3 +300,42 @@ def test_cue_screen_waits_for_the_start_and_shows_the_end(server: Server, contex
     assert page.evaluate("() => window.cardiopaceMetronome.running") is False
     watched.screenshot("cue-1024x768-ended")
     watched.check()
+
+
+# a metronome on the page clock (no sound), stalled for 0.7 s of busy main thread
+_STALL = """async () => {
+  const { Metronome } = await import("/static/js/metronome.js");
+  const m = new Metronome();
+  const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+  m.setPeriod(0.5);
+  await sleep(1300);
+  const before = m.scheduled.slice();
+  const t0 = performance.now();
+  while (performance.now() - t0 < 700) { /* a busy tablet */ }
+  const stallEnd = m.now();
+  await sleep(1200);
+  const after = m.scheduled.slice();
+  m.stop();
+  return { before, after, stallEnd };
+}"""
+
+
+def test_the_metronome_keeps_its_phase_through_a_stall(server: Server, context: Any) -> None:
+    """After the main thread stalls for longer than the look-ahead, the clicks the stall
+    missed are skipped, not played in a burst, and the beat comes back on its old phase
+    (a restart would put it anywhere: the subject kept pedalling through the gap)."""
+    page = context.new_page()
+    # any page of the origin will do (the module's own text: no app, no console noise
+    # but the favicon's 404); a throw in the module fails the evaluate
+    page.goto(f"{server.base}/static/js/metronome.js")
+    r = page.evaluate(_STALL)
+    before, after, stall_end = r["before"], r["after"], r["stallEnd"]
+    assert len(before) >= 2 and len(after) >= 2, r
+    period = 0.5
+    for a, b in itertools.pairwise(after):
+        assert abs(b - a - period) < 1e-6, after
+    # nothing of the gap is played late: the first click after it is still ahead of it
+    assert after[0] >= stall_end, r
+    # on the old phase: a whole number of periods after the last click before the stall
+    gap = (after[0] - before[-1]) / period
+    assert gap >= 2 and abs(gap - round(gap)) < 1e-6, r
