@@ -19,8 +19,8 @@
 // records could never be accepted). When the socket drops, the message in flight goes back
 // to the head of the queue and the page reconnects with a growing delay; the queue keeps at
 // most MAX_BUFFER_S seconds of data, the oldest dropped first. A message in flight at a
-// drop may reach the server twice; the server skips records that go back in time on their
-// stream.
+// drop may reach the server twice; the server skips the records it already has (its reply
+// counts them as "duplicates", not "accepted") without raising a device fault.
 //
 // For tests, window.cardiopaceSensor = {parseHeartRate, stats(), simulateDrop(ms)}.
 

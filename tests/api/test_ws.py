@@ -280,6 +280,45 @@ def test_ingest_refuses_every_token_but_a_device_token(
     assert _snapshot(db) == before
 
 
+def test_ingest_a_resent_message_is_taken_once_and_raises_no_fault(
+    client: TestClient, clinician_a: Account, subject_a: int
+) -> None:
+    """The phone resends a message whose answer was lost, with newer records added: the
+    session receives each record once, and the resend is no device fault (it used to be
+    dropped as out of order, with a ``device_fault`` alarm)."""
+    device_id, device_token = _device(client, clinician_a)
+    sid = _session(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
+    response = client.post(f"/api/sessions/{sid}/start", headers=clinician_a.headers)
+    assert response.status_code == 200, response.text
+    manager = client.app.state.manager  # type: ignore[attr-defined]
+    # (no direct HR: a value stamped before the session's clock mapping is late by
+    # itself, whatever the resend)
+    acc = "[1.0, 0.1, -9.8, 0.4], [1.02, 0.2, -9.7, 0.3]"
+    first = '{"type": "samples", "rr": [[1.0, 0.8], [1.8, 0.8]], "acc": [' + acc + "]}"
+    resent = (
+        '{"type": "samples", "rr": [[1.0, 0.8], [1.8, 0.8], [2.6, 0.8]],'
+        ' "acc": [' + acc + ", [1.04, 0.1, -9.8, 0.4]]}"
+    )
+    try:
+        with client.websocket_connect(f"/ws/ingest?token={device_token}") as ws:
+            ws.send_text(first)
+            assert ws.receive_json() == {"type": "accepted", "accepted": 4, "duplicates": 0}
+            ws.send_text(resent)
+            reply = ws.receive_json()
+            while reply["type"] == "stored":
+                reply = ws.receive_json()
+            assert reply == {"type": "accepted", "accepted": 2, "duplicates": 4}
+            runner = manager.get(sid)
+            assert runner is not None
+            _wait_for(lambda: runner.received["rr"] + runner.received["acc"] == 6)
+            assert (runner.received["rr"], runner.received["acc"]) == (3, 3)
+            assert runner.rejected == {} and runner.faults == 0
+    finally:
+        response = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)
+        assert response.status_code == 200, response.text
+        _wait_for(lambda: manager.get(sid) is None)
+
+
 def test_ingest_into_a_live_session_refuses_malformed_messages(
     client: TestClient, clinician_a: Account, subject_a: int, db: Session
 ) -> None:
@@ -314,7 +353,7 @@ def test_ingest_into_a_live_session_refuses_malformed_messages(
                 assert reply["message"], text[:60]
             # A good message after all those is still accepted.
             ws.send_text('{"type": "samples", "hr": [[1.0, 72]], "rr": [[1.0, 0.83]]}')
-            assert ws.receive_json() == {"type": "accepted", "accepted": 2}
+            assert ws.receive_json() == {"type": "accepted", "accepted": 2, "duplicates": 0}
             # Repeated abuse closes the socket: after the 20th refused message in a row.
             refused = 0
             with pytest.raises(WebSocketDisconnect) as info:

@@ -98,6 +98,45 @@ def test_a_message_becomes_records_delivered_in_order() -> None:
     assert (dev.accepted, dev.rejected) == (3, 0)
 
 
+def test_a_resent_message_is_not_delivered_twice() -> None:
+    """The phone resends a message whose answer it lost, merged with newer records: the
+    old records are skipped and counted (no second delivery, so no out-of-order fault in
+    the session), the new ones go through. A record that goes back in time with other
+    values is delivered, for the session to reject as out of order."""
+    dev = WebSocketDevice(clock=Clock())
+    sink = Sink()
+    first = _msg(rr=[[1.0, 0.8], [1.8, 0.8]], acc=[[1.0, 0.1, -9.8, 0.4]], hr=[[1.0, 72]])
+    resent = _msg(
+        rr=[[1.0, 0.8], [1.8, 0.8], [2.6, 0.8]],
+        acc=[[1.0, 0.1, -9.8, 0.4], [1.02, 0.2, -9.7, 0.3]],
+        hr=[[1.0, 72], [2.0, 73]],
+    )
+    backwards = _msg(rr=[[2.0, 0.5]])
+
+    async def main() -> None:
+        assert dev.push_json(first) == IngestResult(accepted=4)
+        assert dev.push_json(resent) == IngestResult(accepted=3, duplicates=4)
+        assert dev.push_json(resent) == IngestResult(accepted=0, duplicates=7)
+        assert dev.push_json(backwards) == IngestResult(accepted=1)
+        task = asyncio.create_task(dev.run(sink))
+        await asyncio.sleep(0)
+        await dev.close()
+        await asyncio.wait_for(task, 1.0)
+
+    asyncio.run(main())
+    assert sink.batches == [
+        [
+            HrSample(1.0, 72.0),
+            RrSample(1.0, 0.8),
+            RrSample(1.8, 0.8),
+            AccSample(1.0, 0.1, -9.8, 0.4),
+        ],
+        [HrSample(2.0, 73.0), RrSample(2.6, 0.8), AccSample(1.02, 0.2, -9.7, 0.3)],
+        [RrSample(2.0, 0.5)],
+    ]
+    assert (dev.accepted, dev.duplicates) == (4, 11)
+
+
 def test_one_bad_record_rejects_the_whole_message() -> None:
     dev = WebSocketDevice(clock=Clock())
     with pytest.raises(IngestError) as info:
@@ -197,19 +236,21 @@ def test_rate_limit_is_a_token_bucket_on_the_injected_clock() -> None:
 def test_backlog_limit_when_run_does_not_keep_up() -> None:
     clock = Clock()
     dev = WebSocketDevice(clock=clock)
-    good = _msg(hr=[[1.0, 72]])
-    for _ in range(MAX_PENDING):
+    def good(i: int) -> str:  # each message new data (a repeat would be a duplicate)
+        return _msg(hr=[[float(i), 72]])
+
+    for i in range(MAX_PENDING):
         clock.now += 1.0  # stay under the rate limit
-        dev.push_json(good)
+        dev.push_json(good(i))
     clock.now += 1.0
-    assert _code(dev, good) == "busy"
+    assert _code(dev, good(MAX_PENDING)) == "busy"
     sink = Sink()
 
     async def main() -> None:
         task = asyncio.create_task(dev.run(sink))
         await asyncio.sleep(0)
         clock.now += 1.0
-        dev.push_json(good)  # drained: accepted again
+        dev.push_json(good(MAX_PENDING))  # drained: accepted again
         await dev.close()
         await asyncio.wait_for(task, 1.0)
 

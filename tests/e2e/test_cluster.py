@@ -260,7 +260,7 @@ def test_a_phone_connected_to_the_other_process_feeds_the_session(
         bad = json.loads(ws.recv(timeout=10))
         while bad["type"] == "stored":
             bad = json.loads(ws.recv(timeout=10))
-    assert replies == [{"type": "accepted", "accepted": 2}] * n
+    assert replies == [{"type": "accepted", "accepted": 2, "duplicates": 0}] * n
     assert bad["type"] == "error" and bad["code"].startswith("invalid-sample"), bad
 
     engine = sa.create_engine(pg_url)

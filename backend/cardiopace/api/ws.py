@@ -16,8 +16,9 @@ one of the allowed origins. A refused handshake is closed with a code that says 
 ``stored`` and ``state`` message as it happens. ``/ws/sessions/{id}/cues`` (subject
 screen, share token): the current cue, then each new one; the screen may send
 ``{"type": "stop"}`` (the subject's stop button). ``/ws/ingest`` (device token): JSON
-messages of samples, each answered with ``{"type": "accepted", "accepted": n}`` or an
-error; ``{"type": "stored", ...}`` messages say what has been committed. With several
+messages of samples, each answered with ``{"type": "accepted", "accepted": n,
+"duplicates": d}`` (``d`` records were already delivered: a resend) or an error;
+``{"type": "stored", ...}`` messages say what has been committed. With several
 processes (Redis), a device may connect to any of them: a process that does not run its
 session relays each message to the one that does, and closes with 1013 (try again later)
 when that one cannot be reached.
@@ -314,7 +315,14 @@ async def ingest(ws: WebSocket) -> None:
                     return
                 continue
             errors = 0
-            await _send(ws, {"type": "accepted", "accepted": int(result.accepted)})
+            await _send(
+                ws,
+                {
+                    "type": "accepted",
+                    "accepted": int(result.accepted),
+                    "duplicates": int(result.duplicates),
+                },
+            )
             stored = _latest_stored(sub)
             if stored is not None:
                 await _send(ws, stored)
@@ -372,7 +380,14 @@ async def _ingest_remote(ws: WebSocket, manager: SessionManager, sid: int, devic
                     return
                 continue
             errors = 0
-            await _send(ws, {"type": "accepted", "accepted": int(reply.get("accepted", 0))})
+            await _send(
+                ws,
+                {
+                    "type": "accepted",
+                    "accepted": int(reply.get("accepted", 0)),
+                    "duplicates": int(reply.get("duplicates", 0)),
+                },
+            )
             stored = _latest_stored(sub)
             if stored is not None:
                 await _send(ws, stored)

@@ -22,7 +22,9 @@ is seconds on the sender's clock (>= 0); the units and ranges are those of
 :mod:`cardiopace.devices.samples` (bpm 0-300, R-R 0.2-3 s, each axis within ±16 g in
 m/s², cadence 0-5 Hz). Numbers must be JSON numbers (no strings, booleans, NaN or
 infinities). A message with any bad record is rejected whole: nothing of it is
-delivered, so a client can resend it corrected.
+delivered, so a client can resend it corrected. Records this device already delivered,
+exactly as they were (a message resent after its answer was lost), are skipped and
+counted, not delivered twice; the reply carries their number as ``duplicates``.
 
 Limits
 ------
@@ -123,9 +125,12 @@ class IngestResult:
     ----------
     accepted : int
         Records queued for the sink.
+    duplicates : int
+        Records skipped because this device already delivered them (a resend).
     """
 
     accepted: int
+    duplicates: int = 0
 
 
 class IngestError(ValueError):
@@ -205,6 +210,10 @@ class WebSocketDevice(DeviceClient):
         self._lost: str | None = None
         self.accepted = 0
         self.rejected = 0
+        self.duplicates = 0
+        # per stream: the latest time delivered, and the records delivered lately by time
+        self._last_t: dict[type, float] = {}
+        self._recent: dict[type, dict[float, Sample]] = {}
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> WebSocketDevice:
@@ -244,12 +253,14 @@ class WebSocketDevice(DeviceClient):
         except IngestError:
             self.rejected += 1
             raise
+        batch, duplicates = self._skip_delivered(batch)
         if batch:
             self._pending.append(batch)
             if self._wake is not None:
                 self._wake.set()
         self.accepted += 1
-        return IngestResult(accepted=len(batch))
+        self.duplicates += duplicates
+        return IngestResult(accepted=len(batch), duplicates=duplicates)
 
     def connection_lost(self, reason: str = "websocket closed") -> None:
         """The endpoint's connection dropped: ``run`` reports a fatal fault and returns.
@@ -297,6 +308,36 @@ class WebSocketDevice(DeviceClient):
             self._wake.set()
 
     # -- internals -----------------------------------------------------------------------
+
+    def _skip_delivered(self, batch: list[Sample]) -> tuple[list[Sample], int]:
+        """Drop the records this device already delivered, exactly as they were.
+
+        A message in flight when its answer is lost (a dropped socket, a relay that timed
+        out) is sent again by the phone, often merged with newer records. Its old records
+        are the same data, not a fault of the device: they are skipped and counted, so
+        they neither reach the session twice nor raise its out-of-order alarm. A record
+        that goes back in time with other values is kept, and the session rejects it as
+        out of order (a device fault). The memory holds the last :data:`MAX_RECORDS`
+        records of each stream, one message's worth.
+        """
+        kept: list[Sample] = []
+        duplicates = 0
+        for s in batch:
+            kind = type(s)
+            last = self._last_t.get(kind)
+            recent = self._recent.setdefault(kind, {})
+            if last is not None and s.t <= last:
+                if recent.get(s.t) == s:
+                    duplicates += 1
+                    continue
+                kept.append(s)
+                continue
+            kept.append(s)
+            self._last_t[kind] = s.t
+            recent[s.t] = s
+            if len(recent) > MAX_RECORDS:
+                del recent[next(iter(recent))]  # the oldest (dicts keep insertion order)
+        return kept, duplicates
 
     def _take_token(self) -> bool:
         now = self._clock()

@@ -486,13 +486,14 @@ class SessionManager:
             result = push(str(args.get("text", "")))
         except IngestError as exc:
             return {"error": exc.code, "message": str(exc)}
-        return {"accepted": int(result.accepted)}
+        return {"accepted": int(result.accepted), "duplicates": int(result.duplicates)}
 
     async def forward_ingest(
         self, session_id: int, device_id: int, text: str | None
     ) -> dict[str, Any]:
         """Hand a device message to the member that runs the session (``text`` None: the
-        device's socket closed). Returns ``{"accepted": n}`` or ``{"error", "message"}``.
+        device's socket closed). Returns ``{"accepted": n, "duplicates": d}`` or
+        ``{"error", "message"}``.
 
         Raises
         ------
