@@ -161,6 +161,29 @@ def test_adaptive_rejects_failing_and_unstable_designs_and_goes_on() -> None:
     assert c.events[1].tick == 15 and c.events[1].accepted
 
 
+def test_adaptive_rejects_a_design_that_fails_unforeseen_and_goes_on() -> None:
+    # a design function that raises something else than a DesignError (a bug, a library
+    # surprise) is a rejected design too: the tick still gets its cue, the law stays
+    good = design_hinf(MEAN_MODEL, in_process=True)
+    calls = {"n": 0}
+
+    def buggy(theta: tuple[float, float, float, float], ts: float, dl: float) -> HinfDesign:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise ValueError("array must not contain infs or NaNs")
+        return good
+
+    c = AdaptiveHinfController(design_fn=buggy)
+    c.reset(_ctx(100.0))
+    for k in range(20):
+        u = c.update(70.0 + min(k, 30), 1.0, k * 10.0)
+        assert BAND[0] <= u <= BAND[1]
+    assert c.rejected_designs == 1 and not c.events[0].accepted
+    assert c.events[0].reason == "ValueError: array must not contain infs or NaNs"
+    assert c.events[0].t == 30.0  # the first redesign: N = 3, t = 30 s
+    assert c.events[1].accepted and c.events[1].t == 150.0
+
+
 def test_adaptive_rejects_a_design_unstable_on_the_estimate() -> None:
     # a controller for a 10x larger gain is not what the estimate needs; here we hand it
     # a design made for a model whose loop with the current estimate is unstable
@@ -186,7 +209,7 @@ def test_context_validation() -> None:
         c.update(80.0, 1.0, 0.0)
 
 
-def _switch_run() -> tuple[list[float], list[float], float | None]:
+def _switch_run() -> tuple[list[float], list[float], float | None, int]:
     """Two adaptive controllers on the same measurements: one gets a very different design
     at its tick-3 redesign (made for a third of the mean model's gain), the other never
     redesigns. Returns both cue sequences and the new law's own proposal at the tick
@@ -200,26 +223,29 @@ def _switch_run() -> tuple[list[float], list[float], float | None]:
     steady = AdaptiveHinfController(first=10**6, design_fn=lambda th, ts, dl: mean)
     for c in (switching, steady):
         c.reset(_ctx(100.0))
-    hr = [70.0, 76.0, 81.0, 85.0, 88.0, 90.0, 92.0, 93.0]
+    # 15 ticks: the switch at tick 3, the old law's weight below 1e-3 after 10 more, and
+    # the next redesign (tick 15) not yet due
+    hr = [70.0, 76.0, 81.0, 85.0, 88.0, 90.0, 92.0, 93.0, 94.0, 95.0, 96.0, 97.0, 97.5]
+    hr += [98.0, 98.5]
     out_s, out_f = [], []
     new_alone = None
     for k, h in enumerate(hr):
         out_s.append(switching.update(h, 1.0, k * 10.0))
         out_f.append(steady.update(h, 1.0, k * 10.0))
-        if k == 2:  # the update that redesigned (tick 3)
+        if k == 3:  # the update that redesigned (tick 3, t = 30 s)
             assert switching.events and switching.events[0].tick == 3
             assert switching.law is not None
             new_alone = switching.law.propose(100.0 - hr[k + 1])
-    return out_s, out_f, new_alone
+    return out_s, out_f, new_alone, len(switching._fading)
 
 
 def test_a_new_design_takes_over_without_a_jump_at_the_switch() -> None:
-    out_s, out_f, new_alone = _switch_run()
-    # before and at the switch the cues are identical: the new law's different proposal
-    # is carried as an offset (module docstring)
-    np.testing.assert_allclose(out_s[:3], out_f[:3], rtol=0, atol=1e-12)
+    out_s, out_f, new_alone, _ = _switch_run()
+    # before and at the switch the cues are identical: the old law carries the switch
+    # tick's cue with weight 1 (module docstring)
+    np.testing.assert_allclose(out_s[:4], out_f[:4], rtol=0, atol=1e-12)
     # the transfer had a difference to hide: the new law alone would cue otherwise
-    assert new_alone is not None and abs(new_alone - out_f[3]) > 0.02
+    assert new_alone is not None and abs(new_alone - out_f[4]) > 0.02
 
 
 def _backtrack(cues: list[float]) -> float:
@@ -234,10 +260,10 @@ def test_the_cue_does_not_swing_after_a_switch() -> None:
     # the switch tick on, the cue goes back on itself no more than the steady controller's
     # does, plus 0.05 Hz (below the HAS dead band, 5 % of ER_T: no change of command).
     # With the old offset transfer it went down 0.49 Hz and back up (0.54 Hz).
-    out_s, out_f, _ = _switch_run()
-    assert _backtrack(out_s[2:]) <= _backtrack(out_f[2:]) + 0.05, (out_s, out_f)
-    # and it does move to the new law: the blend is not the old law held on
-    assert abs(out_s[-1] - out_f[-1]) > 0.1
+    out_s, out_f, _, fading = _switch_run()
+    assert _backtrack(out_s[3:]) <= _backtrack(out_f[3:]) + 0.05, (out_s, out_f)
+    # and it does move to the new law: the old one has faded out of the blend
+    assert fading == 0, out_s
 
 
 def _accept_any(c: AdaptiveHinfController) -> Callable[[float, float], None]:

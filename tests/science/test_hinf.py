@@ -21,6 +21,7 @@ from cardiopace.science.hinf import (
     HinfWeights,
     closed_loop_poles,
     design_hinf,
+    design_model_problem,
     is_stable_on,
     loop_checks,
 )
@@ -352,8 +353,17 @@ def test_loop_checks_on_unstable_loop_reports_inf() -> None:
     ],
 )
 def test_bad_model_raises_design_error(theta: tuple[float, ...]) -> None:
-    with pytest.raises(DesignError):
+    with pytest.raises(DesignError) as info:
         design_hinf(theta, in_process=True)
+    # the pre-check says the same, without attempting a design
+    assert design_model_problem(theta) == str(info.value)
+
+
+def test_design_model_problem_passes_every_table_model() -> None:
+    assert design_model_problem(MEAN_MODEL) is None
+    for m in THESIS_MODELS:
+        assert design_model_problem((m.a1, m.a2, m.b1, m.b2)) is None, m
+    assert "shape (4,)" in str(design_model_problem((1.0, 2.0)))
 
 
 def test_bad_model_raises_design_error_through_worker() -> None:

@@ -29,6 +29,25 @@ def test_adaptive_hinf_tracks_each_profile_step(subject: str, exercise: str) -> 
     assert r.rejected_designs == 0
 
 
+def test_a_due_redesign_waits_for_an_estimate_it_can_be_made_for() -> None:
+    # S1 walking: after three samples (t = 30 s, the thesis's N = 3) the RLS estimate has
+    # an unstable pole (radius 1.32). The redesign is not attempted on it (that would be
+    # a rejected design); it is made at the next tick, and every design's model is one
+    # the design can be made for (reference: the pole radius and static gain of each
+    # event's theta, computed here with numpy).
+    band = exercise_spec("walking").band
+    c = AdaptiveHinfController()
+    run_closed_loop(switch_model("S1", "walking"), c, band=band)
+    assert [tick for tick, _ in c.postponed] == [3]
+    assert "stable" in c.postponed[0][1]
+    assert c.events[0].tick == 4 and c.events[0].accepted
+    assert [ev.tick for ev in c.events[1:4]] == [15, 27, 39]  # the schedule is kept
+    for ev in c.events:
+        a1, a2, b1, b2 = ev.theta
+        assert np.max(np.abs(np.roots([1.0, a1, a2]))) < 1.0
+        assert (b1 + b2) / (1.0 + a1 + a2) > 0.0
+
+
 def test_human_variant_is_stable_and_inside_the_band() -> None:
     band = exercise_spec("rowing").band
     plant = HumanActuation.for_exercise(switch_model("S2", "rowing"), "rowing", seed=4)

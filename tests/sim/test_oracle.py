@@ -39,12 +39,16 @@ THESIS_FLOOR = {
 }
 
 
-def _random_sequence(subject: str, exercise: str, seed: int) -> np.ndarray:
+# the floor problem's decision length: 180 ticks, of which the last changes no scored HR
+N_DECIDE = 179
+
+
+def _random_sequence(subject: str, exercise: str, seed: int, n: int = N_DECIDE) -> np.ndarray:
     lo, hi = exercise_spec(exercise).band
     rng = np.random.default_rng(seed)
     # blocks of constant ER with jitter: rows switch often, as in the floor's sequences
     u = np.repeat(rng.uniform(lo, hi, 36), 5) + rng.normal(0.0, 0.05, 180)
-    return np.clip(u, lo, hi)
+    return np.clip(u, lo, hi)[:n]
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +66,7 @@ def test_simulate_switch_equals_the_plant_object(subject: str, exercise: str) ->
     # reference: SwitchModelPlant.step, after the 5-min rest at ER = 0 as run_closed_loop does
     spec = exercise_spec(exercise)
     plant = switch_model(subject, exercise)
-    u = _random_sequence(subject, exercise, 7)
+    u = _random_sequence(subject, exercise, 7, n=180)
     # ERs 1e-9 Hz either side of the thresholds. Not the thresholds themselves: the plant
     # applies the mean ER of the period, and (0.42 * 10) / 10 = 0.42000000000000004 puts
     # rowing's u = hi in row 3 where the stated rule (and simulate_switch) says row 2.
@@ -197,8 +201,8 @@ def test_bad_input_raises() -> None:
     p = floor_problem("S1", "rowing")
     with pytest.raises(InvalidInputError, match="band"):
         coordinate_sweep(p, np.full(180, lo - 0.01))
-    with pytest.raises(InvalidInputError, match="180 samples"):
-        mode_qp(p, np.full(181, lo))
+    with pytest.raises(InvalidInputError, match=f"{N_DECIDE} samples"):
+        mode_qp(p, np.full(180, lo))
     with pytest.raises(InvalidInputError, match=">= 0"):
         simulate_switch(p.theta_rows, p.switch_lo, p.switch_hi, [0.5, -0.1])
     with pytest.raises(InvalidInputError, match="band"):

@@ -46,7 +46,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from cardiopace.science._checks import as_1d_finite, check_band, check_positive
 from cardiopace.science.errors import DesignError, InvalidInputError
-from cardiopace.science.hinf import HinfDesign, design_hinf, is_stable_on, start_worker
+from cardiopace.science.hinf import (
+    HinfDesign,
+    design_hinf,
+    design_model_problem,
+    is_stable_on,
+    start_worker,
+)
 from cardiopace.science.presets import MEAN_MODEL, TS
 from cardiopace.science.rls import RlsConfig, RlsState, hr_regressor, rls_init, rls_update
 
@@ -370,6 +376,7 @@ class DesignEvent:
     Attributes
     ----------
     tick : int
+        Index of the control tick (0 at the profile start, ``t = tick ts``).
     t : float, s
     theta : tuple of 4 float
         Model the design was made on.
@@ -402,8 +409,13 @@ class AdaptiveHinfController(_LinearController):
 
     RLS (Kalman filter, thesis initialisation) on ΔHR_meas and ER_est every tick; the
     first design from the mean model at reset, a redesign on the current estimate at tick
-    ``first`` (3) and then every ``every`` (12) ticks. A redesign that raises, times out
-    (``deadline_s``), or is not stable on the current estimate is rejected and counted:
+    ``first`` (3: t = 30 s, after three RLS updates) and then every ``every`` (12) ticks
+    (t = 150, 270, ... s). A due redesign waits while the estimate is not a model the
+    design can be made for (unstable, or a static gain <= 0): it is made at the first
+    tick the estimate allows, and the wait is recorded in ``postponed``; no design is
+    attempted on such an estimate. A redesign that raises (anything, not only a
+    DesignError), times out (``deadline_s``), or is not stable on the current estimate is
+    rejected and counted:
     the last good controller stays in charge. A new design takes over bumplessly.
 
     Parameters
@@ -441,6 +453,9 @@ class AdaptiveHinfController(_LinearController):
         self._tick = 0
         self._y_hist = [0.0, 0.0]
         self._u_hist = [0.0, 0.0]
+        self._waiting = False
+        self._due_tick = -1
+        self._postponed: list[tuple[int, str]] = []
 
     @property
     def rejected_designs(self) -> int:
@@ -460,6 +475,9 @@ class AdaptiveHinfController(_LinearController):
         self._tick = 0
         self._y_hist = [0.0, 0.0]
         self._u_hist = [0.0, 0.0]
+        self._waiting = False
+        self._due_tick = -1
+        self._postponed = []
         if self._design_fn is _default_design:
             start_worker()  # a session start is where the worker's start-up belongs
         self.design = self._design_fn(context.theta0, context.ts, self.deadline_s)
@@ -468,8 +486,25 @@ class AdaptiveHinfController(_LinearController):
         self._fading = []
 
     def _due(self) -> bool:
+        # tick k is at t = k ts: the first design at k = first (N = 3: t = 30 s, the
+        # thesis's "N % delay == 0"), then every `every` ticks (t = 150, 270, ... s)
         k = self._tick
-        return k == self.first or (k > self.first and (k - self.first) % self.every == 0)
+        due = k == self.first or (k > self.first and (k - self.first) % self.every == 0)
+        if due:
+            self._due_tick = k
+        return due
+
+    @property
+    def postponed_designs(self) -> int:
+        """Due redesigns that had to wait for a designable estimate (see ``postponed``)."""
+        return len(self._postponed)
+
+    @property
+    def postponed(self) -> list[tuple[int, str]]:
+        """``(tick it was due, why the estimate could not be designed for)`` of each
+        redesign that waited; it was made at the first tick the estimate allowed, or
+        dropped for the next one due."""
+        return list(self._postponed)
 
     def _try_redesign(self, hr_meas: float, t: float) -> None:
         theta = self.theta
@@ -477,12 +512,16 @@ class AdaptiveHinfController(_LinearController):
             d = self._design_fn(theta, self.context.ts, self.deadline_s)
             if not is_stable_on(d, theta):
                 raise DesignError("the design is not stable on the current estimate")
-        except DesignError as exc:
-            self.events.append(DesignEvent(self._tick, t, theta, False, str(exc), math.nan))
+            law = _law_from_design(d)
+        except Exception as exc:  # any failure of a design is a rejection
+            # a design function that fails in a way nobody foresaw must not take the cue
+            # down with it: the last good law stays in charge, as for a DesignError
+            why = str(exc) if isinstance(exc, DesignError) else f"{type(exc).__name__}: {exc}"
+            self.events.append(DesignEvent(self._tick, t, theta, False, why, math.nan))
             return
-        self.events.append(DesignEvent(self._tick, t, theta, True, "", float(d.gamma)))
+        self._switch_law(law, hr_meas, t)
         self.design = d
-        self._switch_law(_law_from_design(d), hr_meas, t)
+        self.events.append(DesignEvent(self._tick, t, theta, True, "", float(d.gamma)))
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float:
         ctx = self.context
@@ -495,7 +534,16 @@ class AdaptiveHinfController(_LinearController):
             )
             self.rls = rls_update(self.rls, phi, y, self.rls_config).state
             self._y_hist = [y, self._y_hist[0]]
-        self._tick += 1
         if self._due():
-            self._try_redesign(hr_meas, t)
+            self._waiting = True
+        if self._waiting:
+            # a due redesign waits for an estimate it can be made for: a stable model with
+            # a positive gain (from three samples, RLS can still be far from one)
+            why = design_model_problem(self.theta)
+            if why is None:
+                self._waiting = False
+                self._try_redesign(hr_meas, t)
+            elif not self._postponed or self._postponed[-1][0] != self._due_tick:
+                self._postponed.append((self._due_tick, why))
+        self._tick += 1
         return self._apply(hr_meas, t)

@@ -107,6 +107,7 @@ __all__ = [
     "benchmark_design",
     "closed_loop_poles",
     "design_hinf",
+    "design_model_problem",
     "is_stable_on",
     "loop_checks",
     "shutdown_worker",
@@ -342,6 +343,30 @@ def _as_theta(theta: ArrayLike, name: str = "theta") -> tuple[float, float, floa
             f"{name} must have shape (4,) as (a1, a2, b1, b2), got shape {arr.shape}"
         )
     return (float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3]))
+
+
+def design_model_problem(theta: ArrayLike) -> str | None:
+    """Why the mixed-sensitivity design cannot be made for ``theta``, or None if it can.
+
+    The design needs a finite, stable model with a positive static gain (a heart that
+    speeds up with exercise and settles): an RLS estimate from a few samples may not be
+    one yet.
+
+    Parameters
+    ----------
+    theta : array_like, shape (4,)
+        ``(a1, a2, b1, b2)``.
+
+    Returns
+    -------
+    str or None
+        The reason, in words (the message :func:`design_hinf` would raise), or None.
+    """
+    try:
+        _check_design_model(_as_theta(theta, "theta"))
+    except (DesignError, InvalidInputError) as exc:
+        return str(exc)
+    return None
 
 
 def _check_design_model(theta: tuple[float, float, float, float]) -> None:

@@ -8,13 +8,13 @@ device that makes the loop offset-free under model error: in steady state the pr
 and measured outputs coincide; Cutler and Ramaker 1980). It chooses the ER sequence
 minimising
 
-    sum_j (ŷ[k+j] - r[j])^2 + lam * sum_j (u[k+j] - u[k+j-1])^2
+    sum_j (ŷ[k+1+j] - r[j])^2 + lam * sum_j (u[k+j] - u[k+j-1])^2
 
 subject to the band ``lo <= u <= hi`` and, if set, the rate limit ``|Δu| <= max_step``,
 and applies the first move (receding horizon). The targets ``r[j]`` are the profile's
-upcoming values when ``preview`` is on (the protocol is known in advance, so using it is
-legitimate, and goes beyond the thesis); without preview the current target is held over
-the horizon (the causal form).
+upcoming values, HR_T at ``t + (j + 1) ts``, when ``preview`` is on (the protocol is known
+in advance, so using it is legitimate, and goes beyond the thesis); without preview the
+current target is held over the horizon (the causal form).
 
 The quadratic programme is solved by OSQP (Stellato et al., Math. Prog. Comp. 12 (2020)
 637-672, doi:10.1007/s12532-020-00179-2), warm-started from the previous solution.
@@ -172,7 +172,8 @@ class MpcController:
         assert ctx is not None
         ts = ctx.ts
         if self.preview:
-            r = [ctx.hr_target(t + j * ts) for j in range(self.horizon)]
+            # ŷ[k+1+j] is the HR at t + (j + 1) ts, scored against HR_T there
+            r = [ctx.hr_target(t + (j + 1) * ts) for j in range(self.horizon)]
         else:
             r = [ctx.hr_target(t)] * self.horizon
         return np.asarray(r) - ctx.hr_rest

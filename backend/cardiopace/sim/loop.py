@@ -3,9 +3,13 @@
 Timing (the benchmark's convention, ``thesis-facts.md``): a rest phase of ``rest_s`` at
 ER = 0 (HR_rest is the mean of its measured samples, as the service measures it); then at
 each tick ``k = 0 .. N-1`` (``t = k ts`` from the profile start) the controller sees the
-HR measured at ``t`` and the cadence estimated over the last period, returns ER_T, the
-subject performs it for ``ts`` seconds, and the HR at ``t + ts`` is scored against
-HR_T(t). RMSE is always scored on the plant's true HR.
+HR measured at ``t`` and the cadence estimated over the last period, returns ER_T, and the
+subject performs it for ``ts`` seconds. The HR at ``t`` is scored against HR_T(t), so the
+N scored samples start with the HR at the end of the rest (an error no controller can
+avoid) and the HR after the last cue is not scored. This is the convention of
+thesis-facts' floor table: the project's floor search reproduces four of its six values
+within 3 % under it, where pairing the HR at ``t + ts`` with HR_T(t) gave floors 1 to
+2.1 bpm lower than the table's. RMSE is always scored on the plant's true HR.
 """
 
 from __future__ import annotations
@@ -36,9 +40,10 @@ class LoopResult:
     """Time series and metrics of one closed-loop run.
 
     Series (one value per tick, ``N`` ticks): ``t`` (s from the profile start),
-    ``hr_true`` and ``hr_meas`` (bpm, at ``t + ts``), ``hr_target`` (HR_T(t)), ``er_target``
-    (ER_T cued at ``t``), ``er_applied`` (mean cadence performed over the period),
-    ``er_est`` (its estimate), ``theta`` (N x 4, the controller's model estimate, NaN if it
+    ``hr_true`` and ``hr_meas`` (bpm, at ``t``: what the controller was given at the tick),
+    ``hr_target`` (HR_T(t)), ``er_target`` (ER_T cued at ``t``), ``er_applied`` (mean
+    cadence performed over the period that follows, ``(t, t + ts]``), ``er_est`` (its
+    estimate), ``theta`` (N x 4, the controller's model estimate after the tick, NaN if it
     has none), ``redesign`` (bool: a new design took over at this tick), ``cue``.
     """
 
@@ -179,14 +184,14 @@ def run_closed_loop(
     n_events = 0
     cue_kw = {} if dead_band is None else {"dead_band": dead_band, "release_band": dead_band / 2}
     for k in range(n):
+        out["hr_meas"][k] = hr
+        out["hr_true"][k] = float(getattr(plant, "true_hr", hr))
         u = controller.update(hr, er_est, float(t[k]))
         if not (lo <= u <= hi):
             raise InvalidInputError(f"{controller.name} cued ER_T = {u} Hz outside {band}")
         hr = plant.step(u, ts)
         er_applied = float(getattr(plant, "er_true", u))
         er_est = float(getattr(plant, "er_est", u))
-        out["hr_meas"][k] = hr
-        out["hr_true"][k] = float(getattr(plant, "true_hr", hr))
         out["er_t"][k] = u
         out["er_a"][k] = er_applied
         out["er_e"][k] = er_est

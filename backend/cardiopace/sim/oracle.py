@@ -8,13 +8,17 @@ than an optimiser's tolerance. This module finds it and replays it.
 
 Timing (as in :func:`cardiopace.sim.loop.run_closed_loop`): after the rest phase at
 ER = 0 (ΔHR = 0, previous ER = 0), at tick ``k = 0 .. N-1`` the ER ``u[k]`` is applied for
-one sample time and the ΔHR at the end of that period, ``y[k]``, is scored against
-``ΔHR_T(k Ts) = HR_T(k Ts) - HR_rest``::
+one sample time, and the ΔHR at the end of that period is ``y[k]``::
 
     y[k] = -a1(m_k) y[k-1] - a2(m_k) y[k-2] + b1(m_k) u[k] + b2(m_k) u[k-1]
 
 with the row ``m_k`` of the switch model chosen by ``u[k]``, the most recently applied ER
-(row 0 if ``u <= lo``, row 1 if ``lo < u <= hi``, row 2 if ``u > hi``).
+(row 0 if ``u <= lo``, row 1 if ``lo < u <= hi``, row 2 if ``u > hi``). The HR at tick
+``k`` is scored against ``HR_T(k Ts)``: at ``k = 0`` it is the resting HR (ΔHR = 0), an
+error no sequence can change, and for ``k >= 1`` it is ``y[k-1]``. So the search is over
+``u[0 .. N-2]`` with the targets ``ΔHR_T((k + 1) Ts)`` (the :class:`FloorProblem`), and the
+first tick's error is added as a constant; ``u[N-1]`` changes no scored HR (the floor's
+sequence holds ``u[N-2]`` there).
 
 The method
 ----------
@@ -226,12 +230,18 @@ class FloorProblem:
     band : tuple of float, Hz
         ER band; the sequence must stay inside.
     target : ndarray, bpm
-        ΔHR target of each tick, ``HR_T(k Ts) - hr_rest``.
+        ΔHR target of each ``y[k]``, the HR at the end of tick ``k``'s period:
+        ``HR_T((k + 1) Ts) - hr_rest`` in the benchmark (:func:`floor_problem`).
     hr_rest : float, bpm
     name : str
     max_step : float or None, Hz
         Rate limit: ``|u[k] - u[k-1]| <= max_step`` for ``k >= 1`` (the first ER, after
         rest, is free, as the safety supervisor treats the first cue). None: no limit.
+    fixed_cost : float, bpm²
+        Squared errors of scored samples no ER changes (the benchmark's first tick), added
+        by :meth:`rmse`.
+    n_scored : int or None
+        Number of scored samples for :meth:`rmse` (None: ``n``).
     """
 
     theta_rows: NDArray[np.float64]
@@ -242,6 +252,8 @@ class FloorProblem:
     hr_rest: float
     name: str = "switch"
     max_step: float | None = None
+    fixed_cost: float = 0.0
+    n_scored: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "theta_rows", _check_rows(self.theta_rows))
@@ -252,6 +264,12 @@ class FloorProblem:
         if self.max_step is not None:
             check_positive(self.max_step, "max_step", unit="Hz")
             object.__setattr__(self, "max_step", float(self.max_step))
+        if not (math.isfinite(self.fixed_cost) and self.fixed_cost >= 0):
+            raise InvalidInputError(f"fixed_cost must be finite and >= 0, got {self.fixed_cost}")
+        if self.n_scored is not None and self.n_scored < self.target.size:
+            raise InvalidInputError(
+                f"n_scored must be >= the {self.target.size} targets, got {self.n_scored}"
+            )
 
     def project(self, u: ArrayLike) -> NDArray[np.float64]:
         """``u`` clipped into the band and then, tick by tick, into the rate limit.
@@ -321,8 +339,14 @@ class FloorProblem:
         return self._cost(arr)
 
     def rmse(self, u: ArrayLike) -> float:
-        """RMSE HR_T vs HR (bpm) of ``u``, as :func:`cardiopace.science.metrics.e_rms`."""
-        return math.sqrt(self.cost(u) / self.n)
+        """RMSE HR_T vs HR (bpm) of ``u`` over all scored samples, as
+        :func:`cardiopace.science.metrics.e_rms`."""
+        return self.rmse_of(self.cost(u))
+
+    def rmse_of(self, cost: float) -> float:
+        """RMSE (bpm) of a sequence whose :meth:`cost` is ``cost`` (bpm²)."""
+        n = self.n if self.n_scored is None else self.n_scored
+        return math.sqrt((cost + self.fixed_cost) / n)
 
     def _cost(self, u: NDArray[np.float64]) -> float:
         e = _simulate(self.theta_rows, self.switch_lo, self.switch_hi, u) - self.target
@@ -364,16 +388,22 @@ def floor_problem(
     plant = switch_model(subject, spec.exercise, hr_rest=hr_rest)
     check_positive(ts, "ts", unit="s")
     n = round(profile.duration_s / ts)
+    if n < 2:
+        raise InvalidInputError(f"the profile must last at least 2 ticks, got {n}")
     target = np.array([profile.target(k * ts) for k in range(n)]) - hr_rest
+    # the HR at tick 0 is the resting HR (ΔHR = 0): its error is fixed; y[k] is the HR at
+    # tick k + 1 (module docstring)
     return FloorProblem(
         plant.theta_rows.copy(),
         spec.switch_lo,
         spec.switch_hi,
         spec.band,
-        target,
+        target[1:],
         hr_rest,
         name=plant.name,
         max_step=max_step_hz,
+        fixed_cost=float(target[0]) ** 2,
+        n_scored=n,
     )
 
 
@@ -751,9 +781,11 @@ class FloorResult:
     rmse_bpm : float, bpm
         RMSE HR_T vs HR over the scored ticks.
     er : ndarray, Hz
-        ER of each tick (inside the band).
+        ER of each tick (inside the band); the last one, which changes no scored HR,
+        holds the one before.
     hr : ndarray, bpm
-        True HR at the end of each tick's period.
+        True HR at each tick (``hr[0]`` the resting HR), as
+        :func:`cardiopace.sim.loop.run_closed_loop` records it.
     hr_target : ndarray, bpm
         HR_T of each tick.
     case : str
@@ -913,13 +945,13 @@ def optimise_floor(
     problem = floor_problem(
         subject, exercise, hr_rest=hr_rest, profile=profile, max_step_hz=max_step_hz
     )
-    user = [
-        problem.project(_check_er(s, f"starts[{i}]", problem.band))
-        for i, s in enumerate(starts or ())
-    ]
-    for i, s in enumerate(user):
-        if s.size != problem.n:
-            raise InvalidInputError(f"starts[{i}] must have {problem.n} samples, got {s.size}")
+    n_ticks = problem.n + 1
+    user = []
+    for i, s in enumerate(starts or ()):
+        arr = _check_er(s, f"starts[{i}]", problem.band)
+        if arr.size != n_ticks:
+            raise InvalidInputError(f"starts[{i}] must have {n_ticks} samples, got {arr.size}")
+        user.append(problem.project(arr[:-1]))  # the last ER changes no scored HR
     deadline = started + time_budget_s
     rng = np.random.default_rng(seed)
 
@@ -944,7 +976,7 @@ def optimise_floor(
         c0 = problem._cost(u0)
         # at least one round per start, even past the deadline
         u, c = _local(problem, u0, c0, 100, max(deadline, time.perf_counter()))
-        report.append((label, math.sqrt(c0 / problem.n), math.sqrt(c / problem.n)))
+        report.append((label, problem.rmse_of(c0), problem.rmse_of(c)))
         if c < best_c:
             best_u, best_c, best_label = u, c, label
 
@@ -964,12 +996,11 @@ def optimise_floor(
             improved += 1
     stopped = stopped or time.perf_counter() > deadline
 
-    hr = problem.hr(best_u)
     return FloorResult(
-        rmse_bpm=math.sqrt(best_c / problem.n),
-        er=best_u,
-        hr=hr,
-        hr_target=problem.target + problem.hr_rest,
+        rmse_bpm=problem.rmse_of(best_c),
+        er=np.append(best_u, best_u[-1]),
+        hr=np.concatenate([[problem.hr_rest], problem.hr(best_u)]),
+        hr_target=np.array([profile.target(k * TS) for k in range(n_ticks)]),
         case=problem.name,
         method=(
             "multi-start local search (exact coordinate sweeps + mode-fixed box QPs) "
