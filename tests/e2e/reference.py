@@ -32,7 +32,10 @@ def reference_rmse(subject: str, exercise: str, controller: str, seed: int = 0) 
         max_step_hz=0.1,
         seed=seed,
     )
-    err = r.hr_meas - r.hr_target
+    # the service's log scores the rows after the profile's start (each row's HR is the
+    # mean of the period before it), not the resting HR at the start that the benchmark
+    # counts: leave tick 0 out, so that both score the same samples
+    err = r.hr_meas[1:] - r.hr_target[1:]
     return float(np.sqrt(np.nanmean(err**2)))
 
 
