@@ -226,6 +226,7 @@ def test_simulate_json_keys_and_band(tmp_path: Path, capsys: pytest.CaptureFixtu
         "er_min_hz",
         "er_max_hz",
         "rejected_designs",
+        "postponed_designs",
         "wall_s",
         "series",
     }

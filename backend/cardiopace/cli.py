@@ -387,6 +387,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     summary = r.summary()
     obj: dict[str, Any] = {k: summary[k] for k in keys}
     obj["rejected_designs"] = r.rejected_designs
+    obj["postponed_designs"] = r.postponed_designs
     obj["wall_s"] = r.wall_s
     obj["series"] = r.series()
     if args.json:
@@ -409,7 +410,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             f"{who} ({variant or 'clean'}), {args.controller}: RMSE {r.rmse_bpm:.2f} bpm, "
             f"overshoot {r.overshoot_pct:.1f} %, dER_T,rms {r.d_er_rms:.4f} Hz, "
             f"R(ER_T, ER_est) {r.r_er:.3f}, ER_T {r.er_min_hz:.3f}-{r.er_max_hz:.3f} Hz, "
-            f"rejected designs {r.rejected_designs}, {r.wall_s:.2f} s"
+            f"rejected designs {r.rejected_designs}, postponed {r.postponed_designs}, "
+            f"{r.wall_s:.2f} s"
         )
     return 0
 
@@ -491,7 +493,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             f"{c['rmse_median_bpm']:.2f}, p95 {c['rmse_p95_bpm']:.2f} bpm; unstable "
             f"{c['unstable']}, final law unstable on the subject "
             f"{'n/a' if c['final_law_unstable'] is None else c['final_law_unstable']}, "
-            f"out of band {c['out_of_band']}, rejected designs {c['rejected_designs']}"
+            f"out of band {c['out_of_band']}, rejected designs {c['rejected_designs']}, "
+            f"postponed designs {c['postponed_designs']}"
         )
     if args.max_step_hz is not None:
         lines.append(f"every cue after the first rate limited to {args.max_step_hz:g} Hz per tick")

@@ -345,6 +345,7 @@ def run_cohort(
                         "stable": stable,
                         "final_law_stable": law_ok,
                         "rejected_designs": r.rejected_designs,
+                        "postponed_designs": r.postponed_designs,
                     }
                 )
                 done += 1
@@ -374,6 +375,7 @@ def summarise_cohort(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 ),
                 "out_of_band": sum(1 for r in sel if not r["in_band"]),
                 "rejected_designs": sum(int(r["rejected_designs"]) for r in sel),
+                "postponed_designs": sum(int(r.get("postponed_designs", 0)) for r in sel),
             }
         )
     return out

@@ -67,6 +67,7 @@ class LoopResult:
     rejected_designs: int
     wall_s: float
     metrics: dict[str, Any] = field(default_factory=dict)
+    postponed_designs: int = 0
 
     def summary(self) -> dict[str, Any]:
         """The metrics as a JSON-ready dict (NaN as None)."""
@@ -80,6 +81,7 @@ class LoopResult:
             "er_min_hz": f(self.er_min_hz),
             "er_max_hz": f(self.er_max_hz),
             "rejected_designs": self.rejected_designs,
+            "postponed_designs": self.postponed_designs,
             "wall_s": self.wall_s,
             "hr_rest": self.hr_rest,
         }
@@ -229,4 +231,5 @@ def run_closed_loop(
         er_max_hz=float(np.max(er_t)),
         rejected_designs=int(getattr(controller, "rejected_designs", 0)),
         wall_s=wall,
+        postponed_designs=int(getattr(controller, "postponed_designs", 0)),
     )
