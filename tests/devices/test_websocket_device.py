@@ -236,6 +236,7 @@ def test_rate_limit_is_a_token_bucket_on_the_injected_clock() -> None:
 def test_backlog_limit_when_run_does_not_keep_up() -> None:
     clock = Clock()
     dev = WebSocketDevice(clock=clock)
+
     def good(i: int) -> str:  # each message new data (a repeat would be a duplicate)
         return _msg(hr=[[float(i), 72]])
 
