@@ -95,11 +95,17 @@ def test_simulated_session_end_to_end(any_db_server: Server) -> None:
     assert {r["phase"] for r in items} == {"rest", "warm-up", "exercise", "cool-down"}
     lo, hi = exercise_spec("cycling").band
     er_t = [r["er_target"] for r in items if r["er_target"] is not None]
-    assert len(er_t) == 180
+    # a tick the runtime could not start in time is skipped, not replayed, and logged as
+    # such (half a tick late is 125 ms of wall time here; a busy machine can be that
+    # late): every control tick has its ER_T or says it was missed, at most 10 of 180
+    control = [r for r in items if r["phase"] != "rest"]
+    missed = [r for r in control if r["reason"] == "tick_missed"]
+    assert all(r["er_target"] is None for r in missed)
+    assert len(er_t) + len(missed) == 180 and len(missed) <= 10, len(missed)
     assert all(lo <= u <= hi for u in er_t)
     rmse = _rmse(items)
     limit = bound("S1", "cycling", "adaptive-hinf")
-    print(f"\n{__name__}: RMSE {rmse:.2f} bpm, bound {limit:.2f} bpm")
+    print(f"\n{__name__}: RMSE {rmse:.2f} bpm, bound {limit:.2f} bpm, {len(missed)} ticks missed")
     assert rmse <= limit, rmse
     assert sum(r["hr"] is not None for r in items) >= TICKS - 10
 

@@ -8,6 +8,7 @@ phase of the short protocol (rest 120 s, exercise 240 s at 105 bpm, at time_scal
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +96,17 @@ def test_accelerometer_stop_raises_er_missing_and_maintains(tmp_path: Path) -> N
     assert during and all(r["er_est"] is None for r in during)
     # ER unknown: the HAS rule cannot compare, so it never cues SPEED UP
     assert all(r["cue"] == "maintain" for r in during)
+    # and neither ER_T nor the metronome runs ahead of a cadence nobody measures: from
+    # the last tick with an estimate on, ER_T holds or falls (before, it followed the
+    # controller up)
+    unknown = [r for r in run.log if r["cue"] is not None and r["er_est"] is None]
+    assert {r["tick"] for r in during} <= {r["tick"] for r in unknown}
+    for r in unknown:
+        before = [x for x in run.log if x["tick"] < r["tick"] and x["cue"] is not None]
+        assert before and r["er_target"] <= before[-1]["er_target"] + 1e-12, r
+        assert r["reason"] in ("er_missing", "hr_missing", "hr_ceiling"), r
+    ramp = [r for r in run.log if r["reason"] == "control" and r["t"] > 130.0]
+    assert any(b["er_target"] > a["er_target"] for a, b in itertools.pairwise(ramp))
 
 
 class _FailingDesign:
@@ -126,16 +138,28 @@ def test_failed_redesign_keeps_last_good_controller(tmp_path: Path, mode: str) -
         made.append(ctrl)
         return ctrl
 
-    run = run_session(tmp_path, _sim(), controller_factory=factory)
+    runners: list[Any] = []
+
+    async def during(runner: Any) -> None:
+        runners.append(runner)
+
+    run = run_session(tmp_path, _sim(), controller_factory=factory, during=during)
     _common(run)
-    ctrl = made[0]
+    # the controller in charge: on a loaded machine the first design (0.5-s deadline)
+    # may fail, and the runtime makes another from a fresh controller at the next tick
+    ctrl = runners[0].controller
+    assert ctrl in made
     assert ctrl.rejected_designs >= 2  # N = 3, then every 12 ticks, over 24 ticks
     reasons = {ev.reason for ev in ctrl.events if not ev.accepted}
     assert any(("injected" in r) if mode == "raise" else ("timed out" in r) for r in reasons)
     rejected = [a for a in run.alarms if a["kind"] == "design_rejected"]
     assert len(rejected) == ctrl.rejected_designs
     assert all(a["priority"] == "low" for a in rejected)
-    # the mean-model controller stayed in charge and kept cueing under the control rule
+    # the mean-model controller stayed in charge and kept cueing under the control rule.
+    # A hanging redesign holds its tick for the 0.5-s design deadline, 25 session seconds
+    # at time_scale 50: the ticks it overlaps are missed (skipped, not replayed)
     control = [r for r in run.log if r["reason"] == "control"]
-    assert len(control) >= 20
+    missed = [r for r in run.log if r["reason"] == "tick_missed" and r["t"] > 120.0]
+    assert len(control) >= 12
+    assert len(control) + len(missed) >= 20
     assert run.snapshot["rejected_designs"] == ctrl.rejected_designs

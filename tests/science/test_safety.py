@@ -150,7 +150,7 @@ def test_er_target_stays_in_band_and_is_rate_limited(
     for k, u in enumerate(targets):
         t = 10.0 * (k + 1)
         s, _ = on_hr_sample(s, t - 0.5, 100.0 + (k % 2))  # good HR: only rule 1 acts
-        s, out = supervise(s, t, u, None)
+        s, out = supervise(s, t, u, band[1])  # a known cadence (unknown: rule 3 acts)
         assert out.reason is CueReason.CONTROL
         assert out.er_target is not None
         assert band[0] <= out.er_target <= band[1]
@@ -440,6 +440,93 @@ def test_samples_must_come_in_time_order() -> None:
         on_hr_sample(s, 4.0, 100.0)
     with pytest.raises(InvalidInputError, match="t must be finite"):
         check(s, math.nan)
+
+
+def test_runtime_hr_not_ok_says_why() -> None:
+    s = _running()
+    s, _ = _feed(s, 31.0, 40.0)
+    _, out = supervise(s, 40.0, 1.4, 0.4, hr_ok=False, hr_why="too sparse for the mean")
+    raised = [e for e in out.events if e.action is EventAction.RAISED]
+    assert [e.message for e in raised] == ["HR too sparse for the mean: treated as missing"]
+
+
+# --- rule 3, cadence: no ER estimate, no faster metronome -------------------------------
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    targets=st.lists(st.one_of(st.none(), st.floats(-5.0, 5.0)), min_size=1, max_size=20),
+    est=st.sampled_from([None, math.nan, -1.0]),
+)
+def test_unknown_cadence_never_raises_er_target(
+    targets: list[float | None], est: float | None
+) -> None:
+    # the accelerometer stopped: whatever the controller asks, ER_T holds or falls, the
+    # cue is MAINTAIN, and the first ER_T is the band's lower edge
+    s = _running()
+    prev = s.last_er_target
+    assert prev == pytest.approx(1.0)
+    for k, u in enumerate(targets):
+        t = 40.0 + 10.0 * k
+        s, _ = _feed(s, t - 9.0, t)
+        s, out = supervise(s, t, u, est)
+        assert out.cue is Cue.MAINTAIN
+        assert out.reason is CueReason.ER_MISSING
+        assert out.er_target is not None and BAND[0] <= out.er_target <= prev
+        assert out.beep_period_s == pytest.approx(1.0 / out.er_target)  # the metronome too
+        prev = out.er_target
+    s = safety_init(_cfg(), 0.0)
+    s, _ = _feed(s, 1.0, 10.0)
+    _, out = supervise(s, 10.0, 1.4, None)
+    assert out.er_target == BAND[0] and out.cue is Cue.MAINTAIN
+
+
+def test_unknown_cadence_lets_er_target_fall_rate_limited_and_control_resume() -> None:
+    s = _running()  # ER_T 1.0 Hz
+    s, _ = _feed(s, 31.0, 40.0)
+    s, out = supervise(s, 40.0, 0.5, None)  # the controller asks for less: granted, one step
+    assert out.er_target == pytest.approx(0.9) and out.reason is CueReason.ER_MISSING
+    s, _ = _feed(s, 41.0, 50.0)
+    s, out = supervise(s, 50.0, 1.4, 0.9)  # cadence back: the controller again, one step
+    assert out.er_target == pytest.approx(1.0) and out.reason is CueReason.CONTROL
+
+
+def test_unknown_cadence_yields_to_the_hr_rules() -> None:
+    s = _running()
+    s, _ = _feed(s, 31.0, 40.0)
+    _, out = supervise(s, 40.0, 1.4, None, hr_ok=False)
+    assert out.reason is CueReason.HR_MISSING and out.er_target is not None
+    assert out.er_target <= MID
+
+
+# --- no controller in charge -------------------------------------------------------------
+
+
+def test_no_controller_holds_the_lower_edge_and_maintains() -> None:
+    # the first controller design failed: MAINTAIN at the band's lower edge, whatever
+    # the cadence, and no er_target_invalid (there is no controller output to judge)
+    s = safety_init(_cfg(start_in_advisory=False), 0.0)
+    for k, est in enumerate([0.0, 0.2, 1.2, None]):
+        t = 10.0 * (k + 1)
+        s, _ = _feed(s, t - 9.0, t)
+        s, out = supervise(s, t, None, est, control_ok=False)
+        assert out.cue is Cue.MAINTAIN and out.reason is CueReason.NO_CONTROLLER
+        assert out.er_target == BAND[0]
+        assert out.events == ()
+    # a controller in charge: it moves ER_T from the lower edge, one step per tick
+    s, _ = _feed(s, 41.0, 50.0)
+    _, out = supervise(s, 50.0, 1.4, 0.36)
+    assert out.er_target == pytest.approx(BAND[0] + 0.1) and out.reason is CueReason.CONTROL
+
+
+def test_no_controller_never_raises_er_target_nor_blocks_the_ceiling() -> None:
+    s = _running()  # ER_T 1.0 Hz
+    s, _ = _feed(s, 31.0, 40.0)
+    s, out = supervise(s, 40.0, 1.4, 0.5, control_ok=False)
+    assert out.er_target == pytest.approx(1.0) and out.cue is Cue.MAINTAIN
+    s, _ = _feed(s, 41.0, 60.0, bpm=170.0)  # above the 153-bpm ceiling for 10 s and more
+    _, out = supervise(s, 60.0, None, 0.5, control_ok=False)
+    assert out.cue is Cue.SLOW_DOWN and out.er_target == pytest.approx(0.9)
 
 
 # --- rule 4: expiry ---------------------------------------------------------------------

@@ -10,7 +10,11 @@ feeds them records already mapped to session time:
   Each beat keeps the belt's own interval (``rr_s``), so a record lost on the way leaves a
   gap, not one long interval read as half the heart rate.
   Devices that send HR values only (CSAFE ergometers, some gateways) give the 1-Hz HR
-  directly, the last value of each second.
+  directly, the last value of each second. A value outside the plausible range is
+  reported to the safety rules (``hr_implausible``) and counted in
+  :attr:`SignalPipeline.implausible_hr`, and its second is missing in the 1-Hz HR (NaN):
+  a belt glitching to 20 bpm must not pull the control tick's 10-s mean down, nor count
+  as one of the samples that make the mean valid. The runtime stores the value as it came.
 - 3-axis accelerometer → :class:`~cardiopace.science.exercise_rate.ErEstimator`; a gap of
   more than ``acc_gap_s`` restarts the estimator, since it assumes a regular 50 Hz series
   and stamps its outputs by sample count; so do records more than 2 s behind (lost
@@ -63,6 +67,10 @@ OUT_OF_ORDER = "out-of-order"
 OUT_OF_RANGE = "out-of-range"
 
 
+def _plausible(bpm: float) -> bool:
+    return HR_VALID_RANGE[0] <= bpm <= HR_VALID_RANGE[1]  # False for NaN
+
+
 @dataclass(slots=True)
 class PipelineOutput:
     """What one :meth:`SignalPipeline.advance` produced.
@@ -70,7 +78,7 @@ class PipelineOutput:
     Attributes
     ----------
     hr : list of (t, bpm)
-        New 1-Hz HR samples (NaN where missing).
+        New 1-Hz HR samples (NaN where missing or implausible).
     implausible : list of (t, bpm)
         Beats whose instantaneous rate is outside the plausible range.
     er : list of (t, Hz)
@@ -141,6 +149,7 @@ class SignalPipeline:
         self._last_cad: float | None = None
         self.out_of_order = 0
         self.out_of_range = 0
+        self.implausible_hr = 0
         self.estimator_errors = 0
         # recent outputs, for 10-s control samples
         self.hr_hist: deque[tuple[float, float]] = deque()
@@ -235,7 +244,8 @@ class SignalPipeline:
                 self.out_of_order += 1
                 return OUT_OF_ORDER
             self._direct_hr[sec] = s.bpm
-            if s.bpm > 0 and not HR_VALID_RANGE[0] <= s.bpm <= HR_VALID_RANGE[1]:
+            if s.bpm > 0 and not _plausible(s.bpm):
+                self.implausible_hr += 1
                 self._implausible.append((t, s.bpm))
         elif isinstance(s, CadenceSample):
             if self._last_cad is not None and t <= self._last_cad:
@@ -279,15 +289,19 @@ class SignalPipeline:
         # HR: from beats when a belt sends R-R, else the direct values
         if self._last_beat is not None:
             t, hr = self._hr_stream.advance(now - self.hr_latency_s)
-            out.hr = list(zip(t.tolist(), hr.tolist(), strict=True))
+            out.hr = [
+                (tt, v if _plausible(v) else math.nan)
+                for tt, v in zip(t.tolist(), hr.tolist(), strict=True)
+            ]
             self._direct_hr.clear()
         else:
             limit = math.floor(now - self.hr_latency_s)
             while self._direct_next <= limit:
                 k = self._direct_next
                 v = self._direct_hr.pop(k, math.nan)
-                # 0 bpm is a sensor's "no contact": missing
-                out.hr.append((float(k), v if v > 0 else math.nan))
+                # 0 bpm is a sensor's "no contact", an implausible value is reported apart
+                # (out.implausible): both are missing here
+                out.hr.append((float(k), v if _plausible(v) else math.nan))
                 self._direct_next += 1
         out.implausible, self._implausible = self._implausible, []
         out.er, self._er_pending = self._er_pending, []
@@ -321,7 +335,8 @@ class SignalPipeline:
 
     def hr_mean(self, t_end: float, window_s: float = 10.0, min_fraction: float = 0.5) -> float:
         """Mean 1-Hz HR over ``(t_end - window_s, t_end]``; NaN when fewer than
-        ``min_fraction`` of the samples are present (the thesis's 10-s control sample)."""
+        ``min_fraction`` of the samples are present (the thesis's 10-s control sample).
+        Implausible seconds are missing (see the module docstring)."""
         vals = [v for t, v in self.hr_hist if t_end - window_s < t <= t_end and math.isfinite(v)]
         if len(vals) < min_fraction * window_s:
             return math.nan

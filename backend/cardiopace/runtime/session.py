@@ -6,13 +6,18 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
 
 - the device (:class:`~cardiopace.devices.base.DeviceClient`), which pushes records into
   :meth:`on_samples`; device time is mapped to session time by the offset seen on the
-  first batch;
+  first batch, mapped again when the device clock restarts (a batch of two or more
+  records, every one of them more than ``_CLOCK_RESTART_S`` = 5 s behind its stream's
+  last record: a belt or gateway that rebooted; a lone late record is still rejected);
 - the watchdog, every session second: the streaming estimators
   (:class:`~cardiopace.runtime.pipeline.SignalPipeline`), the safety rules' HR intake and
   watchdog (:mod:`cardiopace.science.safety`), and the live samples on the bus;
 - the writer, every ``flush_s`` of wall time: the raw records in one committed
   transaction per batch (:class:`~cardiopace.runtime.writer.StoreWriter`); only then are
-  they *acknowledged* (counted in :attr:`acknowledged` and announced on the bus);
+  they *acknowledged* (counted in :attr:`acknowledged` and announced on the bus). Records
+  and control-log rows whose write failed are kept and written again (samples at the
+  next flush, log rows with the next tick's); none of these writes is cancelled with the
+  session, which waits for them before it ends;
 - the control tick, every 10 session seconds (computed ``_DATA_LATENCY_S`` = 2 s after the
   period's end, once its last records are in, plus ``_WALL_SLACK_S`` = 0.1 s of wall time
   in session seconds on a sped-up clock): in the rest phase HR is logged and HR_rest
@@ -21,13 +26,32 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
   the event loop; a late call leaves ER_T held and raises an alarm), the safety rules turn
   its ER_T into the cue, the cue goes to the device (the simulator's virtual subject
   follows it) and to the subject screen, and one control-log row is stored.
+  The first controller design (``controller.reset``) runs in a worker thread too, with
+  the same deadline (and a third of a tick at most): until it succeeds no controller is
+  in charge, the cue is MAINTAIN at the band's lower edge and the high alarm
+  ``controller_unavailable`` is active; a failed design is made again at the next tick,
+  a late one is waited for without holding the ticks up.
+  Ticks keep to their schedule: a tick that would start more than ``_tick_grace_s``
+  after its time (half a tick plus the wall slack, under a tick) or sooner than
+  ``_MIN_TICK_GAP_S`` = 4 s after the end of the one before (the loop was held up: a slow
+  controller or store, a stalled event loop) is *missed*, not replayed: it is logged
+  with its period's measurements and no cue (reason ``tick_missed``), counted in
+  :attr:`ticks_missed`, and the next tick takes one rate-limited step. Replayed, the
+  missed ticks would take one step each, at once: ER_T would cross the band in a
+  fraction of a second. The protocol's last tick is never missed.
 
 Alarms: those of the safety rules, plus the runtime's own technical alarms:
-``er_missing`` (no accelerometer or cadence record for 5 s while exercising),
-``device_fault`` (bad bytes or frames; at most one per 10 s), ``device_lost`` (the
+``er_missing`` (no accelerometer or cadence record for 5 s while exercising: ER_T does
+not rise and the cue is MAINTAIN until it is back), ``device_fault`` (bad bytes or
+frames, at most one per 10 s; a device clock that restarted), ``device_lost`` (the
 transport stopped), ``design_rejected`` (a controller redesign failed, timed out or was
 unstable; the last good controller stays in charge), ``controller_late`` (the controller
-did not answer within its deadline), ``store_error``.
+did not answer within its deadline), ``controller_unavailable`` (high: no first
+controller design yet), ``ticks_missed`` (control ticks skipped; cleared at the next tick
+on time), ``store_error`` (high; cleared only once every sample and control-log row
+waiting has been stored, and never if some were lost), and ``hr_unavailable`` of the
+safety rules whenever the tick's 10-s HR mean is missing (fewer than 5 valid seconds out
+of 10: also HR that comes and goes too briefly for the other HR rules to fire).
 
 VO2 (issue #6): once the rest phase has given HR_rest and RespR_rest, a streaming
 Hammerstein estimator (:class:`~cardiopace.science.vo2.Vo2Estimator`, the exercise's thesis
@@ -50,6 +74,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
+import functools
 import logging
 import math
 import time
@@ -109,6 +134,12 @@ _HR_LATENCY_S = 1.5
 _DATA_LATENCY_S = 2.0
 _WALL_SLACK_S = 0.1
 _START_GRACE_S = 5.0
+# session s from one tick's end to the next tick's start: a tick whose controller used
+# its whole 5-s deadline (real time) still leaves the next one its turn
+_MIN_TICK_GAP_S = 0.4 * TS
+_CLOCK_RESTART_S = 5.0  # a whole batch this far behind its streams: the device clock restarted
+_FINISH_RETRIES = 3  # last attempts at storing what is waiting when the session ends
+_FINISH_RETRY_WAIT_S = 0.5  # wall s between them
 _RESP_REST_DEFAULT = 12.0  # breaths/min, a resting adult's typical rate (12-20)
 
 
@@ -219,6 +250,18 @@ def _f(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
+def _first_design(ctrl: Controller, ctx: ControlContext, warm: bool) -> None:
+    if warm:
+        # a design does not wait for a synthesis worker that is (re)starting: after a
+        # timed-out design killed it, the next attempt would fail the same way
+        start_worker()
+    ctrl.reset(ctx)
+
+
+def _insert_log_row(row: dict[str, Any], db: Session) -> None:
+    db.execute(sa.insert(m.ControlLogEntry), [row])
+
+
 class SessionRunner:
     """The runtime of one live session (see the module docstring).
 
@@ -264,6 +307,9 @@ class SessionRunner:
             config.exercise, t0=config.t_start, hr_latency_s=_HR_LATENCY_S + self._slack_s
         )
         self._data_latency_s = _DATA_LATENCY_S + self._slack_s
+        # How late a tick may start: half a tick, plus the wall slack, but always less
+        # than a tick, so that two ticks never run back to back
+        self._tick_grace_s = min(0.5 * TS + self._slack_s, 0.9 * TS)
         self.safety = sf.safety_init(
             sf.SafetyConfig(
                 band=self.band,
@@ -312,6 +358,18 @@ class SessionRunner:
         self._vo2_controller: SbfController | Vo2ModelController | None = None
         self._vo2_last: float | None = None
         self._control_started = False
+        self._control_ctx: ControlContext | None = None
+        self._design: asyncio.Future[None] | None = None  # the first design, in flight
+        self._design_ctrl: Controller | None = None
+        self._design_attempts = 0
+        self.ticks_missed = 0
+        # device clock: each stream's last record in session time (restart detection)
+        self._stream_last: dict[type[Sample], float] = {}
+        # store: failures not yet made good
+        self._samples_failing = False
+        self._log_pending: list[dict[str, Any]] = []
+        self._log_unconfirmed = 0  # control-log rows queued, not yet known stored
+        self._log_lost = 0
 
     # -- the device sink ---------------------------------------------------------------
 
@@ -320,13 +378,19 @@ class SessionRunner:
 
         Records the estimators drop (not after their stream's previous record, a repeated
         time stamp included, or a value they cannot take) are not stored as good values:
-        they are counted in :attr:`rejected` and raise a ``device_fault`` alarm.
+        they are counted in :attr:`rejected` and raise a ``device_fault`` alarm. A batch
+        that shows the device clock restarted maps the device clock afresh first (see the
+        module docstring), with a ``device_fault`` alarm that says so.
         """
         if not samples:
             return
         now = self.clock.now()
         if self._offset is None:
             self._offset = now - max(s.t for s in samples)
+        elif self._clock_restarted(samples, self._offset):
+            old = self._offset
+            self._offset = now - max(s.t for s in samples)
+            self._clock_restart_fault(self._offset - old, now)
         off = self._offset
         try:
             verdicts: Sequence[str | None] = self.pipeline.add(samples, off)
@@ -340,6 +404,9 @@ class SessionRunner:
             t = s.t + off
             if why is not None:
                 dropped[why] = dropped.get(why, 0) + 1
+            else:
+                kind = type(s)
+                self._stream_last[kind] = max(t, self._stream_last.get(kind, -math.inf))
             if isinstance(s, AccSample):
                 self.received["acc"] += 1
                 if why is None:
@@ -370,6 +437,33 @@ class SessionRunner:
                 else "with values the estimators cannot take"
             )
             self._fault(DeviceFault(why, f"{n} records {what}: not stored nor processed"))
+
+    def _clock_restarted(self, samples: Sequence[Sample], off: float) -> bool:
+        """True if every record of the batch lies more than ``_CLOCK_RESTART_S`` behind
+        its stream's last record (records of a stream not seen yet say nothing). One
+        late record is a late record, not a restart: it takes two."""
+        if len(samples) < 2:
+            return False
+        behind = 0
+        for s in samples:
+            last = self._stream_last.get(type(s))
+            if last is None:
+                continue
+            if s.t + off >= last - _CLOCK_RESTART_S:
+                return False
+            behind += 1
+        return behind >= 2
+
+    def _clock_restart_fault(self, back_s: float, t: float) -> None:
+        # not rate-limited like other device faults: the clinician must learn of this one
+        self.faults += 1
+        msg = (
+            f"device clock restarted (it went back {back_s:.0f} s: a sensor or gateway "
+            "reboot?): its records are mapped to session time afresh"
+        )
+        _log.warning("session %s: %s", self.sid, msg)
+        self._last_fault_alarm = t
+        self._raise("device_fault", "low", f"clock-restart: {msg}", t, once=False)
 
     def on_fault(self, fault: DeviceFault) -> None:
         """Take a transport fault from the device."""
@@ -558,8 +652,25 @@ class SessionRunner:
             with contextlib.suppress(Exception):
                 await inflight
         await self._flush()
-        if self._tasks:
-            await asyncio.gather(*tuple(self._tasks), return_exceptions=True)
+        await self._settle()
+        for _ in range(_FINISH_RETRIES):
+            # what failed to store is still held: a few more tries before it is lost
+            if not (self._samples_failing or self._log_pending) or self.abandoned:
+                break
+            await asyncio.sleep(_FINISH_RETRY_WAIT_S)
+            await self._flush()
+            if self._log_pending:
+                await self._write_log()
+            await self._settle()
+        lost_rows = sum(len(v) for v in self._buf.take().values())
+        if lost_rows or self._log_pending:
+            self._log_lost += len(self._log_pending)
+            _log.error(
+                "session %s ends with %d sample(s) and %d control-log row(s) not stored",
+                self.sid,
+                lost_rows,
+                len(self._log_pending),
+            )
         if self.abandoned:
             self.finished.set()
             return
@@ -568,6 +679,11 @@ class SessionRunner:
         self.bus.publish(live_topic(self.sid), {"type": "end", "state": final})
         self.bus.publish(cues_topic(self.sid), {"type": "end", "state": final})
         self.finished.set()
+
+    async def _settle(self) -> None:
+        """Wait for every write in flight, those they spawn included (an alarm)."""
+        while self._tasks:
+            await asyncio.gather(*tuple(self._tasks), return_exceptions=True)
 
     async def _run_device(self) -> None:
         try:
@@ -652,9 +768,12 @@ class SessionRunner:
             return  # dropped for good: the session's new owner stores its own
         except Exception as exc:
             self._buf.put_back(rows)
+            self._samples_failing = True
             self._raise("store_error", "high", f"cannot store samples: {exc}", self.clock.now())
             return
-        self._clear("store_error", "samples stored again", self.clock.now())
+        # the put-back rows were in this batch: no sample is waiting on a failure now
+        self._samples_failing = False
+        self._store_caught_up()
         for k, n in counts.items():
             self.acknowledged[k] += n
         self.bus.publish(
@@ -728,24 +847,45 @@ class SessionRunner:
 
     # -- the control tick --------------------------------------------------------------
 
+    def _due(self, k: int) -> float:
+        """Session time at which tick ``k`` runs: its period's records are in by then."""
+        return k * TS + self._data_latency_s
+
     async def _tick_loop(self) -> str:
         # Tick k at t = 10 k logs the period (t - 10, t] just ended and, while the
         # protocol lasts, cues the next one: phase_at(t) is the phase about to run.
         proto = self.config.protocol
         end = proto.duration_s
+        k_end = math.ceil(end / TS - 1e-9)  # the final tick: never skipped
         k = math.floor(self.config.t_start / TS + 1e-9) + 1
+        expected = k  # the next tick of the schedule
+        last_end = -math.inf
         while True:
+            # a tick that overran (held up inside) must not be followed at once by the next
+            while k < k_end and self._due(k) < last_end + _MIN_TICK_GAP_S:
+                k += 1
             t = k * TS
             # wait for the period's last records: they arrive in batches, and the 1-Hz HR
             # of a second is emitted hr_latency_s after it
-            sleep = asyncio.ensure_future(self.clock.sleep_until(t + self._data_latency_s))
+            sleep = asyncio.ensure_future(self.clock.sleep_until(self._due(k)))
             stop = asyncio.ensure_future(self._stop.wait())
             await asyncio.wait({sleep, stop}, return_when=asyncio.FIRST_COMPLETED)
             sleep.cancel()
             stop.cancel()
             if self._stop.is_set():
                 return "stopped"
+            now = self.clock.now()
+            if k < k_end and now - self._due(k) > self._tick_grace_s:
+                # woken too late (the event loop was held up): on to the first tick still
+                # in time, one step, rather than one step for each tick missed
+                first_in_time = math.ceil((now - self._tick_grace_s - self._data_latency_s) / TS)
+                k = min(k_end, max(k + 1, first_in_time))
+                continue
             self._advance_pipeline()
+            if k > expected:
+                self._missed_ticks(expected, k, now)
+            else:
+                self._clear("ticks_missed", "control ticks on time again", now)
             done = t >= end - 1e-9
             _, phase, left = proto.phase_at(min(t, end - 1e-6))
             if phase.name != self.phase:
@@ -760,7 +900,56 @@ class SessionRunner:
                 if not self._control_started:
                     await self._start_control(t)
                 await self._control_tick(k, t, phase, left, t - proto.rest_s)
+            last_end = self.clock.now()
             k += 1
+            expected = k
+
+    def _missed_ticks(self, first: int, k: int, now: float) -> None:
+        """Log ticks ``first`` to ``k - 1``, which were due but not run, and alarm.
+
+        Each keeps its period's row (HR, ER, respiration, VO2_est, targets) with no cue
+        and reason ``tick_missed``; no controller or safety step is taken for it.
+        """
+        proto = self.config.protocol
+        n = k - first
+        self.ticks_missed += n
+        late = now - self._due(first)
+        _log.warning(
+            "session %s: %d control tick(s) missed (t = %g to %g s; the loop was held up "
+            "%.1f s): skipped, not replayed",
+            self.sid,
+            n,
+            first * TS,
+            (k - 1) * TS,
+            late,
+        )
+        for j in range(first, k):
+            t = j * TS
+            t_prof = t - proto.rest_s
+            _, phase, _ = proto.phase_at(min(t, proto.duration_s - 1e-6))
+            hr, er = self.pipeline.hr_mean(t), self.pipeline.er_mean(t)
+            resp = self.pipeline.resp_last(t)
+            row = self._log_row(
+                j,
+                t,
+                phase.name,
+                hr=hr,
+                resp=resp,
+                target=self._period_target(t_prof),
+                er=er,
+                vo2=self._vo2_update(hr, er, resp),
+                vo2_target=self._period_vo2_target(t_prof),
+                prbs_bit=self._prbs_bit_logged(t_prof),
+            )
+            row["reason"] = "tick_missed"
+            self._store_tick(row)
+        self._raise(
+            "ticks_missed",
+            "medium",
+            f"{n} control tick(s) missed from t = {first * TS:g} s (the loop was held up "
+            f"{late:.0f} s): skipped, not replayed (ER_T held meanwhile)",
+            now,
+        )
 
     def _period_target(self, t_prof: float) -> float | None:
         """HR_T of the period (t - 10, t] that a tick logs (None in the rest phase)."""
@@ -784,7 +973,7 @@ class SessionRunner:
             vo2_target=self._period_vo2_target(t_prof),
             prbs_bit=self._prbs_bit_logged(t_prof),
         )
-        await self._store_tick(row)
+        self._store_tick(row)
 
     async def _rest_tick(self, k: int, t: float, phase: str, left: float) -> None:
         hr = self.pipeline.hr_mean(t)
@@ -804,17 +993,21 @@ class SessionRunner:
                 "issued_at_unix": time.time(),
             },
         )
-        await self._store_tick(row)
+        self._store_tick(row)
 
     async def _start_control(self, t: float) -> None:
         if self.hr_rest is None:
+            # the rest's last 2 minutes, even when the first exercise tick was missed
+            t_rest = min(t, self.config.protocol.rest_s)
             vals = [
                 v
                 for tt, v in self.pipeline.hr_hist
-                if t - _REST_WINDOW_S < tt <= t and math.isfinite(v)
+                if t_rest - _REST_WINDOW_S < tt <= t_rest and math.isfinite(v)
             ]
             self.hr_rest = float(np.mean(vals)) if len(vals) >= 10 else None
-            resp = [v for tt, v in self.pipeline.resp_hist if t - _REST_WINDOW_S < tt <= t]
+            resp = [
+                v for tt, v in self.pipeline.resp_hist if t_rest - _REST_WINDOW_S < tt <= t_rest
+            ]
             self.resp_rest = float(np.mean(resp)) if resp else None
             if self.resp_rest is None and self.config.subject is not None:
                 self._raise(
@@ -861,7 +1054,7 @@ class SessionRunner:
             return
         if mode == "prbs":
             return  # open loop: ER_T is the bit's level
-        ctx = ControlContext(
+        self._control_ctx = ControlContext(
             band=self.band,
             hr_rest=self.hr_rest or 70.0,
             ts=TS,
@@ -869,9 +1062,91 @@ class SessionRunner:
             max_step_hz=_MAX_STEP_HZ,
             theta0=self.config.theta0,
         )
-        controller = self._controller_factory(self.config.controller)
-        await asyncio.to_thread(controller.reset, ctx)
-        self.controller = controller
+        # the first design is made by the first control tick (_ensure_controller)
+
+    async def _ensure_controller(self, t: float) -> bool:
+        """Put a controller in charge if none is; True once one is.
+
+        The first design (``controller.reset``: an H∞ synthesis for the H∞ controllers,
+        after the synthesis worker is ready) runs in a worker thread, waited for
+        ``controller_deadline_s`` and a third of a tick at most. A design that fails is
+        made again from a fresh controller at the next tick; one that is late is left to
+        finish and looked at again at each tick, without waiting (a design that never
+        returns keeps the alarm on for the session: a second thread for the same design
+        would only add to the load that made it late). Until then the high alarm
+        ``controller_unavailable`` is active and the supervisor cues MAINTAIN at the
+        band's lower edge.
+        """
+        if self.controller is not None:
+            return True
+        ctx = self._control_ctx
+        assert ctx is not None
+        lo = self.band[0]
+        hold = f"ER_T held at {lo:g} Hz (the band's lower edge), cue MAINTAIN"
+        fut = self._design
+        if fut is None:
+            self._design_attempts += 1
+            try:
+                ctrl = self._controller_factory(self.config.controller)
+            except Exception as exc:
+                return self._design_failed(exc, t, hold)
+            self._design_ctrl = ctrl
+            warm = "hinf" in self.config.controller
+            fut = self._design = asyncio.ensure_future(
+                asyncio.to_thread(_first_design, ctrl, ctx, warm)
+            )
+            # a third of a tick at most: on a sped-up clock the wall deadline is many ticks
+            wait: float | None = min(
+                self.config.controller_deadline_s, self.clock.wall_seconds(0.3 * TS)
+            )
+        else:
+            wait = None  # in flight since an earlier tick: no new wait
+        if not fut.done():
+            if wait is not None:
+                # its outcome is read from fut below; a timeout leaves it running
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(asyncio.shield(fut), timeout=wait)
+            if not fut.done():
+                self._raise(
+                    "controller_unavailable",
+                    "high",
+                    f"no controller yet: its first design is still running; {hold} until "
+                    "it answers",
+                    t,
+                )
+                return False
+        self._design = None
+        err = fut.exception() if not fut.cancelled() else asyncio.CancelledError()
+        if err is not None:
+            return self._design_failed(err, t, hold)
+        self.controller = self._design_ctrl
+        self._design_ctrl = None
+        _log.info(
+            "session %s: controller in charge (first design, attempt %d)",
+            self.sid,
+            self._design_attempts,
+        )
+        self._clear("controller_unavailable", "controller in charge", self.clock.now())
+        return True
+
+    def _design_failed(self, exc: BaseException, t: float, hold: str) -> bool:
+        _log.error(
+            "session %s: first controller design failed (attempt %d): %s: %s",
+            self.sid,
+            self._design_attempts,
+            type(exc).__name__,
+            exc,
+            exc_info=exc if self._design_attempts == 1 else None,  # once is enough
+        )
+        self._design_ctrl = None
+        self._raise(
+            "controller_unavailable",
+            "high",
+            f"no controller: its first design failed ({type(exc).__name__}: {exc}); "
+            f"{hold}; tried again at every tick",
+            t,
+        )
+        return False
 
     def _vo2_target_fn(self, t_prof: float) -> float:
         v = self.config.protocol.vo2_target(t_prof)
@@ -964,15 +1239,27 @@ class SessionRunner:
         vo2 = self._vo2_update(hr, er, resp)
         mode = self.config.protocol.mode
         hr_usable = sf.hr_is_usable(self.safety, t) and math.isfinite(hr)
-        u: float | None
+        u: float | None = None
+        control_ok = True
         if mode == "prbs":
             u = phase.er_hz
         elif mode in ("vo2-sbf", "vo2-control"):
             u = self._vo2_control(vo2, er, t_prof, hr, resp)
-        else:
+        elif await self._ensure_controller(t):
             u = await self._controller_update(hr if hr_usable else math.nan, er, t_prof)
+        else:
+            control_ok = False
+        # HR can reach the rules often enough for none of theirs to fire and still be too
+        # sparse for the 10-s mean (2 s of every 5): the mean is what the controller
+        # steers by, so without it HR is missing for the cues too
         self.safety, cue = sf.supervise(
-            self.safety, t, u, er_est=er if math.isfinite(er) else None, hr_ok=True
+            self.safety,
+            t,
+            u,
+            er_est=er if math.isfinite(er) else None,
+            hr_ok=math.isfinite(hr),
+            control_ok=control_ok,
+            hr_why="too sparse for the tick's 10-s mean (fewer than 5 valid seconds of 10)",
         )
         self._safety_events(cue.events)
         self._check_designs(t)
@@ -992,7 +1279,7 @@ class SessionRunner:
             vo2_target=self._period_vo2_target(t_prof),
             prbs_bit=self._prbs_bit_logged(t_prof),
         )
-        await self._store_tick(row)
+        self._store_tick(row)
 
     def _prbs_bit_logged(self, t_prof: float) -> int | None:
         """The PRBS bit of the period (t - 10, t] a tick logs (None outside a PRBS
@@ -1131,16 +1418,62 @@ class SessionRunner:
         self.bus.publish(live_topic(self.sid), {"type": "tick", **self.last_tick})
         return row
 
-    async def _store_tick(self, row: dict[str, Any]) -> None:
-        def job(db: Session) -> None:
-            db.execute(sa.insert(m.ControlLogEntry), [row])
+    def _store_tick(self, row: dict[str, Any]) -> None:
+        """Queue the tick's control-log row, and write it with any row still waiting.
 
+        The write is a task of its own, not part of the tick: a slow store does not hold
+        the ticks up, and a cancelled session (server shutdown) does not cancel it;
+        :meth:`_finish` waits for it.
+        """
+        self._log_pending.append(row)
+        self._log_unconfirmed += 1
+        self._spawn(self._write_log())
+
+    async def _write_log(self) -> None:
+        rows, self._log_pending = self._log_pending, []
+        if not rows:
+            return
+
+        def job(db: Session) -> None:
+            db.execute(sa.insert(m.ControlLogEntry), rows)
+
+        failed: list[dict[str, Any]] = []
+        error: Exception | None = None
         try:
-            await self._submit(job)
+            await self._submit(job, rows=len(rows))
         except Fenced:
-            pass
+            pass  # dropped for good: the session's new owner logs its own ticks
         except Exception as exc:
-            self._raise("store_error", "high", f"cannot store the control log: {exc}", row["t"])
+            if len(rows) == 1:
+                failed, error = rows, exc
+            else:
+                # one by one: a row the store refuses must not keep the others out
+                for row in rows:
+                    try:
+                        await self._submit(functools.partial(_insert_log_row, row))
+                    except Fenced:
+                        pass
+                    except Exception as exc_row:
+                        failed.append(row)
+                        error = exc_row
+        self._log_unconfirmed -= len(rows) - len(failed)
+        if failed:
+            self._log_pending[:0] = failed  # written again with the next tick's row
+            self._raise(
+                "store_error",
+                "high",
+                f"cannot store the control log ({len(self._log_pending)} row(s) waiting, "
+                f"tried again every tick): {error}",
+                self.clock.now(),
+            )
+            return
+        self._store_caught_up()
+
+    def _store_caught_up(self) -> None:
+        """Clear ``store_error`` once nothing waits on a failed write and nothing was lost."""
+        if self._samples_failing or self._log_unconfirmed or self._log_lost:
+            return
+        self._clear("store_error", "every sample and control-log row stored", self.clock.now())
 
     # -- views -------------------------------------------------------------------------
 
@@ -1170,6 +1503,8 @@ class SessionRunner:
             "acknowledged": dict(self.acknowledged),
             "device_faults": self.faults,
             "rejected": dict(self.rejected),
+            "implausible_hr": self.pipeline.implausible_hr,
+            "ticks_missed": self.ticks_missed,
             "device": getattr(self.device, "emitted", None),
             "rejected_designs": int(getattr(self.controller, "rejected_designs", 0) or 0),
         }

@@ -53,6 +53,14 @@ The rules (issue #4, part 5 "The safety supervisor", unless stated):
    cue is MAINTAIN and ER_T is :func:`~cardiopace.science.controllers.hold_on_missing`
    of the last ER_T (never faster than before, at most the band's midpoint), reached at
    once (a slower cadence is the safe direction).
+   With HR usable but the cadence unknown (``er_est`` None, NaN or negative: the
+   accelerometer stopped), the cue is MAINTAIN and ER_T never rises: the controller's ER_T
+   is taken only where it is at or below the last one (the band's lower edge before the
+   first tick), since a cadence the subject may not be following is no basis for a faster
+   metronome. The runtime raises ``er_missing`` for it.
+   With no controller in charge (``control_ok=False``: its first design failed or has not
+   answered yet), the cue is MAINTAIN at the last ER_T (the band's lower edge before the
+   first tick); the runtime raises the alarm, with the reason.
 4. **Expiry.** Every cue carries ``issued_at`` and ``expires_at = issued_at +
    cue_ttl_s``; :func:`is_stale` tells the subject screen to drop it. Default 15 s: one
    10-s tick plus 5 s for transport and a late tick, so a fresh cue never expires before
@@ -161,6 +169,8 @@ class CueReason(StrEnum):
     CONTROL = "control"
     HR_CEILING = "hr_ceiling"
     HR_MISSING = "hr_missing"
+    ER_MISSING = "er_missing"
+    NO_CONTROLLER = "no_controller"
     STOPPED = "stopped"
 
 
@@ -675,6 +685,9 @@ def supervise(
     er_target: float | None,
     er_est: float | None = None,
     hr_ok: bool = True,
+    *,
+    control_ok: bool = True,
+    hr_why: str | None = None,
 ) -> tuple[SafetyState, SupervisedCue]:
     """Apply the rules to the controller's ER_T at a control tick.
 
@@ -682,10 +695,12 @@ def supervise(
     with ``hr_ceiling`` active, SLOW DOWN with ER_T one ``max_step_hz`` below the last
     (and no higher than the missing-HR fallback if HR is also missing); with HR missing,
     MAINTAIN at :func:`~cardiopace.science.controllers.hold_on_missing` of the last ER_T
-    (at most the band's midpoint); otherwise the controller's ER_T, saturated to the band
-    and rate-limited (:func:`~cardiopace.science.controllers.clamp_to_band`), with the
-    HAS cue (:func:`~cardiopace.science.cues.has_cue`). No input, NaN and inf included,
-    takes ER_T out of the band.
+    (at most the band's midpoint); with no controller in charge, MAINTAIN at the last
+    ER_T; with the cadence unknown, MAINTAIN with ER_T never above the last; otherwise the
+    controller's ER_T, saturated to the band and rate-limited
+    (:func:`~cardiopace.science.controllers.clamp_to_band`), with the HAS cue
+    (:func:`~cardiopace.science.cues.has_cue`). No input, NaN and inf included, takes
+    ER_T out of the band. Before the first tick "the last ER_T" is the band's lower edge.
 
     Parameters
     ----------
@@ -696,9 +711,13 @@ def supervise(
         The controller's ER_T; NaN, inf or None hold the last ER_T and raise
         ``er_target_invalid``.
     er_est : float or None, Hz
-        Estimated cadence; NaN, None or negative: unknown.
+        Estimated cadence; NaN, None or negative: unknown (then ER_T does not rise).
     hr_ok : bool
         False when the runtime itself judges HR unusable (raises ``hr_unavailable``).
+    control_ok : bool
+        False when no controller is in charge; ``er_target`` is then ignored.
+    hr_why : str, optional
+        Why the runtime judges HR unusable, for the ``hr_unavailable`` message.
 
     Returns
     -------
@@ -718,21 +737,26 @@ def supervise(
     if hr_ok:
         state = _clear_alarm(state, EventKind.HR_UNAVAILABLE, t, "HR usable again", events)
     else:
-        msg = "HR reported unusable by the runtime: treated as missing"
+        why = hr_why or "reported unusable by the runtime"
+        msg = f"HR {why}: treated as missing"
         state = _raise_alarm(state, EventKind.HR_UNAVAILABLE, t, msg, events)
 
     lo = cfg.band[0]
     prev = state.last_er_target
-    target = _float_or_nan(er_target)
-    if math.isfinite(target):
-        state = _clear_alarm(
-            state, EventKind.ER_TARGET_INVALID, t, "controller output finite again", events
-        )
-        base = target
+    held = prev if prev is not None else lo
+    if not control_ok:
+        base = held  # nobody steers: there is no controller output to find invalid
     else:
-        msg = f"controller gave ER_T = {target}: holding the last ER_T"
-        state = _raise_alarm(state, EventKind.ER_TARGET_INVALID, t, msg, events)
-        base = prev if prev is not None else lo
+        target = _float_or_nan(er_target)
+        if math.isfinite(target):
+            state = _clear_alarm(
+                state, EventKind.ER_TARGET_INVALID, t, "controller output finite again", events
+            )
+            base = target
+        else:
+            msg = f"controller gave ER_T = {target}: holding the last ER_T"
+            state = _raise_alarm(state, EventKind.ER_TARGET_INVALID, t, msg, events)
+            base = held
     est = _float_or_nan(er_est)
     est_known = est if math.isfinite(est) and est >= 0 else None
 
@@ -741,6 +765,10 @@ def supervise(
         u = hold_on_missing(prev, cfg.band)
     else:
         u = clamp_to_band(base, cfg.band, prev, cfg.max_step_hz)
+    if est_known is None or not control_ok:
+        # the metronome must not run ahead of a cadence nobody measures, nor of a
+        # controller that is not there: at most the last ER_T
+        u = min(u, held)
 
     last_cue: Cue | None = None
     if state.has_alarm(EventKind.HR_CEILING):
@@ -749,6 +777,10 @@ def supervise(
         cue, reason = Cue.SLOW_DOWN, CueReason.HR_CEILING
     elif missing:
         cue, reason = Cue.MAINTAIN, CueReason.HR_MISSING
+    elif not control_ok:
+        cue, reason = Cue.MAINTAIN, CueReason.NO_CONTROLLER
+    elif est_known is None:
+        cue, reason = Cue.MAINTAIN, CueReason.ER_MISSING
     else:
         cue = has_cue(u, est_known, state.last_cue)
         reason = CueReason.CONTROL

@@ -1,0 +1,331 @@
+"""The control tick's own safety on a live session: ticks held up are skipped, not
+replayed; HR too sparse for the 10-s mean is missing; the first controller design may
+fail or be late; the control log survives store failures and a shutdown.
+
+Each test runs the real runtime on a real SQLite file (``tests/runtime/conftest.py``), at
+time_scale 50: 0.2 s of wall time per 10-s tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import pytest
+import sqlalchemy as sa
+
+from cardiopace.devices.base import DeviceClient, DeviceFault, DeviceKind, SampleSink
+from cardiopace.devices.samples import HrSample, RrSample, Sample
+from cardiopace.devices.simulated import SimulatedDevice
+from cardiopace.runtime.bus import Bus, live_topic
+from cardiopace.runtime.manager import SessionManager
+from cardiopace.science.controllers import ControlContext, Controller, PiController
+from cardiopace.science.errors import DesignError
+from cardiopace.science.presets import exercise_spec
+from cardiopace.store import models as m
+from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
+from tests.runtime.conftest import SHORT, Run, run_session
+
+pytestmark = pytest.mark.slow
+
+LO, HI = exercise_spec("cycling").band
+STEP = 0.1
+SCALE = 50.0
+SIM = {"kind": "simulated", "subject": "S1", "exercise": "cycling"}
+
+
+def _cues(run: Run) -> list[dict[str, Any]]:
+    return sorted(
+        (c for c in run.cues if c.get("type") == "cue" and c.get("er_target") is not None),
+        key=lambda c: c["issued_at_unix"],
+    )
+
+
+def _alarms(run: Run, kind: str) -> list[dict[str, Any]]:
+    return sorted((a for a in run.alarms if a["kind"] == kind), key=lambda a: a["t"])
+
+
+# --- ticks held up are skipped, not replayed ---------------------------------------------
+
+
+class _SlowOnce:
+    """Asks for 0.5 Hz, then for the band's top; the update at ``t_prof = 50 s`` takes 1 s
+    of wall time (50 session seconds, five ticks), within the 5-s controller deadline."""
+
+    name = "slow-once"
+
+    def __init__(self) -> None:
+        self.calls: list[float] = []
+
+    def reset(self, context: ControlContext) -> None:
+        pass
+
+    def update(self, hr_meas: float, er_est: float, t: float) -> float:
+        self.calls.append(t)
+        if abs(t - 50.0) < 1e-6:
+            time.sleep(1.0)
+        return 0.5 if t < 50.0 else HI
+
+
+def _check_no_burst(run: Run) -> None:
+    cues = _cues(run)
+    assert len(cues) > 10
+    for a, b in itertools.pairwise(cues):
+        # one rate-limited step per tick run, and never two ticks at once: before the fix
+        # the ticks missed ran back to back (within a few ms), one step each
+        assert b["er_target"] <= a["er_target"] + STEP + 1e-9, (a, b)
+        assert b["issued_at_unix"] - a["issued_at_unix"] >= 0.05, (a["t"], b["t"])
+
+
+def test_a_tick_held_up_by_the_controller_skips_the_ticks_it_missed(tmp_path: Path) -> None:
+    made: list[_SlowOnce] = []
+
+    def factory(name: str) -> Controller:
+        made.append(_SlowOnce())
+        return made[-1]
+
+    run = run_session(tmp_path, SIM, controller_factory=factory)
+    assert run.final == "finished"
+    assert len(run.log) == 36  # every tick has its row, the missed ones too
+    _check_no_burst(run)
+    missed = [r for r in run.log if r["reason"] == "tick_missed"]
+    assert len(missed) >= 3, [(r["t"], r["reason"]) for r in run.log]
+    assert all(r["cue"] is None and r["er_target"] is None for r in missed)
+    assert all(r["hr"] is not None for r in missed)  # their periods' HR is logged
+    assert all(r["t"] > 170.0 for r in missed)
+    assert run.snapshot["ticks_missed"] == len(missed)
+    # at most one controller step per tick run, none for a missed tick
+    ctrl = made[0]
+    run_ticks = [r for r in run.log if r["cue"] is not None]
+    assert len(ctrl.calls) == len(run_ticks)
+    assert not {r["t"] - 120.0 for r in missed} & set(ctrl.calls)
+    alarms = _alarms(run, "ticks_missed")
+    assert alarms and alarms[0]["priority"] == "medium"
+    assert alarms[0]["t"] >= 170.0 and alarms[0]["cleared_t"] is not None
+
+
+def test_a_stalled_event_loop_skips_the_ticks_it_missed(tmp_path: Path) -> None:
+    async def during(runner: Any) -> None:
+        await runner.clock.sleep_until(200.0)
+        time.sleep(1.5)  # the whole event loop blocked: 75 session seconds
+
+    run = run_session(tmp_path, SIM, controller="pi", during=during)
+    assert run.final == "finished"
+    assert len(run.log) == 36
+    _check_no_burst(run)
+    missed = [r for r in run.log if r["reason"] == "tick_missed"]
+    assert len(missed) >= 4
+    assert _alarms(run, "ticks_missed")
+
+
+# --- HR too sparse for the 10-s mean ---------------------------------------------------
+
+
+class _SparseHr(DeviceClient):
+    """The simulator as a device that sends HR values (one per beat, as an ergometer or a
+    gateway would) instead of R-R intervals; between 180 and 300 s only those of the first
+    1.5 s of every 5 get through (two whole seconds of HR): no gap reaches the 5-s no-HR
+    timeout, but 4 valid seconds of 10 are too few for the control tick's 10-s mean."""
+
+    kind = DeviceKind.SIMULATED
+
+    def __init__(self) -> None:
+        self.inner = SimulatedDevice("S1", "cycling", time_scale=SCALE, seed=3)
+
+    @property
+    def emitted(self) -> dict[str, int]:
+        return self.inner.emitted
+
+    async def run(self, sink: SampleSink) -> None:
+        class Sink:
+            def on_samples(self, samples: Sequence[Sample]) -> None:
+                sink.on_samples([x for s in samples for x in _as_hr(s)])
+
+            def on_fault(self, fault: DeviceFault) -> None:
+                sink.on_fault(fault)
+
+        await self.inner.run(Sink())
+
+    async def close(self) -> None:
+        await self.inner.close()
+
+    def command(self, er_target_hz: float | None, cue: str) -> None:
+        self.inner.command(er_target_hz, cue)
+
+
+def _as_hr(s: Sample) -> list[Sample]:
+    if not isinstance(s, RrSample):
+        return [s]
+    if 180.0 <= s.t < 300.0 and s.t % 5.0 >= 1.5:
+        return []
+    return [HrSample(s.t, 60.0 / s.rr_s)]
+
+
+def test_hr_too_sparse_for_the_mean_falls_back_to_maintain_and_alarms(tmp_path: Path) -> None:
+    def devices(config: Mapping[str, Any]) -> DeviceClient:
+        return _SparseHr()
+
+    run = run_session(tmp_path, {"kind": "sparse"}, controller="pi", device_factory=devices)
+    assert run.final == "finished"
+    sparse = [r for r in run.log if 200.0 <= r["t"] <= 300.0 and r["cue"] is not None]
+    no_mean = [r for r in sparse if r["hr"] is None]
+    assert no_mean, [(r["t"], r["hr"]) for r in sparse]
+    # gaps of 3 s stay below the 5-s no-HR timeout (at time_scale 50 the HR's latency
+    # may stretch one past it now and then: a no_hr alarm is the rule working); the
+    # runtime's rule sees every tick whose mean is missing
+    for r in no_mean:
+        assert r["cue"] == "maintain" and r["reason"] == "hr_missing", r
+    raised = _alarms(run, "hr_unavailable")
+    assert raised and raised[0]["priority"] == "medium"
+    assert 180.0 <= raised[0]["t"] <= 220.0
+    assert "10-s mean" in raised[0]["message"]
+    assert all(a["cleared_t"] is not None for a in raised)
+    assert raised[-1]["cleared_t"] >= 300.0
+    assert any(r["reason"] == "control" for r in run.log if r["t"] >= 330.0)
+
+
+# --- the first controller design --------------------------------------------------------
+
+
+class _FlakyFirstDesign(PiController):
+    """A PI whose first design fails on the first ``fails`` controllers made, or is late."""
+
+    made = 0
+
+    def __init__(self, fails: int, late_s: float = 0.0) -> None:
+        super().__init__()
+        type(self).made += 1
+        self.n = type(self).made
+        self.fails = fails
+        self.late_s = late_s
+
+    def reset(self, context: ControlContext) -> None:
+        if self.late_s:
+            time.sleep(self.late_s)
+        if self.n <= self.fails:
+            raise DesignError(f"injected: first design {self.n} failed")
+        super().reset(context)
+
+
+def _check_held_until_control(run: Run, alarm_t: float) -> list[dict[str, Any]]:
+    assert run.final == "finished"
+    assert len(run.log) == 36
+    held = [r for r in run.log if r["reason"] == "no_controller"]
+    assert held and held[0]["t"] == 120.0
+    for r in held:
+        assert r["cue"] == "maintain" and r["er_target"] == pytest.approx(LO), r
+    alarms = _alarms(run, "controller_unavailable")
+    assert len(alarms) == 1 and alarms[0]["priority"] == "high"
+    assert alarms[0]["t"] == pytest.approx(alarm_t)
+    assert alarms[0]["cleared_t"] is not None
+    control = [r for r in run.log if r["reason"] == "control"]
+    assert control and control[0]["t"] > held[-1]["t"]
+    assert len(control) >= 10
+    # from the lower edge, the controller's ER_T rises one step per tick at most
+    u = [r["er_target"] for r in run.log if r["cue"] is not None]
+    assert all(b <= a + STEP + 1e-9 for a, b in itertools.pairwise(u))
+    return held
+
+
+def test_a_failed_first_design_holds_the_lower_edge_and_is_tried_again(tmp_path: Path) -> None:
+    _FlakyFirstDesign.made = 0
+    run = run_session(tmp_path, SIM, controller_factory=lambda name: _FlakyFirstDesign(3))
+    held = _check_held_until_control(run, 120.0)
+    assert [r["t"] for r in held] == [120.0, 130.0, 140.0]  # a new design at every tick
+    assert "injected: first design 1 failed" in _alarms(run, "controller_unavailable")[0]["message"]
+
+
+def test_a_late_first_design_does_not_hold_the_ticks_up(tmp_path: Path) -> None:
+    _FlakyFirstDesign.made = 0
+    # 1.5 s of wall time: 75 session seconds, seven ticks
+    run = run_session(tmp_path, SIM, controller_factory=lambda n: _FlakyFirstDesign(0, 1.5))
+    held = _check_held_until_control(run, 120.0)
+    assert len(held) >= 5  # the ticks went on, with the safe cue, while it ran
+    assert "still running" in _alarms(run, "controller_unavailable")[0]["message"]
+    assert _FlakyFirstDesign.made == 1  # awaited, not started again
+
+
+# --- the control log and the store -------------------------------------------------------
+
+
+def test_store_error_stays_until_every_control_log_row_is_stored(tmp_path: Path) -> None:
+    async def during(runner: Any) -> None:
+        engine = runner.writer._sessionmaker.kw["bind"]
+
+        def fail_log(
+            conn: Any, cursor: Any, statement: str, params: Any, context: Any, many: bool
+        ) -> None:
+            # the control log cannot be written from 150 to 250 s; samples still can
+            if statement.startswith("INSERT INTO control_log") and (
+                150.0 <= runner.clock.now() < 250.0
+            ):
+                raise RuntimeError("injected: control_log insert failed")
+
+        sa.event.listen(engine, "before_cursor_execute", fail_log)
+
+    run = run_session(tmp_path, SIM, controller="pi", during=during)
+    assert run.final == "finished"
+    assert [r["tick"] for r in run.log] == list(range(1, 37))  # none lost: written later
+    alarms = _alarms(run, "store_error")
+    assert len(alarms) == 1, alarms  # no flapping with every sample flush
+    assert alarms[0]["priority"] == "high"
+    assert 150.0 <= alarms[0]["t"] <= 170.0
+    assert alarms[0]["cleared_t"] is not None and alarms[0]["cleared_t"] >= 250.0
+    events = [x["action"] for x in run.live if x.get("kind") == "store_error"]
+    assert events.count("raised") == 1 and events.count("cleared") == 1
+    assert "store_error" not in {a["kind"] for a in run.snapshot["alarms"]}
+
+
+def test_shutdown_keeps_the_control_log_rows_of_the_ticks_run(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'runtime.db'}"
+    upgrade_to_head(url)
+    engine = make_engine(url)
+    sm = make_sessionmaker(engine)
+    with sm() as db:
+        c = m.Clinician(email="rt@example.org", password_hash="not-a-login")
+        db.add(c)
+        db.flush()
+        s = m.Subject(owner_id=c.id, name="rt", age=40, sex="male", mass_kg=75, height_cm=178)
+        db.add(s)
+        db.flush()
+        row = m.ExerciseSession(
+            subject_id=s.id,
+            owner_id=c.id,
+            exercise="cycling",
+            protocol="custom",
+            controller="pi",
+            params={"device": SIM, "phases": SHORT, "time_scale": SCALE, "loop_on_at_start": True},
+        )
+        db.add(row)
+        db.commit()
+        sid = row.id
+
+    async def main() -> tuple[str, list[dict[str, Any]]]:
+        bus = Bus(maxsize=100_000)
+        mgr = SessionManager(sm, bus)
+        await mgr.startup()
+        live = bus.subscribe(live_topic(sid), maxsize=100_000)
+        runner = await mgr.start(sid)
+        await runner.clock.sleep_until(195.0)
+        # a slow commit (a busy disk) holds the writer: the next ticks' rows queue
+        # behind it, and the server shuts down meanwhile
+        stall = asyncio.ensure_future(mgr.writer.submit(lambda db: time.sleep(1.0)))
+        await asyncio.sleep(0.5)
+        await mgr.shutdown()
+        await asyncio.gather(stall, return_exceptions=True)
+        return runner.state, [live.queue.get_nowait() for _ in range(live.queue.qsize())]
+
+    state, live = asyncio.run(main())
+    with sm() as db:
+        stored = set(
+            db.scalars(sa.select(m.ControlLogEntry.tick).where(m.ControlLogEntry.session_id == sid))
+        )
+    engine.dispose()
+    assert state == "interrupted"
+    ticks = [x["tick"] for x in live if x.get("type") == "tick"]
+    assert ticks and max(ticks) * 10.0 >= 200.0  # ticks ran during the stall
+    assert set(ticks) <= stored, sorted(set(ticks) - stored)
