@@ -123,3 +123,36 @@ def test_loop_on_and_off_are_logged_with_who(tmp_path: Path) -> None:
     engine.dispose()
     assert ("session.loop_off", "clinician:1") in actions
     assert ("session.loop_on", "clinician:1") in actions
+
+
+def test_the_controller_is_told_the_cue_the_rules_gave_instead(tmp_path: Path) -> None:
+    # while the HR ceiling overrides the controller (SLOW DOWN), the runtime tells it the
+    # ER_T actually cued, so that its memory is what the subject was asked to do
+    from cardiopace.science.controllers import Controller, PiController
+
+    class Recording(PiController):
+        def __init__(self) -> None:
+            super().__init__()
+            self.told: list[float] = []
+
+        def applied(self, er_target: float) -> None:
+            self.told.append(er_target)
+            super().applied(er_target)
+
+    made: list[Recording] = []
+
+    def factory(name: str) -> Controller:
+        made.append(Recording())
+        return made[-1]
+
+    phases = [
+        {"name": "rest", "duration_s": 120.0, "target_bpm": None},
+        {"name": "exercise", "duration_s": 360.0, "target_bpm": 105.0},
+    ]
+    run = run_session(tmp_path, SIM, hr_ceiling_bpm=90.0, phases=phases, controller_factory=factory)
+    assert run.final == "finished"
+    slowed = [r["er_target"] for r in run.log if r["reason"] == "hr_ceiling"]
+    assert slowed, [r["reason"] for r in run.log]
+    told = made[-1].told
+    # every ceiling tick's cue reached the controller (rate-limit trims may add more)
+    assert all(any(abs(u - v) < 1e-12 for v in told) for u in slowed), (slowed, told)

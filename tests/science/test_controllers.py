@@ -278,3 +278,62 @@ def _accept_any(c: AdaptiveHinfController) -> Callable[[float, float], None]:
         c._switch_law(_law_from_design(d), hr_meas, t)
 
     return redesign
+
+
+# -- the cue the safety rules gave instead (applied) --------------------------------------
+
+
+def _hanus_pi(kp: float, ki: float, errors: list[float], cued: list[float | None]) -> list[float]:
+    """The PI's outputs by hand: velocity form with Hanus's realisable error (Hanus,
+    Kinnaert and Henrotte, Automatica 23 (1987) 729-739), the cue applied being the band's
+    clamp of the output, or ``cued[k]`` where the safety rules gave that instead."""
+    out: list[float] = []
+    u_prev, e_prev = 0.0, 0.0
+    for k, (e, given) in enumerate(zip(errors, cued, strict=True)):
+        raw = u_prev + (kp + ki) * e - kp * e_prev if k else (kp + ki) * e
+        out.append(min(max(raw, BAND[0]), BAND[1]))
+        applied = out[-1] if given is None else given
+        e_prev = e + (applied - raw) / (kp + ki)
+        u_prev = applied
+    return out
+
+
+def test_a_pi_held_by_the_safety_rules_does_not_wind_up() -> None:
+    # HR 10 bpm below the target for 20 ticks while the rules hold ER_T at the lower edge
+    # (the HR ceiling, say), then the hold ends: told what was cued, the PI resumes from
+    # the lower edge, at most one whole PI step ((kp + ki) e = 0.25 Hz) up; not told, its
+    # memory is its own output, which has risen by ki e every tick of the hold
+    kp, ki = simc_pi_gains()
+    hr = [90.0] * 25
+    held = [BAND[0]] * 20 + [None] * 5
+    told, untold = PiController(kp, ki), PiController(kp, ki)
+    for c in (told, untold):
+        c.reset(_ctx(100.0))
+    out_told, out_untold = [], []
+    for k, h in enumerate(hr):
+        out_told.append(told.update(h, 0.5, k * 10.0))
+        out_untold.append(untold.update(h, 0.5, k * 10.0))
+        if held[k] is not None:
+            told.applied(held[k])
+    ref = _hanus_pi(kp, ki, [100.0 - h for h in hr], held)
+    np.testing.assert_allclose(out_told, ref, rtol=0, atol=1e-12)
+    assert out_told[20] <= BAND[0] + (kp + ki) * 10.0 + 1e-9
+    assert out_untold[20] > out_told[20] + 0.4, out_untold  # wound up meanwhile
+
+
+def test_applied_replaces_every_law_memory_and_leaves_a_frozen_one() -> None:
+    mean = design_hinf(MEAN_MODEL, in_process=True)
+    c = AdaptiveHinfController(design_fn=lambda th, ts, dl: mean)
+    c._try_redesign = _accept_any(c)  # type: ignore[method-assign]
+    c.reset(_ctx(100.0))
+    for k in range(5):  # through the first redesign: two laws in the blend
+        c.update(80.0 + k, 1.0, k * 10.0)
+    assert c._fading
+    c.applied(0.5)
+    assert c.law is not None and c.law.history()[1][0] == 0.5
+    assert all(f.history()[1][0] == 0.5 for f, _ in c._fading)
+    # a hold on missing HR froze the memory: what the rules then cue changes nothing in it
+    before = c.law.history()
+    c.update(math.nan, 1.0, 50.0)
+    c.applied(0.4)
+    assert c.law.history() == before

@@ -98,3 +98,14 @@ def test_first_cue_from_rest_is_not_held_by_the_rate_limit() -> None:
     _, us = _run(MpcController(), 1.0, [130.0] * 30, max_step_hz=0.1)
     assert us[0] == pytest.approx(BAND[1], abs=1e-6)
     assert np.max(np.abs(np.diff(us))) <= 0.1 + 1e-9
+
+
+def test_mpc_moves_from_the_cue_the_rules_gave() -> None:
+    # reference: the rate limit, 0.1 Hz from the last cue actually given
+    band = (0.36, 1.4)
+    c = MpcController()
+    c.reset(ControlContext(band, 70.0, 10.0, target=lambda t: 140.0, max_step_hz=0.1))
+    first = c.update(72.0, 0.0, 0.0)
+    assert first > 0.9  # far below the target: a fast first cue
+    c.applied(0.4)  # the rules held it low instead
+    assert c.update(75.0, 0.4, 10.0) <= 0.5 + 1e-9

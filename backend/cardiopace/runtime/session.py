@@ -1262,6 +1262,8 @@ class SessionRunner:
             hr_why="too sparse for the tick's 10-s mean (fewer than 5 valid seconds of 10)",
         )
         self._safety_events(cue.events)
+        if mode == "hr":
+            self._tell_controller(u, cue.er_target)
         self._check_designs(t)
         bit = phase.bit if mode == "prbs" else None
         self._send_cue(cue, t, phase=phase.name, left=left, prbs_bit=bit)
@@ -1280,6 +1282,22 @@ class SessionRunner:
             prbs_bit=self._prbs_bit_logged(t_prof),
         )
         self._store_tick(row)
+
+    def _tell_controller(self, asked: float | None, cued: float | None) -> None:
+        """Give the controller the ER_T the rules cued when they changed its answer (a
+        hold, the ceiling, the rate limit), so that it remembers what the subject was
+        asked to do and does not wind up. Only after an update that answered: one still
+        running in its thread must not be raced."""
+        ctrl = self.controller
+        tell = getattr(ctrl, "applied", None)
+        if tell is None or asked is None or cued is None or cued == asked:
+            return
+        if self._pending_update is None or not self._pending_update.done():
+            return
+        try:
+            tell(float(cued))
+        except Exception:  # the cue is given already; a controller's bug must not stop ticks
+            _log.exception("session %s: controller.applied failed", self.sid)
 
     def _prbs_bit_logged(self, t_prof: float) -> int | None:
         """The PRBS bit of the period (t - 10, t] a tick logs (None outside a PRBS

@@ -113,7 +113,13 @@ class ControlContext:
 
 @runtime_checkable
 class Controller(Protocol):
-    """The controller interface of the closed loop and of the session runtime."""
+    """The controller interface of the closed loop and of the session runtime.
+
+    A controller may also have ``applied(er_target)``: the runtime calls it after an
+    update whose ER_T the safety rules changed (a hold, the HR ceiling, the rate limit),
+    so that the controller's memory is the cue actually given and its integrator does not
+    wind up while the rules override it.
+    """
 
     name: str
 
@@ -171,6 +177,8 @@ class PolyLaw:
     _e: list[float] = field(default_factory=list)  # e[k-1], e[k-2], ... (most recent first)
     _u: list[float] = field(default_factory=list)  # u_sat[k-1], u_sat[k-2], ...
     _hanus: bool = False
+    # the error and the memories before the last commit (for recommit)
+    _before: tuple[float, list[float], list[float]] | None = None
 
     def __post_init__(self) -> None:
         num = as_1d_finite(self.num, "num", min_len=1)
@@ -198,6 +206,7 @@ class PolyLaw:
         u = [float(x) for x in np.asarray(u_hist, dtype=np.float64).ravel()][:n]
         self._e = e + [0.0] * (n - len(e))
         self._u = u + [0.0] * (n - len(u))
+        self._before = None
 
     def propose(self, e: float) -> float:
         """Output for error ``e`` now, without committing it."""
@@ -224,10 +233,19 @@ class PolyLaw:
         """
         if not self.order:
             return
+        self._before = (e, list(self._e), list(self._u))
         if self._hanus:
             e = e + (u_applied - self.propose(e)) / float(self.num[0])
         self._e = [e, *self._e[:-1]]
         self._u = [u_applied, *self._u[:-1]]
+
+    def recommit(self, u_applied: float) -> None:
+        """Replace the output of the last :meth:`commit` by ``u_applied`` (what was cued
+        after all: the safety rules changed it), as if it had been committed so."""
+        if not self.order or self._before is None:
+            return
+        e, self._e, self._u = self._before[0], list(self._before[1]), list(self._before[2])
+        self.commit(e, u_applied)
 
     def history(self) -> tuple[list[float], list[float]]:
         """Past errors and applied outputs, most recent first."""
@@ -272,6 +290,7 @@ class _LinearController:
         self._law: PolyLaw | None = None
         self._u_prev: float | None = None
         self._fading: list[tuple[PolyLaw, float]] = []  # older laws and their weights
+        self._committed = False  # whether the last update committed an output
 
     @property
     def law(self) -> PolyLaw | None:
@@ -293,8 +312,10 @@ class _LinearController:
         assert law is not None
         if not math.isfinite(hr_meas):
             # missing data: freeze the memory and hold safely
+            self._committed = False
             self._u_prev = hold_on_missing(self._u_prev, ctx.band)
             return self._u_prev
+        self._committed = True
         e = self._error(hr_meas, t)
         w_old = sum(w for _, w in self._fading)
         raw = (1.0 - w_old) * law.propose(e) + sum(w * f.propose(e) for f, w in self._fading)
@@ -305,6 +326,18 @@ class _LinearController:
         self._fading = [(f, 0.5 * w) for f, w in self._fading if 0.5 * w >= _FADE_DROP]
         self._u_prev = u
         return u
+
+    def applied(self, er_target: float) -> None:
+        """The ER_T actually cued after the last update (the safety rules may change it):
+        every law in charge remembers it instead of its own output."""
+        if self._law is None or self._u_prev is None or not math.isfinite(er_target):
+            return
+        if er_target == self._u_prev:
+            return
+        if self._committed:  # (a hold on missing HR froze the memory: nothing to change)
+            for law in (self._law, *(f for f, _ in self._fading)):
+                law.recommit(er_target)
+        self._u_prev = er_target
 
     def _switch_law(self, law: PolyLaw, hr_meas: float, t: float) -> None:
         """Install ``law`` with bumpless transfer (see the module docstring).
@@ -337,6 +370,7 @@ class PiController(_LinearController):
         self._law = PolyLaw(np.array([self.kp + self.ki, -self.kp]), np.array([1.0, -1.0]))
         self._u_prev = None
         self._fading = []
+        self._committed = False
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float:
         return self._apply(hr_meas, t)
@@ -364,6 +398,7 @@ class FixedHinfController(_LinearController):
         self._law = _law_from_design(self._design)
         self._u_prev = None
         self._fading = []
+        self._committed = False
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float:
         return self._apply(hr_meas, t)
@@ -484,6 +519,7 @@ class AdaptiveHinfController(_LinearController):
         self._law = _law_from_design(self.design)
         self._u_prev = None
         self._fading = []
+        self._committed = False
 
     def _due(self) -> bool:
         # tick k is at t = k ts: the first design at k = first (N = 3: t = 30 s, the

@@ -212,6 +212,12 @@ class MpcController:
         self._applied = u
         return u
 
+    def applied(self, er_target: float) -> None:
+        """The ER_T actually cued after the last update (the safety rules may change it):
+        the next move is limited and penalised against it."""
+        if math.isfinite(er_target):
+            self._applied = float(er_target)
+
     def _solve(
         self,
         f: NDArray[np.float64],
