@@ -1,9 +1,11 @@
 """``cardiopace serve`` and ``cardiopace create-clinician``: the service's own commands.
 
 ``serve`` migrates the database to head, starts the session runtime and listens with
-uvicorn. ``--demo`` makes sure a demo clinician exists (its password is generated and
-printed once, when it is created), adds a demo subject, and creates and starts a session
-on the simulator with the loop on, so a new user sees a live session at once.
+uvicorn, whose access and error logs go through
+:class:`~cardiopace.api.redaction.TokenRedactingFilter` (tokens in URLs never reach a log).
+``--demo`` makes sure a demo clinician exists (its password is generated and printed once,
+when it is created), adds a demo subject, and creates and starts a session on the simulator
+with the loop on, so a new user sees a live session at once.
 """
 
 from __future__ import annotations
@@ -217,6 +219,7 @@ def serve(
     """Run the service until interrupted."""
     import uvicorn
 
+    from cardiopace.api.redaction import uvicorn_log_config
     from cardiopace.api.service import create_service_app
 
     settings = make_settings(data_dir=data_dir, host=host, port=port)
@@ -250,7 +253,15 @@ def serve(
 
     app = create_service_app(settings, on_started=on_started)
     print(f"cardiopace: data in {settings.data_dir}, listening on {base}", flush=True)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level)
+    # the share, device and access tokens ride in URLs (?token=, /cue/..., /sensor/...),
+    # which uvicorn logs: its logging configuration carries the filter that redacts them
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=log_level,
+        log_config=uvicorn_log_config(),
+    )
     return 0
 
 

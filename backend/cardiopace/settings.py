@@ -95,6 +95,12 @@ class Settings(BaseSettings):
     lease_ttl_s : float, s
         With ``redis_url``: how long a dead process's sessions stay held before another
         takes them over (renewed every quarter of it). Default 8, range 2-60.
+    serial_allow_network : bool
+        Let serial devices use pyserial's network ports (``socket://host:port``,
+        ``rfc2217://host:port``). Off by default: such a URL makes the server open a TCP
+        connection wherever a clinician's device config says, and report the outcome.
+        Local serial devices (``/dev/tty*``, ``/dev/serial/...``, ``/dev/pts/N``, ``COMn``)
+        and ``loop://`` are always allowed.
     """
 
     model_config = SettingsConfigDict(
@@ -113,6 +119,7 @@ class Settings(BaseSettings):
     allowed_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     redis_url: str = ""
     lease_ttl_s: float = Field(default=8.0, ge=2.0, le=60.0)
+    serial_allow_network: bool = False
 
     _secret_cache: SecretStr | None = PrivateAttr(default=None)
 

@@ -27,8 +27,19 @@ let timer = null;
 
 function safeNext() {
   const next = new URLSearchParams(location.search).get("next");
-  // only a path on this site: never an absolute or protocol-relative URL
-  return next && next.startsWith("/") && !next.startsWith("//") ? next : null;
+  if (!next || !next.startsWith("/")) return null;
+  // Only a page of this site. A prefix test is not enough: a browser reads /\evil.example
+  // (a backslash, or a tab or line break it drops, after the first slash) as
+  // //evil.example, another host. So the browser's own parser decides: resolved against
+  // this page, the target must keep this origin.
+  let url;
+  try {
+    url = new URL(next, location.origin);
+  } catch {
+    return null;
+  }
+  if (url.origin !== location.origin || !url.pathname.startsWith("/")) return null;
+  return url.pathname + url.search + url.hash;
 }
 
 function showSignIn() {

@@ -88,3 +88,10 @@ def test_a_simulator_does_not_import_the_other_transports() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("kind", ["serial-line", "serial-csafe"])
+@pytest.mark.parametrize("url", ["socket://10.0.0.5:22", "rfc2217://h:2217", "spy://COM1"])
+def test_a_serial_device_cannot_be_pointed_at_the_network(kind: str, url: str) -> None:
+    with pytest.raises(DeviceConfigError, match=rf"^{kind} device config: url: .*local serial"):
+        make_device({"kind": kind, "url": url})

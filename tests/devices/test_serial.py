@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator, Sequence
 
 import pytest
 
+from cardiopace.devices import factory
 from cardiopace.devices.base import DeviceClient, DeviceFault, DeviceKind
 from cardiopace.devices.csafe import (
     CMD_GETCADENCE,
@@ -25,7 +26,12 @@ from cardiopace.devices.csafe import (
     build_request,
     encode_frame,
 )
-from cardiopace.devices.factory import DeviceConfigError
+from cardiopace.devices.factory import (
+    DeviceConfigError,
+    check_serial_url,
+    serial_network_allowed,
+    set_serial_network_allowed,
+)
 from cardiopace.devices.samples import (
     AccSample,
     CadenceSample,
@@ -180,7 +186,7 @@ def test_closing_the_master_is_one_fatal_port_lost(pty_pair: Pty) -> None:
     assert not dev.is_open
 
 
-@pytest.mark.parametrize("url", ["/dev/does-not-exist", "nosuchscheme://x"])
+@pytest.mark.parametrize("url", ["/dev/ttyUSB-does-not-exist", "/dev/serial/by-id/no-such-port"])
 def test_a_port_that_cannot_be_opened_is_open_failed(url: str) -> None:
     sink = Sink()
     asyncio.run(asyncio.wait_for(SerialLineDevice(url).run(sink), 5.0))
@@ -222,7 +228,7 @@ def test_cancelling_run_stops_the_reader_and_frees_the_port(pty_pair: Pty) -> No
 
 
 def test_close_before_run_means_run_returns_at_once() -> None:
-    dev = SerialLineDevice("/dev/does-not-exist")
+    dev = SerialLineDevice("/dev/ttyUSB-does-not-exist")
     sink = Sink()
 
     async def main() -> None:
@@ -453,6 +459,78 @@ def test_constructor_validation() -> None:
     with pytest.raises(ValueError, match="url must be a non-empty"):
         SerialLineDevice("")
     with pytest.raises(ValueError, match=r"baudrate must be an integer in \[50, 4000000\]"):
-        SerialLineDevice("/dev/x", 0)
+        SerialLineDevice("/dev/ttyX", 0)
     with pytest.raises(ValueError, match="poll_s must satisfy 0 < poll_s <= 60 s"):
-        SerialCsafeDevice("/dev/x", poll_s=0)
+        SerialCsafeDevice("/dev/ttyX", poll_s=0)
+
+
+# -- which URLs a serial device may open (no SSRF through pyserial's URL handlers) ---------
+
+LOCAL_URLS = [
+    "/dev/ttyUSB0",
+    "/dev/ttyACM1",
+    "/dev/ttyS0",
+    "/dev/serial/by-id/usb-FTDI_FT232R_USB_UART_A50285BI-if00-port0",
+    "/dev/serial/by-path/pci-0000:00:14.0-usb-0:2:1.0-port0",
+    "/dev/pts/7",
+    "/dev/cu.usbserial-1410",
+    "/dev/rfcomm0",
+    "COM3",
+    "\\\\.\\COM12",
+    "loop://",
+]
+NETWORK_URLS = ["socket://10.0.0.5:22", "rfc2217://gateway.local:2217", "SOCKET://127.0.0.1:6379"]
+REFUSED_URLS = [
+    "spy://COM1?file=/tmp/x",
+    "spy://socket://10.0.0.5:22",
+    "hwgrep://.*",
+    "alt:///dev/ttyUSB0?class=PosixPollSerial",
+    "cp2110://0001:0002",
+    "loop://?logging=debug",
+    "/dev/sda",
+    "/dev/tty",
+    "/etc/passwd",
+    "/dev/serial/by-id/../../sda",
+    "/dev/pts/../sda",
+    "ttyUSB0",
+    "/dev/ttyUSB0\x00",
+    "http://169.254.169.254/",
+]
+
+
+@pytest.mark.parametrize("url", LOCAL_URLS)
+def test_local_serial_devices_and_loop_are_allowed(url: str) -> None:
+    assert check_serial_url(url) == url
+    assert SerialLineDevice.from_config({"kind": "serial-line", "url": url}).url == url
+
+
+@pytest.mark.parametrize("url", NETWORK_URLS + REFUSED_URLS)
+def test_network_and_other_pyserial_urls_are_refused(url: str) -> None:
+    opened: list[str] = []
+    for kind, cls in (("serial-line", SerialLineDevice), ("serial-csafe", SerialCsafeDevice)):
+        with pytest.raises(DeviceConfigError, match=r"url: .*url must be .*local serial device"):
+            cls.from_config({"kind": kind, "url": url})
+        with pytest.raises(ValueError, match=r"url must be .*local serial device"):
+            cls(url, open_port=lambda u, *a, **k: opened.append(u))
+    assert opened == []  # refused before anything is opened
+
+
+@pytest.mark.parametrize("url", NETWORK_URLS)
+def test_network_ports_name_the_setting_that_allows_them(url: str) -> None:
+    with pytest.raises(ValueError, match=r"CARDIOPACE_SERIAL_ALLOW_NETWORK=true"):
+        check_serial_url(url)
+
+
+def test_network_ports_only_when_the_operator_allows_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(factory, "_network_allowed", False)
+    set_serial_network_allowed(True)
+    assert serial_network_allowed()
+    for url in NETWORK_URLS:
+        assert SerialLineDevice.from_config({"kind": "serial-line", "url": url}).url == url
+    # still only host:port, and still none of the other handlers
+    for url in ["socket://10.0.0.5", "socket://u@h:1", "socket://h:99999", *REFUSED_URLS]:
+        with pytest.raises(ValueError, match="url must be"):
+            check_serial_url(url)
+    set_serial_network_allowed(False)
+    with pytest.raises(ValueError, match="CARDIOPACE_SERIAL_ALLOW_NETWORK"):
+        check_serial_url(NETWORK_URLS[0])

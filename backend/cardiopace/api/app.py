@@ -44,6 +44,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from cardiopace import __version__
 from cardiopace.api.routes import auth, devices, subjects
+from cardiopace.devices.factory import set_serial_network_allowed
 from cardiopace.settings import Settings, get_settings
 from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
 
@@ -325,6 +326,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         openapi_url="/openapi.json",
     )
     app.state.settings = settings
+    # the device layer has no settings of its own: it is told which serial URLs it may open
+    set_serial_network_allowed(settings.serial_allow_network)
     app.state.startup_hooks = []
     app.state.shutdown_hooks = []
     for router in ROUTERS:

@@ -11,7 +11,11 @@ HTTP routes declare what they need through the aliases here::
 - :data:`CurrentClinician`: the clinician of the request's access token, taken from
   ``Authorization: Bearer <jwt>`` or else the HttpOnly cookie :data:`COOKIE_NAME`; anything
   else (no token, a bad, expired or foreign-key token, a share or device token, a disabled
-  or deleted account) is a 401 with ``WWW-Authenticate: Bearer``;
+  or deleted account) is a 401 with ``WWW-Authenticate: Bearer``. A request authenticated
+  by the cookie that may change something (any method but GET, HEAD, OPTIONS) must also
+  come from this service's own pages or an allowed origin (:func:`check_request_origin`),
+  else it is a 403: the cookie's SameSite=Strict is then not the only guard against
+  cross-site request forgery;
 - :data:`IdPath`: a path id bounded to SQLite's integer range, so a huge id is a 422;
   :data:`OffsetQuery` and :data:`LimitQuery`: bounded paging parameters.
 
@@ -31,6 +35,7 @@ import logging
 import re
 from collections.abc import Iterator
 from typing import Annotated, Any
+from urllib.parse import urlsplit
 
 import sqlalchemy as sa
 from fastapi import Depends, HTTPException, Path, Query, Request, WebSocket, status
@@ -62,6 +67,7 @@ __all__ = [
     "SettingsDep",
     "actor_name",
     "audit",
+    "check_request_origin",
     "check_ws_origin",
     "clinician_from_token",
     "device_from_token",
@@ -90,6 +96,7 @@ MAX_LIMIT = 1000
 """Largest ``limit`` of a paged list."""
 
 _WHO_CLINICIAN = re.compile(r"clinician:([1-9][0-9]{0,17})")
+_SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
 # Declared only so that /docs shows both ways of authenticating; the header and the cookie
 # are read by get_current_clinician itself, which needs to tell "absent" from "malformed".
@@ -196,10 +203,89 @@ def get_current_clinician(
         token = request.cookies.get(COOKIE_NAME, "")
         if not token:
             raise unauthorized("not authenticated")
+        # a browser sends the cookie by itself, so a state change by cookie must come from
+        # a page of ours; a bearer header is set by a script that holds the token, not CSRF
+        if request.method.upper() not in _SAFE_METHODS:
+            refusal = check_request_origin(request, settings)
+            if refusal is not None:
+                raise HTTPException(status_code=status.HTTP_403_FORBIDDEN, detail=refusal)
     try:
         return _resolve_clinician(db, settings, token)
     except _AuthFailure as exc:
         raise unauthorized(str(exc)) from exc
+
+
+def _own_origin(request: Request) -> str:
+    # as the browser addressed us (the Host header), which the allowed origins may not
+    # list when the server listens on 0.0.0.0 or behind a proxy
+    return f"{request.url.scheme}://{request.url.netloc}".lower()
+
+
+def _origin_of(url: str) -> str | None:
+    try:
+        parts = urlsplit(url.strip())
+    except ValueError:
+        return None
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        return None
+    return f"{parts.scheme}://{parts.netloc}".lower()
+
+
+def check_request_origin(request: Request, settings: Settings) -> str | None:
+    """Why a cookie-authenticated, state-changing request is refused, or None if it is not.
+
+    The request must name where it comes from, and that must be this service's own origin
+    (scheme and ``Host`` of the request) or one of ``settings.allowed_origins``:
+
+    - ``Origin``, which browsers send on every POST, PATCH and DELETE (``fetch`` sends the
+      page's origin; chromium checked);
+    - ``Origin: null``, which a browser sends for a form posted from a page whose referrer
+      policy is ``no-referrer`` (ours are) even to its own origin, and for a sandboxed
+      frame: accepted only if the browser's ``Sec-Fetch-Site`` says ``same-origin`` (a
+      header no page can set);
+    - without ``Origin``: ``Sec-Fetch-Site: same-origin``, else the ``Referer``'s origin.
+
+    A request with none of these (a script's, not a browser's) must use the
+    ``Authorization`` header instead.
+
+    Parameters
+    ----------
+    request : Request
+    settings : Settings
+        Gives ``allowed_origins``.
+
+    Returns
+    -------
+    str or None
+        The 403's detail, naming the origin found and what is allowed.
+    """
+    allowed = {_own_origin(request), *(o.lower().rstrip("/") for o in settings.allowed_origins)}
+    origin = request.headers.get("origin")
+    fetch_site = request.headers.get("sec-fetch-site", "").strip().lower()
+    if origin is not None and origin.strip().lower() != "null":
+        found = origin.strip().rstrip("/").lower()
+        if found in allowed:
+            return None
+        return (
+            f"cross-origin request refused: Origin {origin.strip()[:100]!r} is not this "
+            "service's origin nor an allowed origin; a script must send "
+            "'Authorization: Bearer <token>' instead of the cookie"
+        )
+    if fetch_site == "same-origin":
+        return None
+    referer = request.headers.get("referer")
+    if origin is None and referer is not None:
+        if _origin_of(referer) in allowed:
+            return None
+        return (
+            "cross-origin request refused: the Referer is not this service's origin nor "
+            "an allowed origin"
+        )
+    return (
+        "cross-origin request refused: a request authenticated by the cookie that changes "
+        "something must carry an Origin (or Referer) header of this service's origin; a "
+        "script must send 'Authorization: Bearer <token>' instead of the cookie"
+    )
 
 
 CurrentClinician = Annotated[Clinician, Depends(get_current_clinician)]

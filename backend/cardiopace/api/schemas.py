@@ -5,6 +5,14 @@ oversized value is a 422 naming the field and its allowed range, never a databas
 Numbers are strict (``"30"`` is not an age) and finite; strings are stripped of surrounding
 white space before their length is checked. Outputs are built from the ORM objects
 (``from_attributes``) and never carry a hash of a password or token.
+
+Control characters: PostgreSQL refuses a NUL in text and SQLite's ``length()`` stops at one,
+so a NUL that got in would surface later as a lost write (an alarm quoting a device's URL,
+say). Names, phase names, protocol names, e-mails and every string (key or value) of a device
+configuration refuse all C0 control characters (U+0000-U+001F) and DEL (U+007F), tab
+included: none of them is text with a layout. Marker notes are text with a layout and keep
+tab, line feed and carriage return, refusing the other C0 characters and DEL
+(:func:`check_note`). C1 characters (U+0080-U+009F) are stored as they are.
 """
 
 from __future__ import annotations
@@ -40,6 +48,9 @@ __all__ = [
     "SubjectOut",
     "SubjectPatch",
     "TokenOut",
+    "check_json_strings",
+    "check_note",
+    "check_printable",
 ]
 
 MAX_CONFIG_BYTES = 4096
@@ -48,20 +59,90 @@ MAX_CONFIG_DEPTH = 8
 """Deepest nesting of lists and objects allowed in a device ``config``."""
 
 
-def _printable(value: str) -> str:
-    # a control character (NUL above all) is no part of a name: SQLite's length() stops at a
-    # NUL and PostgreSQL refuses one in text, so it would reach the database as an error
-    if any(ord(c) < 32 or ord(c) == 127 for c in value):
-        raise ValueError("must not contain control characters")
+def _is_control(c: str) -> bool:
+    return ord(c) < 32 or ord(c) == 127
+
+
+def check_printable(value: str) -> str:
+    """``value`` if it holds no C0 control character (tab included) nor DEL.
+
+    A control character (NUL above all) is no part of a name: SQLite's ``length()`` stops at
+    a NUL and PostgreSQL refuses one in text, so it would reach the database as an error.
+
+    Raises
+    ------
+    ValueError
+        ``"must not contain control characters (U+0000 at 3)"``.
+    """
+    for i, c in enumerate(value):
+        if _is_control(c):
+            raise ValueError(f"must not contain control characters (U+{ord(c):04X} at {i})")
     return value
+
+
+def check_note(value: str) -> str:
+    """``value`` if it holds no NUL and no control character but tab, LF and CR.
+
+    Raises
+    ------
+    ValueError
+        Naming the character and its position.
+    """
+    nul = value.find("\x00")
+    if nul >= 0:
+        raise ValueError(f"must not contain a NUL character (at {nul})")
+    for i, c in enumerate(value):
+        if _is_control(c) and c not in "\t\n\r":
+            raise ValueError(
+                "must not contain control characters other than tab and line breaks "
+                f"(U+{ord(c):04X} at {i})"
+            )
+    return value
+
+
+def check_json_strings(value: Any, where: str) -> None:
+    """Refuse a control character in any string of a JSON value, keys included.
+
+    Parameters
+    ----------
+    value : JSON value
+        Decoded (dicts, lists, strings, numbers).
+    where : str
+        The field's name, the root of the path in the message (``"config"``).
+
+    Raises
+    ------
+    ValueError
+        ``"config.url must not contain control characters (U+0000 at 9)"``.
+    """
+    # iterative, so that a deep value cannot exhaust the stack (depth is bounded elsewhere)
+    stack: list[tuple[str, Any]] = [(where, value)]
+    while stack:
+        path, item = stack.pop()
+        if isinstance(item, str):
+            try:
+                check_printable(item)
+            except ValueError as exc:
+                raise ValueError(f"{path} {exc}") from None
+        elif isinstance(item, dict):
+            for key, sub in item.items():
+                if isinstance(key, str) and any(_is_control(c) for c in key):
+                    raise ValueError(f"{path} has a key with control characters: {key!r}")
+                stack.append((f"{path}.{key}", sub))
+        elif isinstance(item, list):
+            stack.extend((f"{path}[{i}]", sub) for i, sub in enumerate(item))
 
 
 Name = Annotated[
     str,
     StringConstraints(strip_whitespace=True, min_length=1, max_length=200),
-    AfterValidator(_printable),
+    AfterValidator(check_printable),
 ]
-Email = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=320)]
+Email = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=320),
+    AfterValidator(check_printable),
+]
 Password = Annotated[str, StringConstraints(min_length=1, max_length=1024)]
 Sex = Literal["male", "female"]
 Age = Annotated[int, Field(strict=True, ge=5, le=110, description="years")]
@@ -215,6 +296,7 @@ def _check_config(value: dict[str, Any]) -> dict[str, Any]:
     depth = _depth(value, MAX_CONFIG_DEPTH)
     if depth > MAX_CONFIG_DEPTH:
         raise ValueError(f"config may nest at most {MAX_CONFIG_DEPTH} levels deep")
+    check_json_strings(value, "config")
     try:
         text = json.dumps(value, allow_nan=False, separators=(",", ":"), ensure_ascii=False)
     except ValueError as exc:

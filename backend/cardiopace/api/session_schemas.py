@@ -1,4 +1,8 @@
-"""Request and response bodies of the session routes (pydantic v2)."""
+"""Request and response bodies of the session routes (pydantic v2).
+
+Control characters are refused as in :mod:`cardiopace.api.schemas`: none in a protocol or
+phase name nor in any string of a device, only tab and line breaks in a marker note.
+"""
 
 from __future__ import annotations
 
@@ -11,15 +15,10 @@ from pydantic import (
     Field,
     StringConstraints,
     field_validator,
+    model_validator,
 )
 
-
-def _no_nul(value: str) -> str:
-    # PostgreSQL refuses a NUL in text; line breaks and tabs are fine in a note
-    if "\x00" in value:
-        raise ValueError("must not contain a NUL character")
-    return value
-
+from cardiopace.api.schemas import check_json_strings, check_note, check_printable
 
 __all__ = [
     "AlarmOut",
@@ -34,7 +33,11 @@ __all__ = [
 
 Exercise = Literal["walking", "cycling", "rowing"]
 ControllerName = Literal["adaptive-hinf", "fixed-hinf", "pi", "mpc", "mpc-causal"]
-PhaseName = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=40)]
+PhaseName = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=40),
+    AfterValidator(check_printable),
+]
 
 
 class _In(BaseModel):
@@ -69,13 +72,22 @@ class DeviceSpec(BaseModel):
 
     kind: Literal["simulated", "serial-line", "serial-csafe", "ble", "websocket"]
 
+    @model_validator(mode="after")
+    def _no_control_characters(self) -> DeviceSpec:
+        # the parameters are free-form here; the transport checks their meaning later, but
+        # a NUL would first reach the database (in the session, then in a device alarm)
+        check_json_strings(self.model_extra or {}, "device")
+        return self
+
 
 class SessionIn(_In):
     """A new session."""
 
     subject_id: Annotated[int, Field(strict=True, ge=1, le=2**62)]
     exercise: Exercise
-    protocol: Annotated[str, StringConstraints(min_length=1, max_length=64)] = "hr-thesis"
+    protocol: Annotated[
+        str, StringConstraints(min_length=1, max_length=64), AfterValidator(check_printable)
+    ] = "hr-thesis"
     phases: Annotated[list[PhaseIn], Field(min_length=2, max_length=50)] | None = None
     controller: ControllerName = "adaptive-hinf"
     device: DeviceSpec | None = None
@@ -174,7 +186,7 @@ class MarkerIn(_In):
     note: Annotated[
         str,
         StringConstraints(strip_whitespace=True, min_length=1, max_length=2000),
-        AfterValidator(_no_nul),
+        AfterValidator(check_note),
     ]
 
 

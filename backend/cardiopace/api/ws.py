@@ -4,7 +4,9 @@ Authentication happens on the handshake, before ``accept``: the token comes as
 ``?token=`` (or the session cookie for the clinician), and a browser's ``Origin`` must be
 one of the allowed origins. A refused handshake is closed with a code that says why:
 
-- 4401: no token, or a token that is not valid for this socket;
+- 4401: no token, or a token that is not valid for this socket; also, on an open cue or
+  ingest socket, when its share or device token is replaced (rotated, or the device
+  deleted: :mod:`cardiopace.api.revocation`), after which nothing it sends is acted on;
 - 4403: the ``Origin`` is not allowed;
 - 4404: no such session for this clinician (another clinician's session looks missing),
   or no live session for this device;
@@ -31,11 +33,13 @@ import contextlib
 import json
 import logging
 import time
+from collections.abc import Coroutine
 from typing import Any
 
 import sqlalchemy as sa
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
+from starlette.websockets import WebSocketState
 
 from cardiopace.api.deps import (
     audit,
@@ -45,8 +49,9 @@ from cardiopace.api.deps import (
     session_from_share_token,
     ws_token,
 )
+from cardiopace.api.revocation import TokenWatch, device_token_topic, share_token_topic
 from cardiopace.api.routes.sessions import _LOG_COLUMNS
-from cardiopace.api.security import TokenError, access_token_expiry
+from cardiopace.api.security import TokenError, access_token_expiry, hash_token
 from cardiopace.runtime.bus import Subscription, cues_topic, live_topic
 from cardiopace.runtime.manager import SessionManager
 from cardiopace.settings import Settings
@@ -102,11 +107,36 @@ async def _reader(ws: WebSocket, on_message: Any) -> None:
         await on_message(text)
 
 
+_SHARE_REPLACED = "this share link was replaced: open the new one"
+_DEVICE_REPLACED = "this device token was replaced: pair the device again"
+
+
+async def _close(ws: WebSocket, code: int, reason: str) -> None:
+    """Close unless already closing: two tasks may both decide to close one socket. A
+    socket not yet accepted is refused with the same code."""
+    if ws.application_state != WebSocketState.DISCONNECTED:
+        # the state turns DISCONNECTED before close's first await, so no second close follows
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
+            await ws.close(code=code, reason=reason)
+
+
+async def _close_when_revoked(ws: WebSocket, watch: TokenWatch, reason: str) -> None:
+    await watch.wait()
+    await _close(ws, 4401, reason)
+
+
 async def _serve(
-    ws: WebSocket, sub: Subscription, on_message: Any = None, *, expires_at: float | None = None
+    ws: WebSocket,
+    sub: Subscription,
+    on_message: Any = None,
+    *,
+    expires_at: float | None = None,
+    watch: TokenWatch | None = None,
+    revoked_reason: str = "",
 ) -> None:
     """Pump ``sub`` to the socket and feed what it sends to ``on_message`` until either side
-    ends; with ``expires_at`` (Unix s, the token's expiry), close with 4401 then."""
+    ends; with ``expires_at`` (Unix s, the token's expiry), close with 4401 then; with
+    ``watch``, close with 4401 and ``revoked_reason`` once the token is replaced."""
 
     async def ignore(_text: str) -> None:
         return None
@@ -120,6 +150,8 @@ async def _serve(
     tasks = {pump, read}
     if expires_at is not None:
         tasks.add(asyncio.ensure_future(expire(expires_at)))
+    if watch is not None:
+        tasks.add(asyncio.ensure_future(_close_when_revoked(ws, watch, revoked_reason)))
     try:
         await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     finally:
@@ -226,10 +258,41 @@ async def _cues(ws: WebSocket, wanted: int | None) -> None:
             return int(row.id)
 
     found = await run_in_threadpool(authorise)
-    if found is None:
+    if found is None or token is None:
         await _refuse(ws, 4401, "this session's share token is required")
         return
     session_id = found
+    token_hash = hash_token(token)
+
+    async def still_valid() -> bool:
+        def check() -> bool:
+            with sessionmaker() as db:
+                current = db.scalar(
+                    sa.select(m.ExerciseSession.share_token_hash).where(
+                        m.ExerciseSession.id == session_id
+                    )
+                )
+                return bool(current == token_hash)
+
+        return await run_in_threadpool(check)
+
+    # watch before the socket is accepted, and look again once watching: a rotation
+    # between the look-up and the subscription would otherwise go unseen
+    watch = TokenWatch(
+        manager.bus, share_token_topic(session_id), token_hash, still_valid=still_valid
+    )
+    try:
+        if not await still_valid():
+            await _refuse(ws, 4401, "this session's share token is required")
+            return
+        await _serve_cues(ws, manager, session_id, watch)
+    finally:
+        watch.close()
+
+
+async def _serve_cues(
+    ws: WebSocket, manager: SessionManager, session_id: int, watch: TokenWatch
+) -> None:
     sub = manager.bus.subscribe(cues_topic(session_id), maxsize=50)
     await ws.accept()
     view = await run_in_threadpool(manager.live_view, session_id)
@@ -240,6 +303,10 @@ async def _cues(ws: WebSocket, wanted: int | None) -> None:
     await _send(ws, first)
 
     async def on_message(text: str) -> None:
+        if watch.revoked:
+            # an old link's socket: its stop must not end the session; the close follows
+            await _close(ws, 4401, _SHARE_REPLACED)
+            return
         try:
             msg = json.loads(text)
         except json.JSONDecodeError:
@@ -252,7 +319,7 @@ async def _cues(ws: WebSocket, wanted: int | None) -> None:
         else:
             await _send(ws, {"type": "error", "message": 'the only command is {"type": "stop"}'})
 
-    await _serve(ws, sub, on_message)
+    await _serve(ws, sub, on_message, watch=watch, revoked_reason=_SHARE_REPLACED)
 
 
 @router.websocket("/ws/ingest")
@@ -278,10 +345,40 @@ async def ingest(ws: WebSocket) -> None:
             return int(device.id), (None if running is None else int(running))
 
     found = await run_in_threadpool(authorise)
-    if found is None:
+    if found is None or token is None:
         await _refuse(ws, 4401, "a device token is required")
         return
     device_id, running_sid = found
+    token_hash = hash_token(token)
+
+    async def still_valid() -> bool:
+        def check() -> bool:
+            with sessionmaker() as db:
+                current = db.scalar(sa.select(m.Device.token_hash).where(m.Device.id == device_id))
+                return bool(current == token_hash)
+
+        return await run_in_threadpool(check)
+
+    # as for the cue screen: watch, then look again, then accept
+    watch = TokenWatch(
+        manager.bus, device_token_topic(device_id), token_hash, still_valid=still_valid
+    )
+    try:
+        if not await still_valid():
+            await _refuse(ws, 4401, "a device token is required")
+            return
+        await _ingest(ws, manager, device_id, running_sid, watch)
+    finally:
+        watch.close()
+
+
+async def _ingest(
+    ws: WebSocket,
+    manager: SessionManager,
+    device_id: int,
+    running_sid: int | None,
+    watch: TokenWatch,
+) -> None:
     runner = next((r for r in manager.runners.values() if r.config.device_id == device_id), None)
     # another member runs the session: relay each message to it (the cluster's commands),
     # so a phone may reach any process behind a load balancer
@@ -291,12 +388,50 @@ async def ingest(ws: WebSocket) -> None:
         and manager.cluster is not None
         and await manager.cluster.owner(running_sid) is not None
     ):
-        await _ingest_remote(ws, manager, running_sid, device_id)
+        remote = _ingest_remote(ws, manager, running_sid, device_id, watch)
+        if await _until_revoked(ws, watch, remote):
+            from cardiopace.runtime.manager import SessionError
+
+            with contextlib.suppress(SessionError):  # the owner notes the device gone
+                await manager.forward_ingest(running_sid, device_id, None)
         return
     push = getattr(runner.device, "push_json", None) if runner is not None else None
     if runner is None or push is None:
         await _refuse(ws, 4404, "no live session uses this device")
         return
+    if await _until_revoked(ws, watch, _ingest_local(ws, manager, runner, push, watch)):
+        from cardiopace.devices.base import DeviceFault
+
+        # the data stop on purpose, but the clinician should know why they stopped
+        runner.on_fault(DeviceFault("disconnected", "the device's token was replaced"))
+
+
+async def _until_revoked(ws: WebSocket, watch: TokenWatch, work: Coroutine[Any, Any, None]) -> bool:
+    """Run ``work`` (an ingest loop) until it ends or the token is replaced; then close the
+    socket with 4401 and answer True. The loop is cancelled rather than closed under it, so
+    no send of it races the close."""
+    job = asyncio.ensure_future(work)
+    stop = asyncio.ensure_future(watch.wait())
+    try:
+        await asyncio.wait({job, stop}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in (job, stop):
+            task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await asyncio.shield(asyncio.gather(job, stop, return_exceptions=True))
+    error = None if job.cancelled() else job.exception()
+    if error is not None:
+        raise error
+    if watch.revoked:
+        await _close(ws, 4401, _DEVICE_REPLACED)
+        return True
+    return False
+
+
+async def _ingest_local(
+    ws: WebSocket, manager: SessionManager, runner: Any, push: Any, watch: TokenWatch
+) -> None:
+    """Ingest into a session this process runs."""
     from cardiopace.devices.websocket import IngestError
 
     sub = manager.bus.subscribe(live_topic(runner.sid), maxsize=100)
@@ -305,6 +440,8 @@ async def ingest(ws: WebSocket) -> None:
     try:
         while True:
             text = await ws.receive_text()
+            if watch.revoked:
+                return  # sent with a replaced token: not taken (the caller closes)
             try:
                 result = push(text)
             except IngestError as exc:
@@ -340,7 +477,9 @@ async def ingest(ws: WebSocket) -> None:
 _MAX_INGEST_ERRORS = 20  # refused messages in a row before an ingest socket is closed
 
 
-async def _ingest_remote(ws: WebSocket, manager: SessionManager, sid: int, device_id: int) -> None:
+async def _ingest_remote(
+    ws: WebSocket, manager: SessionManager, sid: int, device_id: int, watch: TokenWatch
+) -> None:
     """Ingest for a session another member runs: each message is handed to the owner
     (:meth:`SessionManager.forward_ingest`), which parses and takes it and answers as a
     local ingest would. When the owner cannot be reached (it died; a member takes the
@@ -355,6 +494,8 @@ async def _ingest_remote(ws: WebSocket, manager: SessionManager, sid: int, devic
     try:
         while True:
             text = await ws.receive_text()
+            if watch.revoked:
+                return  # sent with a replaced token: not forwarded (the caller closes)
             if len(text.encode()) > MAX_MESSAGE_BYTES:
                 reply: dict[str, Any] = {
                     "error": "too-large",

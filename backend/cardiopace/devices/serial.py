@@ -1,8 +1,11 @@
 """Serial-port transports: a sensor gateway's text lines, and a CSAFE ergometer.
 
-Both open the port with :func:`serial.serial_for_url`, so a real port (``/dev/ttyUSB0``),
-a pseudo-terminal (``/dev/pts/3``) and pyserial's URL handlers (``loop://``,
-``socket://host:port``, ``rfc2217://...``) all work. A background thread blocks in
+Both open the port with :func:`serial.serial_for_url`: a real port (``/dev/ttyUSB0``), a
+pseudo-terminal (``/dev/pts/3``) or pyserial's in-memory ``loop://``. The URL is checked by
+:func:`~cardiopace.devices.factory.check_serial_url` first: pyserial's network handlers
+(``socket://host:port``, ``rfc2217://...``) open TCP connections from the server, so they are
+refused unless the operator set ``serial_allow_network``, and its other handlers (``spy://``,
+``hwgrep://``, ...) always are. A background thread blocks in
 ``read`` (with a short timeout, so that it notices :meth:`close`) and hands each chunk
 of bytes to the event loop with :meth:`asyncio.AbstractEventLoop.call_soon_threadsafe`;
 decoding and every call into the sink happen on the event-loop thread. No
@@ -51,7 +54,7 @@ from cardiopace.devices.csafe import (
     parse_response,
 )
 from cardiopace.devices.errors import FrameError, InvalidSampleError
-from cardiopace.devices.factory import validate_config
+from cardiopace.devices.factory import check_serial_url, validate_config
 from cardiopace.devices.line_protocol import LineDecoder, LineError
 from cardiopace.devices.samples import CadenceSample, HrSample, Sample
 
@@ -77,9 +80,9 @@ OpenPort = Callable[..., Any]
 
 
 def _check_url(url: object) -> str:
-    if not isinstance(url, str) or not url:
-        raise ValueError(f"url must be a non-empty port path or pyserial URL, got {url!r}")
-    return url
+    # the policy (local devices only, network ports on the operator's word) is the
+    # factory's, so that the API can apply it without importing pyserial
+    return check_serial_url(url)
 
 
 def _check_positive(name: str, value: object, hi: float, unit: str) -> float:
@@ -281,7 +284,8 @@ class SerialLineConfig(pydantic.BaseModel):
     ----------
     kind : "serial-line"
     url : str
-        Port path or pyserial URL.
+        A local serial device or ``loop://`` (see
+        :func:`~cardiopace.devices.factory.check_serial_url`).
     baudrate : int
         In ``[50, 4000000]``, default 115200.
     """
@@ -292,6 +296,11 @@ class SerialLineConfig(pydantic.BaseModel):
     url: str = pydantic.Field(min_length=1)
     baudrate: int = pydantic.Field(115200, ge=50, le=4_000_000)
 
+    @pydantic.field_validator("url")
+    @classmethod
+    def _allowed_url(cls, value: str) -> str:
+        return check_serial_url(value)
+
 
 class SerialLineDevice(_SerialDevice):
     """A sensor gateway speaking the text line protocol over a serial port.
@@ -299,7 +308,8 @@ class SerialLineDevice(_SerialDevice):
     Parameters
     ----------
     url : str
-        Port path (``/dev/ttyUSB0``, ``/dev/pts/3``) or pyserial URL (``loop://``).
+        Port path (``/dev/ttyUSB0``, ``/dev/pts/3``, ``COM3``) or ``loop://``; network
+        ports only when allowed (see :func:`~cardiopace.devices.factory.check_serial_url`).
     baudrate : int, baud
         In ``[50, 4000000]`` (default 115200; ignored by ptys and ``loop://``).
     open_port : callable, optional
@@ -379,6 +389,11 @@ class CsafeConfig(pydantic.BaseModel):
     poll_s: float = pydantic.Field(0.5, gt=0, le=60)
     timeout_s: float = pydantic.Field(3.0, gt=0, le=600)
 
+    @pydantic.field_validator("url")
+    @classmethod
+    def _allowed_url(cls, value: str) -> str:
+        return check_serial_url(value)
+
 
 class SerialCsafeDevice(_SerialDevice):
     """A CSAFE fitness machine (ergometer, rower) polled over a serial port.
@@ -386,7 +401,7 @@ class SerialCsafeDevice(_SerialDevice):
     Parameters
     ----------
     url : str
-        Port path or pyserial URL.
+        Port path or ``loop://``, as for :class:`SerialLineDevice`.
     baudrate : int, baud
         In ``[50, 4000000]`` (default 9600).
     poll_s : float, s

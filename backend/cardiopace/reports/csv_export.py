@@ -10,6 +10,12 @@ missing values, rows in time order):
 - ``alarms.csv``, ``markers.csv``;
 - ``README.txt``: every column with its unit (:data:`COLUMNS`).
 
+Text that a spreadsheet would run as a formula (a cell starting with ``=``, ``+``, ``-``,
+``@``, a tab or a carriage return: a marker note ``=HYPERLINK(...)``, say) is written with a
+leading ``'``, as OWASP advises against CSV injection; the apostrophe makes the spreadsheet
+show the text as text. Numbers are never changed (``-1.5`` stays a number), nor is text that
+is a plain decimal number.
+
 Rows are read from the store in batches, so an hour of 50 Hz data does not sit in memory
 as ORM objects.
 """
@@ -20,6 +26,7 @@ import csv
 import io
 import json
 import math
+import re
 import zipfile
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -103,6 +110,16 @@ _STREAMS: dict[str, type[m.Base]] = {
     "er_samples.csv": m.ErSample,
 }
 _BATCH = 20_000
+# what spreadsheets (Excel, LibreOffice, Sheets) take as the start of a formula (OWASP)
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+def _text(v: str) -> str:
+    """``v`` made inert for spreadsheets: a leading ``'`` when it would start a formula."""
+    if v.startswith(_FORMULA_START) and not _DECIMAL.fullmatch(v):
+        return "'" + v
+    return v
 
 
 def _cell(v: Any) -> Any:
@@ -116,6 +133,9 @@ def _cell(v: Any) -> Any:
         return json.dumps(v)
     if hasattr(v, "isoformat"):
         return v.isoformat()
+    if isinstance(v, str):
+        # only text from the store gets here: numbers took the branches above
+        return _text(v)
     return v
 
 
@@ -125,9 +145,16 @@ def _write(
     n = 0
     with zf.open(name, "w") as raw, io.TextIOWrapper(raw, encoding="utf-8", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
+        # csv quotes a field for the characters of its line terminator only, so a note
+        # holding a CR would come out unquoted and split its row for a reader; a row with
+        # one goes through a writer whose terminator holds CR (the row ends in CRLF, which
+        # every reader takes)
+        w_cr = csv.writer(fh, lineterminator="\r\n")
         w.writerow(header)
         for r in rows:
-            w.writerow([_cell(v) for v in r])
+            cells = [_cell(v) for v in r]
+            has_cr = any(isinstance(c, str) and "\r" in c for c in cells)
+            (w_cr if has_cr else w).writerow(cells)
             n += 1
     return n
 

@@ -2,7 +2,8 @@
 
 Every route takes the clinician from the bearer token (or cookie) and reaches only that
 clinician's sessions: another clinician's session is a 404, the same as a missing one.
-Every read and every action is written to the audit log.
+Every read and every action is written to the audit log. A new share token closes the cue
+sockets opened with the old one (4401, :mod:`cardiopace.api.revocation`).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from cardiopace.api.deps import (
     owned_session,
     owned_subject,
 )
+from cardiopace.api.revocation import announce_revoked, share_token_topic
 from cardiopace.api.security import new_share_token
 from cardiopace.api.session_schemas import (
     AlarmOut,
@@ -442,17 +444,19 @@ def ack_alarm(
 def new_share_link(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> dict[str, Any]:
-    """A new share token for the subject screen (the old link stops working), with the
-    screen's URL and a QR code of it (SVG)."""
+    """A new share token for the subject screen (the old link stops working, and screens
+    open with it are closed), with the screen's URL and a QR code of it (SVG)."""
     import io
 
     import segno
 
     row = owned_session(db, me, session_id)
+    old_hash = row.share_token_hash
     token, token_hash = new_share_token()
     row.share_token_hash = token_hash
     audit(db, me, "session.share_token", "session", session_id)
     db.commit()
+    announce_revoked(_manager(request).bus, share_token_topic(session_id), old_hash)
     url = str(request.base_url).rstrip("/") + f"/cue/{token}"
     buf = io.BytesIO()
     segno.make(url, error="m").save(buf, kind="svg", scale=6, border=2, xmldecl=False)
