@@ -41,7 +41,7 @@ Examples
 --------
 >>> dev = WebSocketDevice()
 >>> dev.push_json('{"type": "samples", "hr": [[1.0, 72]], "rr": [[1.0, 0.83]]}')
-IngestResult(accepted=2)
+IngestResult(accepted=2, duplicates=0)
 >>> try:
 ...     dev.push_json('{"type": "samples", "hr": [[1.0, 720]]}')
 ... except IngestError as exc:
