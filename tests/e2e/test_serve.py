@@ -29,10 +29,12 @@ pytestmark = pytest.mark.slow
 
 PROTOCOL_S = 2100.0  # hr-thesis: 5 min rest + 3 x 10 min
 TICKS = int(PROTOCOL_S / 10)
-TIME_SCALE = 40
+TIME_SCALE = 30
 """Session s per wall s. A late event loop is late by time_scale times as many session
 seconds, and a tick lacks its HR when over half of its 1-Hz samples come too late: at 60,
-a loaded 2-core machine running the suite left 20 of 180 ticks without HR in one run."""
+a loaded 2-core machine running the suite left 20 of 180 ticks without HR in one run. A
+tick that cannot start within about half a tick (150 ms of wall time at 30) or that
+would follow a slow one within 4 s is skipped: at 40, 4 to 6 of the 180 were."""
 
 
 def _rmse(items: list[dict[str, object]]) -> float:
@@ -105,7 +107,10 @@ def test_simulated_session_end_to_end(any_db_server: Server) -> None:
     assert all(lo <= u <= hi for u in er_t)
     rmse = _rmse(items)
     limit = bound("S1", "cycling", "adaptive-hinf")
-    print(f"\n{__name__}: RMSE {rmse:.2f} bpm, bound {limit:.2f} bpm, {len(missed)} ticks missed")
+    print(
+        f"\n{__name__}: RMSE {rmse:.2f} bpm, bound {limit:.2f} bpm, ticks missed at t = "
+        f"{[r['t'] for r in missed]} s"
+    )
     assert rmse <= limit, rmse
     assert sum(r["hr"] is not None for r in items) >= TICKS - 10
 
