@@ -328,6 +328,19 @@ def test_is_stable_on_other_models(mean_design: HinfDesign) -> None:
     assert not is_stable_on(mean_design, (math.nan, 0.0, 1.0, 1.0))
 
 
+def test_is_stable_on_agrees_with_the_full_loop_checks(mean_design: HinfDesign) -> None:
+    # reference: loop_checks(...).stable, the full analysis (python-control's margins
+    # included); is_stable_on computes the closed-loop poles only
+    rng = np.random.default_rng(5)
+    verdicts = []
+    for _ in range(200):
+        theta = np.asarray(MEAN_MODEL) * rng.uniform(0.2, 1.8, 4)
+        ref = loop_checks(tuple(theta), mean_design).stable
+        assert is_stable_on(mean_design, theta) == ref, theta
+        verdicts.append(ref)
+    assert any(verdicts) and not all(verdicts)  # both kinds of model were drawn
+
+
 def test_loop_checks_on_unstable_loop_reports_inf() -> None:
     c = loop_checks(MEAN_MODEL, ([50.0], [1.0]))  # far too much gain
     assert not c.stable

@@ -749,7 +749,12 @@ def is_stable_on(design: HinfDesign, plant_theta: ArrayLike) -> bool:
     theta = _as_theta(plant_theta, "plant_theta")
     if not all(math.isfinite(v) for v in theta):
         return False
-    return _loop_checks_arrays(theta, np.array(design.num), np.array(design.den), design.ts).stable
+    # the poles only, as in _loop_checks_arrays: the margins there need python-control,
+    # whose first import in this process (about 1 s) must not fall on a control tick
+    l_num, l_den = _loop_polynomials(theta, np.array(design.num), np.array(design.den))
+    char = l_den + l_num
+    poles = np.roots(char) if char.size > 1 else np.zeros(0, dtype=complex)
+    return bool(np.all(np.isfinite(poles)) and np.all(np.abs(poles) < POLE_RADIUS_LIMIT))
 
 
 # --- Public design entry point --------------------------------------------------------
