@@ -29,12 +29,12 @@ pytestmark = pytest.mark.slow
 
 PROTOCOL_S = 2100.0  # hr-thesis: 5 min rest + 3 x 10 min
 TICKS = int(PROTOCOL_S / 10)
-TIME_SCALE = 30
+TIME_SCALE = 40
 """Session s per wall s. A late event loop is late by time_scale times as many session
 seconds, and a tick lacks its HR when over half of its 1-Hz samples come too late: at 60,
 a loaded 2-core machine running the suite left 20 of 180 ticks without HR in one run. A
-tick that cannot start within about half a tick (150 ms of wall time at 30) or that
-would follow a slow one within 4 s is skipped: at 40, 4 to 6 of the 180 were."""
+tick that cannot start within about half a tick (225 ms of wall time at 40, with the
+slack) is skipped and logged as such."""
 
 
 def _rmse(items: list[dict[str, object]]) -> float:

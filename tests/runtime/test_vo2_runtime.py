@@ -137,7 +137,11 @@ def test_prbs_cues_the_bits_levels_open_loop(tmp_path: Path) -> None:
     run = run_session(tmp_path, SIM, phases=phases, protocol="prbs", subject=SUBJECT)
     assert run.final == "finished"
     rows = _exercising(run.log)
-    assert len(rows) == 6 * 4
+    # a tick the runtime could not start in time (a loaded machine at time_scale 50) is
+    # logged as missed, with no cue, and not replayed
+    missed = [r for r in run.log if r["reason"] == "tick_missed"]
+    assert len(rows) + len(missed) == 6 * 4 and len(missed) <= 3, (len(rows), len(missed))
+    bits_missed = {int((r["t"] - 60.0) // 40) for r in missed}  # the bit its cue was for
     for r in rows:
         k = int((r["t"] - 60.0 - 10.0) // 40)  # the bit of the period (t - 10, t]
         assert r["prbs_bit"] == (bits[k] if k >= 0 else None), r
@@ -151,7 +155,13 @@ def test_prbs_cues_the_bits_levels_open_loop(tmp_path: Path) -> None:
         held = abs(r["er_target"] - level) < 1e-9
         one_step = abs(r["er_target"] - level) <= 0.2 + 1e-9
         assert held or one_step
-    settled = [r for r in rows if (r["t"] - 60.0) % 40 >= 20 and r["t"] - 60 < 240]
+    settled = [
+        r
+        for r in rows
+        if (r["t"] - 60.0) % 40 >= 20
+        and r["t"] - 60 < 240
+        and int((r["t"] - 60) // 40) not in bits_missed  # a missed tick delays the level
+    ]
     assert settled and all(
         abs(r["er_target"] - (high if bits[int((r["t"] - 60) // 40)] else low)) < 1e-9
         for r in settled

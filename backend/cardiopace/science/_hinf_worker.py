@@ -16,7 +16,7 @@ and asyncio). It is not a multiprocessing 'spawn' or 'forkserver' child: those r
 the parent's ``__main__`` in the child, which breaks any caller script without an
 ``if __name__ == "__main__"`` guard, and forkserver leaves a server process behind.
 
-- Start-up (about 1.5-2.5 s: importing python-control, then one warm-up design) never
+- Start-up (about 1-1.6 s, mostly importing python-control) never
   blocks a design call beyond its deadline: a call that finds no ready worker starts one
   in the background (non-blocking ``Popen``; readiness is a ``"ready"`` message on the
   pipe), waits for it only for what is left of its deadline, and otherwise raises
@@ -69,16 +69,11 @@ _JOIN_TIMEOUT_S: float = 2.0
 
 # SIGALRM's default action ends the child if its boot (imports) outlives the start-up
 # limit, whether or not the parent is still looking; _worker_main disarms it.
-# The boot also runs one design of the mean model before it says "ready": the first
-# synthesis in a fresh process pays for SLICOT's and python-control's lazy set-up (about
-# 0.6 s, against 15-20 ms for the next), and that belongs to the start-up, not to the
-# first redesign of a session (at a sped-up clock, 0.6 s was several ticks).
 _BOOT = (
     "import signal, sys\n"
     "signal.alarm(int(sys.argv[2]))\n"
     "from cardiopace.science._hinf_worker import _worker_main\n"
-    "from cardiopace.science.hinf import _Request, _design_core, _warm_up\n"
-    "_warm_up()\n"
+    "from cardiopace.science.hinf import _Request, _design_core\n"
     "_worker_main(int(sys.argv[1]), _design_core, _Request)\n"
 )
 _BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -299,8 +294,8 @@ def design_via_worker(req: _Request, deadline_s: float) -> HinfDesign:
 def start_worker() -> None:
     """Start the synthesis worker and wait until it is ready (idempotent; blocking).
 
-    Start-up (importing python-control in a fresh process, then one warm-up design) takes
-    about 1.5-2.5 s and is waited for up to 120 s (``_STARTUP_TIMEOUT_S``). A design call
+    Start-up (importing python-control in a fresh process) takes about 1-1.6 s and is
+    waited for up to 120 s (``_STARTUP_TIMEOUT_S``). A design call
     does not wait past its own deadline for a starting worker (it raises
     :class:`DesignError` instead), so callers that need the first design to succeed, such
     as a session start, call this first. If a worker is already ready this returns at once.

@@ -840,14 +840,6 @@ def design_hinf(
     return design_via_worker(req, dl)
 
 
-def _warm_up() -> None:
-    """One design of the mean model, result discarded (the worker's boot runs it)."""
-    weights = HinfWeights()
-    _design_core(
-        _Request(theta=MEAN_MODEL, ts=TS, weights=weights, gamma_backoff=DEFAULT_GAMMA_BACKOFF)
-    )
-
-
 def benchmark_design(
     n: int = 50, theta: ArrayLike = MEAN_MODEL, *, in_process: bool = False
 ) -> dict[str, float]:
