@@ -645,7 +645,9 @@ def test_start_then_stop(
         subject_a,
         protocol="custom",
         phases=copy.deepcopy(FAST_PHASES),
-        time_scale=1000,
+        # 100: the 61-min protocol takes 37 s of wall time, so a loaded machine's stall
+        # cannot carry it to its end before the test stops it (at 1000 one of 3.7 s did)
+        time_scale=100,
         device={"kind": "simulated", "subject": "S1"},
     )
     sid, headers = created["id"], clinician_a.headers
@@ -663,7 +665,7 @@ def test_start_then_stop(
     assert response.status_code == 200, response.text
     assert response.json()["loop_on"] is True
 
-    # Let a few 10-s ticks (10 ms each at 1000 times real time) reach the log.
+    # Let a few 10-s ticks (100 ms each at 100 times real time) reach the log.
     def logged() -> int:
         total: int = client.get(f"{url}/log", headers=headers).json()["total"]
         return total

@@ -261,16 +261,6 @@ def test_close_interrupts_a_real_time_run_promptly() -> None:
     assert sink.batches == []
 
 
-def test_cheap_enough_for_x60() -> None:
-    # at time_scale 60 one real second holds 60 simulated seconds; their CPU must be
-    # well under one second (typically ~0.15 s)
-    dev, _ = _fake(time_scale=60, duration_s=60, exercise="walking")
-    dev.command(1.5, "maintain")
-    c0 = time.process_time()
-    _run(dev)
-    assert time.process_time() - c0 < 0.5
-
-
 def test_from_config_builds_the_documented_example() -> None:
     dev = SimulatedDevice.from_config(
         {

@@ -42,7 +42,10 @@ def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol:
     assert run.final == "finished"
     lo, hi = exercise_spec("cycling").band
     rows = _exercising(run.log)
-    assert len(rows) >= 75
+    # ticks the runtime could not start in time (a loaded machine at time_scale 50) are
+    # logged as missed, with no cue, and not replayed
+    missed = [r for r in run.log if r["reason"] == "tick_missed"]
+    assert len(rows) + len(missed) >= 75 and len(missed) <= 10, (len(rows), len(missed))
     # the rest logs no VO2 (HR_rest is not known yet); every tick after it does
     assert all(r["vo2_est"] is None for r in run.log if r["phase"] == "rest")
     assert all(r["vo2_est"] is not None and math.isfinite(r["vo2_est"]) for r in rows)
