@@ -116,7 +116,7 @@ def make_world(
         "protocol": "custom",
         "phases": FAST_PHASES,
         "controller": "adaptive-hinf",
-        "time_scale": 1000,
+        "time_scale": 100,  # at 1000 a 3.7-s stall of a loaded machine ended the 61-min protocol
         "device": {"kind": "simulated", "subject": "S1"},
     }
     recorded = _ok(client.post("/api/sessions", json=body, headers=headers), 201)
