@@ -489,7 +489,7 @@ function scheduleAlarmRefresh(ms) {
 async function refreshAlarms() {
   try {
     const s = await api(`/api/sessions/${sid}`);
-    view.stored = new Map(s.alarms.map((a) => [a.id, a]));
+    view.stored = mergeStored(s.alarms);
     setState(s.state);
     view.loopOn = s.loop_on;
     renderAlarms();
@@ -529,6 +529,21 @@ function isCleared(a) {
   if (view.state !== "running") return true;
   const live = view.active.get(a.kind);
   return !(live && sameT(live.t, a.t));
+}
+
+// A stored alarm's acknowledgement and clearing time are written once: a read that was on
+// its way before an acknowledge (or a clear) answered must not take them back off the page.
+function mergeStored(rows) {
+  return new Map(
+    rows.map((a) => {
+      const old = view.stored.get(a.id);
+      if (!old) return [a.id, a];
+      return [
+        a.id,
+        { ...a, acknowledged_at: a.acknowledged_at ?? old.acknowledged_at, cleared_t: a.cleared_t ?? old.cleared_t },
+      ];
+    }),
+  );
 }
 
 async function ack(alarm, button) {

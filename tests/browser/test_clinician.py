@@ -417,6 +417,74 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     w.check()
 
 
+def test_an_acknowledgement_survives_a_read_that_was_on_its_way(context: Any, srv: Server) -> None:
+    """The page re-reads the session's alarms after a clear or a stop. A read answered
+    after an acknowledge, but taken before it, must not take ACKNOWLEDGED off the alarm
+    (it did: a loaded CI machine showed the race in the walk-through above)."""
+    api = login(srv)
+    subject = api.post(
+        "/api/subjects",
+        {"name": "Ack race", "age": 55, "sex": "female", "mass_kg": 65, "height_cm": 168},
+        expect=201,
+    )
+    device = {
+        "kind": "simulated",
+        "subject": "S1",
+        "time_scale": 20,
+        "faults": [{"kind": "hr-stop", "start_s": 5, "duration_s": 1200}],
+    }
+    sid = api.post(
+        "/api/sessions",
+        {"subject_id": subject["id"], "exercise": "walking", "device": device},
+        expect=201,
+    )["id"]
+    api.post(f"/api/sessions/{sid}/start")
+    deadline = time.monotonic() + 30
+    while not api.get(f"/api/sessions/{sid}")["alarms"]:
+        assert time.monotonic() < deadline, "no alarm stored within 30 s"
+        time.sleep(0.2)
+
+    r = context.request.post(
+        srv.base + "/api/auth/login", data={"email": EMAIL, "password": PASSWORD}
+    )
+    assert r.ok, r.text()
+    w = watch(context, srv)
+    page = w.page
+    page.goto(f"{srv.base}/sessions/{sid}")
+    item = page.locator("#alarm-list li[data-kind='no_hr']").first
+    expect(item.get_by_role("button", name="Acknowledge medium alarm no_hr")).to_be_visible()
+
+    # hold the page's reads of the session, each fetched from the server when it is made
+    held: list[tuple[Any, Any]] = []
+    holding = True
+
+    def hold(route: Any) -> None:
+        if route.request.method == "GET" and holding:
+            held.append((route, route.fetch()))
+        else:
+            route.continue_()
+
+    page.route(f"{srv.base}/api/sessions/{sid}", hold)
+    page.click("#btn-stop")  # the page re-reads the alarms after a stop
+    deadline = time.monotonic() + 15
+    while not held:
+        assert time.monotonic() < deadline, "the page did not re-read the session"
+        page.wait_for_timeout(50)
+    holding = False
+    item.get_by_role("button", name="Acknowledge medium alarm no_hr").click()
+    expect(item).to_contain_text("ACKNOWLEDGED")
+    assert all(resp.json()["alarms"][0]["acknowledged_at"] is None for _, resp in held)
+
+    # the reads taken before the acknowledge now answer
+    for route, resp in held:
+        with page.expect_response(lambda r: r.url.endswith(f"/api/sessions/{sid}")):
+            route.fulfill(response=resp)
+    page.evaluate("() => new Promise(r => setTimeout(r, 100))")
+    expect(item).to_contain_text("ACKNOWLEDGED", timeout=1)
+    page.unroute(f"{srv.base}/api/sessions/{sid}")
+    w.check()
+
+
 def test_another_clinician_cannot_open_the_session(context: Any, srv: Server) -> None:
     owner = login(srv)
     subject = owner.post(

@@ -316,3 +316,30 @@ def test_fit_is_deterministic() -> None:
     b = fit_hammerstein(exps, STRUCTURE, max_nfev=15, n_starts=2, seed=3)
     assert a.model == b.model
     assert a.cost == b.cost
+
+
+def test_the_stall_rule_stops_a_start_that_no_longer_improves() -> None:
+    # 20 % output noise: a flat valley, where the solver's own ftol comes late
+    rng = np.random.default_rng(4)
+    exps = _experiments(rng, TRUE, 3, 200, 0.2)
+    full = fit_hammerstein(exps, STRUCTURE, max_nfev=400, stall_iters=0)
+    early = fit_hammerstein(exps, STRUCTURE, max_nfev=400)
+    # the rule stops before the solver's budget, as converged, at a cost within 1 % of
+    # where the solver alone goes on to (the rule's 0.1 % per 25 iterations, compounded)
+    assert early.nfev < full.nfev
+    assert early.success and "stall rule" in early.message
+    assert early.cost <= full.cost * 1.01
+    assert early.cost < 0.5 * sum(float(np.sum(y**2)) for _, y in exps)  # it did fit
+
+
+def test_the_time_budget_returns_the_best_iterate_so_far() -> None:
+    rng = np.random.default_rng(4)
+    exps = _experiments(rng, TRUE, 2, 200, 0.05)
+    fit = fit_hammerstein(exps, STRUCTURE, n_starts=3, time_budget_s=1e-6)
+    assert not fit.success and "time budget" in fit.message
+    assert fit.nfev <= 10  # stopped at its first iteration (a few trial steps)
+    assert min(fit.fit_pct) >= min(fit.init_fit_pct) - 1e-9  # never worse than the start
+    with pytest.raises(InvalidInputError, match="time_budget_s"):
+        fit_hammerstein(exps, STRUCTURE, time_budget_s=0.0)
+    with pytest.raises(InvalidInputError, match="stall_iters"):
+        fit_hammerstein(exps, STRUCTURE, stall_iters=-1)

@@ -29,6 +29,10 @@ from cardiopace.store import models as m
 __all__ = ["IdentifyError", "identify_session", "model_out"]
 
 _MIN_TICKS = 30
+#: Wall time allowed to the VO2 model's fit, s: the fit answers a request. The stall rule
+#: of :func:`~cardiopace.science.hammerstein_fit.fit_hammerstein` ends a 20-min session's
+#: fit in about 1.5 s; the budget bounds a slow machine or an ill-conditioned session.
+FIT_BUDGET_S = 10.0
 
 
 class IdentifyError(ValueError):
@@ -164,7 +168,9 @@ def identify_session(db: Session, session: m.ExerciseSession) -> list[m.Personal
         run = _longest_finite_run(np.isfinite(u).all(axis=1) & np.isfinite(y))
         if run.stop - run.start >= _MIN_TICKS:
             try:
-                vo2_model = identify_vo2(u[run], y[run], exercise=session.exercise)
+                vo2_model = identify_vo2(
+                    u[run], y[run], exercise=session.exercise, time_budget_s=FIT_BUDGET_S
+                )
             except (InvalidInputError, ScienceError) as exc:
                 raise IdentifyError(f"VO2 model: {exc}") from exc
             vd = vo2_model.to_dict()

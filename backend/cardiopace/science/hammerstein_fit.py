@@ -24,13 +24,14 @@ Prentice Hall 1999, section 10.2. MathWorks, System Identification Toolbox: ``id
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import least_squares
+from scipy.optimize import OptimizeResult, least_squares
 from scipy.signal import lfilter, lfiltic
 
 from cardiopace.science._checks import check_positive
@@ -462,6 +463,9 @@ def fit_hammerstein(
     initial: Literal["steady", "zero"] = "steady",
     n_starts: int = 1,
     seed: int = 0,
+    stall_rtol: float = 1e-3,
+    stall_iters: int = 25,
+    time_budget_s: float | None = None,
 ) -> HammersteinFit:
     """Identify a Hammerstein model by minimising the simulation error (output error).
 
@@ -496,6 +500,17 @@ def fit_hammerstein(
         nonlinearity parameters perturbed by a seeded generator; the best cost wins.
     seed : int
         Seed of those perturbations (the fit is deterministic).
+    stall_rtol, stall_iters : float, int
+        A start stops, as converged, once its cost has fallen by less than ``stall_rtol``
+        (relative) over the last ``stall_iters`` iterations; ``stall_iters=0`` turns this
+        off (then only the solver's own tolerances and ``max_nfev`` stop it). The output
+        error's valley is long and flat: on a recorded 20-min session the cost was within
+        0.5 % of its 1,600-iteration value after 50 iterations, 30 s of CPU earlier.
+    time_budget_s : float, optional, s
+        Wall time allowed to all starts together; when it runs out the best iterate so far
+        is returned with ``success`` False and the message saying so. For callers that
+        answer a request; it makes the result depend on the machine's speed, so the
+        default is no budget.
 
     Returns
     -------
@@ -511,7 +526,8 @@ def fit_hammerstein(
     Notes
     -----
     The solver is :func:`scipy.optimize.least_squares` (``method="trf"``,
-    ``x_scale="jac"``). A parameter vector with an unstable ``F_i`` (a root of modulus
+    ``x_scale="jac"``), stopped early through its ``callback`` by the stall rule and the
+    time budget. A parameter vector with an unstable ``F_i`` (a root of modulus
     >= 1) gets a large constant residual, so the trust region steps back; ``success`` is
     False and the message says so if the solution is nonetheless unstable.
 
@@ -531,6 +547,12 @@ def fit_hammerstein(
         raise InvalidInputError(f"initial must be 'steady' or 'zero', got {initial!r}")
     if isinstance(n_starts, bool) or not isinstance(n_starts, int) or not 1 <= n_starts <= 50:
         raise InvalidInputError(f"n_starts must be an integer in [1, 50], got {n_starts!r}")
+    if not (isinstance(stall_rtol, int | float) and 0.0 <= stall_rtol < 1.0):
+        raise InvalidInputError(f"stall_rtol must be in [0, 1), got {stall_rtol!r}")
+    if isinstance(stall_iters, bool) or not isinstance(stall_iters, int) or stall_iters < 0:
+        raise InvalidInputError(f"stall_iters must be a non-negative integer, got {stall_iters!r}")
+    if time_budget_s is not None:
+        check_positive(time_budget_s, "time_budget_s", unit="s")
     steady = initial == "steady"
 
     if input_names is not None:
@@ -561,8 +583,12 @@ def fit_hammerstein(
     init_pct = _fit_pct(layout.model(p0, names, ts), exps, steady)
 
     rng = np.random.default_rng(seed)
+    deadline = None if time_budget_s is None else time.monotonic() + float(time_budget_s)
     best = None
+    best_stop = ""
     for k in range(n_starts):
+        if k and deadline is not None and time.monotonic() >= deadline:
+            break
         p_start = p0.copy()
         if k:
             for nl, _, _ in layout.slices:
@@ -570,6 +596,7 @@ def fit_hammerstein(
                 p_start[nl] += rng.normal(0.0, 1.0, p_start[nl].size) * scale
             if np.all(_residuals(p_start, layout, exps, steady, penalty) == penalty):
                 continue
+        stopper = _Stopper(stall_rtol, stall_iters, deadline)
         res = least_squares(
             _residuals,
             p_start,
@@ -577,15 +604,17 @@ def fit_hammerstein(
             x_scale="jac",
             max_nfev=max_nfev,
             args=(layout, exps, steady, penalty),
+            callback=stopper,
         )
         if best is None or res.cost < best.cost:
-            best = res
+            best, best_stop = res, stopper.why
     if best is None:  # pragma: no cover - the first start always runs
         raise IdentificationError("no start could be evaluated")
 
     model = layout.model(best.x, names, ts)
     stable = model.is_stable()
-    message = str(best.message)
+    converged = bool(best.success) or best_stop == "stalled"
+    message = str(best.message) if not best_stop else _STOP_MESSAGES[best_stop]
     if not stable:
         radii = [float(np.max(np.abs(b.poles()), initial=0.0)) for b in model.blocks]
         message += f"; unstable F: largest pole radius per input {radii}"
@@ -594,10 +623,40 @@ def fit_hammerstein(
         fit_pct=_fit_pct(model, exps, steady),
         cost=float(best.cost),
         nfev=int(best.nfev),
-        success=bool(best.success) and stable,
+        success=converged and stable,
         message=message,
         init_fit_pct=init_pct,
     )
+
+
+_STOP_MESSAGES = {
+    "stalled": "converged: the cost stopped falling (stall rule)",
+    "time": "stopped: the time budget ran out before convergence",
+}
+
+
+class _Stopper:
+    """``least_squares``' callback: raises ``StopIteration`` on a stall or at the deadline,
+    and records which in :attr:`why`."""
+
+    def __init__(self, rtol: float, iters: int, deadline: float | None):
+        self.rtol = rtol
+        self.iters = iters
+        self.deadline = deadline
+        self.costs: list[float] = []
+        self.why = ""
+
+    def __call__(self, intermediate_result: OptimizeResult) -> None:
+        cost = float(intermediate_result.cost)
+        self.costs.append(cost)
+        if self.deadline is not None and time.monotonic() >= self.deadline:
+            self.why = "time"
+            raise StopIteration
+        if self.iters and len(self.costs) > self.iters:
+            before = self.costs[-1 - self.iters]
+            if before - cost <= self.rtol * before:
+                self.why = "stalled"
+                raise StopIteration
 
 
 def _check_init(init: HammersteinModel, s: HammersteinStructure) -> None:

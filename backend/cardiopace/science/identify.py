@@ -554,6 +554,7 @@ def identify_vo2(
     exercise: str,
     ts: float = TS,
     max_nfev: int = 2000,
+    time_budget_s: float | None = None,
 ) -> PersonalVo2Model:
     """Fit a subject's Δ%VO2 Hammerstein model, started from the exercise's thesis preset.
 
@@ -570,6 +571,9 @@ def identify_vo2(
     ts : float, s
     max_nfev : int
         Residual evaluations allowed to the solver.
+    time_budget_s : float, optional, s
+        Wall time allowed to the fit (see :func:`fit_hammerstein`); ``success`` is False
+        when it runs out first.
 
     Returns
     -------
@@ -628,6 +632,7 @@ def identify_vo2(
             input_names=VO2_INPUTS,
             ts=step,
             max_nfev=max_nfev,
+            time_budget_s=time_budget_s,
         )
     except IdentificationError as exc:
         raise PersonalModelError(f"the Hammerstein model could not be fitted: {exc}") from exc
