@@ -659,7 +659,15 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--controller",
         default="adaptive-hinf",
-        choices=["adaptive-hinf", "fixed-hinf", "pi", "mpc", "mpc-causal"],
+        choices=[
+            "adaptive-hinf",
+            "adaptive-hinf-2dof",
+            "adaptive-hinf-preview",
+            "fixed-hinf",
+            "pi",
+            "mpc",
+            "mpc-causal",
+        ],
     )
     s.add_argument("--noise", action="store_true", help="the benchmark's HR measurement noise")
     s.add_argument("--human", action="store_true", help="a human who follows cues imperfectly")

@@ -12,6 +12,9 @@ export const EXERCISES = {
 
 export const CONTROLLERS = {
   "adaptive-hinf": "Adaptive H∞",
+  "adaptive-hinf-2dof": "Adaptive H∞ (2-DOF)",
+  "adaptive-hinf-preview": "Adaptive H∞ (2-DOF, preview)",
+  "mpc-causal": "MPC (causal)",
   "fixed-hinf": "Fixed H∞",
   pi: "PI",
   mpc: "MPC",

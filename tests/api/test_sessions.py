@@ -707,3 +707,17 @@ def test_start_then_stop(
     beyond = client.get(f"{url}/log?offset={total}&limit=10", headers=headers).json()
     assert beyond["items"] == [] and beyond["total"] == total
     assert set(whole["items"][0]) >= {"tick", "t", "phase", "hr", "er_target", "cue"}
+
+
+def test_the_api_and_the_cli_offer_exactly_the_registry_controllers() -> None:
+    from typing import get_args
+
+    from cardiopace.api.session_schemas import ControllerName
+    from cardiopace.cli import _parser
+    from cardiopace.sim.registry import CONTROLLERS
+
+    assert set(get_args(ControllerName)) == set(CONTROLLERS)
+    sub = next(a for a in _parser()._actions if a.dest == "command")
+    simulate = sub.choices["simulate"]  # type: ignore[attr-defined]
+    choices = next(a.choices for a in simulate._actions if a.dest == "controller")
+    assert set(choices) == set(CONTROLLERS)

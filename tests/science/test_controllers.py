@@ -19,6 +19,7 @@ from cardiopace.science.controllers import (
     FixedHinfController,
     PiController,
     PolyLaw,
+    ReferenceFilter,
     clamp_to_band,
     simc_pi_gains,
 )
@@ -337,3 +338,69 @@ def test_applied_replaces_every_law_memory_and_leaves_a_frozen_one() -> None:
     c.update(math.nan, 1.0, 50.0)
     c.applied(0.4)
     assert c.law.history() == before
+
+
+# ---- the two-degree-of-freedom form's reference prefilter ------------------------------
+
+
+def _step_context(step_t: float = 100.0) -> ControlContext:
+    return ControlContext(
+        band=(0.36, 1.4), hr_rest=70.0, target=lambda t: 100.0 if t < step_t else 115.0
+    )
+
+
+def test_the_reference_filter_is_a_first_order_lag_of_the_target_steps() -> None:
+    ctx = _step_context()
+    f = ReferenceFilter(40.0)
+    ts = np.arange(0.0, 400.0, 10.0)
+    r = np.array([f(ctx, float(t)) for t in ts])
+    # it starts at the first target (the climb from rest is not slowed) and holds it
+    assert np.all(r[ts < 100.0] == 100.0)
+    # after the step, the closed form of a first-order lag driven by a step held over
+    # each interval: r(t) = 115 - 15 exp(-(t - t0) / tau), t0 the first tick that sees
+    # the step (the target at a tick is held over the interval that ends there)
+    after = ts >= 100.0
+    expected = 115.0 - 15.0 * np.exp(-(ts[after] - 90.0) / 40.0)
+    np.testing.assert_allclose(r[after], expected, rtol=0, atol=1e-12)
+
+
+def test_the_reference_filter_does_not_stall_over_a_skipped_tick() -> None:
+    ctx = _step_context(step_t=0.0)
+    a, b = ReferenceFilter(40.0), ReferenceFilter(40.0)
+    a(ctx, -10.0)
+    b(ctx, -10.0)
+    for t in (0.0, 10.0, 20.0):
+        a(ctx, t)
+    assert b(ctx, 20.0) == pytest.approx(a(ctx, 20.0), abs=1e-12)  # 20 s at once
+    assert b(ctx, 20.0) == b(ctx, 15.0)  # a call for an earlier time does not rewind it
+
+
+def test_the_reference_filter_with_lead_reads_the_protocol_ahead() -> None:
+    ctx = _step_context()
+    f = ReferenceFilter(40.0, lead_ticks=1)
+    assert f(ctx, 0.0) == 100.0
+    assert f(ctx, 80.0) == 100.0
+    assert f(ctx, 90.0) > 100.0  # the step at t = 100 s, seen one tick (10 s) early
+    with pytest.raises(InvalidInputError, match="tau_s"):
+        ReferenceFilter(0.0)
+    with pytest.raises(InvalidInputError, match="lead_ticks"):
+        ReferenceFilter(40.0, lead_ticks=-1)
+
+
+def test_a_controller_behind_the_prefilter_sees_the_filtered_error() -> None:
+    ctx = _step_context(step_t=0.0)
+    plain = FixedHinfController()
+    smooth = FixedHinfController(reference=ReferenceFilter(40.0))
+    plain.reset(ctx)
+    smooth.reset(ctx)
+    smooth.update(100.0, 0.0, -10.0)  # the filter starts at 100 bpm
+    plain.update(100.0, 0.0, -10.0)
+    # at the step the thesis form sees e = 15 bpm, the 2-DOF form 15 (1 - exp(-1/4))
+    u_plain = plain.update(100.0, 0.0, 0.0)
+    u_smooth = smooth.update(100.0, 0.0, 0.0)
+    law = FixedHinfController()
+    law.reset(ctx)
+    law.update(100.0, 0.0, -10.0)
+    assert u_plain > u_smooth
+    e = 15.0 * (1.0 - np.exp(-10.0 / 40.0))
+    assert u_smooth == pytest.approx(law.update(115.0 - e, 0.0, 0.0), abs=1e-12)

@@ -14,6 +14,7 @@ from cardiopace.sim.bench import (
     summarise_cohort,
     tail_stable,
 )
+from cardiopace.sim.registry import CONTROLLERS
 
 
 def test_rows_carry_the_case_references_and_stay_in_band() -> None:
@@ -134,7 +135,7 @@ def test_every_controller_is_stable_on_every_thesis_case_with_a_human() -> None:
     # issue #3's human-variant target, as a closed-loop property: whatever the RMSE, no
     # controller may end a thesis case diverging or with a growing swing (tail_stable)
     rows = run_bench(variants=["human"], oracle=False)
-    assert len(rows) == 6 * 5
+    assert len(rows) == 6 * len(CONTROLLERS)
     unstable = [(r.subject, r.exercise, r.controller) for r in rows if not r.stable]
     assert unstable == []
     assert all(r.rejected_designs == 0 for r in rows)

@@ -8,7 +8,8 @@ import pytest
 from cardiopace.science.controllers import AdaptiveHinfController, PiController
 from cardiopace.science.presets import exercise_spec
 from cardiopace.sim.human import HumanActuation
-from cardiopace.sim.loop import profile_overshoot_pct, run_closed_loop
+from cardiopace.sim.loop import LoopResult, profile_overshoot_pct, run_closed_loop
+from cardiopace.sim.registry import make_controller
 from cardiopace.sim.subjects import switch_model
 
 CASES = [(s, e) for s in ("S1", "S2") for e in ("walking", "cycling", "rowing")]
@@ -62,3 +63,29 @@ def test_overshoot_is_percent_of_target() -> None:
     hr = np.array([90.0, 101.0, 100.0, 110.0, 116.15, 115.0, 105.0, 97.0, 100.0])
     # rising to 100: 1 % above; rising to 115: 1.15/115 = 1 %; falling to 100: 3 % below
     assert profile_overshoot_pct(hr, hr_t) == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize(("subject", "exercise"), CASES)
+def test_the_2dof_forms_track_and_cue_the_steps_more_gently(subject: str, exercise: str) -> None:
+    """The H∞ law behind the reference prefilter (causal, and fed one tick ahead): it
+    tracks each segment as the thesis form does (the same tail criterion as above), and
+    at the target steps its cue changes less, its ΔER_T,rms is lower: the prefilter is
+    there so that a 15-bpm step is not answered at once with the band's edge."""
+    band = exercise_spec(exercise).band
+    plain = run_closed_loop(
+        switch_model(subject, exercise), make_controller("adaptive-hinf"), band=band
+    )
+    for name in ("adaptive-hinf-2dof", "adaptive-hinf-preview"):
+        r = run_closed_loop(switch_model(subject, exercise), make_controller(name), band=band)
+        assert np.all((r.er_target >= band[0]) & (r.er_target <= band[1]))
+        assert r.rejected_designs == 0
+        for seg in range(3):
+            tail = slice(seg * 60 + 48, seg * 60 + 60)
+            assert abs(np.mean(r.hr_true[tail] - r.hr_target[tail])) < 2.0
+        if name == "adaptive-hinf-2dof":
+
+            def jump(x: LoopResult) -> float:
+                return max(abs(x.er_target[k] - x.er_target[k - 1]) for k in (60, 120))
+
+            assert jump(r) < jump(plain)
+            assert r.d_er_rms < plain.d_er_rms

@@ -32,7 +32,15 @@ __all__ = [
 ]
 
 Exercise = Literal["walking", "cycling", "rowing"]
-ControllerName = Literal["adaptive-hinf", "fixed-hinf", "pi", "mpc", "mpc-causal"]
+ControllerName = Literal[
+    "adaptive-hinf",
+    "adaptive-hinf-2dof",
+    "adaptive-hinf-preview",
+    "fixed-hinf",
+    "pi",
+    "mpc",
+    "mpc-causal",
+]
 PhaseName = Annotated[
     str,
     StringConstraints(strip_whitespace=True, min_length=1, max_length=40),

@@ -57,12 +57,14 @@ from cardiopace.science.presets import MEAN_MODEL, TS
 from cardiopace.science.rls import RlsConfig, RlsState, hr_regressor, rls_init, rls_update
 
 __all__ = [
+    "REFERENCE_TAU_S",
     "AdaptiveHinfController",
     "ControlContext",
     "Controller",
     "FixedHinfController",
     "PiController",
     "PolyLaw",
+    "ReferenceFilter",
     "clamp_to_band",
     "hold_on_missing",
     "simc_pi_gains",
@@ -159,6 +161,63 @@ def clamp_to_band(
 
 _HANUS_MAX_ZERO = 0.95
 _FADE_DROP = 1e-3  # a fading law with less weight than this is dropped (10 ticks)
+
+
+class ReferenceFilter:
+    """The two-degree-of-freedom form's reference prefilter: HR_T's changes through a
+    first-order lag of time constant ``tau_s``, optionally fed ``lead_ticks`` ahead.
+
+    The feedback law then sees ``e = r_f(t) - HR_meas`` instead of ``HR_T(t) - HR_meas``.
+    The filter starts at the first target it is given (the climb from rest is not slowed:
+    most of the floor is that climb, at the band's top). A later step of HR_T reaches the
+    loop as a lag, so that the feedback law does not answer a 15-bpm step at once with
+    the band's edge. That answer is where the thesis form's overshoot and undershoot at
+    the 100 -> 115 -> 100 bpm steps come from.
+
+    Each call advances the filter by the time since the last call, holding the target
+    over the interval (the exact discretisation of the lag for a piecewise-constant
+    input), so a skipped tick does not stall it. With ``lead_ticks = 0`` it uses only
+    HR_T up to now (causal). With ``lead_ticks > 0`` it reads the protocol ahead
+    (preview). Written by hand: one pole, advanced a step at a time, which
+    ``scipy.signal.lfilter`` has no use for.
+
+    Parameters
+    ----------
+    tau_s : float, s
+        Time constant.
+    lead_ticks : int
+        Ticks of preview, ``>= 0``.
+    """
+
+    def __init__(self, tau_s: float, lead_ticks: int = 0) -> None:
+        check_positive(tau_s, "tau_s", unit="s")
+        if isinstance(lead_ticks, bool) or not isinstance(lead_ticks, int) or lead_ticks < 0:
+            raise InvalidInputError(f"lead_ticks must be an integer >= 0, got {lead_ticks!r}")
+        self.tau_s = float(tau_s)
+        self.lead_ticks = lead_ticks
+        self._value: float | None = None
+        self._t: float | None = None
+
+    def reset(self) -> None:
+        self._value = None
+        self._t = None
+
+    def __call__(self, ctx: ControlContext, t: float) -> float:
+        """``r_f(t)``, bpm, for calls at non-decreasing ``t``."""
+        target = ctx.hr_target(t + self.lead_ticks * ctx.ts)
+        if self._value is None or self._t is None:
+            self._value = target
+        elif t > self._t:
+            alpha = 1.0 - math.exp(-(t - self._t) / self.tau_s)
+            self._value += alpha * (target - self._value)
+        self._t = t if self._t is None else max(self._t, t)
+        return self._value
+
+
+#: The prefilter's time constant, s: with it, HR_T's step reaches the loop 98 % within
+#: 4 tau = 160 s, inside the thesis's settling specification (<= 200 s, section
+#: "Adaptive H∞ Control Design"), leaving 40 s for the loop's own lag.
+REFERENCE_TAU_S = 40.0
 
 
 @dataclass(slots=True)
@@ -291,6 +350,7 @@ class _LinearController:
         self._u_prev: float | None = None
         self._fading: list[tuple[PolyLaw, float]] = []  # older laws and their weights
         self._committed = False  # whether the last update committed an output
+        self.reference: ReferenceFilter | None = None  # the 2-DOF prefilter, if any
 
     @property
     def law(self) -> PolyLaw | None:
@@ -304,6 +364,8 @@ class _LinearController:
         return self._ctx
 
     def _error(self, hr_meas: float, t: float) -> float:
+        if self.reference is not None:
+            return self.reference(self.context, t) - hr_meas
         return self.context.hr_target(t) - hr_meas
 
     def _apply(self, hr_meas: float, t: float) -> float:
@@ -385,10 +447,17 @@ class FixedHinfController(_LinearController):
 
     name = "fixed-hinf"
 
-    def __init__(self, design: HinfDesign | None = None, *, deadline_s: float = 5.0) -> None:
+    def __init__(
+        self,
+        design: HinfDesign | None = None,
+        *,
+        deadline_s: float = 5.0,
+        reference: ReferenceFilter | None = None,
+    ) -> None:
         super().__init__()
         self._design = design
         self._deadline = deadline_s
+        self.reference = reference
 
     def reset(self, context: ControlContext) -> None:
         self._ctx = context
@@ -399,6 +468,8 @@ class FixedHinfController(_LinearController):
         self._u_prev = None
         self._fading = []
         self._committed = False
+        if self.reference is not None:
+            self.reference.reset()
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float:
         return self._apply(hr_meas, t)
@@ -462,6 +533,11 @@ class AdaptiveHinfController(_LinearController):
     rls_config : RlsConfig, optional
     design_fn : callable, optional
         ``design_fn(theta, ts, deadline_s) -> HinfDesign``; tests inject failing ones.
+    reference : ReferenceFilter, optional
+        The two-degree-of-freedom form: the law sees the prefiltered HR_T (None: the
+        thesis's one-degree-of-freedom form, ``e = HR_T - HR_meas``).
+    name : str, optional
+        The name reported (default ``"adaptive-hinf"``).
     """
 
     name = "adaptive-hinf"
@@ -474,8 +550,13 @@ class AdaptiveHinfController(_LinearController):
         deadline_s: float = 2.0,
         rls_config: RlsConfig | None = None,
         design_fn: DesignFn | None = None,
+        reference: ReferenceFilter | None = None,
+        name: str | None = None,
     ) -> None:
         super().__init__()
+        self.reference = reference
+        if name is not None:
+            self.name = name
         if first < 1 or every < 1:
             raise InvalidInputError(f"first and every must be >= 1, got {first}, {every}")
         self.first, self.every = first, every
@@ -520,6 +601,8 @@ class AdaptiveHinfController(_LinearController):
         self._u_prev = None
         self._fading = []
         self._committed = False
+        if self.reference is not None:
+            self.reference.reset()
 
     def _due(self) -> bool:
         # tick k is at t = k ts: the first design at k = first (N = 3: t = 30 s, the

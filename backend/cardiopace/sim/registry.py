@@ -12,10 +12,12 @@ import importlib
 from collections.abc import Callable
 
 from cardiopace.science.controllers import (
+    REFERENCE_TAU_S,
     AdaptiveHinfController,
     Controller,
     FixedHinfController,
     PiController,
+    ReferenceFilter,
 )
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.mpc import MpcController
@@ -23,16 +25,39 @@ from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.sensors import SensorLevelPlant
 from cardiopace.sim.subjects import Plant, switch_model
 
-__all__ = ["CONTROLLERS", "load_plant_factory", "make_controller", "make_plant"]
+__all__ = [
+    "CONTROLLERS",
+    "PREVIEW_CONTROLLERS",
+    "load_plant_factory",
+    "make_controller",
+    "make_plant",
+]
+
+#: Ticks of preview of the H∞ preview form: one, the loop's input delay (HR answers the
+#: cadence of the period before, ``u[t-1]`` in the ARX regressor), so that the prefiltered
+#: target starts to move when a cue can first act on the step.
+HINF_LEAD_TICKS = 1
 
 CONTROLLERS: dict[str, Callable[[], Controller]] = {
     "adaptive-hinf": AdaptiveHinfController,
+    "adaptive-hinf-2dof": lambda: AdaptiveHinfController(
+        reference=ReferenceFilter(REFERENCE_TAU_S), name="adaptive-hinf-2dof"
+    ),
+    "adaptive-hinf-preview": lambda: AdaptiveHinfController(
+        reference=ReferenceFilter(REFERENCE_TAU_S, HINF_LEAD_TICKS), name="adaptive-hinf-preview"
+    ),
     "fixed-hinf": FixedHinfController,
     "pi": PiController,
     "mpc": MpcController,
     "mpc-causal": lambda: MpcController(preview=False),
 }
-"""Causal and preview controllers by name (the oracle is the benchmark's, not here)."""
+"""Controllers by name (the oracle is the benchmark's, not here). Causal: ``adaptive-hinf``
+(the thesis's form), ``adaptive-hinf-2dof`` (the same law behind a reference prefilter that
+reads HR_T up to now), ``fixed-hinf``, ``pi``, ``mpc-causal``. With preview of the protocol:
+``adaptive-hinf-preview`` (the prefilter fed one tick ahead) and ``mpc``."""
+
+#: The controllers that read the protocol ahead.
+PREVIEW_CONTROLLERS = frozenset({"adaptive-hinf-preview", "mpc"})
 
 
 def make_controller(name: str) -> Controller:
