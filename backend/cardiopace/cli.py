@@ -473,7 +473,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise CliError(f"--html {args.html}: cannot write ({exc})") from exc
     head = (
-        f"{'case':<13} {'variant':<8} {'controller':<14} {'RMSE':>6} {'/floor':>7} "
+        f"{'case':<13} {'variant':<8} {'controller':<21} {'RMSE':>6} {'/floor':>7} "
         f"{'/causal':>8} {'over%':>6} {'dER_T':>7} {'ER range (Hz)':>14} {'rej':>4} "
         f"{'stable':>6}"
     )
@@ -481,7 +481,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     for r in rows:
         d = r.as_dict()
         lines.append(
-            f"{r.subject + ' ' + r.exercise:<13} {r.variant:<8} {r.controller:<14} "
+            f"{r.subject + ' ' + r.exercise:<13} {r.variant:<8} {r.controller:<21} "
             f"{r.rmse_bpm:6.2f} {d['ratio_floor']:7.2f} {d['ratio_causal_ref']:8.2f} "
             f"{r.overshoot_pct:6.1f} {r.d_er_rms:7.4f} "
             f"{r.er_min_hz:6.3f}-{r.er_max_hz:<7.3f} {r.rejected_designs:4d} "

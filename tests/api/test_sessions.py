@@ -721,3 +721,15 @@ def test_the_api_and_the_cli_offer_exactly_the_registry_controllers() -> None:
     simulate = sub.choices["simulate"]  # type: ignore[attr-defined]
     choices = next(a.choices for a in simulate._actions if a.dest == "controller")
     assert set(choices) == set(CONTROLLERS)
+
+
+def test_a_session_can_use_every_registry_controller(
+    client: TestClient, clinician_a: Account, subject_a: int
+) -> None:
+    from cardiopace.runtime.manager import _default_controller_factory
+    from cardiopace.sim.registry import CONTROLLERS
+
+    for name in CONTROLLERS:
+        assert _create(client, clinician_a, subject_a, controller=name)["controller"] == name
+        # what the runtime builds for it reports under the same name
+        assert _default_controller_factory(name).name == name
