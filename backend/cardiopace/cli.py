@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from cardiopace import __version__
 from cardiopace.science._checks import finite_or_none
 from cardiopace.science.errors import InvalidInputError, ScienceError
+from cardiopace.sim.names import CONTROLLER_NAMES
 
 __all__ = ["main"]
 
@@ -659,15 +660,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--controller",
         default="adaptive-hinf",
-        choices=[
-            "adaptive-hinf",
-            "adaptive-hinf-2dof",
-            "adaptive-hinf-preview",
-            "fixed-hinf",
-            "pi",
-            "mpc",
-            "mpc-causal",
-        ],
+        choices=CONTROLLER_NAMES,
     )
     s.add_argument("--noise", action="store_true", help="the benchmark's HR measurement noise")
     s.add_argument("--human", action="store_true", help="a human who follows cues imperfectly")

@@ -19,6 +19,7 @@ from pydantic import (
 )
 
 from cardiopace.api.schemas import check_json_strings, check_note, check_printable
+from cardiopace.sim.names import ControllerName
 
 __all__ = [
     "AlarmOut",
@@ -32,15 +33,6 @@ __all__ = [
 ]
 
 Exercise = Literal["walking", "cycling", "rowing"]
-ControllerName = Literal[
-    "adaptive-hinf",
-    "adaptive-hinf-2dof",
-    "adaptive-hinf-preview",
-    "fixed-hinf",
-    "pi",
-    "mpc",
-    "mpc-causal",
-]
 PhaseName = Annotated[
     str,
     StringConstraints(strip_whitespace=True, min_length=1, max_length=40),
