@@ -142,12 +142,20 @@ def test_fault_matrix(matrix: tuple[str, dict[Case, Outcome]], fault: str) -> No
     rejected = o.snapshot["rejected"]
 
     if fault == "stop":
-        assert not window  # nothing invented for the silent stream
+        # the window is in device time; the store in session time, which is device time
+        # plus the offset the first batch set (the batch's lateness: under load, a few s)
+        off = float(o.snapshot["device_clock_offset_s"])
+        s0, s1 = W0 + off, W1 + off
+        silent = [(t, v) for _, t, v in o.raw[stream] if s0 + 1.0 <= t < s1 - 1.0]
+        assert not silent  # nothing invented for the silent stream
         if stream in MISSING:
-            _check_missing_alarm(o, W0, 5.0 + 1.5 + 1.0, W1)
+            _check_missing_alarm(o, s0, 5.0 + 1.5 + 1.0, s1)
         else:
             # no rule of #4 watches the belt; its rate is not repeated while it is silent
-            stale = [r for r in o.log if W0 + 25.0 + 10.0 <= r["t"] <= W1]
+            # (25 s to age out, a tick's 10 s). Ticks fall on multiples of 10 s and the
+            # offset is not one, so the span runs 5 s past the window, which holds one
+            # tick: 5 s of belt data after a gap give the restarted estimator no rate yet.
+            stale = [r for r in o.log if s0 + 25.0 + 10.0 <= r["t"] <= s1 + 5.0]
             assert stale and all(r["resp_rate"] is None for r in stale), stale
     elif fault == "stutter":
         # gaps of 1.5 s every 3 s: below every timeout, so no lasting alarm, and no data

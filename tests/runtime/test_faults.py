@@ -133,6 +133,12 @@ class _FailingDesign:
 @pytest.mark.parametrize("mode", ["raise", "hang"])
 def test_failed_redesign_keeps_last_good_controller(tmp_path: Path, mode: str) -> None:
     made: list[AdaptiveHinfController] = []
+    # the design worker up before the session: with an injected design function the
+    # controller's reset does not start it, and its start-up (python-control's import)
+    # inside the first design's 0.5-s deadline would make this a test of that start-up
+    from cardiopace.science.hinf import start_worker
+
+    start_worker()
 
     def factory(name: str) -> Controller:
         ctrl = AdaptiveHinfController(design_fn=_FailingDesign(mode), deadline_s=0.5)

@@ -33,7 +33,7 @@ import contextlib
 import json
 import logging
 import time
-from collections.abc import Coroutine
+from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any
 
 import sqlalchemy as sa
@@ -262,30 +262,51 @@ async def _cues(ws: WebSocket, wanted: int | None) -> None:
         await _refuse(ws, 4401, "this session's share token is required")
         return
     session_id = found
-    token_hash = hash_token(token)
+    stored = sa.select(m.ExerciseSession.share_token_hash).where(m.ExerciseSession.id == session_id)
+    await _while_token_valid(
+        ws,
+        manager,
+        sessionmaker,
+        share_token_topic(session_id),
+        hash_token(token),
+        stored,
+        "this session's share token is required",
+        lambda watch: _serve_cues(ws, manager, session_id, watch),
+    )
+
+
+async def _while_token_valid(
+    ws: WebSocket,
+    manager: SessionManager,
+    sessionmaker: Any,
+    topic: str,
+    token_hash: str,
+    stored: sa.Select[Any],
+    refusal: str,
+    serve: Callable[[TokenWatch], Awaitable[None]],
+) -> None:
+    """Serve ``ws`` for as long as ``stored`` (the token hash in the database) is still
+    ``token_hash``: a rotation announced on ``topic``, or seen by the watch's re-check,
+    revokes it.
+
+    The watch starts before the socket is accepted, and the hash is looked at again once
+    watching: a rotation between the first look-up and the subscription would otherwise
+    go unseen.
+    """
 
     async def still_valid() -> bool:
         def check() -> bool:
             with sessionmaker() as db:
-                current = db.scalar(
-                    sa.select(m.ExerciseSession.share_token_hash).where(
-                        m.ExerciseSession.id == session_id
-                    )
-                )
-                return bool(current == token_hash)
+                return bool(db.scalar(stored) == token_hash)
 
         return await run_in_threadpool(check)
 
-    # watch before the socket is accepted, and look again once watching: a rotation
-    # between the look-up and the subscription would otherwise go unseen
-    watch = TokenWatch(
-        manager.bus, share_token_topic(session_id), token_hash, still_valid=still_valid
-    )
+    watch = TokenWatch(manager.bus, topic, token_hash, still_valid=still_valid)
     try:
         if not await still_valid():
-            await _refuse(ws, 4401, "this session's share token is required")
+            await _refuse(ws, 4401, refusal)
             return
-        await _serve_cues(ws, manager, session_id, watch)
+        await serve(watch)
     finally:
         watch.close()
 
@@ -349,27 +370,16 @@ async def ingest(ws: WebSocket) -> None:
         await _refuse(ws, 4401, "a device token is required")
         return
     device_id, running_sid = found
-    token_hash = hash_token(token)
-
-    async def still_valid() -> bool:
-        def check() -> bool:
-            with sessionmaker() as db:
-                current = db.scalar(sa.select(m.Device.token_hash).where(m.Device.id == device_id))
-                return bool(current == token_hash)
-
-        return await run_in_threadpool(check)
-
-    # as for the cue screen: watch, then look again, then accept
-    watch = TokenWatch(
-        manager.bus, device_token_topic(device_id), token_hash, still_valid=still_valid
+    await _while_token_valid(
+        ws,
+        manager,
+        sessionmaker,
+        device_token_topic(device_id),
+        hash_token(token),
+        sa.select(m.Device.token_hash).where(m.Device.id == device_id),
+        "a device token is required",
+        lambda watch: _ingest(ws, manager, device_id, running_sid, watch),
     )
-    try:
-        if not await still_valid():
-            await _refuse(ws, 4401, "a device token is required")
-            return
-        await _ingest(ws, manager, device_id, running_sid, watch)
-    finally:
-        watch.close()
 
 
 async def _ingest(

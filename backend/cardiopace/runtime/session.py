@@ -1523,6 +1523,9 @@ class SessionRunner:
             "rejected": dict(self.rejected),
             "implausible_hr": self.pipeline.implausible_hr,
             "ticks_missed": self.ticks_missed,
+            # session time minus device time (s), as mapped at the device's first batch
+            # (or after a clock restart); None before any data
+            "device_clock_offset_s": self._offset,
             "device": getattr(self.device, "emitted", None),
             "rejected_designs": int(getattr(self.controller, "rejected_designs", 0) or 0),
         }

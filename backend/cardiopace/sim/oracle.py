@@ -636,7 +636,11 @@ def _rate_lsq(
         eps_abs=1e-10,
         eps_rel=1e-10,
         max_iter=50_000,
-        polishing=True,
+        # no polishing: at 1e-10 the ADMM solution needs none, OSQP 1.x prints "Polishing
+        # not needed" on every solve with no active set whatever `verbose` says
+        # (osqp/osqp#785), and a polished solution can be accepted far outside the
+        # tolerances (osqp/osqp#790)
+        polishing=False,
     )
     prob.warm_start(x=np.clip(u[a:b], lo_x, hi_x))
     res = prob.solve(raise_error=False)
