@@ -434,8 +434,11 @@ class _RecordingWriter(StoreWriter):
 class _Member:
     """One cluster member: a SessionManager on its own event loop in its own thread."""
 
-    def __init__(self, name: str, db_url: str, redis_url: str, prefix: str) -> None:
+    def __init__(
+        self, name: str, db_url: str, redis_url: str, prefix: str, ttl_s: float = _TTL
+    ) -> None:
         self.name = f"{name}-{secrets.token_hex(4)}"
+        self.ttl_s = ttl_s
         self.db_url = db_url
         self.redis_url = redis_url
         self.prefix = prefix
@@ -467,7 +470,7 @@ class _Member:
         try:
             self._engine = make_engine(self.db_url)
             sm = make_sessionmaker(self._engine)
-            cluster = Cluster(self.redis_url, self.name, ttl_s=_TTL, prefix=self.prefix)
+            cluster = Cluster(self.redis_url, self.name, ttl_s=self.ttl_s, prefix=self.prefix)
             await cluster.start()
             acquire = cluster.acquire
 
@@ -568,16 +571,21 @@ def test_a_blocked_event_loop_keeps_the_session_in_its_owner(
     sid = _new_session(pg_url)
     r = redis_lib.Redis.from_url(redis.url)
     prefix = f"fence-{secrets.token_hex(4)}:"
-    a_member, b_member = (_Member(n, pg_url, redis.url, prefix) for n in ("a", "b"))
+    # a longer lease than the other members': the renewal thread must not miss its
+    # 1-s margin (TTL 2 s) to a loaded machine's scheduling while b's loop and the
+    # writers share the process (a CI run fenced it that way); the block still outlasts
+    # the lease 2.5 times
+    ttl = 2 * _TTL
+    a_member, b_member = (_Member(n, pg_url, redis.url, prefix, ttl) for n in ("a", "b"))
     with a_member as a, b_member as b:
         runner = a.call(a.mgr.start(sid))
         _wait(lambda: len(_ticks(pg_url, sid)) >= 2, 30, "two ticks")
-        future = asyncio.run_coroutine_threadsafe(_block(seconds=2.5 * _TTL), a.loop)
+        future = asyncio.run_coroutine_threadsafe(_block(seconds=2.5 * ttl), a.loop)
         owners = []
         while not future.done():  # b's loop runs on meanwhile, and scans for orphans
             owners.append(r.get(f"{prefix}lease:{sid}"))
             time.sleep(0.05)
-        assert future.result() >= 2.5 * _TTL
+        assert future.result() >= 2.5 * ttl
         last = max(t for _, _, t in _ticks(pg_url, sid))
         _wait(lambda: max(t for _, _, t in _ticks(pg_url, sid)) >= last + 20, 30, "more ticks")
         assert a.call(a.mgr.stop(sid, "test")) == "stopped"

@@ -93,19 +93,22 @@ def test_a_tick_held_up_by_the_controller_skips_the_ticks_it_missed(tmp_path: Pa
     assert len(run.log) == 36  # every tick has its row, the missed ones too
     _check_no_burst(run)
     missed = [r for r in run.log if r["reason"] == "tick_missed"]
-    assert len(missed) >= 3, [(r["t"], r["reason"]) for r in run.log]
     assert all(r["cue"] is None and r["er_target"] is None for r in missed)
-    assert all(r["hr"] is not None for r in missed)  # their periods' HR is logged
-    assert all(r["t"] > 170.0 for r in missed)
     assert run.snapshot["ticks_missed"] == len(missed)
+    # the controller's stall (t = 170 s) misses the ticks after it; a loaded machine may
+    # stall the loop elsewhere too (a CI run missed 3 ticks of the rest that way): those
+    # are skipped and logged the same, but this test is about the controller's
+    ours = [r for r in missed if r["t"] > 170.0]
+    assert len(ours) >= 3, [(r["t"], r["reason"]) for r in run.log]
+    assert all(r["hr"] is not None for r in ours)  # their periods' HR is logged
     # at most one controller step per tick run, none for a missed tick
     ctrl = made[0]
     run_ticks = [r for r in run.log if r["cue"] is not None]
     assert len(ctrl.calls) == len(run_ticks)
     assert not {r["t"] - 120.0 for r in missed} & set(ctrl.calls)
-    alarms = _alarms(run, "ticks_missed")
+    alarms = [a for a in _alarms(run, "ticks_missed") if a["t"] >= 170.0]
     assert alarms and alarms[0]["priority"] == "medium"
-    assert alarms[0]["t"] >= 170.0 and alarms[0]["cleared_t"] is not None
+    assert alarms[0]["cleared_t"] is not None
 
 
 def test_a_stalled_event_loop_skips_the_ticks_it_missed(tmp_path: Path) -> None:
