@@ -172,3 +172,30 @@ def test_prbs_cues_the_bits_levels_open_loop(tmp_path: Path) -> None:
     cue_bits = [c.get("prbs_bit") for c in run.cues if c.get("cue") not in ("rest", None)]
     assert {0, 1} <= set(cue_bits)
     assert all(r["vo2_target"] is None and r["hr_target"] is None for r in rows)
+
+
+def test_a_vo2_controller_that_cannot_start_leaves_a_safe_session_and_an_alarm(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import cardiopace.runtime.session as session_mod
+
+    class _Broken(session_mod.SbfController):  # type: ignore[misc,name-defined]
+        def reset(self, context: object) -> None:
+            raise RuntimeError("injected: the VO2 controller's reset failed")
+
+    monkeypatch.setattr(session_mod, "SbfController", _Broken)
+    phases = [{"name": "rest", "duration_s": 60.0}, *VO2_PHASES[1:2]]
+    phases[1] = {**phases[1], "duration_s": 120.0}
+    run = run_session(
+        tmp_path, SIM, phases=phases, protocol="vo2-sbf", subject=SUBJECT, time_scale=50
+    )
+    # the session ran to its end, and the clinician was told, at high priority
+    assert run.final == "finished"
+    alarms = [a for a in run.alarms if a["kind"] == "vo2_unavailable"]
+    assert alarms and alarms[0]["priority"] == "high"
+    assert "could not start" in alarms[0]["message"]
+    # the exercise was cued at the band's midpoint (or held by the rules), never beyond it
+    lo, hi = exercise_spec("cycling").band
+    rows = _exercising(run.log)
+    assert rows
+    assert all(r["er_target"] <= 0.5 * (lo + hi) + 1e-9 for r in rows)

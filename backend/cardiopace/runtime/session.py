@@ -1049,7 +1049,19 @@ class SessionRunner:
             vctl: SbfController | Vo2ModelController = (
                 SbfController() if mode == "vo2-sbf" else Vo2ModelController()
             )
-            vctl.reset(vctx)
+            try:
+                vctl.reset(vctx)
+            except Exception as exc:
+                # the session goes on, as without a VO2 estimate: ER_T at the midpoint
+                _log.exception("session %s: the VO2 controller could not start", self.sid)
+                self._raise(
+                    "vo2_unavailable",
+                    "high",
+                    f"the VO2 controller could not start ({exc}): the VO2 protocol holds "
+                    "ER_T at the band's midpoint",
+                    t,
+                )
+                return
             self._vo2_controller = vctl
             return
         if mode == "prbs":
