@@ -27,7 +27,6 @@ from cardiopace.sim.subjects import Plant, switch_model
 
 __all__ = [
     "CONTROLLERS",
-    "PREVIEW_CONTROLLERS",
     "load_plant_factory",
     "make_controller",
     "make_plant",
@@ -55,9 +54,6 @@ CONTROLLERS: dict[str, Callable[[], Controller]] = {
 (the thesis's form), ``adaptive-hinf-2dof`` (the same law behind a reference prefilter that
 reads HR_T up to now), ``fixed-hinf``, ``pi``, ``mpc-causal``. With preview of the protocol:
 ``adaptive-hinf-preview`` (the prefilter fed one tick ahead) and ``mpc``."""
-
-#: The controllers that read the protocol ahead.
-PREVIEW_CONTROLLERS = frozenset({"adaptive-hinf-preview", "mpc"})
 
 
 def make_controller(name: str) -> Controller:
