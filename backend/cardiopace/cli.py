@@ -445,6 +445,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=progress,
         max_step_hz=args.max_step_hz,
+        references=args.references,
+        reference_horizon=args.reference_horizon,
     )
     cohort_runs = (
         run_cohort(args.cohort, controllers=controllers, seed=args.seed, progress=progress)
@@ -682,6 +684,15 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="rate limit of every cue after the first, Hz per tick, for every controller "
         "and the floor (the service's safety supervisor uses 0.1); default none",
+    )
+    s.add_argument(
+        "--references",
+        action="store_true",
+        help="add, on the clean variant, receding-horizon control that knows the plant, with "
+        "preview (oracle-rh) and without (oracle-rh-causal: thesis-facts' causal reference)",
+    )
+    s.add_argument(
+        "--reference-horizon", type=int, default=30, help="their horizon in ticks (default 30)"
     )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")

@@ -38,6 +38,7 @@ from cardiopace.sim.cohort import sample_cohort
 from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.loop import LoopResult, run_closed_loop
 from cardiopace.sim.registry import CONTROLLERS, make_controller, make_plant
+from cardiopace.sim.subjects import switch_model
 
 __all__ = [
     "CASES",
@@ -149,6 +150,8 @@ def run_bench(
     seed: int = 0,
     progress: Progress | None = None,
     max_step_hz: float | None = None,
+    references: bool = False,
+    reference_horizon: int = 30,
 ) -> list[BenchRow]:
     """Run every case x variant x controller (and the oracle) once.
 
@@ -169,16 +172,26 @@ def run_bench(
         service, 0.1 Hz per tick by default there), for every controller and for the
         floor search (:func:`cardiopace.sim.oracle.optimise_floor`); None: the
         thesis-facts scenario, without one.
+    references : bool
+        Add, on the clean variant, the receding-horizon references that know the plant
+        (:mod:`cardiopace.sim.receding`): ``oracle-rh`` with the profile's preview and
+        ``oracle-rh-causal`` without (thesis-facts' causal reference, recomputed). Their
+        sequences are also starts of the floor search.
+    reference_horizon : int
+        Their horizon in ticks (thesis-facts' causal reference uses 30).
     """
     if max_step_hz is not None and not (math.isfinite(max_step_hz) and max_step_hz > 0):
         raise InvalidInputError(f"max_step_hz must be > 0 Hz, got {max_step_hz}")
+    if references and not (isinstance(reference_horizon, int) and reference_horizon >= 1):
+        raise InvalidInputError(f"reference_horizon must be an int >= 1, got {reference_horizon!r}")
     names = list(controllers) if controllers is not None else list(CONTROLLERS)
     for v in variants:
         if v not in VARIANTS:
             raise InvalidInputError(f"variant must be one of {', '.join(VARIANTS)}, got {v!r}")
     for n in names:
         make_controller(n)  # validates the name
-    total = len(cases) * (len(names) + int(oracle)) * len(variants) + (len(cases) if oracle else 0)
+    n_refs = 2 if references and "clean" in variants else 0
+    total = len(cases) * ((len(names) + int(oracle)) * len(variants) + int(oracle) + n_refs)
     done = 0
     rows: list[BenchRow] = []
     for subject, exercise in cases:
@@ -199,6 +212,25 @@ def run_bench(
                 done += 1
                 if progress:
                     progress(done, total, f"{subject} {exercise} {variant} {name}")
+        if n_refs:
+            from cardiopace.sim.receding import KnownPlantRecedingController
+
+            for preview in (True, False):
+                ref = KnownPlantRecedingController(
+                    switch_model(subject, exercise), horizon=reference_horizon, preview=preview
+                )
+                r = run_closed_loop(
+                    _variant_plant(subject, exercise, "clean", seed),
+                    ref,
+                    band=band,
+                    seed=seed,
+                    max_step_hz=max_step_hz,
+                )
+                rows.append(_row(subject, exercise, "clean", ref.name, r))
+                clean_sequences.append(r.er_target)
+                done += 1
+                if progress:
+                    progress(done, total, f"{subject} {exercise} clean {ref.name}")
         if oracle:
             from cardiopace.sim.oracle import OracleController, optimise_floor
 

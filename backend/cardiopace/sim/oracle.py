@@ -96,6 +96,7 @@ __all__ = [
     "mode_sequence",
     "optimise_floor",
     "simulate_switch",
+    "window_search",
 ]
 
 _OPEN_EPS = 1e-9
@@ -749,6 +750,33 @@ def local_search(
     """
     arr = problem.check_sequence(u)
     return _local(problem, arr, problem._cost(arr), max_rounds, math.inf)[0]
+
+
+def window_search(
+    problem: FloorProblem,
+    u: ArrayLike,
+    window: tuple[int, int],
+    *,
+    max_rounds: int = 50,
+) -> tuple[NDArray[np.float64], float]:
+    """:func:`local_search` over ``u[a:b]`` only, the ERs outside ``window = (a, b)`` fixed.
+
+    The receding-horizon references (:mod:`cardiopace.sim.receding`) re-plan the ticks
+    ahead with the ones already performed fixed; the iterated local search of
+    :func:`optimise_floor` uses the same windows. Returns the sequence and its
+    :meth:`FloorProblem.cost`; the cost never increases.
+
+    Raises
+    ------
+    InvalidInputError
+        ``u`` of the wrong length, outside the band or the rate limit, or a window that
+        is empty or not inside ``0 .. problem.n``.
+    """
+    arr = problem.check_sequence(u)
+    a, b = window
+    if not (isinstance(a, int) and isinstance(b, int) and 0 <= a < b <= problem.n):
+        raise InvalidInputError(f"window must satisfy 0 <= a < b <= {problem.n}, got {window}")
+    return _local(problem, arr, problem._cost(arr), max_rounds, math.inf, (a, b))
 
 
 def _local(

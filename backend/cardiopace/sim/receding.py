@@ -1,0 +1,154 @@
+"""Receding-horizon control that knows the switch model: the benchmark's references, recomputed.
+
+thesis-facts.md ("The switch-model benchmark") scores the controllers against two
+references. The *floor* (:mod:`cardiopace.sim.oracle`) knows the plant and the whole
+profile. The *causal reference* is "receding-horizon control (30-sample horizon) that
+knows the plant exactly but not the future targets". This module is that controller, in
+both forms, so that the causal reference can be recomputed and the gap between the
+learned controllers and the floor split into what the plant is worth and what the
+profile's future is worth:
+
+- causal (``preview=False``): every target of the horizon is HR_T now, at ``t``;
+- preview (``preview=True``): the target of the HR at ``t + (j + 1) ts`` is
+  HR_T(t + (j + 1) ts), as the preview MPC reads it (:mod:`cardiopace.science.mpc`).
+
+At tick ``k`` it holds the ERs performed so far, ``u[0 .. k-1]`` (the cadence estimates it
+is given; in the clean variant they are the ERs performed), and chooses ``u[k .. k+H-1]``
+minimising the squared error of the HR at the end of each of those periods against the
+horizon's targets. The cost is the floor's, and so is the search: the windowed local search
+of :func:`cardiopace.sim.oracle.window_search` (coordinate sweeps that may change the
+switch model's row, alternated with the exact QP of a fixed row sequence). It starts from
+the last plan shifted by one tick and from a constant ER inside each row's interval, and
+keeps the best; under a rate limit (``context.max_step_hz``) the plan keeps to it, as the
+floor search does. It applies ``u[k]`` (receding horizon) and ignores the measured HR: with the
+plant known and noise-free the HR is what the ERs make it. The plan is a heuristic optimum,
+as the floor is: a value it gives is an upper bound on the true receding-horizon optimum.
+
+It knows the plant, so, like the oracle, it is for the benchmark only and must never drive
+a person. Written here because no library optimises over a switched model's row sequence;
+the search is the oracle's (see that module for its references).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cardiopace.science.controllers import ControlContext
+from cardiopace.science.errors import InvalidInputError
+from cardiopace.sim.oracle import FloorProblem, window_search
+from cardiopace.sim.subjects import SwitchModelPlant
+
+__all__ = ["KnownPlantRecedingController"]
+
+
+class KnownPlantRecedingController:
+    """Receding-horizon control on the known switch model (see the module docstring).
+
+    Parameters
+    ----------
+    plant : SwitchModelPlant
+        The plant it knows (its rows and thresholds; its state is not read).
+    horizon : int
+        Ticks planned at each tick, >= 1 (thesis-facts' causal reference uses 30).
+    preview : bool
+        Read the profile's upcoming targets (else HR_T now is held over the horizon).
+    max_rounds : int
+        Rounds of the local search per start and tick.
+    """
+
+    def __init__(
+        self,
+        plant: SwitchModelPlant,
+        *,
+        horizon: int = 30,
+        preview: bool = True,
+        max_rounds: int = 50,
+    ) -> None:
+        if not isinstance(plant, SwitchModelPlant):
+            raise InvalidInputError(
+                f"plant must be a SwitchModelPlant (its rows are planned on), got {plant!r}"
+            )
+        if not (isinstance(horizon, int) and horizon >= 1):
+            raise InvalidInputError(f"horizon must be an int >= 1, got {horizon!r}")
+        if not (isinstance(max_rounds, int) and max_rounds >= 1):
+            raise InvalidInputError(f"max_rounds must be an int >= 1, got {max_rounds!r}")
+        self.rows = plant.theta_rows.copy()
+        self.switch_lo = plant.switch_lo
+        self.switch_hi = plant.switch_hi
+        self.horizon = horizon
+        self.preview = preview
+        self.max_rounds = max_rounds
+        self.name = "oracle-rh" if preview else "oracle-rh-causal"
+        self._ctx: ControlContext | None = None
+        self._u: list[float] = []
+        self._plan: NDArray[np.float64] | None = None
+
+    def reset(self, context: ControlContext) -> None:
+        """Start a profile; ``context.target`` (the profile) is required."""
+        context.hr_target(0.0)  # raises a clear error without a profile
+        self._ctx = context
+        self._u = []
+        self._plan = None
+
+    def _targets(self, k: int) -> NDArray[np.float64]:
+        """ΔHR targets of the HRs after ticks ``0 .. k + H - 1``: the past ones (a
+        constant of the cost) and the horizon's, as this form knows them."""
+        ctx = self._ctx
+        assert ctx is not None
+        ts = ctx.ts
+        past = [ctx.hr_target((i + 1) * ts) for i in range(k)]
+        if self.preview:
+            ahead = [ctx.hr_target((k + 1 + j) * ts) for j in range(self.horizon)]
+        else:
+            ahead = [ctx.hr_target(k * ts)] * self.horizon
+        return np.asarray(past + ahead, dtype=np.float64) - ctx.hr_rest
+
+    def update(self, hr_meas: float, er_est: float, t: float) -> float:
+        """ER_T for the tick at ``t`` (s from the profile start), inside the band."""
+        ctx = self._ctx
+        if ctx is None:
+            raise InvalidInputError(f"{self.name}: call reset(context) before update()")
+        k = round(t / ctx.ts)
+        if k != len(self._u) or abs(t - k * ctx.ts) > 1e-6:
+            raise InvalidInputError(
+                f"{self.name}: ticks must come in order, expected t = {len(self._u) * ctx.ts} s,"
+                f" got {t} s"
+            )
+        lo_b, hi_b = ctx.band
+        if k >= 1:
+            # the cadence performed over the last period (the last cue if not estimated)
+            done = er_est if math.isfinite(er_est) else self._u[-1]
+            self._u[-1] = min(max(done, lo_b), hi_b)
+        problem = FloorProblem(
+            self.rows,
+            self.switch_lo,
+            self.switch_hi,
+            ctx.band,
+            self._targets(k),
+            ctx.hr_rest,
+            max_step=ctx.max_step_hz,
+        )
+        past = np.asarray(self._u[:k], dtype=np.float64)
+        end = k + self.horizon
+        iv = problem.intervals()
+        starts = [np.full(self.horizon, 0.5 * (a + b)) for a, b in iv if a <= b]
+        if self._plan is not None:
+            starts.insert(0, np.r_[self._plan[1:], self._plan[-1]])
+        best: NDArray[np.float64] | None = None
+        best_cost = math.inf
+        for start in starts:
+            # (the projection changes the performed past only where a cadence estimate broke
+            # the limit; in the clean variant, where the estimate is the ER cued, it never does)
+            u, cost = window_search(
+                problem, problem.project(np.r_[past, start]), (k, end), max_rounds=self.max_rounds
+            )
+            if cost < best_cost:
+                best, best_cost = u, cost
+        assert best is not None
+        self._plan = best[k:end].copy()
+        er = float(min(max(best[k], lo_b), hi_b))
+        self._u.append(er)
+        return er

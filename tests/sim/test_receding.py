@@ -1,0 +1,123 @@
+"""Tests of the receding-horizon references that know the plant (cardiopace.sim.receding)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cardiopace.science.controllers import ControlContext
+from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.presets import exercise_spec
+from cardiopace.science.profile import HrProfile, Segment
+from cardiopace.sim.bench import run_bench
+from cardiopace.sim.cohort import ArxSubject
+from cardiopace.sim.loop import run_closed_loop
+from cardiopace.sim.oracle import floor_problem
+from cardiopace.sim.receding import KnownPlantRecedingController
+from cardiopace.sim.subjects import switch_model
+
+# expected: thesis-facts.md, "The switch-model benchmark": the noise-free floor and the
+# causal reference (receding horizon, 30 samples, plant known, future targets not), bpm
+THESIS_FLOOR = {("S1", "cycling"): 3.237, ("S2", "walking"): 2.707}
+THESIS_CAUSAL_REF = {("S2", "walking"): 3.215}
+
+# identical up to t = 450 s; B's target rises to 125 bpm from there
+PROFILE_A = HrProfile((Segment("a", 300.0, 100.0), Segment("b", 300.0, 115.0)))
+PROFILE_B = HrProfile(
+    (Segment("a", 300.0, 100.0), Segment("b", 150.0, 115.0), Segment("c", 150.0, 125.0))
+)
+
+
+def test_with_the_plant_and_ten_ticks_of_preview_the_loop_reaches_the_floor() -> None:
+    # A receding horizon that knows the switch model and 100 s of the profile: its
+    # closed-loop RMSE, scored by the loop, within 2 % of thesis-facts' floor (which our
+    # oracle improves on by 1.2 % here). The loop and the floor search then agree on
+    # which HR is scored against which target: were they a tick apart, a controller
+    # optimising the floor's cost would score far worse in the loop.
+    case = ("S1", "cycling")
+    ctl = KnownPlantRecedingController(switch_model(*case), horizon=10)
+    r = run_closed_loop(switch_model(*case), ctl, band=exercise_spec("cycling").band)
+    assert r.rmse_bpm <= THESIS_FLOOR[case] * 1.02
+    # reference: the floor problem scores the same sequence to the same RMSE
+    problem = floor_problem(*case)
+    assert problem.rmse(r.er_target[:-1]) == pytest.approx(r.rmse_bpm, rel=1e-9)
+    assert np.all((r.er_target >= 0.36) & (r.er_target <= 1.4))
+
+
+def test_the_causal_form_does_not_read_the_future_and_the_preview_form_does() -> None:
+    def run(profile: HrProfile, preview: bool) -> np.ndarray:
+        ctl = KnownPlantRecedingController(
+            switch_model("S2", "walking"), horizon=10, preview=preview
+        )
+        r = run_closed_loop(switch_model("S2", "walking"), ctl, profile, band=(0.36, 1.4))
+        return r.er_target
+
+    t_change = 45  # tick of t = 450 s, where the profiles part
+    causal_a, causal_b = run(PROFILE_A, False), run(PROFILE_B, False)
+    np.testing.assert_array_equal(causal_a[:t_change], causal_b[:t_change])
+    assert not np.array_equal(causal_a, causal_b)
+    preview_a, preview_b = run(PROFILE_A, True), run(PROFILE_B, True)
+    assert not np.array_equal(preview_a[:t_change], preview_b[:t_change])
+
+
+def test_the_causal_reference_reproduces_the_table_or_improves_on_it() -> None:
+    # The oracle's rule for the floor (within 2 % or better), applied to the causal
+    # reference; and a causal controller cannot get below the floor by more than an
+    # optimiser's tolerance (our floor improves on the table's by 0.3 % on this case).
+    case = ("S2", "walking")
+    ctl = KnownPlantRecedingController(switch_model(*case), horizon=30, preview=False)
+    r = run_closed_loop(switch_model(*case), ctl, band=exercise_spec("walking").band)
+    assert r.rmse_bpm <= THESIS_CAUSAL_REF[case] * 1.02
+    assert r.rmse_bpm >= THESIS_FLOOR[case] * 0.98
+
+
+def test_under_a_rate_limit_the_plan_keeps_to_it() -> None:
+    ctl = KnownPlantRecedingController(switch_model("S1", "rowing"), horizon=5)
+    r = run_closed_loop(
+        switch_model("S1", "rowing"),
+        ctl,
+        PROFILE_A,
+        band=exercise_spec("rowing").band,
+        max_step_hz=0.05,
+    )
+    # the first cue after rest is free, every later one within the limit (as the floor's)
+    assert np.max(np.abs(np.diff(r.er_target))) <= 0.05 + 1e-9
+    assert np.max(r.er_target) > 0.42  # it reaches the upper rows, limit and all
+
+
+def test_bench_adds_the_references_on_the_clean_variant() -> None:
+    seen: list[tuple[int, int]] = []
+    rows = run_bench(
+        controllers=["pi"],
+        variants=["clean", "noisy"],
+        cases=[("S2", "walking")],
+        oracle=False,
+        references=True,
+        reference_horizon=5,
+        progress=lambda d, t, label: seen.append((d, t)),
+    )
+    names = [(r.variant, r.controller) for r in rows]
+    assert names == [
+        ("clean", "pi"),
+        ("noisy", "pi"),
+        ("clean", "oracle-rh"),
+        ("clean", "oracle-rh-causal"),
+    ]
+    assert seen[-1] == (4, 4)
+
+
+def test_bad_input_raises() -> None:
+    plant = switch_model("S1", "walking")
+    with pytest.raises(InvalidInputError, match="SwitchModelPlant"):
+        KnownPlantRecedingController(ArxSubject((-0.9, 0.1, 9.0, -1.0)))  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="horizon"):
+        KnownPlantRecedingController(plant, horizon=0)
+    ctl = KnownPlantRecedingController(plant, horizon=3)
+    with pytest.raises(InvalidInputError, match="reset"):
+        ctl.update(70.0, 0.0, 0.0)
+    with pytest.raises(InvalidInputError, match="profile"):
+        ctl.reset(ControlContext(band=(0.36, 1.4), hr_rest=70.0))
+    ctl.reset(ControlContext(band=(0.36, 1.4), hr_rest=70.0, target=PROFILE_A.target))
+    ctl.update(70.0, 0.0, 0.0)
+    with pytest.raises(InvalidInputError, match="in order"):
+        ctl.update(75.0, 1.0, 20.0)
