@@ -112,6 +112,11 @@ def test_bad_input_raises() -> None:
         KnownPlantRecedingController(ArxSubject((-0.9, 0.1, 9.0, -1.0)))  # type: ignore[arg-type]
     with pytest.raises(InvalidInputError, match="horizon"):
         KnownPlantRecedingController(plant, horizon=0)
+    with pytest.raises(InvalidInputError, match="first_er"):
+        KnownPlantRecedingController(plant, first_er=float("nan"))
+    outside = KnownPlantRecedingController(plant, first_er=2.0)
+    with pytest.raises(InvalidInputError, match="outside the band"):
+        outside.reset(ControlContext(band=(0.36, 1.4), hr_rest=70.0, target=PROFILE_A.target))
     ctl = KnownPlantRecedingController(plant, horizon=3)
     with pytest.raises(InvalidInputError, match="reset"):
         ctl.update(70.0, 0.0, 0.0)
@@ -121,3 +126,19 @@ def test_bad_input_raises() -> None:
     ctl.update(70.0, 0.0, 0.0)
     with pytest.raises(InvalidInputError, match="in order"):
         ctl.update(75.0, 1.0, 20.0)
+
+
+def test_on_s1_walking_the_first_cue_alone_decides_more_than_a_tenth_of_the_floor() -> None:
+    # The claim behind the README's "not met" for the preview target (<= 1.10 x the
+    # floor): a controller that knows the plant exactly from its second cue on, but
+    # starts at the band's top (as a learned linear model, whose gain is positive,
+    # does), ends more than 10 % above the same controller free to plan its first cue.
+    # The free one starts just below the row-3 threshold, where b1 is largest.
+    band = exercise_spec("walking").band
+    free = KnownPlantRecedingController(switch_model("S1", "walking"), horizon=10)
+    top = KnownPlantRecedingController(switch_model("S1", "walking"), horizon=10, first_er=band[1])
+    r_free = run_closed_loop(switch_model("S1", "walking"), free, band=band)
+    r_top = run_closed_loop(switch_model("S1", "walking"), top, band=band)
+    assert r_top.er_target[0] == band[1]
+    assert r_free.er_target[0] < band[1]
+    assert r_top.rmse_bpm > 1.10 * r_free.rmse_bpm

@@ -57,6 +57,10 @@ class KnownPlantRecedingController:
         Read the profile's upcoming targets (else HR_T now is held over the horizon).
     max_rounds : int
         Rounds of the local search per start and tick.
+    first_er : float, optional, Hz
+        Cue this ER at the first tick instead of planning it (inside the band), and plan
+        every later one: what the plant is worth to a controller that knows it only from
+        its second cue on, as one that learns it in the session can at best.
     """
 
     def __init__(
@@ -66,6 +70,7 @@ class KnownPlantRecedingController:
         horizon: int = 30,
         preview: bool = True,
         max_rounds: int = 50,
+        first_er: float | None = None,
     ) -> None:
         if not isinstance(plant, SwitchModelPlant):
             raise InvalidInputError(
@@ -81,6 +86,9 @@ class KnownPlantRecedingController:
         self.horizon = horizon
         self.preview = preview
         self.max_rounds = max_rounds
+        if first_er is not None and not (math.isfinite(first_er) and first_er > 0):
+            raise InvalidInputError(f"first_er must be a finite ER > 0 Hz, got {first_er!r}")
+        self.first_er = first_er
         self.name = "oracle-rh" if preview else "oracle-rh-causal"
         self._ctx: ControlContext | None = None
         self._u: list[float] = []
@@ -89,6 +97,11 @@ class KnownPlantRecedingController:
     def reset(self, context: ControlContext) -> None:
         """Start a profile; ``context.target`` (the profile) is required."""
         context.hr_target(0.0)  # raises a clear error without a profile
+        lo_b, hi_b = context.band
+        if self.first_er is not None and not (lo_b <= self.first_er <= hi_b):
+            raise InvalidInputError(
+                f"first_er {self.first_er} Hz is outside the band [{lo_b}, {hi_b}] Hz"
+            )
         self._ctx = context
         self._u = []
         self._plan = None
@@ -122,6 +135,9 @@ class KnownPlantRecedingController:
             # the cadence performed over the last period (the last cue if not estimated)
             done = er_est if math.isfinite(er_est) else self._u[-1]
             self._u[-1] = min(max(done, lo_b), hi_b)
+        if k == 0 and self.first_er is not None:
+            self._u.append(self.first_er)
+            return self.first_er
         problem = FloorProblem(
             self.rows,
             self.switch_lo,
