@@ -86,7 +86,7 @@ from cardiopace.science.presets import (
     thesis_models_array,
 )
 from cardiopace.science.profile import THESIS_PROFILE, HrProfile
-from cardiopace.sim.subjects import MeasurementNoise, advance_periods
+from cardiopace.sim.subjects import MeasurementNoise, SampledHrPlant
 
 __all__ = [
     "HR_REST_LIMITS",
@@ -147,7 +147,7 @@ def static_gain(theta: tuple[float, float, float, float] | NDArray[np.float64]) 
 
 
 @dataclass(slots=True)
-class ArxSubject:
+class ArxSubject(SampledHrPlant):
     """An LTI ARX(2,2) virtual subject at Ts = 10 s, with optional drift and noise.
 
     ``y[t] = −a1 y[t−1] − a2 y[t−2] + s (b1 u[t−1] + b2 u[t−2])``, y = ΔHR (bpm),
@@ -209,26 +209,10 @@ class ArxSubject:
             return 1.0
         return 1.0 + self.drift.rate_per_min * self.high_s / 60.0
 
-    @property
-    def true_hr(self) -> float:
-        """Noise-free HR now, bpm."""
-        return self.hr_rest + self._y[0]
-
     def reset(self, seed: int | None = None) -> float:
         """Back to rest (ΔHR = 0, ER = 0, no drift); returns the measured initial HR."""
-        self.t = 0.0
         self.high_s = 0.0
-        self._y = [0.0, 0.0]
-        self._u = [0.0, 0.0]
-        self._acc_er = 0.0
-        self._acc_dt = 0.0
-        if self.noise is not None:
-            self.noise.reset(seed)
-        return self._measure()
-
-    def _measure(self) -> float:
-        hr = self.true_hr
-        return hr + self.noise.sample(self.t) if self.noise is not None else hr
+        return self._rest(seed)
 
     def _advance(self, er: float) -> None:
         a1, a2, b1, b2 = self.theta
@@ -241,13 +225,6 @@ class ArxSubject:
         y = -a1 * self._y[0] - a2 * self._y[1] + s * (b1 * u1 + b2 * u2)
         self._y = [float(y), self._y[0]]
         self._u = [u1, u2]
-
-    def step(self, er_hz: float, dt: float) -> float:
-        """Apply ``er_hz`` (Hz, >= 0) for ``dt`` s (> 0); return the measured HR (bpm)."""
-        self.t, self._acc_er, self._acc_dt = advance_periods(
-            er_hz, dt, self.ts, self.t, self._acc_er, self._acc_dt, self._advance
-        )
-        return self._measure()
 
 
 def parameter_distribution() -> tuple[NDArray[np.float64], NDArray[np.float64]]:

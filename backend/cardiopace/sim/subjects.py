@@ -30,6 +30,7 @@ from cardiopace.science.presets import TS, Exercise, exercise_spec, thesis_model
 __all__ = [
     "MeasurementNoise",
     "Plant",
+    "SampledHrPlant",
     "SwitchModelPlant",
     "advance_periods",
     "switch_model",
@@ -86,8 +87,57 @@ class MeasurementNoise:
         return sin + float(self._rng.normal(0.0, self.sd))
 
 
+class SampledHrPlant:
+    """What the discrete-time virtual subjects share: a ΔHR model advanced once per sample
+    time ``ts`` (:func:`advance_periods`), its noise-free HR, and the measured one.
+
+    A subclass (a dataclass with the fields annotated here) implements ``_advance(er)``:
+    one sample of its model with the ER applied over it, updating ``_y = [y[t], y[t-1]]``
+    and ``_u = [u[t], u[t-1]]``.
+    """
+
+    hr_rest: float
+    noise: MeasurementNoise | None
+    ts: float
+    t: float
+    _y: list[float]
+    _u: list[float]
+    _acc_er: float
+    _acc_dt: float
+
+    @property
+    def true_hr(self) -> float:
+        """Noise-free HR now, bpm."""
+        return self.hr_rest + self._y[0]
+
+    def _rest(self, seed: int | None) -> float:
+        """Back to rest (ΔHR = 0, ER = 0, the noise restarted); the measured HR."""
+        self.t = 0.0
+        self._y = [0.0, 0.0]
+        self._u = [0.0, 0.0]
+        self._acc_er = 0.0
+        self._acc_dt = 0.0
+        if self.noise is not None:
+            self.noise.reset(seed)
+        return self._measure()
+
+    def _measure(self) -> float:
+        hr = self.true_hr
+        return hr + self.noise.sample(self.t) if self.noise is not None else hr
+
+    def _advance(self, er: float) -> None:
+        raise NotImplementedError
+
+    def step(self, er_hz: float, dt: float) -> float:
+        """Apply ``er_hz`` (Hz, >= 0) for ``dt`` s (> 0); return the measured HR (bpm)."""
+        self.t, self._acc_er, self._acc_dt = advance_periods(
+            er_hz, dt, self.ts, self.t, self._acc_er, self._acc_dt, self._advance
+        )
+        return self._measure()
+
+
 @dataclass(slots=True)
-class SwitchModelPlant:
+class SwitchModelPlant(SampledHrPlant):
     """The thesis's switch model of one subject and exercise.
 
     Parameters
@@ -136,25 +186,9 @@ class SwitchModelPlant:
             return 0
         return 1 if er_hz <= self.switch_hi else 2
 
-    @property
-    def true_hr(self) -> float:
-        """Noise-free HR now, bpm."""
-        return self.hr_rest + self._y[0]
-
     def reset(self, seed: int | None = None) -> float:
         """Back to rest: ΔHR = 0, ER = 0; returns the measured initial HR."""
-        self.t = 0.0
-        self._y = [0.0, 0.0]
-        self._u = [0.0, 0.0]
-        self._acc_er = 0.0
-        self._acc_dt = 0.0
-        if self.noise is not None:
-            self.noise.reset(seed)
-        return self._measure()
-
-    def _measure(self) -> float:
-        hr = self.true_hr
-        return hr + self.noise.sample(self.t) if self.noise is not None else hr
+        return self._rest(seed)
 
     def _advance(self, er: float) -> None:
         u1, u2 = er, self._u[0]
@@ -162,13 +196,6 @@ class SwitchModelPlant:
         y = -a1 * self._y[0] - a2 * self._y[1] + b1 * u1 + b2 * u2
         self._y = [float(y), self._y[0]]
         self._u = [u1, u2]
-
-    def step(self, er_hz: float, dt: float) -> float:
-        """Apply ``er_hz`` (Hz, >= 0) for ``dt`` s; return the measured HR (bpm)."""
-        self.t, self._acc_er, self._acc_dt = advance_periods(
-            er_hz, dt, self.ts, self.t, self._acc_er, self._acc_dt, self._advance
-        )
-        return self._measure()
 
 
 def advance_periods(
