@@ -73,6 +73,8 @@ def test_a_real_bench_run_renders_and_opens_offline(browser: Any, tmp_path: Path
             "runs": 3,
             "rmse_median_bpm": 3.2,
             "rmse_p95_bpm": 4.1,
+            "overshoot_median_pct": 2.5,
+            "overshoot_p95_pct": 7.4,
             "unstable": 0,
             "out_of_band": 0,
             "rejected_designs": 0,
@@ -100,7 +102,9 @@ def test_a_real_bench_run_renders_and_opens_offline(browser: Any, tmp_path: Path
     assert not errors and not foreign, (errors, foreign)
     ys = page.evaluate("() => document.querySelector('.js-plotly-plot').data[0].y")
     assert ys == pytest.approx([rows[0].rmse_bpm])
-    assert "3.20" in page.inner_text("body")  # the cohort table
+    text = page.inner_text("body")
+    assert "3.20" in text  # the cohort table
+    assert "Overshoot p95 (%)" in text and "\t7.4\t" in text
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "bench_html.png"), full_page=True)
     page.close()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -43,6 +45,32 @@ def test_cohort_summary() -> None:
     s = summarise_cohort(runs)
     assert s[0]["controller"] == "pi" and s[0]["runs"] == 6
     assert s[0]["out_of_band"] == 0
+    over = [r["overshoot_pct"] for r in runs]
+    assert all(math.isfinite(v) and v >= 0 for v in over)
+    assert s[0]["overshoot_median_pct"] == pytest.approx(float(np.median(over)))
+    assert s[0]["overshoot_p95_pct"] == pytest.approx(float(np.percentile(over, 95)))
+
+
+def test_cohort_summary_of_runs_without_an_overshoot_figure() -> None:
+    # a summary of runs recorded before the overshoot was kept: the percentiles are None
+    # where no run has one, and only the runs that have one count where some do
+    base = {
+        "exercise": "cycling",
+        "rmse_bpm": 4.0,
+        "stable": True,
+        "in_band": True,
+        "rejected_designs": 0,
+    }
+    runs = [
+        {**base, "controller": "pi"},
+        {**base, "controller": "mpc", "overshoot_pct": 2.0},
+        {**base, "controller": "mpc"},
+        {**base, "controller": "mpc", "overshoot_pct": 6.0},
+    ]
+    s = {c["controller"]: c for c in summarise_cohort(runs)}
+    assert s["pi"]["overshoot_median_pct"] is None and s["pi"]["overshoot_p95_pct"] is None
+    assert s["mpc"]["overshoot_median_pct"] == pytest.approx(4.0)
+    assert s["mpc"]["overshoot_p95_pct"] == pytest.approx(5.8)  # numpy's linear rule
 
 
 def _trace(tail_before: np.ndarray, tail_last: np.ndarray) -> np.ndarray:

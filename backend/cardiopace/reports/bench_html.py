@@ -119,6 +119,8 @@ def bench_report_html(
             f"<tr><td>{escape(str(c['controller']))}</td><td class='n'>{c.get('runs', '—')}</td>"
             f"<td class='n'>{fmt(_num(c.get('rmse_median_bpm')), 2)}</td>"
             f"<td class='n'>{fmt(_num(c.get('rmse_p95_bpm')), 2)}</td>"
+            f"<td class='n'>{fmt(_num(c.get('overshoot_median_pct')), 1)}</td>"
+            f"<td class='n'>{fmt(_num(c.get('overshoot_p95_pct')), 1)}</td>"
             f"<td class='n'>{c.get('unstable', '—')}</td>"
             f"<td class='n'>{c.get('out_of_band', '—')}</td>"
             f"<td class='n'>{c.get('rejected_designs', '—')}</td></tr>"
@@ -127,7 +129,8 @@ def bench_report_html(
         parts.append(
             "<section><h2>Cohort</h2><table><thead><tr><th>Controller</th>"
             '<th class="n">Runs</th><th class="n">RMSE median (bpm)</th>'
-            '<th class="n">RMSE p95 (bpm)</th><th class="n">Unstable</th>'
+            '<th class="n">RMSE p95 (bpm)</th><th class="n">Overshoot median (%)</th>'
+            '<th class="n">Overshoot p95 (%)</th><th class="n">Unstable</th>'
             '<th class="n">Out of band</th><th class="n">Rejected designs</th></tr></thead>'
             f"<tbody>{crow}</tbody></table></section>"
         )

@@ -336,12 +336,13 @@ def run_cohort(
 ) -> list[dict[str, Any]]:
     """``n`` sampled subjects per exercise, human and noisy, each controller once.
 
-    Returns one dict per run: exercise, subject index, controller, RMSE, ER range, whether
-    ER_T stayed in the band, ``stable`` (:func:`tail_stable` on the tracking error: a loop
-    that diverges or whose swing grows is not stable) and, for a controller with a linear
-    law, ``final_law_stable``: whether its last law stabilises the subject's true ARX model
-    (:func:`law_stable_on`; the human's lag is left out, so this is a necessary condition
-    for the loop the run had, read off the model rather than the noisy trace).
+    Returns one dict per run: exercise, subject index, controller, RMSE, overshoot, ER
+    range, whether ER_T stayed in the band, ``stable`` (:func:`tail_stable` on the tracking
+    error: a loop that diverges or whose swing grows is not stable) and, for a controller
+    with a linear law, ``final_law_stable``: whether its last law stabilises the subject's
+    true ARX model (:func:`law_stable_on`; the human's lag is left out, so this is a
+    necessary condition for the loop the run had, read off the model rather than the noisy
+    trace).
     """
     if n < 1:
         raise InvalidInputError(f"cohort size must be >= 1, got {n}")
@@ -371,6 +372,7 @@ def run_cohort(
                         "subject": i,
                         "controller": name,
                         "rmse_bpm": r.rmse_bpm,
+                        "overshoot_pct": r.overshoot_pct,
                         "er_min_hz": r.er_min_hz,
                         "er_max_hz": r.er_max_hz,
                         "in_band": bool(band[0] <= r.er_min_hz and r.er_max_hz <= band[1]),
@@ -387,17 +389,24 @@ def run_cohort(
 
 
 def summarise_cohort(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Median and 95th percentile of RMSE, unstable and out-of-band counts per controller."""
+    """Median and 95th percentile of RMSE and of overshoot (on the true HR, as
+    :func:`cardiopace.sim.loop.profile_overshoot_pct`), unstable and out-of-band counts per
+    controller. Runs without an overshoot figure (summaries written before it was kept)
+    are left out of its percentiles, which are None if no run has one."""
     out = []
     for name in sorted({r["controller"] for r in runs}):
         sel = [r for r in runs if r["controller"] == name]
         rmse = np.array([r["rmse_bpm"] for r in sel])
+        over = np.array([r.get("overshoot_pct", math.nan) for r in sel], dtype=np.float64)
+        over = over[np.isfinite(over)]
         out.append(
             {
                 "controller": name,
                 "runs": len(sel),
                 "rmse_median_bpm": float(np.median(rmse)),
                 "rmse_p95_bpm": float(np.percentile(rmse, 95)),
+                "overshoot_median_pct": float(np.median(over)) if over.size else None,
+                "overshoot_p95_pct": float(np.percentile(over, 95)) if over.size else None,
                 "unstable": sum(1 for r in sel if not r["stable"]),
                 # None for a controller without a linear law (the MPC)
                 "final_law_unstable": (
