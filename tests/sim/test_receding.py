@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -12,8 +14,9 @@ from cardiopace.science.profile import HrProfile, Segment
 from cardiopace.sim.bench import run_bench
 from cardiopace.sim.cohort import ArxSubject
 from cardiopace.sim.loop import run_closed_loop
-from cardiopace.sim.oracle import floor_problem
+from cardiopace.sim.oracle import floor_problem, window_search
 from cardiopace.sim.receding import KnownPlantRecedingController
+from cardiopace.sim.registry import make_plant
 from cardiopace.sim.subjects import switch_model
 
 # expected: thesis-facts.md, "The switch-model benchmark": the noise-free floor and the
@@ -71,18 +74,26 @@ def test_the_causal_reference_reproduces_the_table_or_improves_on_it() -> None:
     assert r.rmse_bpm >= THESIS_FLOOR[case] * 0.98
 
 
-def test_under_a_rate_limit_the_plan_keeps_to_it() -> None:
+def test_under_a_rate_limit_every_cue_keeps_to_it_from_the_last_cue() -> None:
+    # with a human who does not perform the cues exactly (the limit is on ER_T, not on
+    # the cadence performed, which the controller does not read)
+    band = exercise_spec("rowing").band
     ctl = KnownPlantRecedingController(switch_model("S1", "rowing"), horizon=5)
-    r = run_closed_loop(
-        switch_model("S1", "rowing"),
-        ctl,
-        PROFILE_A,
-        band=exercise_spec("rowing").band,
-        max_step_hz=0.05,
-    )
-    # the first cue after rest is free, every later one within the limit (as the floor's)
+    plant = make_plant("S1", "rowing", human=True, seed=0)
+    r = run_closed_loop(plant, ctl, PROFILE_A, band=band, max_step_hz=0.05)
     assert np.max(np.abs(np.diff(r.er_target))) <= 0.05 + 1e-9
+    assert r.er_target[0] > 0.05  # the first cue after rest (ER = 0) is free
     assert np.max(r.er_target) > 0.42  # it reaches the upper rows, limit and all
+    assert not np.allclose(r.er_applied, r.er_target)  # the human did not follow exactly
+
+
+def test_a_cue_the_safety_rules_changed_is_the_one_the_next_plan_starts_from() -> None:
+    ctl = KnownPlantRecedingController(switch_model("S1", "cycling"), horizon=5)
+    ctx = ControlContext(band=(0.36, 1.4), hr_rest=70.0, target=PROFILE_A.target, max_step_hz=0.01)
+    ctl.reset(ctx)
+    assert ctl.update(70.0, 0.0, 0.0) == pytest.approx(1.4)  # the climb starts at the top
+    ctl.applied(0.5)  # the supervisor cued 0.5 Hz instead
+    assert abs(ctl.update(75.0, 0.5, 10.0) - 0.5) <= 0.01 + 1e-12
 
 
 def test_bench_adds_the_references_on_the_clean_variant() -> None:
@@ -117,6 +128,10 @@ def test_bad_input_raises() -> None:
     outside = KnownPlantRecedingController(plant, first_er=2.0)
     with pytest.raises(InvalidInputError, match="outside the band"):
         outside.reset(ControlContext(band=(0.36, 1.4), hr_rest=70.0, target=PROFILE_A.target))
+    with pytest.raises(InvalidInputError, match="Ts = 10"):
+        KnownPlantRecedingController(plant).reset(
+            ControlContext(band=(0.36, 1.4), hr_rest=70.0, ts=5.0, target=PROFILE_A.target)
+        )
     ctl = KnownPlantRecedingController(plant, horizon=3)
     with pytest.raises(InvalidInputError, match="reset"):
         ctl.update(70.0, 0.0, 0.0)
@@ -142,3 +157,15 @@ def test_on_s1_walking_the_first_cue_alone_decides_more_than_a_tenth_of_the_floo
     assert r_top.er_target[0] == band[1]
     assert r_free.er_target[0] < band[1]
     assert r_top.rmse_bpm > 1.10 * r_free.rmse_bpm
+    # reference: an open-loop search over the whole profile with the first ER fixed at the
+    # top finds no better sequence from other starts (so the 10 % is not the receding
+    # search's shortfall)
+    problem = floor_problem("S1", "walking")
+    n = problem.n
+    best = math.inf
+    for start in (r_top.er_target[:n], np.full(n, 0.9), np.full(n, 1.2)):
+        start = np.r_[band[1], start[1:]]
+        _, cost = window_search(problem, start, (1, n), max_rounds=200)
+        best = min(best, problem.rmse_of(cost))
+    assert best > 1.10 * r_free.rmse_bpm
+    assert best == pytest.approx(r_top.rmse_bpm, rel=0.01)

@@ -12,17 +12,21 @@ profile's future is worth:
 - preview (``preview=True``): the target of the HR at ``t + (j + 1) ts`` is
   HR_T(t + (j + 1) ts), as the preview MPC reads it (:mod:`cardiopace.science.mpc`).
 
-At tick ``k`` it holds the ERs performed so far, ``u[0 .. k-1]`` (the cadence estimates it
-is given; in the clean variant they are the ERs performed), and chooses ``u[k .. k+H-1]``
-minimising the squared error of the HR at the end of each of those periods against the
-horizon's targets. The cost is the floor's, and so is the search: the windowed local search
-of :func:`cardiopace.sim.oracle.window_search` (coordinate sweeps that may change the
-switch model's row, alternated with the exact QP of a fixed row sequence). It starts from
-the last plan shifted by one tick and from a constant ER inside each row's interval, and
-keeps the best; under a rate limit (``context.max_step_hz``) the plan keeps to it, as the
-floor search does. It applies ``u[k]`` (receding horizon) and ignores the measured HR: with the
-plant known and noise-free the HR is what the ERs make it. The plan is a heuristic optimum,
-as the floor is: a value it gives is an upper bound on the true receding-horizon optimum.
+At tick ``k`` it holds the ERs performed so far, ``u[0 .. k-1]``, as the ERs it cued: it
+assumes that the subject performs every cue exactly (the benchmark's clean variant, the
+only one the bench runs it on) and reads neither the measured HR nor the cadence
+estimate; with the plant known and noise-free, the HR is what the ERs make it. It
+chooses ``u[k .. k+H-1]`` minimising the squared error of the HR at the end of each of
+those periods against the horizon's targets, and applies ``u[k]`` (receding horizon).
+
+The cost is the floor's, and so is the search: the windowed local search of
+:func:`cardiopace.sim.oracle.window_search` (coordinate sweeps that may change the switch
+model's row, alternated with the exact QP of a fixed row sequence). It starts from the
+last plan shifted by one tick and from a constant ER inside each row's interval, and keeps
+the best. Under a rate limit (``context.max_step_hz``) the plan keeps to it from the last
+cue, as the floor search does (the first cue after rest is free). The plan is a heuristic
+optimum, as the floor is: a value it gives is an upper bound on the true receding-horizon
+optimum.
 
 It knows the plant, so, like the oracle, it is for the benchmark only and must never drive
 a person. Written here because no library optimises over a switched model's row sequence;
@@ -36,7 +40,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from cardiopace.science.controllers import ControlContext
+from cardiopace.science.controllers import ControlContext, clamp_to_band
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.sim.oracle import FloorProblem, window_search
 from cardiopace.sim.subjects import SwitchModelPlant
@@ -83,6 +87,7 @@ class KnownPlantRecedingController:
         self.rows = plant.theta_rows.copy()
         self.switch_lo = plant.switch_lo
         self.switch_hi = plant.switch_hi
+        self.ts = plant.ts
         self.horizon = horizon
         self.preview = preview
         self.max_rounds = max_rounds
@@ -97,6 +102,11 @@ class KnownPlantRecedingController:
     def reset(self, context: ControlContext) -> None:
         """Start a profile; ``context.target`` (the profile) is required."""
         context.hr_target(0.0)  # raises a clear error without a profile
+        if not math.isclose(context.ts, self.ts, rel_tol=1e-9):
+            raise InvalidInputError(
+                f"{self.name}: the plant's rows are at Ts = {self.ts} s, the loop runs at "
+                f"{context.ts} s"
+            )
         lo_b, hi_b = context.band
         if self.first_er is not None and not (lo_b <= self.first_er <= hi_b):
             raise InvalidInputError(
@@ -130,11 +140,6 @@ class KnownPlantRecedingController:
                 f"{self.name}: ticks must come in order, expected t = {len(self._u) * ctx.ts} s,"
                 f" got {t} s"
             )
-        lo_b, hi_b = ctx.band
-        if k >= 1:
-            # the cadence performed over the last period (the last cue if not estimated)
-            done = er_est if math.isfinite(er_est) else self._u[-1]
-            self._u[-1] = min(max(done, lo_b), hi_b)
         if k == 0 and self.first_er is not None:
             self._u.append(self.first_er)
             return self.first_er
@@ -156,8 +161,8 @@ class KnownPlantRecedingController:
         best: NDArray[np.float64] | None = None
         best_cost = math.inf
         for start in starts:
-            # (the projection changes the performed past only where a cadence estimate broke
-            # the limit; in the clean variant, where the estimate is the ER cued, it never does)
+            # the past, its own cues, keeps to the band and the limit: the projection moves
+            # only the start's ERs, into the limit from the last cue
             u, cost = window_search(
                 problem, problem.project(np.r_[past, start]), (k, end), max_rounds=self.max_rounds
             )
@@ -165,6 +170,13 @@ class KnownPlantRecedingController:
                 best, best_cost = u, cost
         assert best is not None
         self._plan = best[k:end].copy()
-        er = float(min(max(best[k], lo_b), hi_b))
+        # feasible by construction; the clamp only guards the band and the limit
+        er = clamp_to_band(float(best[k]), ctx.band, self._u[-1] if k else None, ctx.max_step_hz)
         self._u.append(er)
         return er
+
+    def applied(self, er_target: float) -> None:
+        """The ER_T actually cued after the last update (the safety rules may change it):
+        it is the performed ER the next plans start from."""
+        if self._u and math.isfinite(er_target):
+            self._u[-1] = float(er_target)

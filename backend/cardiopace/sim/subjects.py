@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -96,6 +96,10 @@ class SampledHrPlant:
     and ``_u = [u[t], u[t-1]]``.
     """
 
+    if not TYPE_CHECKING:
+        # no __dict__ under the subclasses' slots; hidden from mypy, which would take the
+        # empty tuple for the slots of the attributes the methods below assign
+        __slots__ = ()
     hr_rest: float
     noise: MeasurementNoise | None
     ts: float
