@@ -10,6 +10,7 @@ import pytest
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import BENCHMARK_FLOOR_BPM
 from cardiopace.sim.bench import (
+    bench_cohorts,
     law_stable_on,
     run_bench,
     run_cohort,
@@ -49,6 +50,19 @@ def test_cohort_summary() -> None:
     assert all(math.isfinite(v) and v >= 0 for v in over)
     assert s[0]["overshoot_median_pct"] == pytest.approx(float(np.median(over)))
     assert s[0]["overshoot_p95_pct"] == pytest.approx(float(np.percentile(over, 95)))
+
+
+def test_the_cohort_bench_draws_different_subjects_for_each_exercise() -> None:
+    # walking and cycling share a band: drawn from one seed they were the same subjects
+    cohorts = bench_cohorts(5, seed=0)
+    thetas = {ex: [s.theta for s in subs] for ex, subs in cohorts.items()}
+    assert set(thetas) == {"walking", "cycling", "rowing"}
+    assert not set(thetas["walking"]) & set(thetas["cycling"])
+    assert not set(thetas["walking"]) & set(thetas["rowing"])
+    assert not set(thetas["cycling"]) & set(thetas["rowing"])
+    again = bench_cohorts(5, seed=0)  # and it is seeded
+    assert [s.theta for s in again["rowing"]] == thetas["rowing"]
+    assert [s.theta for s in bench_cohorts(5, seed=1)["walking"]] != thetas["walking"]
 
 
 def test_cohort_summary_of_runs_without_an_overshoot_figure() -> None:

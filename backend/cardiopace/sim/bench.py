@@ -34,7 +34,7 @@ from cardiopace.science.presets import (
     BENCHMARK_FLOOR_BPM,
     exercise_spec,
 )
-from cardiopace.sim.cohort import sample_cohort
+from cardiopace.sim.cohort import ArxSubject, sample_cohort
 from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.loop import LoopResult, run_closed_loop
 from cardiopace.sim.registry import CONTROLLERS, make_controller, make_plant
@@ -327,6 +327,23 @@ def law_stable_on(
     return bool(poles.size == 0 or np.max(np.abs(poles)) < 1.0)
 
 
+COHORT_EXERCISES: tuple[str, ...] = ("walking", "cycling", "rowing")
+
+
+def bench_cohorts(n: int, seed: int = 0) -> dict[str, list[ArxSubject]]:
+    """The cohort bench's subjects: ``n`` per exercise, human and noisy.
+
+    Each exercise draws its own subjects, from seed ``3 seed + j`` for the ``j``-th of
+    :data:`COHORT_EXERCISES`: walking and cycling have the same band, so one seed would
+    give them the same subjects, and the ``3 n`` runs of a controller would be ``2 n``
+    subjects.
+    """
+    return {
+        ex: sample_cohort(n, seed=3 * seed + j, exercise=ex, noise=True)
+        for j, ex in enumerate(COHORT_EXERCISES)
+    }
+
+
 def run_cohort(
     n: int,
     *,
@@ -347,13 +364,12 @@ def run_cohort(
     if n < 1:
         raise InvalidInputError(f"cohort size must be >= 1, got {n}")
     names = list(controllers) if controllers is not None else list(CONTROLLERS)
-    exercises = ("walking", "cycling", "rowing")
-    total = n * len(exercises) * len(names)
+    cohorts = bench_cohorts(n, seed)
+    total = n * len(cohorts) * len(names)
     done = 0
     out: list[dict[str, Any]] = []
-    for exercise in exercises:
+    for exercise, subjects in cohorts.items():
         band = exercise_spec(exercise).band
-        subjects = sample_cohort(n, seed=seed, exercise=exercise, noise=True)
         for i, subj in enumerate(subjects):
             for name in names:
                 plant = HumanActuation.for_exercise(subj, exercise, seed=seed + i)
