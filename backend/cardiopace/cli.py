@@ -420,10 +420,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- bench
 
 
-def _pct(v: float | None) -> str:
-    return "n/a" if v is None else f"{v:.1f}"
-
-
 def _cmd_bench(args: argparse.Namespace) -> int:
     from cardiopace.sim.bench import eta_text, run_bench, run_cohort, summarise_cohort
 
@@ -498,7 +494,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         lines.append(
             f"cohort {args.cohort} x 3 exercises, human+noisy, {c['controller']}: RMSE median "
             f"{c['rmse_median_bpm']:.2f}, p95 {c['rmse_p95_bpm']:.2f} bpm; overshoot median "
-            f"{_pct(c['overshoot_median_pct'])}, p95 {_pct(c['overshoot_p95_pct'])} %; unstable "
+            f"{c['overshoot_median_pct']:.1f}, p95 {c['overshoot_p95_pct']:.1f} %; unstable "
             f"{c['unstable']}, final law unstable on the subject "
             f"{'n/a' if c['final_law_unstable'] is None else c['final_law_unstable']}, "
             f"out of band {c['out_of_band']}, rejected designs {c['rejected_designs']}, "

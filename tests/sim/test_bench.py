@@ -65,28 +65,6 @@ def test_the_cohort_bench_draws_different_subjects_for_each_exercise() -> None:
     assert [s.theta for s in bench_cohorts(5, seed=1)["walking"]] != thetas["walking"]
 
 
-def test_cohort_summary_of_runs_without_an_overshoot_figure() -> None:
-    # a summary of runs recorded before the overshoot was kept: the percentiles are None
-    # where no run has one, and only the runs that have one count where some do
-    base = {
-        "exercise": "cycling",
-        "rmse_bpm": 4.0,
-        "stable": True,
-        "in_band": True,
-        "rejected_designs": 0,
-    }
-    runs = [
-        {**base, "controller": "pi"},
-        {**base, "controller": "mpc", "overshoot_pct": 2.0},
-        {**base, "controller": "mpc"},
-        {**base, "controller": "mpc", "overshoot_pct": 6.0},
-    ]
-    s = {c["controller"]: c for c in summarise_cohort(runs)}
-    assert s["pi"]["overshoot_median_pct"] is None and s["pi"]["overshoot_p95_pct"] is None
-    assert s["mpc"]["overshoot_median_pct"] == pytest.approx(4.0)
-    assert s["mpc"]["overshoot_p95_pct"] == pytest.approx(5.8)  # numpy's linear rule
-
-
 def _trace(tail_before: np.ndarray, tail_last: np.ndarray) -> np.ndarray:
     # 120 settled ticks, then the two 5-minute windows the verdict compares
     return np.concatenate([np.zeros(120), tail_before, tail_last])

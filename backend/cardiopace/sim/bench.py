@@ -42,8 +42,10 @@ from cardiopace.sim.subjects import switch_model
 
 __all__ = [
     "CASES",
+    "COHORT_EXERCISES",
     "VARIANTS",
     "BenchRow",
+    "bench_cohorts",
     "law_stable_on",
     "run_bench",
     "run_cohort",
@@ -407,22 +409,20 @@ def run_cohort(
 def summarise_cohort(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Median and 95th percentile of RMSE and of overshoot (on the true HR, as
     :func:`cardiopace.sim.loop.profile_overshoot_pct`), unstable and out-of-band counts per
-    controller. Runs without an overshoot figure (summaries written before it was kept)
-    are left out of its percentiles, which are None if no run has one."""
+    controller."""
     out = []
     for name in sorted({r["controller"] for r in runs}):
         sel = [r for r in runs if r["controller"] == name]
         rmse = np.array([r["rmse_bpm"] for r in sel])
-        over = np.array([r.get("overshoot_pct", math.nan) for r in sel], dtype=np.float64)
-        over = over[np.isfinite(over)]
+        over = np.array([r["overshoot_pct"] for r in sel])
         out.append(
             {
                 "controller": name,
                 "runs": len(sel),
                 "rmse_median_bpm": float(np.median(rmse)),
                 "rmse_p95_bpm": float(np.percentile(rmse, 95)),
-                "overshoot_median_pct": float(np.median(over)) if over.size else None,
-                "overshoot_p95_pct": float(np.percentile(over, 95)) if over.size else None,
+                "overshoot_median_pct": float(np.median(over)),
+                "overshoot_p95_pct": float(np.percentile(over, 95)),
                 "unstable": sum(1 for r in sel if not r["stable"]),
                 # None for a controller without a linear law (the MPC)
                 "final_law_unstable": (
