@@ -178,5 +178,6 @@ class KnownPlantRecedingController:
     def applied(self, er_target: float) -> None:
         """The ER_T actually cued after the last update (the safety rules may change it):
         it is the performed ER the next plans start from."""
-        if self._u and math.isfinite(er_target):
-            self._u[-1] = float(er_target)
+        if self._u and self._ctx is not None and math.isfinite(er_target):
+            lo_b, hi_b = self._ctx.band
+            self._u[-1] = min(max(float(er_target), lo_b), hi_b)
