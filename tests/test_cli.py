@@ -306,3 +306,25 @@ def test_bench_json_records_the_rate_limit(
     assert "rate limited to 0.1 Hz per tick" in capsys.readouterr().out
     assert main([*argv, "--max-step-hz", "0"]) == 2
     assert "max_step_hz" in capsys.readouterr().err
+
+
+def test_bench_json_keeps_the_cohort_runs_and_the_references(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--variants", "clean", "--controllers", "pi", "--no-oracle"]
+    more = ["--cohort", "1", "--references", "--reference-horizon", "3", "--json", str(out)]
+    assert main([*argv, *more]) == 0
+    data = json.loads(out.read_text())
+    names = sorted({c["controller"] for c in data["cases"]})
+    assert names == ["oracle-rh", "oracle-rh-causal", "pi"]
+    runs = data["cohort"]["runs"]
+    assert len(runs) == 3  # one subject per exercise, one controller
+    assert {r["exercise"] for r in runs} == {"walking", "cycling", "rowing"}
+    assert all(len(r["theta"]) == 4 and len(r["segment_overshoot_pct"]) == 3 for r in runs)
+    (summary,) = data["cohort"]["summary"]
+    assert summary["overshoot_p95_pct"] >= summary["overshoot_median_pct"] >= 0
+    text = capsys.readouterr().out
+    assert "overshoot median" in text and "oracle-rh-causal" in text
+    assert main([*argv, "--references", "--reference-horizon", "0"]) == 2
+    assert "reference_horizon" in capsys.readouterr().err

@@ -457,7 +457,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(file=sys.stderr)
     obj: dict[str, Any] = {"max_step_hz": args.max_step_hz, "cases": [r.as_dict() for r in rows]}
     if cohort_runs:
-        obj["cohort"] = {"n": args.cohort, "summary": summarise_cohort(cohort_runs)}
+        obj["cohort"] = {
+            "n": args.cohort,
+            "summary": summarise_cohort(cohort_runs),
+            "runs": cohort_runs,
+        }
     if args.json:
         try:
             Path(args.json).write_text(

@@ -48,6 +48,14 @@ def test_cohort_summary() -> None:
     assert s[0]["out_of_band"] == 0
     over = [r["overshoot_pct"] for r in runs]
     assert all(math.isfinite(v) and v >= 0 for v in over)
+    # the overshoot is the largest segment excursion, or 0; each run names its subject
+    for r in runs:
+        assert len(r["segment_overshoot_pct"]) == 3  # climb, step up, step down
+        assert r["overshoot_pct"] == pytest.approx(max(0.0, *r["segment_overshoot_pct"]))
+    cohorts = bench_cohorts(2, seed=1)
+    assert [tuple(r["theta"]) for r in runs if r["exercise"] == "rowing"] == [
+        s.theta for s in cohorts["rowing"]
+    ]
     assert s[0]["overshoot_median_pct"] == pytest.approx(float(np.median(over)))
     assert s[0]["overshoot_p95_pct"] == pytest.approx(float(np.percentile(over, 95)))
 

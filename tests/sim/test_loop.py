@@ -8,7 +8,12 @@ import pytest
 from cardiopace.science.controllers import AdaptiveHinfController, PiController
 from cardiopace.science.presets import exercise_spec
 from cardiopace.sim.human import HumanActuation
-from cardiopace.sim.loop import LoopResult, profile_overshoot_pct, run_closed_loop
+from cardiopace.sim.loop import (
+    LoopResult,
+    profile_overshoot_pct,
+    run_closed_loop,
+    segment_overshoots_pct,
+)
 from cardiopace.sim.registry import make_controller
 from cardiopace.sim.subjects import switch_model
 
@@ -63,6 +68,11 @@ def test_overshoot_is_percent_of_target() -> None:
     hr = np.array([90.0, 101.0, 100.0, 110.0, 116.15, 115.0, 105.0, 97.0, 100.0])
     # rising to 100: 1 % above; rising to 115: 1.15/115 = 1 %; falling to 100: 3 % below
     assert profile_overshoot_pct(hr, hr_t) == pytest.approx(3.0)
+    assert segment_overshoots_pct(hr, hr_t) == pytest.approx([1.0, 1.0, 3.0])
+    # HR that never passes a target: negative excursions, and no overshoot
+    below = np.array([90.0, 95.0, 99.0, 110.0, 112.0, 114.0, 105.0, 103.0, 101.0])
+    assert segment_overshoots_pct(below, hr_t) == pytest.approx([-1.0, -100 / 115, -1.0])
+    assert profile_overshoot_pct(below, hr_t) == 0.0
 
 
 @pytest.mark.parametrize(("subject", "exercise"), CASES)

@@ -36,7 +36,7 @@ from cardiopace.science.presets import (
 )
 from cardiopace.sim.cohort import ArxSubject, sample_cohort
 from cardiopace.sim.human import HumanActuation
-from cardiopace.sim.loop import LoopResult, run_closed_loop
+from cardiopace.sim.loop import LoopResult, run_closed_loop, segment_overshoots_pct
 from cardiopace.sim.registry import CONTROLLERS, make_controller, make_plant
 from cardiopace.sim.subjects import switch_model
 
@@ -355,13 +355,15 @@ def run_cohort(
 ) -> list[dict[str, Any]]:
     """``n`` sampled subjects per exercise, human and noisy, each controller once.
 
-    Returns one dict per run: exercise, subject index, controller, RMSE, overshoot, ER
-    range, whether ER_T stayed in the band, ``stable`` (:func:`tail_stable` on the tracking
-    error: a loop that diverges or whose swing grows is not stable) and, for a controller
-    with a linear law, ``final_law_stable``: whether its last law stabilises the subject's
-    true ARX model (:func:`law_stable_on`; the human's lag is left out, so this is a
-    necessary condition for the loop the run had, read off the model rather than the noisy
-    trace).
+    Returns one dict per run: exercise, subject index, the subject's ``theta``
+    ``(a1, a2, b1, b2)``, controller, RMSE, overshoot and each segment's excursion
+    (:func:`cardiopace.sim.loop.segment_overshoots_pct`: the climb from rest, the step up,
+    the step down), ER range, whether ER_T stayed in the band, ``stable``
+    (:func:`tail_stable` on the tracking error: a loop that diverges or whose swing grows
+    is not stable) and, for a controller with a linear law, ``final_law_stable``: whether
+    its last law stabilises the subject's true ARX model (:func:`law_stable_on`; the
+    human's lag is left out, so this is a necessary condition for the loop the run had,
+    read off the model rather than the noisy trace).
     """
     if n < 1:
         raise InvalidInputError(f"cohort size must be >= 1, got {n}")
@@ -391,6 +393,8 @@ def run_cohort(
                         "controller": name,
                         "rmse_bpm": r.rmse_bpm,
                         "overshoot_pct": r.overshoot_pct,
+                        "segment_overshoot_pct": segment_overshoots_pct(r.hr_true, r.hr_target),
+                        "theta": [float(v) for v in subj.theta],
                         "er_min_hz": r.er_min_hz,
                         "er_max_hz": r.er_max_hz,
                         "in_band": bool(band[0] <= r.er_min_hz and r.er_max_hz <= band[1]),

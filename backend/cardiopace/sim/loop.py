@@ -32,7 +32,7 @@ from cardiopace.science.presets import TS
 from cardiopace.science.profile import THESIS_PROFILE, THESIS_REST_S, HrProfile
 from cardiopace.sim.subjects import Plant
 
-__all__ = ["LoopResult", "profile_overshoot_pct", "run_closed_loop"]
+__all__ = ["LoopResult", "profile_overshoot_pct", "run_closed_loop", "segment_overshoots_pct"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,16 +102,18 @@ class LoopResult:
         }
 
 
-def profile_overshoot_pct(hr: NDArray[np.float64], hr_target: NDArray[np.float64]) -> float:
-    """Largest excursion past a segment's target, in % of that target.
+def segment_overshoots_pct(hr: NDArray[np.float64], hr_target: NDArray[np.float64]) -> list[float]:
+    """Each segment's excursion past its target, in % of that target, in profile order.
 
-    For a rising target it is how far HR goes above it, for a falling one how far below
-    (an undershoot), over the segment that follows each change of target. The percentage
-    is of the target HR, as the thesis reports it ("an overshoot of 1.6 %" at 115 bpm,
-    "an undershoot of 3 %" in recovery; section "Simulation Study"); a percentage of the
-    step would make ±1 bpm of ripple at 115 bpm a 7 % "overshoot".
+    A segment is a run of ticks with one target. For a rising target (the first segment
+    rises from rest) the excursion is how far HR goes above it, for a falling one how far
+    below (an undershoot); it is negative when HR stays on the near side throughout. The
+    percentage is of the target HR, as the thesis reports it ("an overshoot of 1.6 %" at
+    115 bpm, "an undershoot of 3 %" in recovery; section "Simulation Study"); a percentage
+    of the step would make ±1 bpm of ripple at 115 bpm a 7 % "overshoot". A segment
+    without a finite HR gives NaN.
     """
-    worst = 0.0
+    out: list[float] = []
     edges = [0, *[i for i in range(1, hr_target.size) if hr_target[i] != hr_target[i - 1]]]
     edges.append(hr_target.size)
     prev = -math.inf
@@ -121,9 +123,17 @@ def profile_overshoot_pct(hr: NDArray[np.float64], hr_target: NDArray[np.float64
         seg = seg[np.isfinite(seg)]
         if seg.size:
             excess = float(np.max(seg) - tgt) if tgt >= prev else float(tgt - np.min(seg))
-            worst = max(worst, excess / tgt * 100.0)
+            out.append(excess / tgt * 100.0)
+        else:
+            out.append(math.nan)
         prev = tgt
-    return worst
+    return out
+
+
+def profile_overshoot_pct(hr: NDArray[np.float64], hr_target: NDArray[np.float64]) -> float:
+    """Largest excursion past a segment's target, in % of that target (0 if HR never
+    passes one): the largest of :func:`segment_overshoots_pct`."""
+    return max([0.0, *(v for v in segment_overshoots_pct(hr, hr_target) if math.isfinite(v))])
 
 
 def run_closed_loop(
