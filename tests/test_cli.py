@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import subprocess
@@ -328,3 +329,60 @@ def test_bench_json_keeps_the_cohort_runs_and_the_references(
     assert "overshoot median" in text and "oracle-rh-causal" in text
     assert main([*argv, "--references", "--reference-horizon", "0"]) == 2
     assert "reference_horizon" in capsys.readouterr().err
+
+
+def _can_sign_in(data_dir: Path, email: str, password: str) -> bool:
+    from cardiopace.api.accounts import authenticate
+    from cardiopace.serve import make_settings
+    from cardiopace.store.db import make_engine, make_sessionmaker
+
+    engine = make_engine(make_settings(data_dir=str(data_dir)).database_url)
+    try:
+        with make_sessionmaker(engine)() as db:
+            return authenticate(db, email, password) is not None
+    finally:
+        engine.dispose()
+
+
+def test_create_clinician_reads_a_password_that_starts_with_a_dash_from_stdin(
+    tmp_path: Path,
+) -> None:
+    # a random password (secrets.token_urlsafe) starts with "-" once in 64: after
+    # --password argparse took it for an option, and the load bench failed on it
+    password = "-Xq3_long-enough-password"
+    cmd = [sys.executable, "-m", "cardiopace.cli", "create-clinician", "--email", "a@b.org"]
+    res = subprocess.run(
+        [*cmd, "--password-stdin", "--data-dir", str(tmp_path)],
+        input=password + "\n",
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    assert _can_sign_in(tmp_path, "a@b.org", password)
+    assert not _can_sign_in(tmp_path, "a@b.org", password + "\n")
+    # the same on the command line, as --password=...
+    res = subprocess.run(
+        [*cmd[:-1], "c@d.org", f"--password={password}", "--data-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    assert _can_sign_in(tmp_path, "c@d.org", password)
+
+
+def test_create_clinician_without_a_password_is_a_one_line_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    base = ["create-clinician", "--email", "a@b.org", "--data-dir", str(tmp_path)]
+    monkeypatch.setattr(sys, "stdin", io.StringIO(""))  # not a terminal, and empty
+    assert main(base) == 2
+    assert "give --password, or --password-stdin" in capsys.readouterr().err
+    assert main([*base, "--password-stdin"]) == 2
+    assert "standard input is empty" in capsys.readouterr().err
+    assert main([*base, "--password", "0123456789", "--password-stdin"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert not (tmp_path / "cardiopace.db").exists() or not _can_sign_in(
+        tmp_path, "a@b.org", "0123456789"
+    )

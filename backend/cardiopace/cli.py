@@ -608,11 +608,34 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve(host=args.host, port=args.port, data_dir=args.data_dir, demo=args.demo)
 
 
+def _read_password(args: argparse.Namespace) -> str:
+    """The new account's password: ``--password``, the first line of standard input
+    (``--password-stdin``), or, at a terminal, typed twice without echo."""
+    if args.password is not None and args.password_stdin:
+        raise CliError("give --password or --password-stdin, not both")
+    if args.password is not None:
+        return str(args.password)
+    if args.password_stdin:
+        line = sys.stdin.readline()
+        if not line:
+            raise CliError("--password-stdin: standard input is empty")
+        return line.rstrip("\r\n")
+    if not sys.stdin.isatty():
+        raise CliError("give --password, or --password-stdin to read it from standard input")
+    import getpass
+
+    first = getpass.getpass("password: ")
+    if getpass.getpass("again: ") != first:
+        raise CliError("the two passwords differ")
+    return first
+
+
 def _cmd_create_clinician(args: argparse.Namespace) -> int:
     from cardiopace.serve import create_clinician_command
 
+    password = _read_password(args)
     try:
-        return create_clinician_command(args.email, args.password, args.data_dir)
+        return create_clinician_command(args.email, password, args.data_dir)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
 
@@ -743,7 +766,16 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("create-clinician", help="create a clinician account")
     s.add_argument("--email", required=True)
-    s.add_argument("--password", required=True)
+    s.add_argument(
+        "--password",
+        help="the password (visible to other users of the machine in the process list; one "
+        "that starts with '-' is given as --password=-...)",
+    )
+    s.add_argument(
+        "--password-stdin",
+        action="store_true",
+        help="read the password from the first line of standard input",
+    )
     s.add_argument("--data-dir", default=None, help="the service's data directory")
     s.set_defaults(func=_cmd_create_clinician)
 

@@ -138,9 +138,18 @@ def _create_clinician(
     data_dir: Path, email: str, password: str, extra_env: dict[str, str] | None = None
 ) -> None:
     cmd = [sys.executable, "-m", "cardiopace.cli", "create-clinician"]
-    cmd += ["--email", email, "--password", password, "--data-dir", str(data_dir)]
+    # on standard input: a random password can start with "-", which argparse would take
+    # for an option after --password (and argv is visible in the process list)
+    cmd += ["--email", email, "--password-stdin", "--data-dir", str(data_dir)]
     try:
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=_env(extra_env))
+        res = subprocess.run(
+            cmd,
+            input=password + "\n",
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=_env(extra_env),
+        )
     except subprocess.TimeoutExpired as exc:
         raise LoadBenchError("create-clinician did not finish within 120 s") from exc
     if res.returncode != 0:
