@@ -345,7 +345,8 @@ async def _poll_health(base_url: str, stop: asyncio.Event, out: list[float]) -> 
             # a fixed 100-ms grid; a late answer starts the next poll at once, not a burst
             next_t = max(next_t + _HEALTH_PERIOD_S, time.perf_counter())
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), next_t - time.perf_counter())
+                async with asyncio.timeout(next_t - time.perf_counter()):
+                    await stop.wait()
     return failures
 
 

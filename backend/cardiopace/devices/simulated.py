@@ -454,8 +454,11 @@ class SimulatedDevice(DeviceClient):
         if delay <= 0.0 or self._wake is None:
             await asyncio.sleep(0)  # still yield: a device behind schedule must not hog the loop
             return
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for can lose a cancellation
+        # that comes as the wake-up does (see cardiopace.runtime.session.wait_done)
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._wake.wait(), delay)
+            async with asyncio.timeout(delay):
+                await self._wake.wait()
 
     def _build_plant(self) -> SensorLevelPlant:
         inner: Plant = make_plant(self.subject, self.exercise)

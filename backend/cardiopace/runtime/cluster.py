@@ -271,7 +271,8 @@ class Cluster:
             self.url, socket_connect_timeout=timeout, socket_timeout=_SOCKET_TIMEOUT_S
         )
         try:
-            await asyncio.wait_for(self._client.ping(), timeout)
+            async with asyncio.timeout(timeout):  # not wait_for: see session.wait_done
+                await self._client.ping()
         except Exception as exc:
             await self._client.aclose()
             raise ClusterError(f"cannot reach Redis at {self.url}: {exc}") from exc

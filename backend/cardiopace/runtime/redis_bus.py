@@ -133,7 +133,8 @@ class RedisBus(Bus):
 
         probe = aioredis.Redis.from_url(self.url, socket_connect_timeout=timeout)
         try:
-            await asyncio.wait_for(probe.ping(), timeout)
+            async with asyncio.timeout(timeout):  # not wait_for: see session.wait_done
+                await probe.ping()
         except Exception as exc:
             raise ConnectionError(f"cannot reach Redis at {self.url}: {exc}") from exc
         finally:
@@ -143,7 +144,8 @@ class RedisBus(Bus):
             asyncio.ensure_future(self._send()),
         ]
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._subscribed.wait(), timeout)
+            async with asyncio.timeout(timeout):
+                await self._subscribed.wait()
         if not self._subscribed.is_set():
             await self.close()
             raise ConnectionError(f"cannot subscribe to Redis at {self.url}")

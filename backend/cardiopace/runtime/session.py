@@ -138,9 +138,26 @@ _START_GRACE_S = 5.0
 # its whole 5-s deadline (real time) still leaves the next one its turn
 _MIN_TICK_GAP_S = 0.4 * TS
 _CLOCK_RESTART_S = 5.0  # a whole batch this far behind its streams: the device clock restarted
+
+
 _FINISH_RETRIES = 3  # last attempts at storing what is waiting when the session ends
 _FINISH_RETRY_WAIT_S = 0.5  # wall s between them
 _RESP_REST_DEFAULT = 12.0  # breaths/min, a resting adult's typical rate (12-20)
+
+
+async def wait_done(fut: asyncio.Future[Any], timeout: float | None) -> bool:
+    """Wait up to ``timeout`` s (None: without limit) for ``fut``; True if it is done.
+
+    A timeout leaves ``fut`` running, and a cancellation of the waiting task always
+    propagates. ``asyncio.wait_for(asyncio.shield(fut), t)``, used here before, loses the
+    cancellation on Python 3.11 when ``fut`` completes in the same loop iteration as the
+    cancel: it returns ``fut``'s result instead (CPython gh-86296; 3.12 rebuilt ``wait_for``
+    on ``asyncio.timeout``, python/cpython#98518). A
+    server's shutdown then failed to interrupt a session whose controller had just
+    answered, and it ran on to its end.
+    """
+    done, _ = await asyncio.wait({fut}, timeout=timeout)
+    return bool(done)
 
 
 @dataclass(frozen=True, slots=True)
@@ -1116,8 +1133,7 @@ class SessionRunner:
         if not fut.done():
             if wait is not None:
                 # its outcome is read from fut below; a timeout leaves it running
-                with contextlib.suppress(Exception):
-                    await asyncio.wait_for(asyncio.shield(fut), timeout=wait)
+                await wait_done(fut, wait)
             if not fut.done():
                 self._raise(
                     "controller_unavailable",
@@ -1223,11 +1239,7 @@ class SessionRunner:
             asyncio.to_thread(ctrl.update, hr, er, t_prof)
         )
         self._pending_update = fut
-        try:
-            u = await asyncio.wait_for(
-                asyncio.shield(fut), timeout=self.config.controller_deadline_s
-            )
-        except TimeoutError:
+        if not await wait_done(fut, self.config.controller_deadline_s):
             self._raise(
                 "controller_late",
                 "medium",
@@ -1235,6 +1247,8 @@ class SessionRunner:
                 self.clock.now(),
             )
             return None
+        try:
+            u = fut.result()
         except Exception as exc:
             _log.exception("session %s controller failed", self.sid)
             self._raise("controller_error", "medium", f"controller failed: {exc}", t_prof)
