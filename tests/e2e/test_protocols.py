@@ -53,7 +53,8 @@ def _run(server: Server, protocol: str, exercise: str = "cycling") -> tuple[Api,
     assert cues.connected.wait(20)
     assert api.post(f"/api/sessions/{sid}/start")["state"] == "running"
     deadline = time.monotonic() + DURATION_S / 60 + 60
-    while api.get(f"/api/sessions/{sid}")["state"] == "running":
+    # the runner stores "running" a moment after the start returns: "created" until then
+    while api.get(f"/api/sessions/{sid}")["state"] in ("created", "running"):
         assert time.monotonic() < deadline, "the session did not end in time"
         time.sleep(0.5)
     cues.join(10)

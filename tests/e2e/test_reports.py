@@ -56,7 +56,8 @@ def test_reports_download_owner_only_and_cli(server: Server) -> None:
     assert r.status_code == 409 and "ended" in r.text
     api.post(f"/api/sessions/{sid}/start")
     deadline = time.monotonic() + 60
-    while api.get(f"/api/sessions/{sid}")["state"] == "running":
+    # the runner stores "running" a moment after the start returns: "created" until then
+    while api.get(f"/api/sessions/{sid}")["state"] in ("created", "running"):
         assert time.monotonic() < deadline
         time.sleep(0.5)
     assert api.get(f"/api/sessions/{sid}")["state"] == "finished"
