@@ -309,16 +309,17 @@ def test_bench_json_records_the_rate_limit(
     assert "max_step_hz" in capsys.readouterr().err
 
 
-def test_bench_json_keeps_the_cohort_runs_and_the_references(
+def test_bench_json_keeps_the_cohort_runs(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "bench.json"
     argv = ["bench", "--variants", "clean", "--controllers", "pi", "--no-oracle"]
-    more = ["--cohort", "1", "--references", "--reference-horizon", "3", "--json", str(out)]
-    assert main([*argv, *more]) == 0
+    # (the references' rows are tests/sim/test_receding.py's: here they would cost 50 s
+    # of the suite's CPU)
+    assert main([*argv, "--cohort", "1", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     names = sorted({c["controller"] for c in data["cases"]})
-    assert names == ["oracle-rh", "oracle-rh-causal", "pi"]
+    assert names == ["pi"]
     runs = data["cohort"]["runs"]
     assert len(runs) == 3  # one subject per exercise, one controller
     assert {r["exercise"] for r in runs} == {"walking", "cycling", "rowing"}
@@ -326,7 +327,7 @@ def test_bench_json_keeps_the_cohort_runs_and_the_references(
     (summary,) = data["cohort"]["summary"]
     assert summary["overshoot_p95_pct"] >= summary["overshoot_median_pct"] >= 0
     text = capsys.readouterr().out
-    assert "overshoot median" in text and "oracle-rh-causal" in text
+    assert "overshoot median" in text
     assert main([*argv, "--references", "--reference-horizon", "0"]) == 2
     assert "reference_horizon" in capsys.readouterr().err
 

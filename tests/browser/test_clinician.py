@@ -2,7 +2,7 @@
 
 One real server with two clinicians for the module. The first test walks a whole session
 through the pages: sign in (keyboard), create and edit a subject, create a simulated
-session (time_scale 60, rest 60 s + 900 s at 105 bpm, an ``hr-stop`` fault at 500-620 s)
+session (time_scale 60, rest 60 s + 2400 s at 105 bpm, an ``hr-stop`` fault at 500-620 s)
 on the new-session page, start it and switch the loop on, watch the HR plot gain points,
 add a marker, see the stale banner while the server is frozen (SIGSTOP), see the ``no_hr``
 alarm of the fault and acknowledge it, read the overview's tile, stop, and find the session
@@ -40,6 +40,10 @@ SUBJECT = "Subject BR-01"
 FAULT_START_S = 500.0
 FAULT_DURATION_S = 120.0
 FREEZE_S = 4.0
+# long enough that a loaded machine's slow page work never outlasts it (a CI run found the
+# 900-s session of 15 wall seconds finished before the overview's tile was read): the test
+# stops it
+EXERCISE_S = 2400
 
 
 @pytest.fixture(scope="module")
@@ -179,10 +183,10 @@ def _create_session(w: Watched, server: Server, api: Any, subject_id: int) -> in
     expect(page.locator("#phases-body tr")).to_have_count(2)
     expect(page.locator("#protocol-state")).to_contain_text("preset “constant”")
     page.get_by_label("Phase 1 duration (s)").fill("60")
-    page.get_by_label("Phase 2 duration (s)").fill("900")
+    page.get_by_label("Phase 2 duration (s)").fill(str(EXERCISE_S))
     page.get_by_label("Phase 2 target HR (bpm)").fill("105")
     expect(page.locator("#protocol-state")).to_contain_text("custom")
-    expect(page.locator("#phases-total")).to_contain_text("960 s")
+    expect(page.locator("#phases-total")).to_contain_text(f"{60 + EXERCISE_S} s")
 
     expect(page.locator("#device-simulated")).to_be_checked()
     page.fill("#time-scale", "60")
@@ -206,7 +210,7 @@ def _create_session(w: Watched, server: Server, api: Any, subject_id: int) -> in
     none = {"target_vo2": None, "er_hz": None, "bit": None}  # an HR protocol's phases
     assert s["phases"] == [
         {"name": "rest", "duration_s": 60.0, "target_bpm": None, **none},
-        {"name": "exercise", "duration_s": 900.0, "target_bpm": 105.0, **none},
+        {"name": "exercise", "duration_s": float(EXERCISE_S), "target_bpm": 105.0, **none},
     ]
     assert s["band"] == [0.36, 1.4]
     return sid

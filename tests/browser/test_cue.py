@@ -1,10 +1,11 @@
 """The subject cue screen ``/cue/{share-token}`` in a real chromium, on a live session.
 
-One simulated session (time_scale 60: rest 60 s + exercise 900 s, 16 s of wall time,
-the loop on from the start) drives the page through everything it must show: the
-commands as ER_T and ER_est differ, the metronome at 1/ER_T, the neutral "waiting for
-data" when cues go stale (the server is SIGSTOPped for longer than a cue lives), STOP
-within 1 s of the clinician's stop, and "Session ended". HR is never on the page.
+One simulated session (time_scale 20: rest 60 s + exercise 1800 s, 93 s of wall time, which
+the test ends with the clinician's stop; the loop on from the start) drives the page
+through everything it must show: the commands as ER_T and ER_est differ, the metronome at
+1/ER_T, the neutral "waiting for data" when cues go stale (the server is SIGSTOPped for
+longer than a cue lives), STOP within 1 s of the clinician's stop, and "Session ended". HR
+is never on the page.
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ COMMANDS = ("speed_up", "slow_down", "maintain")
 WORDS = {"speed_up": "SPEED UP", "slow_down": "SLOW DOWN", "maintain": "MAINTAIN"}
 CYCLING_BAND_HZ = (0.36, 1.4)
 
-# every change of the shown state, recorded in the page (the test polls far slower than
-# the 6 cues per wall second of time_scale 60)
+# every change of the shown state, recorded in the page (the test polls slower than the
+# 2 cues per wall second of time_scale 20)
 _RECORD_STATES = """() => {
   const el = document.getElementById("cue");
   window.__states = [el.dataset.state];
@@ -86,10 +87,13 @@ def _start_session(server: Server) -> tuple[Any, int, str]:
             "protocol": "custom",
             "phases": [
                 {"name": "rest", "duration_s": 60, "target_bpm": None},
-                {"name": "exercise", "duration_s": 900, "target_bpm": 105},
+                {"name": "exercise", "duration_s": 1800, "target_bpm": 105},
             ],
             "controller": "adaptive-hinf",
-            "device": {"kind": "simulated", "subject": "S1", "time_scale": 60},
+            # not faster: at time_scale 60 a cue lives 0.25 wall s, and a loaded machine's
+            # server late by that much sent the screen to "waiting" and stopped the
+            # metronome (a CI run matched 3 clicks in 12 s)
+            "device": {"kind": "simulated", "subject": "S1", "time_scale": 20},
             "loop_on_at_start": True,
         },
         expect=201,
@@ -112,7 +116,7 @@ def _shown_between(history: list[list[Any]], t0: float, t1: float) -> list[float
 def _check_metronome(page: Any) -> None:
     """Check the clicks against 1/ER_T of the cue on screen.
 
-    At time_scale 60, ER_T may move at every tick (6 per wall second, up to 0.1 Hz each)
+    At time_scale 20, ER_T may move at every tick (2 per wall second, up to 0.1 Hz each)
     while a click comes about once a second. A click is scheduled up to 100 ms ahead
     (later when the page is busy) with the period then in force: the next click is the
     last one plus the new period. So each interval must equal 1/ER_T, within 2 %, of a cue
@@ -123,7 +127,7 @@ def _check_metronome(page: Any) -> None:
     page.evaluate(_RECORD_ER)
     matched: dict[float, float] = {}
     played_at_once: dict[float, float] = {}
-    deadline = time.monotonic() + 12
+    deadline = time.monotonic() + 20
     m: dict[str, Any] = {}
     lo, hi = CYCLING_BAND_HZ
     while time.monotonic() < deadline and len(matched) < 5:
@@ -177,7 +181,7 @@ def test_cue_screen_follows_a_live_session(server: Server, context: Any) -> None
 
     _check_metronome(page)
     # the screen's number is the cue shown, rounded: read both in one evaluate, since at
-    # time_scale 60 the cue changes 6 times per wall second
+    # time_scale 20 the cue changes twice per wall second
     shown = page.evaluate(_NUMBER_AND_CUE)
     if shown["state"] in COMMANDS:
         assert abs(int(shown["number"]) - float(shown["er"]) * 60) <= 1.0, shown
@@ -195,7 +199,7 @@ def test_cue_screen_follows_a_live_session(server: Server, context: Any) -> None
     watched.screenshot("cue-1280x800")
     page.set_viewport_size({"width": 768, "height": 1024})
 
-    # no cue for longer than a cue lives (15 session s = 0.25 wall s here): waiting for
+    # no cue for longer than a cue lives (15 session s = 0.75 wall s here): waiting for
     # data, silent; then cues again
     assert server.proc is not None
     os.kill(server.proc.pid, signal.SIGSTOP)

@@ -26,6 +26,10 @@ pytestmark = pytest.mark.slow
 LO, HI = exercise_spec("cycling").band
 MID = 0.5 * (LO + HI)
 WINDOW = (180.0, 250.0)
+LONG = [
+    {"name": "rest", "duration_s": 120.0, "target_bpm": None},
+    {"name": "exercise", "duration_s": 360.0, "target_bpm": 105.0},
+]
 SLACK_S = 5.0
 
 
@@ -40,9 +44,9 @@ def _in_window(run: Run, lo_s: float, hi_s: float) -> list[dict[str, Any]]:
     return [r for r in run.log if lo_s <= r["t"] <= hi_s and r["cue"] is not None]
 
 
-def _common(run: Run) -> None:
+def _common(run: Run, ticks: int = 36) -> None:
     assert run.final == "finished"  # the session kept running to its end
-    assert len(run.log) == 36  # 360 s / 10 s
+    assert len(run.log) == ticks  # 360 s / 10 s for the short protocol
     u = [r["er_target"] for r in run.log if r["er_target"] is not None]
     assert u and all(LO <= x <= HI for x in u)
 
@@ -150,8 +154,11 @@ def test_failed_redesign_keeps_last_good_controller(tmp_path: Path, mode: str) -
     async def during(runner: Any) -> None:
         runners.append(runner)
 
-    run = run_session(tmp_path, _sim(), controller_factory=factory, during=during)
-    _common(run)
+    # two redesigns take 3 + 12 controller updates; a hanging one holds its tick for the
+    # 0.5-s deadline (25 session seconds: two ticks missed), and a loaded machine misses
+    # more (a CI run had 1 rejected design in the short protocol's 24 exercise ticks): 36
+    run = run_session(tmp_path, _sim(), controller_factory=factory, during=during, phases=LONG)
+    _common(run, ticks=48)
     # the controller in charge: on a loaded machine the first design (0.5-s deadline)
     # may fail, and the runtime makes another from a fresh controller at the next tick
     ctrl = runners[0].controller

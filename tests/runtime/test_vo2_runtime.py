@@ -17,7 +17,7 @@ import pytest
 from cardiopace.science.physiology import hr_max, vo2_max, vo2_rest
 from cardiopace.science.presets import exercise_spec
 from cardiopace.science.vo2_presets import vo2_preset
-from tests.runtime.conftest import run_session
+from tests.runtime.conftest import Run, run_session
 
 pytestmark = pytest.mark.slow
 
@@ -34,30 +34,12 @@ def _exercising(log: list[dict[str, object]]) -> list[dict[str, object]]:
     return [r for r in log if r["phase"] != "rest" and r["cue"] is not None]
 
 
-@pytest.mark.parametrize("protocol", ["vo2-sbf", "vo2-control"])
-def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol: str) -> None:
-    run = run_session(
-        tmp_path, SIM, phases=VO2_PHASES, protocol=protocol, subject=SUBJECT, time_scale=50
-    )
-    assert run.final == "finished"
-    lo, hi = exercise_spec("cycling").band
-    rows = _exercising(run.log)
-    # ticks the runtime could not start in time (a loaded machine at time_scale 50) are
-    # logged as missed, with no cue, and not replayed
-    missed = [r for r in run.log if r["reason"] == "tick_missed"]
-    assert len(rows) + len(missed) >= 75 and len(missed) <= 10, (len(rows), len(missed))
-    # the rest logs no VO2 (HR_rest is not known yet); every tick after it does
-    assert all(r["vo2_est"] is None for r in run.log if r["phase"] == "rest")
-    assert all(r["vo2_est"] is not None and math.isfinite(r["vo2_est"]) for r in rows)
-    for r in rows:
-        assert lo - 1e-9 <= r["er_target"] <= hi + 1e-9
-        # the tick at t logs the period (t - 10, t]: its target is that period's phase
-        t_prof = r["t"] - 120.0
-        # (the first control tick logs the rest's last period: no target)
-        expected = None if t_prof - 10 < 0 else 20.0 if t_prof - 10 < 400 else 10.0
-        assert r["vo2_target"] == expected, r
-        assert r["hr_target"] is None
-    # VO2_est is the Hammerstein preset on the logged inputs (offline replay)
+def _check_vo2_replay(run: Run, min_complete: float = 0.75) -> None:
+    """Every exercise row's VO2_est, missed ticks' rows included, is the Hammerstein
+    preset run offline on the logged inputs (the independent reference). At least
+    ``min_complete`` of the rows have both HR and RespR, so that the replay runs the
+    model's dynamics rather than held inputs (a loaded machine at time_scale 50 leaves a
+    tick without a mean now and then: a CI worker beside the browser tests had 71 of 81)."""
     hr_rest = run.snapshot["hr_rest"]
     resp_rest = run.snapshot["resp_rest"]
     assert hr_rest is not None
@@ -82,11 +64,40 @@ def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol:
             [last["er_est"], last["resp_rate"] - resp_rest, (last["hr"] - hr_rest) / hmax]
         )
     u = np.array(rows_u, dtype=float)
-    assert sum(r["hr"] is not None and r["resp_rate"] is not None for r in ctl) >= 0.9 * len(ctl)
+    complete = sum(r["hr"] is not None and r["resp_rate"] is not None for r in ctl)
+    assert complete >= min_complete * len(ctl), (complete, len(ctl))
     d_pct = vo2_preset("cycling").simulate(u, initial=np.zeros(3))
     # floored at VO2rest (runtime/session.py docstring)
     expected = np.maximum(v_rest + v_max * d_pct, v_rest)
     np.testing.assert_allclose([r["vo2_est"] for r in ctl], expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("protocol", ["vo2-sbf", "vo2-control"])
+def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol: str) -> None:
+    run = run_session(
+        tmp_path, SIM, phases=VO2_PHASES, protocol=protocol, subject=SUBJECT, time_scale=50
+    )
+    assert run.final == "finished"
+    lo, hi = exercise_spec("cycling").band
+    rows = _exercising(run.log)
+    # ticks the runtime could not start in time (a loaded machine at time_scale 50) are
+    # logged as missed, with no cue, and not replayed (a CI worker beside the browser
+    # tests missed 11 of 92). Their timing is tests/runtime/test_tick_safety.py's
+    # subject; here most of the 80 exercise ticks must run, for the checks to bite
+    missed = [r for r in run.log if r["reason"] == "tick_missed"]
+    assert len(rows) + len(missed) >= 75 and len(rows) >= 60, (len(rows), len(missed))
+    # the rest logs no VO2 (HR_rest is not known yet); every tick after it does
+    assert all(r["vo2_est"] is None for r in run.log if r["phase"] == "rest")
+    assert all(r["vo2_est"] is not None and math.isfinite(r["vo2_est"]) for r in rows)
+    for r in rows:
+        assert lo - 1e-9 <= r["er_target"] <= hi + 1e-9
+        # the tick at t logs the period (t - 10, t]: its target is that period's phase
+        t_prof = r["t"] - 120.0
+        # (the first control tick logs the rest's last period: no target)
+        expected = None if t_prof - 10 < 0 else 20.0 if t_prof - 10 < 400 else 10.0
+        assert r["vo2_target"] == expected, r
+        assert r["hr_target"] is None
+    _check_vo2_replay(run)
     if protocol == "vo2-sbf":
         # the thesis's rule: speed up below 95 % of the target, slow down above 105 %;
         # the cue of tick t follows the VO2_est of that tick. The rate limit (0.1 Hz per
@@ -106,6 +117,35 @@ def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol:
             pair = {rule, r["cue"]}
             opposite += pair == {"speed_up", "slow_down"}
         assert opposite == 0
+
+
+def test_missed_first_exercise_ticks_still_log_vo2(tmp_path: Path) -> None:
+    """The event loop held up across the rest's end (0.6 s of wall time, 30 session
+    seconds): the first exercise tick is missed, and the rest closes at the first of
+    them, so their rows have VO2_est like every exercise row (a CI run logged None)."""
+    import time
+
+    async def during(runner: object) -> None:
+        await runner.clock.sleep_until(110.0)  # type: ignore[attr-defined]
+        time.sleep(0.6)  # to t = 140 s: the tick of 120 s (due at 127 s) is missed
+
+    phases = [
+        {"name": "rest", "duration_s": 120.0},
+        {"name": "high", "duration_s": 240.0, "target_vo2": 20.0},
+    ]
+    run = run_session(
+        tmp_path, SIM, phases=phases, protocol="vo2-sbf", subject=SUBJECT, during=during
+    )
+    assert run.final == "finished"
+    exercise = [r for r in run.log if r["phase"] != "rest"]
+    first = exercise[0]
+    assert first["t"] == 120.0 and first["reason"] == "tick_missed", first
+    assert all(r["vo2_est"] is not None and math.isfinite(r["vo2_est"]) for r in exercise), [
+        (r["t"], r["reason"], r["vo2_est"]) for r in exercise
+    ]
+    # the stall's records come late and are left out of the 10-s means until the simulator
+    # has caught up: a few ticks, more on a loaded machine, have no HR
+    _check_vo2_replay(run, min_complete=0.5)
 
 
 def test_walking_has_no_vo2_preset_so_no_vo2_estimate(tmp_path: Path) -> None:
@@ -141,9 +181,11 @@ def test_prbs_cues_the_bits_levels_open_loop(tmp_path: Path) -> None:
     assert run.final == "finished"
     rows = _exercising(run.log)
     # a tick the runtime could not start in time (a loaded machine at time_scale 50) is
-    # logged as missed, with no cue, and not replayed
-    missed = [r for r in run.log if r["reason"] == "tick_missed"]
-    assert len(rows) + len(missed) == 6 * 4 and len(missed) <= 3, (len(rows), len(missed))
+    # logged as missed, with no cue, and not replayed (a CI worker beside the browser
+    # tests missed 7 of 24); the checks below skip the bits a missed tick delayed, and
+    # need at least one bit of each level whole
+    missed = [r for r in run.log if r["reason"] == "tick_missed" and r["phase"] != "rest"]
+    assert len(rows) + len(missed) == 6 * 4 and len(rows) >= 12, (len(rows), len(missed))
     bits_missed = {int((r["t"] - 60.0) // 40) for r in missed}  # the bit its cue was for
     for r in rows:
         k = int((r["t"] - 60.0 - 10.0) // 40)  # the bit of the period (t - 10, t]
@@ -165,7 +207,8 @@ def test_prbs_cues_the_bits_levels_open_loop(tmp_path: Path) -> None:
         and r["t"] - 60 < 240
         and int((r["t"] - 60) // 40) not in bits_missed  # a missed tick delays the level
     ]
-    assert settled and all(
+    assert {bits[int((r["t"] - 60) // 40)] for r in settled} == {0, 1}, settled
+    assert all(
         abs(r["er_target"] - (high if bits[int((r["t"] - 60) // 40)] else low)) < 1e-9
         for r in settled
     )

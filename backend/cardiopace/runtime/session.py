@@ -375,6 +375,7 @@ class SessionRunner:
         self._vo2_controller: SbfController | Vo2ModelController | None = None
         self._vo2_last: float | None = None
         self._control_started = False
+        self._rest_closed = False
         self._control_ctx: ControlContext | None = None
         self._design: asyncio.Future[None] | None = None  # the first design, in flight
         self._design_ctrl: Controller | None = None
@@ -944,6 +945,8 @@ class SessionRunner:
             t = j * TS
             t_prof = t - proto.rest_s
             _, phase, _ = proto.phase_at(min(t, proto.duration_s - 1e-6))
+            if not phase.is_rest:
+                self._close_rest(t)
             hr, er = self.pipeline.hr_mean(t), self.pipeline.er_mean(t)
             resp = self.pipeline.resp_last(t)
             row = self._log_row(
@@ -1012,7 +1015,13 @@ class SessionRunner:
         )
         self._store_tick(row)
 
-    async def _start_control(self, t: float) -> None:
+    def _close_rest(self, t: float) -> None:
+        """Once, at the first exercise tick, run or missed: HR_rest and RespR_rest from the
+        rest's last 2 minutes (unless known), then the VO2 estimator. A missed first tick
+        closes the rest too, so that its row, like every exercise row, has its VO2_est."""
+        if self._rest_closed:
+            return
+        self._rest_closed = True
         if self.hr_rest is None:
             # the rest's last 2 minutes, even when the first exercise tick was missed
             t_rest = min(t, self.config.protocol.rest_s)
@@ -1042,8 +1051,11 @@ class SessionRunner:
                     t,
                 )
             self._spawn(self._store_session())
-        self._control_started = True
         self._start_vo2(t)
+
+    async def _start_control(self, t: float) -> None:
+        self._close_rest(t)
+        self._control_started = True
         mode = self.config.protocol.mode
         if mode in ("vo2-sbf", "vo2-control"):
             if self._vo2 is None or self.vo2_baseline is None:
