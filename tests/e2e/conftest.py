@@ -184,8 +184,14 @@ class Api:
     client: httpx.Client = field(init=False)
 
     def __post_init__(self) -> None:
+        # idle connections are dropped after 2 s, before uvicorn closes them (its keep-alive
+        # timeout is 5 s, httpx's default expiry too): a request sent on a connection the
+        # server was closing at that moment was reset ("Connection reset by peer", a CI run)
         self.client = httpx.Client(
-            base_url=self.base, headers={"Authorization": f"Bearer {self.token}"}, timeout=30
+            base_url=self.base,
+            headers={"Authorization": f"Bearer {self.token}"},
+            timeout=30,
+            limits=httpx.Limits(keepalive_expiry=2.0),
         )
 
     def post(self, path: str, body: dict[str, Any] | None = None, expect: int = 200) -> Any:
