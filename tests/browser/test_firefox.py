@@ -1,7 +1,7 @@
 """The pages in Firefox: Debian's stock Firefox ESR, driven over WebDriver BiDi
 (``tests/browser/bidi.py``; Playwright drives only its own patched Firefox builds).
 
-One live simulated session (time_scale 60, the loop on) is followed through the pages a
+One live simulated session (time_scale 30, the loop on) is followed through the pages a
 clinician and a subject use: sign-in and the overview's tile, the live session's plots,
 and the cue screen with its command, target and metronome started by a tap. No console
 error and no request to another host, as in chromium (``test_clinician``, ``test_cue``).
@@ -56,9 +56,13 @@ def test_pages_in_firefox(server: Server, firefox: Firefox) -> None:
             "protocol": "custom",
             "phases": [
                 {"name": "rest", "duration_s": 60, "target_bpm": None},
-                {"name": "exercise", "duration_s": 1800, "target_bpm": 100},
+                {"name": "exercise", "duration_s": 3600, "target_bpm": 100},
             ],
-            "device": {"kind": "simulated", "subject": "S1", "time_scale": 60},
+            # a CI run's cue screen showed no command for 30 s: at time_scale 60 a cue lives
+            # 0.25 wall s and the 31-s session may end before a loaded machine gets there.
+            # At 30 a cue lives 0.5 s, and the session (2 min) outlasts the test, which
+            # stops it
+            "device": {"kind": "simulated", "subject": "S1", "time_scale": 30},
             "loop_on_at_start": True,
         },
         expect=201,
