@@ -266,7 +266,7 @@ class BleDevice(DeviceClient):
     async def _connect(self, client: BleClient, sink: SampleSink) -> bool:
         """Connect and subscribe, unless closed or disconnected first; True on success."""
         assert self._stop is not None
-        sub = asyncio.create_task(asyncio.wait_for(self._subscribe(client), self.connect_timeout_s))
+        sub = asyncio.create_task(self._subscribe(client, self.connect_timeout_s))
         stop = asyncio.create_task(self._stop.wait())
         try:
             await asyncio.wait({sub, stop}, return_when=asyncio.FIRST_COMPLETED)
@@ -287,20 +287,25 @@ class BleDevice(DeviceClient):
             )
         return False
 
-    async def _subscribe(self, client: BleClient) -> None:
-        await client.connect()
-        handlers: dict[str, NotifyCallback] = {
-            HEART_RATE_UUID: self._on_heart_rate,
-            INDOOR_BIKE_UUID: self._on_bike,
-            ROWER_UUID: self._on_rower,
-        }
-        for uuid in self.characteristics:
-            await client.start_notify(uuid, handlers[uuid])
+    async def _subscribe(self, client: BleClient, timeout_s: float) -> None:
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for loses a cancellation that
+        # comes as the connection completes (CPython gh-86296), and a closed client would
+        # then report itself connected
+        async with asyncio.timeout(timeout_s):
+            await client.connect()
+            handlers: dict[str, NotifyCallback] = {
+                HEART_RATE_UUID: self._on_heart_rate,
+                INDOOR_BIKE_UUID: self._on_bike,
+                ROWER_UUID: self._on_rower,
+            }
+            for uuid in self.characteristics:
+                await client.start_notify(uuid, handlers[uuid])
 
     async def _disconnect(self, client: BleClient) -> None:
         # best effort: the link may be half gone, and the fault (if any) is already decided
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(client.disconnect(), _DISCONNECT_WAIT_S)
+            async with asyncio.timeout(_DISCONNECT_WAIT_S):
+                await client.disconnect()
 
     def _on_disconnect(self) -> None:
         loop = self._loop
