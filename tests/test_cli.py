@@ -332,6 +332,19 @@ def test_bench_json_keeps_the_cohort_runs(
     assert "reference_horizon" in capsys.readouterr().err
 
 
+def test_bench_cases_and_references(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--variants", "clean", "--controllers", "pi", "--no-oracle"]
+    more = ["--cases", "S1:walking", "--references", "--reference-horizon", "1"]
+    assert main([*argv, *more, "--json", str(out)]) == 0
+    cases = json.loads(out.read_text())["cases"]
+    assert {(c["subject"], c["exercise"]) for c in cases} == {("S1", "walking")}
+    assert sorted(c["controller"] for c in cases) == ["oracle-rh", "oracle-rh-causal", "pi"]
+    assert "oracle-rh-causal" in capsys.readouterr().out
+    assert main([*argv, "--cases", "S1:jogging"]) == 2
+    assert "S1:walking" in capsys.readouterr().err  # the message names the known cases
+
+
 def _can_sign_in(data_dir: Path, email: str, password: str) -> bool:
     from cardiopace.api.accounts import authenticate
     from cardiopace.serve import make_settings

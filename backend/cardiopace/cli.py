@@ -421,12 +421,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from cardiopace.sim.bench import eta_text, run_bench, run_cohort, summarise_cohort
+    from cardiopace.sim.bench import CASES, eta_text, run_bench, run_cohort, summarise_cohort
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     controllers = (
         [c.strip() for c in args.controllers.split(",") if c.strip()] if args.controllers else None
     )
+    cases: tuple[tuple[str, str], ...] = CASES
+    if args.cases:
+        pairs = [c.strip().partition(":") for c in args.cases.split(",") if c.strip()]
+        cases = tuple((subject, exercise) for subject, _, exercise in pairs)
     started = time.perf_counter()
     tty = sys.stderr.isatty()
 
@@ -440,6 +444,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     rows = run_bench(
         controllers=controllers,
         variants=variants,
+        cases=cases,
         oracle=not args.no_oracle,
         oracle_budget_s=args.oracle_budget,
         seed=args.seed,
@@ -703,6 +708,9 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="closed-loop benchmark: thesis cases x controllers")
     s.add_argument("--variants", default="clean,noisy,human", help="clean,noisy,human,sensors")
     s.add_argument("--controllers", help="comma-separated names (default: all)")
+    s.add_argument(
+        "--cases", help="thesis cases as subject:exercise, e.g. S1:walking,S2:rowing (default: all)"
+    )
     s.add_argument("--cohort", type=int, default=0, help="also N sampled subjects per exercise")
     s.add_argument("--no-oracle", action="store_true", help="skip the floor search")
     s.add_argument("--oracle-budget", type=float, default=10.0, help="s per case's floor search")

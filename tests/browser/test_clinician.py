@@ -366,7 +366,8 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     page.wait_for_function(
         "() => document.getElementById('hr-plot').layout.xaxis.autorange === true", polling=100
     )
-    assert page.evaluate(width) >= 15.9  # the 16-min protocol: the ceiling line spans it
+    # the whole protocol (41 min): the ceiling line spans it
+    assert page.evaluate(width) >= (60 + EXERCISE_S) / 60 - 0.1
 
     # the ended session's reports: the HTML report opens in a new tab, draws its figures
     # from the session's data under its own CSP, and fetches nothing

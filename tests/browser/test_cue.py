@@ -28,8 +28,8 @@ COMMANDS = ("speed_up", "slow_down", "maintain")
 WORDS = {"speed_up": "SPEED UP", "slow_down": "SLOW DOWN", "maintain": "MAINTAIN"}
 CYCLING_BAND_HZ = (0.36, 1.4)
 
-# every change of the shown state, recorded in the page (the test polls slower than the
-# 2 cues per wall second of time_scale 20)
+# every change of the shown state, recorded in the page (between the test's polls the state
+# may change and change back)
 _RECORD_STATES = """() => {
   const el = document.getElementById("cue");
   window.__states = [el.dataset.state];

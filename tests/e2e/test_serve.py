@@ -98,8 +98,8 @@ def test_simulated_session_end_to_end(any_db_server: Server) -> None:
     lo, hi = exercise_spec("cycling").band
     er_t = [r["er_target"] for r in items if r["er_target"] is not None]
     # a tick the runtime could not start in time is skipped, not replayed, and logged as
-    # such (half a tick late is 125 ms of wall time here; a busy machine can be that
-    # late, and a CI run missed 32 of 180): every control tick has its ER_T or says it
+    # such (late by more than 9 session seconds, 225 ms of wall time here; a busy machine
+    # can be that late, and a CI run missed 32 of 180): every control tick has its ER_T or says it
     # was missed. Their timing is tests/runtime/test_tick_safety.py's subject; here three
     # quarters must run, and the RMSE bound below holds the loop to the in-process one
     control = [r for r in items if r["phase"] != "rest"]
@@ -136,7 +136,7 @@ def test_simulated_session_end_to_end(any_db_server: Server) -> None:
     assert n_log == TICKS
     # the subject's screen got cues with an expiry and the beep period 1 / ER_T
     shown = [c for c in cues.of("cue") if c["cue"] in ("speed_up", "slow_down", "maintain")]
-    assert len(shown) >= 150
+    assert len(shown) >= len(er_t) - 5  # a command per tick run (a slow reader: see above)
     for c in shown:
         assert c["expires_in_s"] > 0
         assert c["beep_period_s"] == pytest.approx(1.0 / c["er_target"])

@@ -163,7 +163,7 @@ def test_failed_redesign_keeps_last_good_controller(tmp_path: Path, mode: str) -
     # may fail, and the runtime makes another from a fresh controller at the next tick
     ctrl = runners[0].controller
     assert ctrl in made
-    assert ctrl.rejected_designs >= 2  # N = 3, then every 12 ticks, over 24 ticks
+    assert ctrl.rejected_designs >= 2  # N = 3, then every 12 ticks, over 36 ticks
     reasons = {ev.reason for ev in ctrl.events if not ev.accepted}
     assert any(("injected" in r) if mode == "raise" else ("timed out" in r) for r in reasons)
     rejected = [a for a in run.alarms if a["kind"] == "design_rejected"]

@@ -84,8 +84,8 @@ def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol:
     # logged as missed, with no cue, and not replayed (a CI worker beside the browser
     # tests missed 11 of 92). Their timing is tests/runtime/test_tick_safety.py's
     # subject; here most of the 80 exercise ticks must run, for the checks to bite
-    missed = [r for r in run.log if r["reason"] == "tick_missed"]
-    assert len(rows) + len(missed) >= 75 and len(rows) >= 60, (len(rows), len(missed))
+    missed = [r for r in run.log if r["reason"] == "tick_missed" and r["phase"] != "rest"]
+    assert len(rows) + len(missed) == 80 and len(rows) >= 60, (len(rows), len(missed))
     # the rest logs no VO2 (HR_rest is not known yet); every tick after it does
     assert all(r["vo2_est"] is None for r in run.log if r["phase"] == "rest")
     assert all(r["vo2_est"] is not None and math.isfinite(r["vo2_est"]) for r in rows)
@@ -120,14 +120,16 @@ def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol:
 
 
 def test_missed_first_exercise_ticks_still_log_vo2(tmp_path: Path) -> None:
-    """The event loop held up across the rest's end (0.6 s of wall time, 30 session
+    """The event loop held up across the rest's end (0.8 s of wall time, 40 session
     seconds): the first exercise tick is missed, and the rest closes at the first of
     them, so their rows have VO2_est like every exercise row (a CI run logged None)."""
     import time
 
     async def during(runner: object) -> None:
-        await runner.clock.sleep_until(110.0)  # type: ignore[attr-defined]
-        time.sleep(0.6)  # to t = 140 s: the tick of 120 s (due at 127 s) is missed
+        # (up to 27 session s late, 0.54 wall s, it still comes before the tick of 120 s,
+        # due at 127 s)
+        await runner.clock.sleep_until(100.0)  # type: ignore[attr-defined]
+        time.sleep(0.8)  # to t = 140 s: the ticks of 100 to 120 s are missed
 
     phases = [
         {"name": "rest", "duration_s": 120.0},

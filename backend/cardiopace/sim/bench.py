@@ -163,6 +163,8 @@ def run_bench(
         Names from :data:`cardiopace.sim.registry.CONTROLLERS` (default: all).
     variants : sequence of str
         From :data:`VARIANTS`.
+    cases : sequence of (subject, exercise)
+        Thesis cases from :data:`CASES` (default: all six).
     oracle : bool
         Add the ``oracle`` rows (needs the clean variant's sequences as starts).
     oracle_budget_s : float, s
@@ -190,6 +192,10 @@ def run_bench(
     for v in variants:
         if v not in VARIANTS:
             raise InvalidInputError(f"variant must be one of {', '.join(VARIANTS)}, got {v!r}")
+    for case in cases:
+        if tuple(case) not in CASES:
+            known = ", ".join(f"{a}:{b}" for a, b in CASES)
+            raise InvalidInputError(f"case must be one of {known}, got {case!r}")
     for n in names:
         make_controller(n)  # validates the name
     n_refs = 2 if references and "clean" in variants else 0
