@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -295,29 +296,31 @@ def test_argparse_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> Non
     assert "give --csv, --output (or --session ID)" in err and err.count("\n") == 1
 
 
+# the cheapest bench: the PI controller on the clean variant, no floor search
+_BENCH = ["bench", "--variants", "clean", "--controllers", "pi", "--no-oracle"]
+
+
+def _bench_json(tmp_path: Path, *more: str) -> Any:
+    out = tmp_path / "bench.json"
+    assert main([*_BENCH, *more, "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
 def test_bench_json_records_the_rate_limit(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    out = tmp_path / "bench.json"
-    argv = ["bench", "--variants", "clean", "--controllers", "pi", "--no-oracle"]
-    assert main([*argv, "--max-step-hz", "0.1", "--json", str(out)]) == 0
-    data = json.loads(out.read_text())
+    data = _bench_json(tmp_path, "--max-step-hz", "0.1")
     assert data["max_step_hz"] == 0.1
     assert len(data["cases"]) == 6  # the six thesis cases, one controller, one variant
     assert "rate limited to 0.1 Hz per tick" in capsys.readouterr().out
-    assert main([*argv, "--max-step-hz", "0"]) == 2
+    assert main([*_BENCH, "--max-step-hz", "0"]) == 2
     assert "max_step_hz" in capsys.readouterr().err
 
 
 def test_bench_json_keeps_the_cohort_runs(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    out = tmp_path / "bench.json"
-    argv = ["bench", "--variants", "clean", "--controllers", "pi", "--no-oracle"]
-    # (the references' rows are tests/sim/test_receding.py's: here they would cost 50 s
-    # of the suite's CPU)
-    assert main([*argv, "--cohort", "1", "--json", str(out)]) == 0
-    data = json.loads(out.read_text())
+    data = _bench_json(tmp_path, "--cohort", "1")
     names = sorted({c["controller"] for c in data["cases"]})
     assert names == ["pi"]
     runs = data["cohort"]["runs"]
@@ -328,20 +331,17 @@ def test_bench_json_keeps_the_cohort_runs(
     assert summary["overshoot_p95_pct"] >= summary["overshoot_median_pct"] >= 0
     text = capsys.readouterr().out
     assert "overshoot median" in text
-    assert main([*argv, "--references", "--reference-horizon", "0"]) == 2
+    assert main([*_BENCH, "--references", "--reference-horizon", "0"]) == 2
     assert "reference_horizon" in capsys.readouterr().err
 
 
 def test_bench_cases_and_references(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    out = tmp_path / "bench.json"
-    argv = ["bench", "--variants", "clean", "--controllers", "pi", "--no-oracle"]
     more = ["--cases", "S1:walking", "--references", "--reference-horizon", "1"]
-    assert main([*argv, *more, "--json", str(out)]) == 0
-    cases = json.loads(out.read_text())["cases"]
+    cases = _bench_json(tmp_path, *more)["cases"]
     assert {(c["subject"], c["exercise"]) for c in cases} == {("S1", "walking")}
     assert sorted(c["controller"] for c in cases) == ["oracle-rh", "oracle-rh-causal", "pi"]
     assert "oracle-rh-causal" in capsys.readouterr().out
-    assert main([*argv, "--cases", "S1:jogging"]) == 2
+    assert main([*_BENCH, "--cases", "S1:jogging"]) == 2
     assert "S1:walking" in capsys.readouterr().err  # the message names the known cases
 
 
