@@ -2,7 +2,7 @@
 
 One real server with two clinicians for the module. The first test walks a whole session
 through the pages: sign in (keyboard), create and edit a subject, create a simulated
-session (time_scale 60, rest 60 s + 2400 s at 105 bpm, an ``hr-stop`` fault at 500-620 s)
+session (time_scale 30, rest 60 s + 2400 s at 105 bpm, an ``hr-stop`` fault at 500-620 s)
 on the new-session page, start it and switch the loop on, watch the HR plot gain points,
 add a marker, see the stale banner while the server is frozen (SIGSTOP), see the ``no_hr``
 alarm of the fault and acknowledge it, read the overview's tile, stop, and find the session
@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 from playwright.sync_api import expect
 
 from tests.browser.conftest import EMAIL, PASSWORD, Watched, watch
@@ -40,6 +41,10 @@ SUBJECT = "Subject BR-01"
 FAULT_START_S = 500.0
 FAULT_DURATION_S = 120.0
 FREEZE_S = 4.0
+# 30, not 60: the server at 60 needs a third of a core, which a loaded 2-core CI machine
+# (two other test workers and the browser) did not always give it; it then fell behind
+# and the plots waited in vain
+TIME_SCALE = 30
 # long enough that a loaded machine's slow page work never outlasts it (a CI run found the
 # 900-s session of 15 wall seconds finished before the overview's tile was read): the test
 # stops it
@@ -78,7 +83,12 @@ def _shot(w: Watched, name: str) -> None:
 
 
 def _hr_points(page: Any) -> int:
-    return int(page.evaluate("() => document.getElementById('hr-plot').data[0].x.length"))
+    """Measured HR points on the live plot (a second without HR is a null point)."""
+    return int(
+        page.evaluate(
+            "() => document.getElementById('hr-plot').data[0].y.filter(v => v !== null).length"
+        )
+    )
 
 
 @contextlib.contextmanager
@@ -189,7 +199,7 @@ def _create_session(w: Watched, server: Server, api: Any, subject_id: int) -> in
     expect(page.locator("#phases-total")).to_contain_text(f"{60 + EXERCISE_S} s")
 
     expect(page.locator("#device-simulated")).to_be_checked()
-    page.fill("#time-scale", "60")
+    page.fill("#time-scale", str(TIME_SCALE))
     page.click("#add-fault")
     page.select_option("[aria-label='Fault 1 kind']", "hr-stop")
     page.get_by_label("Fault 1 start (s)").fill(str(int(FAULT_START_S)))
@@ -259,7 +269,7 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     first = _hr_points(page)
 
     # no live message for 3 s: the stale banner; it clears when data flow again. The
-    # session clock runs on meanwhile, so the session comes out of the freeze 240 s later:
+    # session clock runs on meanwhile, so the session comes out of the freeze 120 s later:
     # freezing early leaves the no_hr alarm of the freeze time to clear before the fault.
     banner = page.locator("#stale-banner")
     expect(banner).to_be_hidden()
@@ -271,16 +281,26 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
         time.sleep(max(0.0, FREEZE_S - (time.monotonic() - t0)))
     expect(banner).to_be_hidden(timeout=10_000)
 
-    page.wait_for_function(
-        "n => document.getElementById('hr-plot').data[0].x.length > n + 20",
-        arg=first,
-        polling=100,
-    )
+    # measured HR again after the freeze
+    try:
+        page.wait_for_function(
+            "n => document.getElementById('hr-plot').data[0].y.filter(v => v !== null).length"
+            " > n + 20",
+            arg=first,
+            polling=100,
+        )
+    except PlaywrightTimeoutError:
+        snap = api.get(f"/api/sessions/{sid}")
+        raise AssertionError(f"no measured HR after the freeze; the session: {snap}") from None
     assert _hr_points(page) > first + 20
     for plot in ("er-plot", "resp-plot", "params-plot"):
-        page.wait_for_function(
-            f"() => document.getElementById('{plot}').data[0].x.length > 0", polling=100
-        )
+        try:
+            page.wait_for_function(
+                f"() => document.getElementById('{plot}').data[0].x.length > 0", polling=100
+            )
+        except PlaywrightTimeoutError:
+            snap = api.get(f"/api/sessions/{sid}")
+            raise AssertionError(f"{plot} has no points; the session: {snap}") from None
 
     # what follows runs while the session heads for the fault window, at no cost in time
     page.fill("#marker-note", "subject reports leg fatigue")
@@ -319,7 +339,7 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
         }""",
         arg=[FAULT_START_S, FAULT_START_S + FAULT_DURATION_S],
         polling=100,
-        timeout=20_000,
+        timeout=40_000,
     )
     alarm_id = int(handle.json_value())
     fault_item = page.locator(f"#alarm-list li[data-alarm-id='{alarm_id}']")
@@ -328,6 +348,14 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     fault_item.get_by_role("button", name="Acknowledge medium alarm no_hr").click()
     expect(fault_item).to_contain_text("ACKNOWLEDGED")
     _shot(w, "clinician-session")
+    # on past the fault window's inside, which the gap check below reads
+    page.wait_for_function(
+        """t => document.getElementById("f-time").textContent
+            .split(":").reduce((acc, part) => acc * 60 + Number(part), 0) >= t""",
+        arg=FAULT_START_S + FAULT_DURATION_S - 15,
+        polling=100,
+        timeout=30_000,
+    )
 
     # stop ends the session
     page.click("#btn-stop")

@@ -8,6 +8,7 @@ One test runs on the real clock with generous bounds.
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
 import time
 from collections.abc import Sequence
@@ -18,7 +19,12 @@ import pytest
 from cardiopace.devices.base import DeviceFault, DeviceKind
 from cardiopace.devices.factory import DeviceConfigError
 from cardiopace.devices.samples import AccSample, RespSample, RrSample, Sample
-from cardiopace.devices.simulated import JUMP_RR_S, SimFault, SimulatedDevice
+from cardiopace.devices.simulated import (
+    CATCH_UP_SLICE_S,
+    JUMP_RR_S,
+    SimFault,
+    SimulatedDevice,
+)
 
 
 class Sink:
@@ -229,6 +235,69 @@ def test_pacing_follows_the_start_time_without_drift() -> None:
     assert np.all(got <= deadlines + 0.002 + 1e-9)  # late by one oversleep at most
     # accumulating sleeps would end 100 x 2 ms = 0.2 s late
     assert ft.now - start == pytest.approx(1.0 + 0.002, abs=1e-6)
+
+
+class Stalling(Sink):
+    """A sink whose ``stall_at``-th batch holds the process up ``stall_s`` of real time,
+    and each batch costs ``work_s`` of real time; it notes the sleeps made before each."""
+
+    def __init__(self, ft: FakeTime, stall_at: int, stall_s: float, work_s: float = 0.0) -> None:
+        super().__init__(ft)
+        self.ft = ft
+        self.stall_at = stall_at
+        self.stall_s = stall_s
+        self.work_s = work_s
+        self.sleeps_before: list[int] = []
+
+    def on_samples(self, samples: Sequence[Sample]) -> None:
+        super().on_samples(samples)
+        self.sleeps_before.append(len(self.ft.sleeps))
+        self.ft.now += self.work_s
+        if len(self.batches) == self.stall_at:
+            self.ft.now += self.stall_s
+
+
+def test_a_device_held_up_delivers_its_backlog_at_once() -> None:
+    # held up 4 s at x60 after the 30th chunk: 240 chunks are due at once. Like a real
+    # belt's buffered records they come without waiting (on a fake clock, which does not
+    # move while the device works, with no yield at all), where the device used to take
+    # one chunk per turn of the event loop
+    ft = FakeTime()
+    dev = SimulatedDevice(time_scale=60, duration_s=400, sleep=ft.sleep, clock=ft.clock)
+    sink = Stalling(ft, stall_at=30, stall_s=4.0)
+    start = ft.now
+    _run(dev, sink)
+    assert len(sink.batches) == 400
+    backlog = sink.sleeps_before[30:270]  # chunks 31 to 270, due by the stall's end
+    assert backlog[0] == backlog[-1]  # no sleep, not even a yield, between them
+    assert all(d == pytest.approx(start + 0.5 + 4.0) for d in sink.delivered_at[30:270])
+    # then on schedule again, the start's: each later chunk waits for its deadline
+    assert sink.sleeps_before[-1] - sink.sleeps_before[270] == 400 - 271
+    assert all(x > 0.0 for x in ft.sleeps[-100:])
+    np.testing.assert_allclose(sink.delivered_at[270:], start + np.arange(271, 401) / 60)
+
+
+def test_a_device_catching_up_still_lets_the_event_loop_turn() -> None:
+    # each chunk costs 1 ms of real time: catching up from a 2-s stall at x60 (120
+    # chunks due), the device yields (sleep(0)) at the first chunk after
+    # CATCH_UP_SLICE_S of work, never later
+    work = 0.001
+    ft = FakeTime()
+    dev = SimulatedDevice(time_scale=60, duration_s=300, sleep=ft.sleep, clock=ft.clock)
+    sink = Stalling(ft, stall_at=10, stall_s=2.0, work_s=work)
+    _run(dev, sink)
+    assert len(sink.batches) == 300
+    per = math.ceil(CATCH_UP_SLICE_S / work) + 1  # chunks in one run of work, at most
+    # the sleeps from the stall on: yields (0 s) while behind, then waits again
+    after = ft.sleeps[10:]
+    caught_up = next(i for i, d in enumerate(after) if d > 0.0)
+    yields = after[:caught_up]
+    assert yields and all(d == 0.0 for d in yields)
+    # never more than `per` chunks between two sleeps; the backlog of 120 chunks (and
+    # the chunks that fell due while it was delivered) took that many yields at least
+    chunks_per_sleep = collections.Counter(sink.sleeps_before[10:]).values()
+    assert max(chunks_per_sleep) <= per
+    assert len(yields) >= 120 // per
 
 
 def test_pacing_on_the_real_clock() -> None:

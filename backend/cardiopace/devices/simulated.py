@@ -15,9 +15,13 @@ the cadence commanded so far, then held back until real time ``(t + chunk_s) /
 time_scale`` after the start and delivered in one ``sink.on_samples`` call: no sample
 arrives before it happened, and a command takes effect from the next chunk. The
 deadline of every chunk is computed from the start time, not by adding up sleeps, so
-scheduling jitter never accumulates into drift. When the machine cannot keep up (a very
-high ``time_scale`` with short chunks) the device runs as fast as it can, yielding to
-the event loop between chunks.
+scheduling jitter never accumulates into drift. A device that is behind its schedule
+(the event loop or the whole process was held up, or the machine cannot keep up with a
+very high ``time_scale``) catches up as a real sensor's buffered records would arrive:
+chunk after chunk without waiting, each delivered at once, yielding to the event loop
+once :data:`CATCH_UP_SLICE_S` of real time has gone by since it last did. Before, it
+yielded after every chunk, so it caught up by one chunk per turn of the event loop
+(after a 4-s stall at ``time_scale`` 60, 240 turns).
 
 Cost: one 1-s chunk takes about 0.5 ms of CPU (the sensor model; its estimators are off,
 as the service runs its own), so a session at ``time_scale`` 60 uses about 3 % of one core.
@@ -83,6 +87,7 @@ from cardiopace.sim.sensors import SensorFrame, SensorLevelPlant
 from cardiopace.sim.subjects import Plant
 
 __all__ = [
+    "CATCH_UP_SLICE_S",
     "EXERCISES",
     "FAULT_KINDS",
     "JUMP_RR_S",
@@ -105,6 +110,12 @@ MAX_TIME_SCALE = 1000.0
 """Fastest allowed pacing, simulated seconds per real second."""
 MAX_CHUNK_S = 10.0
 """Longest allowed chunk, s (one control period: longer would delay every command)."""
+CATCH_UP_SLICE_S = 0.005
+"""Real time after which a device behind schedule yields, at its next chunk, s (a run of
+work is this plus one chunk, about 1 ms with its sink's work). The slice is per device:
+after a stall of the whole process, N devices behind hold one turn of the event loop
+about N times as long, so it is kept small (the runtime's tick grace is 150 ms of wall
+time at ``time_scale`` 60)."""
 
 _STREAM_OF = {
     "hr-stop": "rr",
@@ -411,6 +422,7 @@ class SimulatedDevice(DeviceClient):
         self._last_beat_t = None
         self._last_real_rr = None
         start = self._clock()
+        slice_start = start
         while not self._closed:
             if self.duration_s is not None and self.t >= self.duration_s - 1e-9:
                 return
@@ -422,8 +434,12 @@ class SimulatedDevice(DeviceClient):
             assert frame is not None  # step always fills it
             samples, counts, bad = self._samples(frame)
             # deliver no earlier than the chunk's end on the real clock (see the module)
-            delay = start + frame.t_end / self.time_scale - self._clock()
-            await self._sleep(max(delay, 0.0))
+            now = self._clock()
+            delay = start + frame.t_end / self.time_scale - now
+            if delay > 0.0 or now - slice_start >= CATCH_UP_SLICE_S:
+                # due later, or behind for a whole slice: wait, or let the loop turn
+                await self._sleep(max(delay, 0.0))
+                slice_start = self._clock()
             if self._closed:
                 return
             self.t = frame.t_end
@@ -452,7 +468,7 @@ class SimulatedDevice(DeviceClient):
 
     async def _interruptible_sleep(self, delay: float) -> None:
         if delay <= 0.0 or self._wake is None:
-            await asyncio.sleep(0)  # still yield: a device behind schedule must not hog the loop
+            await asyncio.sleep(0)  # a device behind schedule yields once a slice
             return
         # asyncio.timeout, not wait_for: on Python 3.11 wait_for can lose a cancellation
         # that comes as the wake-up does (see cardiopace.runtime.session.wait_done)
