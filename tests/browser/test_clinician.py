@@ -22,7 +22,7 @@ import re
 import secrets
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +89,17 @@ def _hr_points(page: Any) -> int:
             "() => document.getElementById('hr-plot').data[0].y.filter(v => v !== null).length"
         )
     )
+
+
+def _wait_or_say(
+    page: Any, what: str, state: Callable[[], Any], expression: str, arg: Any = None
+) -> None:
+    """``page.wait_for_function(expression, arg)``; on its timeout, fail saying ``what``
+    and ``state()`` (the session as the API has it)."""
+    try:
+        page.wait_for_function(expression, arg=arg, polling=100)
+    except PlaywrightTimeoutError:
+        raise AssertionError(f"{what}; the session: {state()}") from None
 
 
 @contextlib.contextmanager
@@ -281,26 +292,25 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
         time.sleep(max(0.0, FREEZE_S - (time.monotonic() - t0)))
     expect(banner).to_be_hidden(timeout=10_000)
 
-    # measured HR again after the freeze
-    try:
-        page.wait_for_function(
-            "n => document.getElementById('hr-plot').data[0].y.filter(v => v !== null).length"
-            " > n + 20",
-            arg=first,
-            polling=100,
-        )
-    except PlaywrightTimeoutError:
-        snap = api.get(f"/api/sessions/{sid}")
-        raise AssertionError(f"no measured HR after the freeze; the session: {snap}") from None
+    # measured HR again after the freeze, and points on the other plots
+    def session() -> Any:
+        return api.get(f"/api/sessions/{sid}")
+
+    _wait_or_say(
+        page,
+        "no measured HR after the freeze",
+        session,
+        "n => document.getElementById('hr-plot').data[0].y.filter(v => v !== null).length > n + 20",
+        arg=first,
+    )
     assert _hr_points(page) > first + 20
     for plot in ("er-plot", "resp-plot", "params-plot"):
-        try:
-            page.wait_for_function(
-                f"() => document.getElementById('{plot}').data[0].x.length > 0", polling=100
-            )
-        except PlaywrightTimeoutError:
-            snap = api.get(f"/api/sessions/{sid}")
-            raise AssertionError(f"{plot} has no points; the session: {snap}") from None
+        _wait_or_say(
+            page,
+            f"{plot} has no points",
+            session,
+            f"() => document.getElementById('{plot}').data[0].x.length > 0",
+        )
 
     # what follows runs while the session heads for the fault window, at no cost in time
     page.fill("#marker-note", "subject reports leg fatigue")
