@@ -82,6 +82,13 @@ def _shot(w: Watched, name: str) -> None:
     w.screenshot(name)
 
 
+# the session time the live page shows (its "m:ss" facts line), s
+_SESSION_T_JS = (
+    'document.getElementById("f-time").textContent'
+    '.split(":").reduce((acc, part) => acc * 60 + Number(part), 0)'
+)
+
+
 def _hr_points(page: Any) -> int:
     """Measured HR points on the live plot (a second without HR is a null point)."""
     return int(
@@ -337,8 +344,9 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     # or still up from the freeze when HR had not come back by then), priority as text
     handle = page.wait_for_function(
         """([lo, hi]) => {
-            const now = document.getElementById("f-time").textContent
-                .split(":").reduce((acc, part) => acc * 60 + Number(part), 0);
+            const now = """
+        + _SESSION_T_JS
+        + """;
             const li = [...document.querySelectorAll("#alarm-list li[data-kind='no_hr']")]
                 .find(li => {
                     if (li.dataset.alarmId === "" || Number(li.dataset.t) > hi) return false;
@@ -360,8 +368,7 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     _shot(w, "clinician-session")
     # on past the fault window's inside, which the gap check below reads
     page.wait_for_function(
-        """t => document.getElementById("f-time").textContent
-            .split(":").reduce((acc, part) => acc * 60 + Number(part), 0) >= t""",
+        f"t => {_SESSION_T_JS} >= t",
         arg=FAULT_START_S + FAULT_DURATION_S - 15,
         polling=100,
         timeout=30_000,
