@@ -467,6 +467,27 @@ def test_worker_gives_the_in_process_design(mean_design: HinfDesign) -> None:
     assert not d.A.flags.writeable
 
 
+def test_the_worker_warms_up_with_the_mean_model_before_it_is_ready(
+    mean_design: HinfDesign,
+) -> None:
+    # A fresh process's first synthesis pays a one-off set-up (about 0.5 s against 15 ms):
+    # the boot designs the warm-up problem first, so a session's first design on a worker
+    # that says it is ready is a fast one. The problem is the mean model with the default
+    # weights and back-off (the design that mean_design makes in process), and the ready
+    # message carries the warm-up's time: a boot that skipped it would report none.
+    warm = hinf._warmup_request()
+    assert warm == hinf._Request(
+        theta=tuple(MEAN_MODEL), ts=TS, weights=HinfWeights(), gamma_backoff=0.01
+    )
+    np.testing.assert_allclose(hinf._design_core(warm).num, mean_design.num, rtol=1e-12)
+    hinf.shutdown_worker()
+    hinf.start_worker()
+    worker = _worker()
+    assert worker.ready
+    assert worker.warmup_ms is not None and worker.warmup_ms > 0.0
+    assert design_hinf(MEAN_MODEL).checks.stable
+
+
 def test_cold_call_respects_deadline_and_leaves_worker_starting() -> None:
     # The deadline bounds the whole call, worker start-up included (start-up takes ~1 s
     # or more: importing python-control in a fresh process). The worker started in the
@@ -598,8 +619,9 @@ def test_concurrent_callers_share_the_worker() -> None:
 
 def test_benchmark_design_reports_times() -> None:
     out = hinf.benchmark_design(5)
-    assert set(out) >= {"n", "startup_ms", "median_ms", "p95_ms"}
+    assert set(out) >= {"n", "startup_ms", "first_ms", "median_ms", "p95_ms"}
     assert out["n"] == 5 and 0 < out["median_ms"] <= out["p95_ms"] <= out["max_ms"]
+    assert out["min_ms"] <= out["first_ms"] <= out["max_ms"]
     print(f"\nbenchmark (5 calls, not asserted): {out}")
 
 

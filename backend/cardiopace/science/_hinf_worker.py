@@ -16,7 +16,10 @@ and asyncio). It is not a multiprocessing 'spawn' or 'forkserver' child: those r
 the parent's ``__main__`` in the child, which breaks any caller script without an
 ``if __name__ == "__main__"`` guard, and forkserver leaves a server process behind.
 
-- Start-up (about 1-1.6 s, mostly importing python-control) never
+- Start-up takes about 1.5-2 s: importing python-control (about 1 s), then one
+  warm-up synthesis of the mean model (about 0.5 s, the lazy set-up of SLICOT and
+  python-control that a fresh process's first synthesis pays), so that a ready worker's
+  first real design is as fast as the ones after (about 15 ms). It never
   blocks a design call beyond its deadline: a call that finds no ready worker starts one
   in the background (non-blocking ``Popen``; readiness is a ``"ready"`` message on the
   pipe), waits for it only for what is left of its deadline, and otherwise raises
@@ -73,23 +76,35 @@ _BOOT = (
     "import signal, sys\n"
     "signal.alarm(int(sys.argv[2]))\n"
     "from cardiopace.science._hinf_worker import _worker_main\n"
-    "from cardiopace.science.hinf import _Request, _design_core\n"
-    "_worker_main(int(sys.argv[1]), _design_core, _Request)\n"
+    "from cardiopace.science.hinf import _Request, _design_core, _warmup_request\n"
+    "_worker_main(int(sys.argv[1]), _design_core, _Request, _warmup_request())\n"
 )
 _BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 _SRC_ROOT = str(Path(__file__).resolve().parents[2])  # the directory holding cardiopace/
 
 
-def _worker_main(fd: int, design: Callable[[Any], object], request_type: type) -> None:
+def _worker_main(
+    fd: int, design: Callable[[Any], object], request_type: type, warmup: object = None
+) -> None:
     """Entry point of the worker process: serve requests until EOF or ``None``.
 
     ``design`` is ``hinf._design_core`` and ``request_type`` is ``hinf._Request``.
+    ``warmup`` (``hinf._warmup_request()``), if given, is designed once before the worker
+    says it is ready, still under the start-up limit; its result is thrown away and a
+    failure is ignored (the real designs report their own). The ready message carries
+    its wall time, ms (``("ready", pid, warmup_ms)``).
     """
     # Ctrl-C in the terminal is for the parent; the worker dies when its pipe closes.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     conn = Connection(fd)
-    signal.alarm(0)  # booted: the start-up limit no longer applies
-    conn.send(("ready", os.getpid()))
+    warmup_ms = 0.0
+    if warmup is not None:
+        t0 = time.perf_counter()
+        with contextlib.suppress(Exception):
+            design(warmup)
+        warmup_ms = (time.perf_counter() - t0) * 1e3
+    signal.alarm(0)  # booted and warm: the start-up limit no longer applies
+    conn.send(("ready", os.getpid(), warmup_ms))
     while True:
         try:
             req = conn.recv()
@@ -130,6 +145,7 @@ class _Worker:
         env.update({k: "1" for k in _BLAS_THREAD_VARS})
         self.owner_pid = os.getpid()
         self.ready = False
+        self.warmup_ms: float | None = None  # the boot's warm-up synthesis, once ready
         self.started = time.monotonic()
         alarm_s = str(max(1, math.ceil(_STARTUP_TIMEOUT_S)))
         try:
@@ -168,6 +184,8 @@ class _Worker:
             ) from None
         if isinstance(msg, tuple) and msg and msg[0] == "ready":
             self.ready = True
+            if len(msg) > 2 and isinstance(msg[2], float):
+                self.warmup_ms = msg[2]
             return True
         if msg is not None:
             self.close(graceful=False)

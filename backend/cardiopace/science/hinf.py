@@ -327,6 +327,22 @@ class _Request:
     hang_s: float = 0.0
 
 
+def _warmup_request() -> _Request:
+    """The worker's warm-up problem: the thesis's mean model with the default weights.
+
+    A fresh process's first synthesis pays a one-off lazy set-up in SLICOT and
+    python-control (about 0.5 s, against about 15 ms for the ones after). The worker runs
+    this problem once before it says it is ready, so that a ready worker's first real
+    design is as fast as any other (:mod:`cardiopace.science._hinf_worker`).
+    """
+    return _Request(
+        theta=_as_theta(MEAN_MODEL),
+        ts=TS,
+        weights=HinfWeights(),
+        gamma_backoff=DEFAULT_GAMMA_BACKOFF,
+    )
+
+
 # --- Validation -----------------------------------------------------------------------
 
 
@@ -857,8 +873,9 @@ def benchmark_design(
     Returns
     -------
     dict
-        ``startup_ms`` (worker start, 0 in-process), ``median_ms``, ``p95_ms``,
-        ``min_ms``, ``max_ms`` and ``n``.
+        ``startup_ms`` (worker start, 0 in-process), ``first_ms`` (the first timed
+        design: on a worker just started, it shows whether the worker's warm-up took the
+        one-off set-up cost), ``median_ms``, ``p95_ms``, ``min_ms``, ``max_ms`` and ``n``.
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InvalidInputError(f"n must be an int >= 1, got {n!r}")
@@ -875,6 +892,7 @@ def benchmark_design(
     return {
         "n": float(n),
         "startup_ms": startup_ms,
+        "first_ms": float(times[0]),
         "median_ms": float(np.median(times)),
         "p95_ms": float(np.percentile(times, 95)),
         "min_ms": float(np.min(times)),
