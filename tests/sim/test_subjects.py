@@ -93,3 +93,65 @@ def test_er_exactly_on_a_threshold_selects_the_lower_row() -> None:
     q.theta_rows[2] = q.theta_rows[1]  # a plant whose row 3 is row 2: the two must agree
     for _ in range(5):
         assert p.step(0.42, 10.0) == q.step(0.42, 10.0)
+
+
+# The two rowing switch models, as thesis-facts.md prints them (a1, a2, b1, b2 of rows 1-3;
+# row 1 if ER <= 0.33 Hz, row 2 if 0.33 < ER <= 0.42 Hz, row 3 above), typed here as the
+# independent reference of the two tests below. They are the evidence, in the README's
+# "Why 3 % is hard", that issue #3's 3-% overshoot cannot be had on rowing by a controller
+# that does not know the switching.
+_ROWING_ROWS = {
+    "S1": ((-1.2193, 0.4385, -0.4637, 14.7858), (-1.1367, 0.2768, 9.7000, 3.2166),
+           (-1.1703, 0.2243, 33.7415, -27.3794)),
+    "S2": ((-0.9212, 0.1268, 22.9027, -11.2361), (-1.2824, 0.3249, 19.6925, -13.1839),
+           (-1.0602, 0.1497, 2.0681, 11.2466)),
+}  # fmt: skip
+
+
+def _rowing_row(er: float) -> int:
+    return 0 if er <= 0.33 else (1 if er <= 0.42 else 2)
+
+
+def _steady_hr(subject: str, er: float) -> float:
+    a1, a2, b1, b2 = _ROWING_ROWS[subject][_rowing_row(er)]
+    return 70.0 + (b1 + b2) / (1.0 + a1 + a2) * er
+
+
+def _hold(subject: str, ers: list[float]) -> list[float]:
+    p = switch_model(subject, "rowing")
+    p.reset(0)
+    return [p.step(er, 10.0) for er in ers]
+
+
+def test_s2_rowing_holds_no_constant_cadence_within_3_percent_of_either_target() -> None:
+    # By the rows' static gains: 88.7 bpm at 0.33 Hz (row 1), 120.5 bpm just above (row 2),
+    # and higher from there. No cadence in the band (0.27-0.666 Hz) holds 100 or 115 bpm
+    # within 3 %, so any controller must alternate rows to hold either, and HR oscillates.
+    assert _steady_hr("S2", 0.33) == pytest.approx(88.73, abs=0.01)
+    assert _steady_hr("S2", 0.3301) == pytest.approx(120.55, abs=0.01)
+    # the plant agrees once settled (its slowest pole, 0.935 per tick, is gone in 300 ticks)
+    for er in (0.33, 0.3301, 0.5):
+        assert _hold("S2", [er] * 300)[-1] == pytest.approx(_steady_hr("S2", er), abs=1e-3)
+    grid = np.linspace(0.27, 0.666, 3961)  # 0.1-mHz steps
+    hr = np.array([_steady_hr("S2", float(er)) for er in grid])
+    for target in (100.0, 115.0):
+        assert not np.any(np.abs(hr - target) <= 0.03 * target)
+
+
+def test_s1_rowing_after_a_band_top_first_cue_no_constant_cue_climbs_within_3_percent() -> None:
+    # The first cue of the climb from rest (70 -> 100 bpm) is the band's top (0.666 Hz) for
+    # every controller whose model says that more cadence means more HR. By hand: it lifts
+    # dHR to 33.7415 * 0.666 = 22.47 bpm; the next tick's dHR is then, by the row of the
+    # next cue c, 22.47 * 1.2193 - 0.4637 c + 14.7858 * 0.666 (row 1, about 37.2),
+    # 22.47 * 1.1367 + 9.7 c + 3.2166 * 0.666 (row 2, 30.9 to 31.8), or
+    # 22.47 * 1.1703 + 33.7415 c - 27.3794 * 0.666 (row 3: 22.3 to 30.6). Lowering the cue
+    # raises HR, except just above 0.42 Hz, which a monotone model does not suggest.
+    d1 = 33.7415 * 0.666
+    hrs = _hold("S1", [0.666, 0.3])
+    assert hrs[0] == pytest.approx(70.0 + d1, abs=1e-9)
+    assert hrs[1] == pytest.approx(70.0 + d1 * 1.2193 - 0.4637 * 0.3 + 14.7858 * 0.666, abs=1e-9)
+    # held at any one cue after the first, HR passes 103 bpm: the least peak is 104 bpm
+    peaks = {c: max(_hold("S1", [0.666] + [c] * 40)) for c in np.linspace(0.27, 0.666, 397)}
+    assert min(peaks.values()) > 103.0
+    c_best = min(peaks, key=peaks.__getitem__)
+    assert 0.33 < c_best <= 0.42  # just inside row 2, where the steady state is 100.4 bpm
