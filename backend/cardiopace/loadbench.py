@@ -157,7 +157,7 @@ def _create_clinician(
 
 
 def _start_server(data_dir: Path, port: int, extra_env: dict[str, str] | None = None) -> _Server:
-    import httpx
+    import httpx2
 
     data_dir.mkdir(parents=True, exist_ok=True)
     log_path = data_dir / "loadbench-server.log"
@@ -174,8 +174,8 @@ def _start_server(data_dir: Path, port: int, extra_env: dict[str, str] | None = 
             raise LoadBenchError(
                 f"the server exited with status {proc.returncode} at start:\n{server.log_tail()}"
             )
-        with contextlib.suppress(httpx.HTTPError):
-            if httpx.get(server.base_url + "/api/health", timeout=2.0).status_code == 200:
+        with contextlib.suppress(httpx2.HTTPError):
+            if httpx2.get(server.base_url + "/api/health", timeout=2.0).status_code == 200:
                 return server
         time.sleep(0.1)
     _stop_server(server)
@@ -327,10 +327,10 @@ async def _post(http: Any, path: str, body: Any, headers: dict[str, str], want: 
 
 async def _poll_health(base_url: str, stop: asyncio.Event, out: list[float]) -> int:
     """Poll ``/api/health`` every 100 ms until ``stop``; latencies (ms) into ``out``."""
-    import httpx
+    import httpx2
 
     failures = 0
-    async with httpx.AsyncClient(base_url=base_url, timeout=10.0) as http:
+    async with httpx2.AsyncClient(base_url=base_url, timeout=10.0) as http:
         next_t = time.perf_counter()
         while not stop.is_set():
             t = time.perf_counter()
@@ -340,7 +340,7 @@ async def _poll_health(base_url: str, stop: asyncio.Event, out: list[float]) -> 
                     out.append(1000.0 * (time.perf_counter() - t))
                 else:
                     failures += 1
-            except httpx.HTTPError:
+            except httpx2.HTTPError:
                 failures += 1
             # a fixed 100-ms grid; a late answer starts the next poll at once, not a burst
             next_t = max(next_t + _HEALTH_PERIOD_S, time.perf_counter())
@@ -389,11 +389,11 @@ async def _drive(
     """Create, watch and run the sessions. With several servers, session ``i`` is started
     through server ``i mod k`` (which then runs it) and watched through the next one, so
     that every measured sample crosses the bus between processes."""
-    import httpx
+    import httpx2
     from websockets.asyncio.client import connect
 
     k = len(servers)
-    clients = [httpx.AsyncClient(base_url=s.base_url, timeout=60.0) for s in servers]
+    clients = [httpx2.AsyncClient(base_url=s.base_url, timeout=60.0) for s in servers]
     async with contextlib.AsyncExitStack() as stack:
         for c in clients:
             await stack.enter_async_context(c)
@@ -468,7 +468,7 @@ async def _drive(
             if pending:
                 for w in watches:
                     if w.final is None:
-                        with contextlib.suppress(httpx.HTTPError, LoadBenchError):
+                        with contextlib.suppress(httpx2.HTTPError, LoadBenchError):
                             await _post(
                                 http, f"/api/sessions/{w.session_id}/stop", None, headers, 200
                             )
@@ -700,7 +700,7 @@ def run_load(
             )
         protocol, short_s = "constant", session_s
     try:
-        for module in ("httpx", "psutil", "websockets"):
+        for module in ("httpx2", "psutil", "websockets"):
             importlib.import_module(module)
     except ImportError as exc:
         raise LoadBenchError(

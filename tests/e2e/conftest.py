@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import httpx
+import httpx2
 import pytest
 import sqlalchemy as sa
 from websockets.sync.client import connect
@@ -101,8 +101,8 @@ class Server:
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited: {self.log.read_text()[-3000:]}")
-            with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(f"{self.base}/api/health", timeout=1).status_code == 200:
+            with contextlib.suppress(httpx2.HTTPError):
+                if httpx2.get(f"{self.base}/api/health", timeout=1).status_code == 200:
                     return
             time.sleep(0.2)
         raise RuntimeError("server did not start within 60 s")
@@ -181,17 +181,17 @@ class Api:
 
     base: str
     token: str
-    client: httpx.Client = field(init=False)
+    client: httpx2.Client = field(init=False)
 
     def __post_init__(self) -> None:
         # idle connections are dropped after 2 s, before uvicorn closes them (its keep-alive
-        # timeout is 5 s, httpx's default expiry too): a request sent on a connection the
+        # timeout is 5 s, httpx2's default expiry too): a request sent on a connection the
         # server was closing at that moment was reset ("Connection reset by peer", a CI run)
-        self.client = httpx.Client(
+        self.client = httpx2.Client(
             base_url=self.base,
             headers={"Authorization": f"Bearer {self.token}"},
             timeout=30,
-            limits=httpx.Limits(keepalive_expiry=2.0),
+            limits=httpx2.Limits(keepalive_expiry=2.0),
         )
 
     def post(self, path: str, body: dict[str, Any] | None = None, expect: int = 200) -> Any:
@@ -206,7 +206,7 @@ class Api:
 
 
 def login(server: Server, email: str = EMAIL, password: str = PASSWORD) -> Api:
-    r = httpx.post(
+    r = httpx2.post(
         f"{server.base}/api/auth/login", json={"email": email, "password": password}, timeout=30
     )
     assert r.status_code == 200, r.text

@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
+import httpx2
 import pytest
 import redis as redis_lib
 
@@ -156,7 +156,7 @@ def test_two_processes_share_sessions_and_take_over_after_kill9(
     ticks = [row["tick"] for row in log]
     assert len(ticks) == len(set(ticks))  # the takeover continued the tick numbers
     assert _lease(r, sid) is None  # released at the end
-    with httpx.Client(timeout=10) as c:
+    with httpx2.Client(timeout=10) as c:
         assert c.get(f"{survivor.base}/api/health").status_code == 200
 
 

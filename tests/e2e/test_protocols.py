@@ -16,7 +16,7 @@ import math
 import time
 from typing import Any
 
-import httpx
+import httpx2
 import numpy as np
 import pytest
 
@@ -165,7 +165,7 @@ def test_vo2_sbf_session_then_gas_import_and_personal_models(server: Server) -> 
 
     # a gas analyser's file, 30 s ahead of the session clock
     text = _gas_file(items, offset_s=30.0)
-    r = httpx.post(
+    r = httpx2.post(
         f"{server.base}/api/sessions/{sid}/vo2-measurements?t_offset_s=30",
         content=text.encode(),
         headers={"Authorization": f"Bearer {api.token}", "Content-Type": "text/csv"},
@@ -180,7 +180,7 @@ def test_vo2_sbf_session_then_gas_import_and_personal_models(server: Server) -> 
     assert len(grid["t"]) == len(grid["vo2"]) and grid["comparison"] == comp
     # a malformed file is a 422 naming the line
     bad = "t_s,vo2_ml_min_kg\n1,10\n2,abc\n"
-    r = httpx.post(
+    r = httpx2.post(
         f"{server.base}/api/sessions/{sid}/vo2-measurements",
         content=bad.encode(),
         headers={"Authorization": f"Bearer {api.token}"},

@@ -18,7 +18,7 @@ import sys
 import time
 import zipfile
 
-import httpx
+import httpx2
 import pytest
 
 from tests.e2e.conftest import Server, create_clinician, login
@@ -96,7 +96,7 @@ def test_reports_download_owner_only_and_cli(server: Server) -> None:
     for ext in ("html", "pdf", "csv.zip", "tcx"):
         assert other.client.get(f"/api/sessions/{sid}/report.{ext}").status_code == 404
     # no token at all
-    r = httpx.get(f"{server.base}/api/sessions/{sid}/report.html", timeout=10)
+    r = httpx2.get(f"{server.base}/api/sessions/{sid}/report.html", timeout=10)
     assert r.status_code == 401
 
     # every download of the owner is in the audit log, with its format

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import httpx
+import httpx2
 import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
@@ -100,7 +100,7 @@ def test_the_served_log_holds_no_token(tmp_path: Path) -> None:
     server.start()
     try:
         for path in (f"/cue/{SHARE}", f"/sensor/{DEVICE}", f"/api/health?token={JWT}"):
-            httpx.get(server.base + path, timeout=10)
+            httpx2.get(server.base + path, timeout=10)
         # refused handshakes (no such tokens), logged by uvicorn.error
         for path in (f"/ws/cues?token={SHARE}", f"/ws/ingest?token={DEVICE}"):
             with (
