@@ -200,6 +200,8 @@ def test_bench_core_smoke(capsys: pytest.CaptureFixture[str]) -> None:
     out = json.loads(capsys.readouterr().out)
     assert out["er_data_s"] == 20.0 and out["er_wall_s"] > 0
     assert out["designs"] == 2 and out["design_median_ms"] > 0
+    # the worker's start-up (its warm-up synthesis included) and the first design after it
+    assert out["design_startup_ms"] >= 0 and out["design_first_ms"] > 0
 
 
 def test_simulate_json_keys_and_band(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -358,8 +358,8 @@ def _cmd_bench_core(args: argparse.Namespace) -> int:
             f"H-infinity design: median {res['design_median_ms']:.1f} ms, "
             f"p95 {res['design_p95_ms']:.1f} ms over {res['designs']} designs "
             f"(worker start-up with its warm-up synthesis, not counted: "
-            f"{res['design_first_ms']:.0f} ms; the first design after it: "
-            f"{res['design_after_startup_ms']:.1f} ms)",
+            f"{res['design_startup_ms']:.0f} ms; the first design after it: "
+            f"{res['design_first_ms']:.1f} ms)",
         ]
     )
     _emit(res, args.json, text)

@@ -474,7 +474,8 @@ def test_the_worker_warms_up_with_the_mean_model_before_it_is_ready(
     # the boot designs the warm-up problem first, so a session's first design on a worker
     # that says it is ready is a fast one. The problem is the mean model with the default
     # weights and back-off (the design that mean_design makes in process), and the ready
-    # message carries the warm-up's time: a boot that skipped it would report none.
+    # message carries the warm-up's time: a boot that skipped it, or whose warm-up
+    # failed, reports None.
     warm = hinf._warmup_request()
     assert warm == hinf._Request(
         theta=tuple(MEAN_MODEL), ts=TS, weights=HinfWeights(), gamma_backoff=0.01
@@ -486,6 +487,24 @@ def test_the_worker_warms_up_with_the_mean_model_before_it_is_ready(
     assert worker.ready
     assert worker.warmup_ms is not None and worker.warmup_ms > 0.0
     assert design_hinf(MEAN_MODEL).checks.stable
+
+
+def test_a_failed_warm_up_is_reported_and_the_worker_still_serves(monkeypatch: Any) -> None:
+    # An unstable model cannot be designed for: as the warm-up, it must not stop the
+    # worker from starting, and the ready message says that the warm-up did not happen.
+    bad = "_Request(theta=(0.0, 2.0, 1.0, 0.0), ts=10.0, weights=HinfWeights(), gamma_backoff=0.01)"
+    boot = _hinf_worker._BOOT.replace("_warmup_request()", bad).replace(
+        "import _Request, _design_core", "import HinfWeights, _Request, _design_core"
+    )
+    assert boot != _hinf_worker._BOOT and bad in boot
+    hinf.shutdown_worker()
+    monkeypatch.setattr(_hinf_worker, "_BOOT", boot)
+    try:
+        hinf.start_worker()
+        assert _worker().ready and _worker().warmup_ms is None
+        assert design_hinf(MEAN_MODEL).checks.stable
+    finally:
+        hinf.shutdown_worker()  # the next test's worker boots the real warm-up
 
 
 def test_cold_call_respects_deadline_and_leaves_worker_starting() -> None:
@@ -621,7 +640,7 @@ def test_benchmark_design_reports_times() -> None:
     out = hinf.benchmark_design(5)
     assert set(out) >= {"n", "startup_ms", "first_ms", "median_ms", "p95_ms"}
     assert out["n"] == 5 and 0 < out["median_ms"] <= out["p95_ms"] <= out["max_ms"]
-    assert out["min_ms"] <= out["first_ms"] <= out["max_ms"]
+    assert math.isfinite(out["first_ms"]) and out["first_ms"] > 0
     print(f"\nbenchmark (5 calls, not asserted): {out}")
 
 

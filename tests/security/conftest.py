@@ -51,7 +51,7 @@ FAST_PHASES: list[dict[str, Any]] = [
 
 
 class HttpClient(Protocol):
-    """What :func:`make_world` needs of a client (httpx's TestClient and requests both fit)."""
+    """What :func:`make_world` needs of a client (httpx2's TestClient and requests both fit)."""
 
     def post(self, url: str, **kwargs: Any) -> Any: ...
 

@@ -142,16 +142,24 @@ def test_s1_rowing_after_a_band_top_first_cue_no_constant_cue_climbs_within_3_pe
     # The first cue of the climb from rest (70 -> 100 bpm) is the band's top (0.666 Hz) for
     # every controller whose model says that more cadence means more HR. By hand: it lifts
     # dHR to 33.7415 * 0.666 = 22.47 bpm; the next tick's dHR is then, by the row of the
-    # next cue c, 22.47 * 1.2193 - 0.4637 c + 14.7858 * 0.666 (row 1, about 37.2),
-    # 22.47 * 1.1367 + 9.7 c + 3.2166 * 0.666 (row 2, 30.9 to 31.8), or
-    # 22.47 * 1.1703 + 33.7415 c - 27.3794 * 0.666 (row 3: 22.3 to 30.6). Lowering the cue
-    # raises HR, except just above 0.42 Hz, which a monotone model does not suggest.
+    # next cue c, 22.47 * 1.2193 - 0.4637 c + 14.7858 * 0.666 (row 1: about 37.1),
+    # 22.47 * 1.1367 + 9.7 c + 3.2166 * 0.666 (row 2: 30.9 to 31.8), or
+    # 22.47 * 1.1703 + 33.7415 c - 27.3794 * 0.666 (row 3: 22.2 to 30.5). Dropping the cue
+    # into row 1 or 2 raises HR; only a cue just above 0.42 Hz brakes, which a monotone
+    # model does not suggest.
     d1 = 33.7415 * 0.666
-    hrs = _hold("S1", [0.666, 0.3])
-    assert hrs[0] == pytest.approx(70.0 + d1, abs=1e-9)
-    assert hrs[1] == pytest.approx(70.0 + d1 * 1.2193 - 0.4637 * 0.3 + 14.7858 * 0.666, abs=1e-9)
-    # held at any one cue after the first, HR passes 103 bpm: the least peak is 104 bpm
+    by_hand = {
+        0.3: d1 * 1.2193 - 0.4637 * 0.3 + 14.7858 * 0.666,
+        0.4: d1 * 1.1367 + 9.7 * 0.4 + 3.2166 * 0.666,
+        0.5: d1 * 1.1703 + 33.7415 * 0.5 - 27.3794 * 0.666,
+    }
+    for c, d2 in by_hand.items():
+        hrs = _hold("S1", [0.666, c])
+        assert hrs[0] == pytest.approx(70.0 + d1, abs=1e-9)
+        assert hrs[1] == pytest.approx(70.0 + d2, abs=1e-9)
+    # held at any one cue after the first, HR passes 103 bpm, if only just: the least
+    # peak, 103.4 bpm, is just above 0.33 Hz (row 2, whose steady state there is 100.5)
     peaks = {c: max(_hold("S1", [0.666] + [c] * 40)) for c in np.linspace(0.27, 0.666, 397)}
     assert min(peaks.values()) > 103.0
     c_best = min(peaks, key=peaks.__getitem__)
-    assert 0.33 < c_best <= 0.42  # just inside row 2, where the steady state is 100.4 bpm
+    assert 0.33 < c_best <= 0.34

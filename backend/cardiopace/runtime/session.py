@@ -636,8 +636,9 @@ class SessionRunner:
         """Run the session to its end; returns the final state."""
         self._spawn(self._store_session(state="running", started=True))
         if "hinf" in self.config.controller:
-            # warm the H∞ synthesis worker (about 1 s to start) during the rest phase, so
-            # the first design at the end of rest does not wait for it
+            # warm the H∞ synthesis worker (about 1.2 s to start, its warm-up synthesis
+            # included) during the rest phase, so the first design at the end of rest does
+            # not wait for it
             self._spawn(asyncio.to_thread(start_worker))
         device_task = asyncio.ensure_future(self._run_device())
         flush_task = asyncio.ensure_future(self._flush_loop())

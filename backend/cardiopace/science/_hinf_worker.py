@@ -16,10 +16,11 @@ and asyncio). It is not a multiprocessing 'spawn' or 'forkserver' child: those r
 the parent's ``__main__`` in the child, which breaks any caller script without an
 ``if __name__ == "__main__"`` guard, and forkserver leaves a server process behind.
 
-- Start-up takes about 1.5-2 s: importing python-control (about 1 s), then one
-  warm-up synthesis of the mean model (about 0.5 s, the lazy set-up of SLICOT and
-  python-control that a fresh process's first synthesis pays), so that a ready worker's
-  first real design is as fast as the ones after (about 15 ms). It never
+- Start-up takes about 1.1-1.3 s on an idle machine (more under load): importing
+  python-control, then one warm-up synthesis of the mean model (about 0.4 s, the lazy
+  set-up of SLICOT and python-control that a fresh process's first synthesis pays), so
+  that a ready worker's first real design is as fast as the ones after (about 15 ms).
+  It never
   blocks a design call beyond its deadline: a call that finds no ready worker starts one
   in the background (non-blocking ``Popen``; readiness is a ``"ready"`` message on the
   pipe), waits for it only for what is left of its deadline, and otherwise raises
@@ -35,8 +36,9 @@ the parent's ``__main__`` in the child, which breaks any caller script without a
   it; a forked child starts its own.
 
 Imports: the parent side needs nothing from ``hinf`` at import time (``hinf`` imports this
-module); the child's boot code imports ``hinf._design_core`` and ``hinf._Request`` and
-hands them to :func:`_worker_main`, and the reply type is imported lazily.
+module); the child's boot code imports ``hinf._design_core``, ``hinf._Request`` and
+``hinf._warmup_request`` and hands them to :func:`_worker_main`, and the reply type is
+imported lazily.
 """
 
 from __future__ import annotations
@@ -84,25 +86,32 @@ _SRC_ROOT = str(Path(__file__).resolve().parents[2])  # the directory holding ca
 
 
 def _worker_main(
-    fd: int, design: Callable[[Any], object], request_type: type, warmup: object = None
+    fd: int,
+    design: Callable[[Any], object],
+    request_type: type,
+    warmup: _Request | None = None,
 ) -> None:
     """Entry point of the worker process: serve requests until EOF or ``None``.
 
     ``design`` is ``hinf._design_core`` and ``request_type`` is ``hinf._Request``.
     ``warmup`` (``hinf._warmup_request()``), if given, is designed once before the worker
-    says it is ready, still under the start-up limit; its result is thrown away and a
-    failure is ignored (the real designs report their own). The ready message carries
-    its wall time, ms (``("ready", pid, warmup_ms)``).
+    says it is ready, still under the start-up limit, and its result is thrown away. The
+    ready message carries its wall time, ms (``("ready", pid, warmup_ms)``), or None
+    when there was none or it failed (the failure is printed to the worker's stderr; the
+    worker still serves, and the real designs report their own errors).
     """
     # Ctrl-C in the terminal is for the parent; the worker dies when its pipe closes.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     conn = Connection(fd)
-    warmup_ms = 0.0
+    warmup_ms: float | None = None
     if warmup is not None:
         t0 = time.perf_counter()
-        with contextlib.suppress(Exception):
+        try:
             design(warmup)
-        warmup_ms = (time.perf_counter() - t0) * 1e3
+        except Exception as exc:
+            sys.stderr.write(f"cardiopace H-infinity worker: warm-up failed: {exc!r}\n")
+        else:
+            warmup_ms = (time.perf_counter() - t0) * 1e3
     signal.alarm(0)  # booted and warm: the start-up limit no longer applies
     conn.send(("ready", os.getpid(), warmup_ms))
     while True:
@@ -145,7 +154,7 @@ class _Worker:
         env.update({k: "1" for k in _BLAS_THREAD_VARS})
         self.owner_pid = os.getpid()
         self.ready = False
-        self.warmup_ms: float | None = None  # the boot's warm-up synthesis, once ready
+        self.warmup_ms: float | None = None  # the boot's warm-up synthesis (None: failed)
         self.started = time.monotonic()
         alarm_s = str(max(1, math.ceil(_STARTUP_TIMEOUT_S)))
         try:
@@ -312,11 +321,12 @@ def design_via_worker(req: _Request, deadline_s: float) -> HinfDesign:
 def start_worker() -> None:
     """Start the synthesis worker and wait until it is ready (idempotent; blocking).
 
-    Start-up (importing python-control in a fresh process) takes about 1-1.6 s and is
-    waited for up to 120 s (``_STARTUP_TIMEOUT_S``). A design call
-    does not wait past its own deadline for a starting worker (it raises
-    :class:`DesignError` instead), so callers that need the first design to succeed, such
-    as a session start, call this first. If a worker is already ready this returns at once.
+    Start-up (importing python-control in a fresh process, then one warm-up synthesis)
+    takes about 1.1-1.3 s on an idle machine and is waited for up to 120 s
+    (``_STARTUP_TIMEOUT_S``). A design call does not wait past its own deadline for a
+    starting worker (it raises :class:`DesignError` instead), so callers that need the
+    first design to succeed, such as a session start, call this first. If a worker is
+    already ready this returns at once.
 
     Raises
     ------

@@ -177,9 +177,9 @@ def run_bench_core(
         ``er_data_s``, ``er_wall_s`` (best of ``repeats``, the slower of the
         walking/cycling band and the rowing band; each also given), ``er_realtime_x``,
         ``er_wall_s_per_hour``, ``designs``, ``design_median_ms``, ``design_p95_ms``,
-        ``design_first_ms`` (the worker process's start-up, its warm-up synthesis
-        included, not counted in the others), ``design_after_startup_ms`` (the first
-        design on the worker just started).
+        ``design_startup_ms`` (the worker process's start-up, its warm-up synthesis
+        included, not counted in the others) and ``design_first_ms`` (the first design on
+        the worker just started).
     """
     if not (er_seconds >= 10.0):
         raise InvalidInputError(f"er_seconds must be >= 10 s, got {er_seconds}")
@@ -216,6 +216,6 @@ def run_bench_core(
         "designs": designs,
         "design_median_ms": d["median_ms"],
         "design_p95_ms": d["p95_ms"],
-        "design_first_ms": d["startup_ms"],
-        "design_after_startup_ms": d["first_ms"],
+        "design_startup_ms": d["startup_ms"],
+        "design_first_ms": d["first_ms"],
     }
