@@ -456,7 +456,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         reference_horizon=args.reference_horizon,
     )
     cohort_runs = (
-        run_cohort(args.cohort, controllers=controllers, seed=args.seed, progress=progress)
+        run_cohort(
+            args.cohort,
+            controllers=controllers,
+            seed=args.seed,
+            progress=progress,
+            max_step_hz=args.max_step_hz,
+        )
         if args.cohort
         else []
     )

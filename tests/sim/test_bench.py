@@ -17,6 +17,7 @@ from cardiopace.sim.bench import (
     summarise_cohort,
     tail_stable,
 )
+from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.registry import CONTROLLERS
 
 
@@ -156,6 +157,33 @@ def test_a_rate_limit_reaches_every_controller_and_bad_limits_are_refused() -> N
     for bad in (0.0, -0.1, float("nan")):
         with pytest.raises(InvalidInputError, match="max_step_hz"):
             run_bench(controllers=["pi"], cases=[case], oracle=False, max_step_hz=bad)
+
+
+def test_a_rate_limit_reaches_the_cohort_runs_too() -> None:
+    # `cardiopace bench --max-step-hz X --cohort N` printed and stored X for the whole
+    # output, but the cohort's runs ignored it. Reference: the closed-loop runner itself,
+    # on the same subject, human and seed as the cohort's first rowing run.
+    from cardiopace.science.presets import exercise_spec
+    from cardiopace.sim.loop import run_closed_loop
+    from cardiopace.sim.registry import make_controller
+
+    limited = run_cohort(1, controllers=["pi"], seed=4, max_step_hz=0.05)
+    free = run_cohort(1, controllers=["pi"], seed=4)
+    assert all(r["largest_step_hz"] <= 0.05 + 1e-9 for r in limited)
+    assert any(r["largest_step_hz"] > 0.05 for r in free)
+    subj = bench_cohorts(1, seed=4)["rowing"][0]
+    ref = run_closed_loop(
+        HumanActuation.for_exercise(subj, "rowing", seed=4),
+        make_controller("pi"),
+        band=exercise_spec("rowing").band,
+        seed=4,
+        max_step_hz=0.05,
+    )
+    (row,) = [r for r in limited if r["exercise"] == "rowing"]
+    assert row["rmse_bpm"] == pytest.approx(ref.rmse_bpm, abs=1e-12)
+    assert row["largest_step_hz"] == pytest.approx(float(np.max(np.abs(np.diff(ref.er_target)))))
+    with pytest.raises(InvalidInputError, match="max_step_hz"):
+        run_cohort(1, controllers=["pi"], max_step_hz=-0.1)
 
 
 @pytest.mark.slow

@@ -358,8 +358,13 @@ def run_cohort(
     controllers: Sequence[str] | None = None,
     seed: int = 0,
     progress: Progress | None = None,
+    max_step_hz: float | None = None,
 ) -> list[dict[str, Any]]:
     """``n`` sampled subjects per exercise, human and noisy, each controller once.
+
+    ``max_step_hz`` rate-limits every cue after the first, as in :func:`run_bench` (the
+    safety supervisor's rule in the service); each run reports ``largest_step_hz``, the
+    largest change of ER_T from one tick to the next after the first cue.
 
     Returns one dict per run: exercise, subject index, the subject's ``theta``
     ``(a1, a2, b1, b2)``, controller, RMSE, overshoot and each segment's excursion
@@ -384,7 +389,9 @@ def run_cohort(
             for name in names:
                 plant = HumanActuation.for_exercise(subj, exercise, seed=seed + i)
                 controller = make_controller(name)
-                r = run_closed_loop(plant, controller, band=band, seed=seed + i)
+                r = run_closed_loop(
+                    plant, controller, band=band, seed=seed + i, max_step_hz=max_step_hz
+                )
                 stable = tail_stable(r.hr_true - r.hr_target)
                 law = getattr(controller, "law", None)
                 law_ok = (
@@ -403,6 +410,7 @@ def run_cohort(
                         "theta": [float(v) for v in subj.theta],
                         "er_min_hz": r.er_min_hz,
                         "er_max_hz": r.er_max_hz,
+                        "largest_step_hz": float(np.max(np.abs(np.diff(r.er_target)), initial=0.0)),
                         "in_band": bool(band[0] <= r.er_min_hz and r.er_max_hz <= band[1]),
                         "stable": stable,
                         "final_law_stable": law_ok,
