@@ -452,6 +452,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=progress,
         max_step_hz=args.max_step_hz,
+        max_fall_hz=args.max_fall_hz,
         references=args.references,
         reference_horizon=args.reference_horizon,
     )
@@ -462,13 +463,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             seed=args.seed,
             progress=progress,
             max_step_hz=args.max_step_hz,
+            max_fall_hz=args.max_fall_hz,
         )
         if args.cohort
         else []
     )
     if tty:
         print(file=sys.stderr)
-    obj: dict[str, Any] = {"max_step_hz": args.max_step_hz, "cases": [r.as_dict() for r in rows]}
+    obj: dict[str, Any] = {
+        "max_step_hz": args.max_step_hz,
+        "max_fall_hz": args.max_fall_hz,
+        "cases": [r.as_dict() for r in rows],
+    }
     if cohort_runs:
         obj["cohort"] = {
             "n": args.cohort,
@@ -518,7 +524,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             f"postponed designs {c['postponed_designs']}"
         )
     if args.max_step_hz is not None:
-        lines.append(f"every cue after the first rate limited to {args.max_step_hz:g} Hz per tick")
+        fall = args.max_step_hz if args.max_fall_hz is None else args.max_fall_hz
+        lines.append(
+            f"every cue after the first rate limited to a rise of {args.max_step_hz:g} and a "
+            f"fall of {fall:g} Hz per tick"
+        )
     lines.append(f"wall time {time.perf_counter() - started:.1f} s")
     print("\n".join(lines))
     return 0
@@ -728,6 +738,14 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="rate limit of every cue after the first, Hz per tick, for every controller "
         "and the floor (the service's safety supervisor uses 0.1); default none",
+    )
+    s.add_argument(
+        "--max-fall-hz",
+        type=float,
+        default=None,
+        help="with --max-step-hz: a different limit on a fall, Hz per tick, for the "
+        "controllers (needs --no-oracle; the service lets ER_T fall across the band, "
+        "which any value >= 1.04 gives); default the same as --max-step-hz",
     )
     s.add_argument(
         "--references",

@@ -113,6 +113,45 @@ def test_a_tick_held_up_by_the_controller_skips_the_ticks_it_missed(tmp_path: Pa
     assert alarms[0]["cleared_t"] is not None
 
 
+class _TopThenBottom:
+    """Asks for the band's top until ``t_prof = 100 s``, then for its lower edge."""
+
+    name = "top-then-bottom"
+
+    def __init__(self) -> None:
+        self.context: ControlContext | None = None
+
+    def reset(self, context: ControlContext) -> None:
+        self.context = context
+
+    def update(self, hr_meas: float, er_est: float, t: float) -> float:
+        return HI if t < 100.0 else LO
+
+
+def test_in_an_hr_protocol_the_cue_rises_by_a_step_and_falls_across_the_band(
+    tmp_path: Path,
+) -> None:
+    # the service's rate limit: a rise of STEP per tick, a fall limited only by the band
+    # (slowing down is the safe direction), in the controller's context and in the
+    # supervisor alike
+    made: list[_TopThenBottom] = []
+
+    def factory(name: str) -> Controller:
+        made.append(_TopThenBottom())
+        return made[-1]
+
+    run = run_session(tmp_path, SIM, controller_factory=factory)
+    assert run.final == "finished"
+    ctx = made[-1].context
+    assert ctx is not None
+    assert ctx.max_step_hz == STEP and ctx.max_fall_hz == pytest.approx(HI - LO)
+    cues = _cues(run)
+    falls = [a["er_target"] - b["er_target"] for a, b in itertools.pairwise(cues)]
+    assert all(-f <= STEP + 1e-9 for f in falls), falls  # every rise one step at most
+    # the first cue is the band's top; the fall to the lower edge comes in one tick
+    assert max(falls) == pytest.approx(HI - LO), [c["er_target"] for c in cues]
+
+
 def test_a_stalled_event_loop_skips_the_ticks_it_missed(tmp_path: Path) -> None:
     async def during(runner: Any) -> None:
         await runner.clock.sleep_until(200.0)

@@ -60,6 +60,18 @@ def test_clamp_never_leaves_band_even_with_rate_limit() -> None:
     assert clamp_to_band(math.inf, BAND, None, None) == 0.36
 
 
+def test_a_fall_may_have_its_own_limit() -> None:
+    # a rise is limited to max_step, a fall to max_fall (None: max_step)
+    assert clamp_to_band(1.4, BAND, 1.0, 0.05, 1.04) == pytest.approx(1.05)
+    assert clamp_to_band(0.36, BAND, 1.4, 0.05, 1.04) == 0.36  # across the band at once
+    assert clamp_to_band(0.36, BAND, 1.4, 0.05, 0.3) == pytest.approx(1.1)
+    assert clamp_to_band(0.36, BAND, 1.4, 0.05) == pytest.approx(1.35)
+    with pytest.raises(InvalidInputError, match="max_fall_hz"):
+        ControlContext(BAND, 70.0, max_step_hz=0.1, max_fall_hz=0.0)
+    with pytest.raises(InvalidInputError, match="needs max_step_hz"):
+        ControlContext(BAND, 70.0, max_fall_hz=0.5)
+
+
 def test_simc_gains_by_hand() -> None:
     # mean model poles 0.83594, 0.13386: tau = -10/ln(0.83594) = 55.80 s,
     # tau2 = -10/ln(0.13386) = 4.973 s, delay = 5 + 4.973 = 9.973 s, K = 53.52 bpm/Hz,

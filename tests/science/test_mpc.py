@@ -65,6 +65,19 @@ def test_band_and_rate_limit_are_respected() -> None:
     assert np.max(np.abs(np.diff(us))) <= 0.05 + 1e-9
 
 
+def test_a_fall_limit_of_its_own_reaches_the_plan() -> None:
+    # from a high HR target to a low one: limited both ways the cue falls 0.05 Hz per tick;
+    # with a fall limit of the band's width it may fall further at once, and still rises by
+    # at most 0.05 Hz
+    targets = [150.0] * 30 + [90.0] * 30
+    _, both = _run(MpcController(), 1.0, targets, max_step_hz=0.05)
+    _, free = _run(MpcController(), 1.0, targets, max_step_hz=0.05, max_fall_hz=1.04)
+    assert np.max(-np.diff(both)) <= 0.05 + 1e-9
+    assert np.max(-np.diff(free)) > 0.2
+    assert np.max(np.diff(free)) <= 0.05 + 1e-9
+    assert np.all((free >= BAND[0] - 1e-12) & (free <= BAND[1] + 1e-12))
+
+
 def test_preview_moves_before_the_step_and_causal_does_not() -> None:
     targets = [90.0] * 40 + [110.0] * 40
     _, us_prev = _run(MpcController(preview=True), 1.0, targets)

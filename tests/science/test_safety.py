@@ -160,6 +160,50 @@ def test_er_target_stays_in_band_and_is_rate_limited(
         prev = out.er_target
 
 
+@settings(max_examples=100, deadline=None)
+@given(
+    targets=st.lists(_any_float, min_size=1, max_size=40),
+    band=_bands,
+    max_step=st.floats(0.01, 0.5),
+    max_fall=st.floats(0.01, 2.5),
+)
+def test_a_fall_has_its_own_limit_when_one_is_set(
+    targets: list[float | None], band: tuple[float, float], max_step: float, max_fall: float
+) -> None:
+    # the service's HR protocols let ER_T fall across the band (max_fall_hz = its width)
+    cfg = SafetyConfig(band=band, age=AGE, max_step_hz=max_step, max_fall_hz=max_fall)
+    s = safety_init(cfg, 0.0)
+    prev: float | None = None
+    for k, u in enumerate(targets):
+        t = 10.0 * (k + 1)
+        s, _ = on_hr_sample(s, t - 0.5, 100.0 + (k % 2))
+        s, out = supervise(s, t, u, band[1])
+        assert out.er_target is not None and band[0] <= out.er_target <= band[1]
+        if prev is not None:
+            assert out.er_target - prev <= max_step * (1 + 1e-12)
+            assert prev - out.er_target <= max_fall * (1 + 1e-12)
+            if u is not None and math.isfinite(u):
+                # the limit is the whole rule: the target, in the band, within the limits
+                want = min(max(u, band[0]), band[1])
+                want = min(max(want, prev - max_fall), prev + max_step)
+                assert out.er_target == pytest.approx(min(max(want, band[0]), band[1]))
+        prev = out.er_target
+
+
+def test_a_fall_limit_is_checked() -> None:
+    for bad in (0.0, -0.1, math.nan, math.inf):
+        with pytest.raises(InvalidInputError, match="max_fall_hz"):
+            SafetyConfig(band=(0.36, 1.4), age=AGE, max_fall_hz=bad)
+    # a fall of 1 Hz at once with the band's width as the limit, 0.1 Hz without
+    for fall, want in ((1.04, 0.4), (None, 1.3)):
+        s = safety_init(SafetyConfig(band=(0.36, 1.4), age=AGE, max_fall_hz=fall), 0.0)
+        s, _ = on_hr_sample(s, 9.5, 100.0)
+        s, first = supervise(s, 10.0, 1.4, 1.4)
+        s, _ = on_hr_sample(s, 19.5, 101.0)
+        s, out = supervise(s, 20.0, 0.4, 1.4)
+        assert first.er_target == 1.4 and out.er_target == pytest.approx(want)
+
+
 @settings(max_examples=150, deadline=None)
 @given(
     ticks=st.lists(

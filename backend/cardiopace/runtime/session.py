@@ -129,7 +129,7 @@ _T = TypeVar("_T")
 _REST_WINDOW_S = 120.0
 _ER_MISSING_S = 5.0
 _FAULT_ALARM_EVERY_S = 10.0
-_MAX_STEP_HZ = 0.1
+_MAX_STEP_HZ = 0.1  # ER_T's largest rise per tick
 _HR_LATENCY_S = 1.5
 _DATA_LATENCY_S = 2.0
 _WALL_SLACK_S = 0.1
@@ -327,12 +327,22 @@ class SessionRunner:
         # How late a tick may start: half a tick, plus the wall slack, but always less
         # than a tick, so that two ticks never run back to back
         self._tick_grace_s = min(0.5 * TS + self._slack_s, 0.9 * TS)
+        # In HR protocols ER_T may fall across the band in one tick: slowing down is the
+        # safe direction, and a fall limited to _MAX_STEP_HZ held the cadence up while HR
+        # overshot (README, "Closed loop": the cohort under the service's limits). The VO2
+        # and PRBS protocols keep the symmetric limit: their cadence targets were not
+        # measured so (the SBF rule's target can start below the cadence the subject
+        # already has, and a free fall would cue SLOW DOWN while VO2 is below its target).
+        self._max_fall_hz: float | None = (
+            self.band[1] - self.band[0] if config.protocol.mode == "hr" else None
+        )
         self.safety = sf.safety_init(
             sf.SafetyConfig(
                 band=self.band,
                 age=config.age,
                 hr_ceiling_bpm=config.hr_ceiling_bpm,
                 max_step_hz=_MAX_STEP_HZ,
+                max_fall_hz=self._max_fall_hz,
                 start_in_advisory=not config.loop_on,
             ),
             # a belt needs a few beats before its first HR: the no-HR watchdog starts later
@@ -1102,6 +1112,7 @@ class SessionRunner:
             ts=TS,
             target=self.config.protocol.profile.target,
             max_step_hz=_MAX_STEP_HZ,
+            max_fall_hz=self._max_fall_hz,  # as the supervisor's (above)
             theta0=self.config.theta0,
         )
         # the first design is made by the first control tick (_ensure_controller)

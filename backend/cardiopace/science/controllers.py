@@ -88,6 +88,11 @@ class ControlContext:
         that use preview call it for future times; causal ones only for ``t`` now.
     max_step_hz : float or None, Hz
         Largest change of ER_T per tick (None: no limit).
+    max_fall_hz : float or None, Hz
+        Largest fall of ER_T per tick, where it differs from ``max_step_hz`` (None: the
+        limit is ``max_step_hz`` both ways). The service's HR protocols set it to the
+        band's width: a slower cadence is the safe direction, and a fall limited like a rise holds the
+        cadence up while HR overshoots (see :func:`clamp_to_band`).
     theta0 : tuple of 4 float
         Model to start from (the thesis mean model by default).
     """
@@ -98,6 +103,7 @@ class ControlContext:
     target: Callable[[float], float] | None = None
     max_step_hz: float | None = None
     theta0: tuple[float, float, float, float] = MEAN_MODEL
+    max_fall_hz: float | None = None
 
     def __post_init__(self) -> None:
         check_band(self.band, "band")
@@ -105,6 +111,10 @@ class ControlContext:
         check_positive(self.ts, "ts", unit="s")
         if self.max_step_hz is not None:
             check_positive(self.max_step_hz, "max_step_hz", unit="Hz")
+        if self.max_fall_hz is not None:
+            check_positive(self.max_fall_hz, "max_fall_hz", unit="Hz")
+            if self.max_step_hz is None:
+                raise InvalidInputError("max_fall_hz needs max_step_hz (the limit on a rise)")
 
     def hr_target(self, t: float) -> float:
         """HR_T at ``t`` (bpm)."""
@@ -141,10 +151,15 @@ def hold_on_missing(previous: float | None, band: tuple[float, float]) -> float:
 
 
 def clamp_to_band(
-    u: float, band: tuple[float, float], previous: float | None, max_step: float | None
+    u: float,
+    band: tuple[float, float],
+    previous: float | None,
+    max_step: float | None,
+    max_fall: float | None = None,
 ) -> float:
     """Saturate ``u`` to the band, then limit its change from ``previous``.
 
+    A rise is limited to ``max_step``, a fall to ``max_fall`` (None: ``max_step`` too).
     The result is always inside the band (the rate limit never pushes it out: the band
     is applied last). A non-finite ``u`` (a numerical failure upstream) holds
     ``previous``, or gives the band's lower edge when there is none.
@@ -154,7 +169,8 @@ def clamp_to_band(
         u = previous if previous is not None and math.isfinite(previous) else lo
     v = min(max(u, lo), hi)
     if max_step is not None and previous is not None and math.isfinite(previous):
-        v = min(max(v, previous - max_step), previous + max_step)
+        fall = max_step if max_fall is None else max_fall
+        v = min(max(v, previous - fall), previous + max_step)
         v = min(max(v, lo), hi)
     return v
 
@@ -381,7 +397,7 @@ class _LinearController:
         e = self._error(hr_meas, t)
         w_old = sum(w for _, w in self._fading)
         raw = (1.0 - w_old) * law.propose(e) + sum(w * f.propose(e) for f, w in self._fading)
-        u = clamp_to_band(raw, ctx.band, self._u_prev, ctx.max_step_hz)
+        u = clamp_to_band(raw, ctx.band, self._u_prev, ctx.max_step_hz, ctx.max_fall_hz)
         law.commit(e, u)
         for f, _ in self._fading:
             f.commit(e, u)

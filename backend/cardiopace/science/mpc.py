@@ -10,10 +10,11 @@ minimising
 
     sum_j (ŷ[k+1+j] - r[j])^2 + lam * sum_j (u[k+j] - u[k+j-1])^2
 
-subject to the band ``lo <= u <= hi`` and, if set, the rate limit ``|Δu| <= max_step``,
-and applies the first move (receding horizon). The targets ``r[j]`` are the profile's
-upcoming values, HR_T at ``t + (j + 1) ts``, when ``preview`` is on (the protocol is known
-in advance, so using it is legitimate, and goes beyond the thesis); without preview the
+subject to the band ``lo <= u <= hi`` and, if set, the rate limit ``-max_fall <= Δu <=
+max_step`` (``max_fall`` is ``max_step`` unless the context sets another), and applies
+the first move (receding horizon). The targets ``r[j]`` are the profile's upcoming
+values, HR_T at ``t + (j + 1) ts``, when ``preview`` is on (the protocol is known in
+advance, so using it is legitimate, and goes beyond the thesis); without preview the
 current target is held over the horizon (the causal form).
 
 The quadratic programme is solved by OSQP (Stellato et al., Math. Prog. Comp. 12 (2020)
@@ -207,8 +208,9 @@ class MpcController:
         r = self._targets(t) - self._d
         # the first cue of a session starts from rest: no previous cue to limit or
         # penalise it against (the safety supervisor's rule, ``science/safety.py``)
-        u_opt = self._solve(f, g, r, self._applied, (lo, hi), ctx.max_step_hz)
-        u = clamp_to_band(float(u_opt[0]), (lo, hi), self._applied, ctx.max_step_hz)
+        step, fall = ctx.max_step_hz, ctx.max_fall_hz
+        u_opt = self._solve(f, g, r, self._applied, (lo, hi), step, fall)
+        u = clamp_to_band(float(u_opt[0]), (lo, hi), self._applied, step, fall)
         self._applied = u
         return u
 
@@ -226,9 +228,12 @@ class MpcController:
         u_prev: float | None,
         band: tuple[float, float],
         max_step: float | None,
+        max_fall: float | None = None,
     ) -> NDArray[np.float64]:
         """The optimal ER sequence over the horizon; ``u_prev`` is the last cue (None
-        before the first: then the first move is neither penalised nor rate limited)."""
+        before the first: then the first move is neither penalised nor rate limited).
+        Each move rises by at most ``max_step`` and falls by at most ``max_fall`` (None:
+        ``max_step``)."""
         n = self.horizon
         # Δ operator: (D U)[0] = U[0] - u_prev, (D U)[j] = U[j] - U[j-1]
         d = np.eye(n) - np.eye(n, k=-1)
@@ -244,7 +249,7 @@ class MpcController:
         upper = [np.full(n, band[1])]
         if max_step is not None:
             rows.append(d)
-            lower.append(-max_step + e0)
+            lower.append(-(max_step if max_fall is None else max_fall) + e0)
             upper.append(max_step + e0)
             if u_prev is None:
                 lower[-1][0], upper[-1][0] = -np.inf, np.inf

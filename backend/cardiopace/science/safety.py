@@ -16,15 +16,19 @@ store and publish.
 The rules (issue #4, part 5 "The safety supervisor", unless stated):
 
 1. **Band and rate limit.** ER_T never leaves the exercise band; it rises by at most
-   ``max_step_hz`` per tick, and falls by at most ``max_step_hz`` unless a rule below
-   asks for a slower cadence at once. A non-finite or missing ER_T from the controller
-   holds the last ER_T (the band's lower edge before the first tick) and raises the
-   technical alarm ``er_target_invalid``. Default 0.1 Hz per 10-s tick: 6 steps, pedal
-   revolutions or strokes per minute, which on the thesis's mean model (static gain
-   53.5 bpm/Hz) moves the steady-state HR by about 5 bpm per tick, so crossing the
-   walking / cycling band (1.04 Hz) takes at least 11 ticks (110 s) and the rowing band
-   (0.40 Hz) 4 ticks; a metronome change of 6 /min is one a person follows within a
-   few beats.
+   ``max_step_hz`` per tick, and falls by at most ``max_fall_hz`` (by default
+   ``max_step_hz``) unless a rule below asks for a slower cadence at once. A non-finite
+   or missing ER_T from the controller holds the last ER_T (the band's lower edge before
+   the first tick) and raises the technical alarm ``er_target_invalid``. Default 0.1 Hz
+   per 10-s tick: 6 steps, pedal revolutions or strokes per minute, which on the
+   thesis's mean model (static gain 53.5 bpm/Hz) moves the steady-state HR by about
+   5 bpm per tick, so climbing the walking / cycling band (1.04 Hz) takes at least 11
+   ticks (110 s) and the rowing band (0.40 Hz) 4 ticks; a metronome change of 6 /min is
+   one a person follows within a few beats. In HR protocols the service sets
+   ``max_fall_hz`` to the band's width, so a fall is limited only by the band: a slower
+   cadence is the safe direction, and on issue #3's cohort a fall limited like a rise
+   held the cadence up while HR overshot its target (README, "Closed loop", the cohort
+   under the service's limits).
 2. **HR ceiling.** HR strictly above the ceiling on every plausible sample for
    ``ceiling_hold_s`` (10 s) raises the high-priority alarm ``hr_ceiling``; while it is
    active every cue is SLOW DOWN and ER_T falls by ``max_step_hz`` per tick (to the
@@ -294,7 +298,10 @@ class SafetyConfig:
     hr_ceiling_bpm : float or None, bpm
         The clinician's ceiling, within 50-95 % of HRmax; None: 85 % of HRmax.
     max_step_hz : float, Hz
-        Largest rise (and ordinary fall) of ER_T per tick; default 0.1.
+        Largest rise (and, unless ``max_fall_hz`` is set, ordinary fall) of ER_T per tick;
+        default 0.1.
+    max_fall_hz : float or None, Hz
+        Largest ordinary fall of ER_T per tick; None (default): ``max_step_hz``.
     ceiling_hold_s : float, s
         HR above the ceiling this long raises ``hr_ceiling``; default 10.
     ceiling_clear_s : float, s
@@ -325,6 +332,7 @@ class SafetyConfig:
     age: float
     hr_ceiling_bpm: float | None = None
     max_step_hz: float = 0.1
+    max_fall_hz: float | None = None
     ceiling_hold_s: float = 10.0
     ceiling_clear_s: float = 10.0
     no_hr_timeout_s: float = 5.0
@@ -345,6 +353,9 @@ class SafetyConfig:
         object.__setattr__(
             self, "hr_valid_range", check_band(self.hr_valid_range, "hr_valid_range")
         )
+        if self.max_fall_hz is not None:
+            fall = check_positive(self.max_fall_hz, "max_fall_hz", unit="Hz")
+            object.__setattr__(self, "max_fall_hz", fall)
         if self.cue_ttl_s <= self.tick_s:
             raise InvalidInputError(
                 f"cue_ttl_s must be > tick_s ({self.tick_s:g} s) so that a fresh cue outlives "
@@ -764,7 +775,7 @@ def supervise(
     if missing:
         u = hold_on_missing(prev, cfg.band)
     else:
-        u = clamp_to_band(base, cfg.band, prev, cfg.max_step_hz)
+        u = clamp_to_band(base, cfg.band, prev, cfg.max_step_hz, cfg.max_fall_hz)
     if est_known is None or not control_ok:
         # the metronome must not run ahead of a cadence nobody measures, nor of a
         # controller that is not there: at most the last ER_T

@@ -154,6 +154,7 @@ def run_bench(
     max_step_hz: float | None = None,
     references: bool = False,
     reference_horizon: int = 30,
+    max_fall_hz: float | None = None,
 ) -> list[BenchRow]:
     """Run every case x variant x controller (and the oracle) once.
 
@@ -183,9 +184,24 @@ def run_bench(
         sequences are also starts of the floor search.
     reference_horizon : int
         Their horizon in ticks (thesis-facts' causal reference uses 30).
+    max_fall_hz : float, optional, Hz
+        Largest fall of every cue after the first, where it differs from ``max_step_hz``
+        (the service lets ER_T fall across the band: any value at least the band's width
+        is its rule). For the controllers only: the floor search and the references limit
+        both ways alike, so it needs ``oracle=False`` and ``references=False``.
     """
     if max_step_hz is not None and not (math.isfinite(max_step_hz) and max_step_hz > 0):
         raise InvalidInputError(f"max_step_hz must be > 0 Hz, got {max_step_hz}")
+    if max_fall_hz is not None:
+        if max_step_hz is None or not (math.isfinite(max_fall_hz) and max_fall_hz > 0):
+            raise InvalidInputError(
+                f"max_fall_hz must be > 0 Hz and needs max_step_hz, got {max_fall_hz}"
+            )
+        if oracle or references:
+            raise InvalidInputError(
+                "max_fall_hz is for the controllers only: the floor search and the references "
+                "limit a fall like a rise (run without the oracle and the references)"
+            )
     if references and not (isinstance(reference_horizon, int) and reference_horizon >= 1):
         raise InvalidInputError(f"reference_horizon must be an int >= 1, got {reference_horizon!r}")
     names = list(controllers) if controllers is not None else list(CONTROLLERS)
@@ -213,6 +229,7 @@ def run_bench(
                     band=band,
                     seed=seed,
                     max_step_hz=max_step_hz,
+                    max_fall_hz=max_fall_hz,
                 )
                 rows.append(_row(subject, exercise, variant, name, r))
                 if variant == "clean":
@@ -359,12 +376,14 @@ def run_cohort(
     seed: int = 0,
     progress: Progress | None = None,
     max_step_hz: float | None = None,
+    max_fall_hz: float | None = None,
 ) -> list[dict[str, Any]]:
     """``n`` sampled subjects per exercise, human and noisy, each controller once.
 
-    ``max_step_hz`` rate-limits every cue after the first, as in :func:`run_bench` (the
-    safety supervisor's rule in the service); each run reports ``largest_step_hz``, the
-    largest change of ER_T from one tick to the next after the first cue.
+    ``max_step_hz`` and ``max_fall_hz`` rate-limit every cue after the first, as in
+    :func:`run_bench` (the safety supervisor's rule in the service); each run reports
+    ``largest_step_hz`` and ``largest_fall_hz``, the largest rise and fall of ER_T from
+    one tick to the next after the first cue.
 
     Returns one dict per run: exercise, subject index, the subject's ``theta``
     ``(a1, a2, b1, b2)``, controller, RMSE, overshoot and each segment's excursion
@@ -390,8 +409,14 @@ def run_cohort(
                 plant = HumanActuation.for_exercise(subj, exercise, seed=seed + i)
                 controller = make_controller(name)
                 r = run_closed_loop(
-                    plant, controller, band=band, seed=seed + i, max_step_hz=max_step_hz
+                    plant,
+                    controller,
+                    band=band,
+                    seed=seed + i,
+                    max_step_hz=max_step_hz,
+                    max_fall_hz=max_fall_hz,
                 )
+                moves = np.diff(r.er_target)
                 stable = tail_stable(r.hr_true - r.hr_target)
                 law = getattr(controller, "law", None)
                 law_ok = (
@@ -410,7 +435,8 @@ def run_cohort(
                         "theta": [float(v) for v in subj.theta],
                         "er_min_hz": r.er_min_hz,
                         "er_max_hz": r.er_max_hz,
-                        "largest_step_hz": float(np.max(np.abs(np.diff(r.er_target)), initial=0.0)),
+                        "largest_step_hz": float(np.max(moves, initial=0.0)),
+                        "largest_fall_hz": float(np.max(-moves, initial=0.0)),
                         "in_band": bool(band[0] <= r.er_min_hz and r.er_max_hz <= band[1]),
                         "stable": stable,
                         "final_law_stable": law_ok,

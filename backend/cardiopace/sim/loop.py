@@ -147,6 +147,7 @@ def run_closed_loop(
     seed: int | None = None,
     max_step_hz: float | None = None,
     dead_band: float | None = None,
+    max_fall_hz: float | None = None,
 ) -> LoopResult:
     """Run ``controller`` on ``plant`` through ``rest_s`` of rest and ``profile``.
 
@@ -168,6 +169,9 @@ def run_closed_loop(
         Rate limit of ER_T per tick, passed to the controller.
     dead_band : float, optional
         HAS dead band (default: :data:`cardiopace.science.cues.HAS_DEAD_BAND`).
+    max_fall_hz : float, optional
+        Largest fall of ER_T per tick, where it differs from ``max_step_hz`` (the
+        service's is the band's width), passed to the controller.
     """
     lo, hi = check_band(band, "band")
     check_positive(ts, "ts", unit="s")
@@ -183,7 +187,14 @@ def run_closed_loop(
         hr = plant.step(0.0, ts)
         rest.append(hr)
     hr_rest = float(np.mean(rest))
-    ctx = ControlContext((lo, hi), hr_rest, ts, target=profile.target, max_step_hz=max_step_hz)
+    ctx = ControlContext(
+        (lo, hi),
+        hr_rest,
+        ts,
+        target=profile.target,
+        max_step_hz=max_step_hz,
+        max_fall_hz=max_fall_hz,
+    )
     controller.reset(ctx)
 
     t = np.arange(n, dtype=np.float64) * ts
