@@ -1,8 +1,8 @@
 """The closed-loop reference of issue #3 for the end-to-end bounds.
 
 The service runs the same virtual subject (thesis switch model, the human actuation model,
-the sensor-level pipeline) with the same controller, and the same 0.1 Hz per tick rate
-limit that the safety rules impose. ``run_closed_loop`` of :mod:`cardiopace.sim.loop`
+the sensor-level pipeline) with the same controller, and the same rate limit that the
+safety rules impose in an HR protocol (a rise of 0.1 Hz per tick, a fall across the band). ``run_closed_loop`` of :mod:`cardiopace.sim.loop`
 measures that set-up in-process; the service must track about as well. It is scored here on
 the *measured* HR, as the service's log holds only what the sensors saw.
 """
@@ -25,11 +25,13 @@ MARGIN_BPM = 1.0
 def reference_rmse(subject: str, exercise: str, controller: str, seed: int = 0) -> float:
     """RMSE (bpm) of measured HR against HR_T of the in-process loop."""
     plant = make_plant(subject, exercise, human=True, sensors=True, seed=seed)
+    lo, hi = exercise_spec(exercise).band
     r = run_closed_loop(
         plant,
         make_controller(controller),
-        band=exercise_spec(exercise).band,
+        band=(lo, hi),
         max_step_hz=0.1,
+        max_fall_hz=hi - lo,
         seed=seed,
     )
     # the service's log scores the rows after the profile's start (each row's HR is the
