@@ -1,10 +1,11 @@
 """The closed-loop reference of issue #3 for the end-to-end bounds.
 
 The service runs the same virtual subject (thesis switch model, the human actuation model,
-the sensor-level pipeline) with the same controller, and the same rate limit that the
-safety rules impose in an HR protocol (a rise of 0.1 Hz per tick, a fall across the band). ``run_closed_loop`` of :mod:`cardiopace.sim.loop`
-measures that set-up in-process; the service must track about as well. It is scored here on
-the *measured* HR, as the service's log holds only what the sensors saw.
+the sensor-level pipeline) with the same controller, and the same rate limit that the safety
+rules impose in an HR protocol (a rise of 0.1 Hz per tick, a fall across the band).
+``run_closed_loop`` of :mod:`cardiopace.sim.loop` measures that set-up in-process; the
+service must track about as well. It is scored here on the *measured* HR, as the service's
+log holds only what the sensors saw.
 """
 
 from __future__ import annotations
