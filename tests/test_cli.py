@@ -317,6 +317,16 @@ def test_bench_json_records_the_rate_limit(
     assert "rate limited to 0.1 Hz per tick" in capsys.readouterr().out
     assert main([*_BENCH, "--max-step-hz", "0"]) == 2
     assert "max_step_hz" in capsys.readouterr().err
+    # a fall with its own limit, as the service's HR protocols have it
+    data = _bench_json(tmp_path, "--max-step-hz", "0.1", "--max-fall-hz", "1.04")
+    assert data["max_step_hz"] == 0.1 and data["max_fall_hz"] == 1.04
+    assert "a rise of 0.1 and a fall of 1.04 Hz per tick" in capsys.readouterr().out
+    assert main([*_BENCH, "--max-fall-hz", "1.04"]) == 2  # without --max-step-hz
+    assert "needs max_step_hz" in capsys.readouterr().err
+    # the floor search limits a fall like a rise: with the oracle, a fall limit is refused
+    with_oracle = ["bench", "--variants", "clean", "--controllers", "pi"]
+    assert main([*with_oracle, "--max-step-hz", "0.1", "--max-fall-hz", "1.04"]) == 2
+    assert "for the controllers only" in capsys.readouterr().err
 
 
 def test_bench_json_keeps_the_cohort_runs(

@@ -524,11 +524,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             f"postponed designs {c['postponed_designs']}"
         )
     if args.max_step_hz is not None:
-        fall = args.max_step_hz if args.max_fall_hz is None else args.max_fall_hz
-        lines.append(
-            f"every cue after the first rate limited to a rise of {args.max_step_hz:g} and a "
-            f"fall of {fall:g} Hz per tick"
-        )
+        if args.max_fall_hz is None:
+            limit = f"{args.max_step_hz:g} Hz per tick"
+        else:
+            limit = f"a rise of {args.max_step_hz:g} and a fall of {args.max_fall_hz:g} Hz per tick"
+        lines.append(f"every cue after the first rate limited to {limit}")
     lines.append(f"wall time {time.perf_counter() - started:.1f} s")
     print("\n".join(lines))
     return 0
