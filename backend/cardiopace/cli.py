@@ -744,8 +744,8 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="with --max-step-hz: a different limit on a fall, Hz per tick, for the "
-        "controllers (needs --no-oracle; the service lets ER_T fall across the band, "
-        "which any value >= 1.04 gives); default the same as --max-step-hz",
+        "controllers (needs --no-oracle and no --references; the service's HR protocols "
+        "use 0.5); default the same as --max-step-hz",
     )
     s.add_argument(
         "--references",

@@ -2,7 +2,7 @@
 
 The service runs the same virtual subject (thesis switch model, the human actuation model,
 the sensor-level pipeline) with the same controller, and the same rate limit that the safety
-rules impose in an HR protocol (a rise of 0.1 Hz per tick, a fall across the band).
+rules impose in an HR protocol (a rise of 0.1 Hz per tick, a fall of 0.5 Hz).
 ``run_closed_loop`` of :mod:`cardiopace.sim.loop` measures that set-up in-process; the
 service must track about as well. It is scored here on the *measured* HR, as the service's
 log holds only what the sensors saw.
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cardiopace.runtime.session import _MAX_FALL_HZ
 from cardiopace.science.presets import exercise_spec
 from cardiopace.sim.loop import run_closed_loop
 from cardiopace.sim.registry import make_controller, make_plant
@@ -32,7 +33,7 @@ def reference_rmse(subject: str, exercise: str, controller: str, seed: int = 0) 
         make_controller(controller),
         band=(lo, hi),
         max_step_hz=0.1,
-        max_fall_hz=hi - lo,
+        max_fall_hz=_MAX_FALL_HZ,
         seed=seed,
     )
     # the service's log scores the rows after the profile's start (each row's HR is the

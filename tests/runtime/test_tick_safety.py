@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import sqlalchemy as sa
 
@@ -113,10 +114,11 @@ def test_a_tick_held_up_by_the_controller_skips_the_ticks_it_missed(tmp_path: Pa
     assert alarms[0]["cleared_t"] is not None
 
 
-class _TopThenBottom:
-    """Asks for the band's top until ``t_prof = 100 s``, then for its lower edge."""
+class _BottomTopBottom:
+    """Asks for the band's lower edge until ``t_prof = 30 s``, then for its top until
+    ``t_prof = 170 s``, then for its lower edge again."""
 
-    name = "top-then-bottom"
+    name = "bottom-top-bottom"
 
     def __init__(self) -> None:
         self.context: ControlContext | None = None
@@ -125,31 +127,33 @@ class _TopThenBottom:
         self.context = context
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float:
-        return HI if t < 100.0 else LO
+        return HI if 30.0 <= t < 170.0 else LO
 
 
-def test_in_an_hr_protocol_the_cue_rises_by_a_step_and_falls_across_the_band(
-    tmp_path: Path,
-) -> None:
-    # the service's rate limit: a rise of STEP per tick, a fall limited only by the band
-    # (slowing down is the safe direction), in the controller's context and in the
-    # supervisor alike
-    made: list[_TopThenBottom] = []
+def test_in_an_hr_protocol_the_cue_rises_by_a_step_and_falls_by_more(tmp_path: Path) -> None:
+    # the service's rate limit: a rise of STEP per tick, a fall of 0.5 Hz (slowing down is
+    # the safe direction), in the controller's context and in the supervisor alike
+    fall = 0.5
+    made: list[_BottomTopBottom] = []
 
     def factory(name: str) -> Controller:
-        made.append(_TopThenBottom())
+        made.append(_BottomTopBottom())
         return made[-1]
 
     run = run_session(tmp_path, SIM, controller_factory=factory)
     assert run.final == "finished"
     ctx = made[-1].context
     assert ctx is not None
-    assert ctx.max_step_hz == STEP and ctx.max_fall_hz == pytest.approx(HI - LO)
-    cues = _cues(run)
-    falls = [a["er_target"] - b["er_target"] for a, b in itertools.pairwise(cues)]
-    assert all(-f <= STEP + 1e-9 for f in falls), falls  # every rise one step at most
-    # the first cue is the band's top; the fall to the lower edge comes in one tick
-    assert max(falls) == pytest.approx(HI - LO), [c["er_target"] for c in cues]
+    assert ctx.max_step_hz == STEP and ctx.max_fall_hz == fall
+    u = [c["er_target"] for c in _cues(run)]
+    moves = np.diff(u)
+    # the climb: one step per tick (to the top in 11 ticks, unless ticks are missed)
+    assert 0 < np.max(moves) <= STEP + 1e-9, u
+    assert max(u) > LO + 2 * fall, u
+    # the way down: FALL per tick, to the lower edge
+    assert np.min(moves) == pytest.approx(-fall), u
+    assert np.all(moves >= -fall - 1e-9), u
+    assert u[-1] == pytest.approx(LO), u
 
 
 def test_a_stalled_event_loop_skips_the_ticks_it_missed(tmp_path: Path) -> None:

@@ -194,7 +194,7 @@ def test_a_fall_limit_is_checked() -> None:
     for bad in (0.0, -0.1, math.nan, math.inf):
         with pytest.raises(InvalidInputError, match="max_fall_hz"):
             SafetyConfig(band=(0.36, 1.4), age=AGE, max_fall_hz=bad)
-    # a fall of 1 Hz at once with the band's width as the limit, 0.1 Hz without
+    # a fall of 1 Hz at once with a limit of 1.04 Hz (the band's width), 0.1 Hz without
     for fall, want in ((1.04, 0.4), (None, 1.3)):
         s = safety_init(SafetyConfig(band=(0.36, 1.4), age=AGE, max_fall_hz=fall), 0.0)
         s, _ = on_hr_sample(s, 9.5, 100.0)

@@ -181,7 +181,9 @@ def test_a_rate_limit_reaches_the_cohort_runs_too() -> None:
     )
     (row,) = [r for r in limited if r["exercise"] == "rowing"]
     assert row["rmse_bpm"] == pytest.approx(ref.rmse_bpm, abs=1e-12)
-    assert row["largest_step_hz"] == pytest.approx(float(np.max(np.abs(np.diff(ref.er_target)))))
+    moves = np.diff(ref.er_target)
+    assert row["largest_step_hz"] == pytest.approx(float(np.max(moves)))
+    assert row["largest_fall_hz"] == pytest.approx(float(np.max(-moves)))
     with pytest.raises(InvalidInputError, match="max_step_hz"):
         run_cohort(1, controllers=["pi"], max_step_hz=-0.1)
 

@@ -37,7 +37,7 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
   controller or store, a stalled event loop) is *missed*, not replayed: it is logged
   with its period's measurements and no cue (reason ``tick_missed``), counted in
   :attr:`ticks_missed`, and the next tick takes one rate-limited step. Replayed, the
-  missed ticks would take one step each, at once: ER_T would cross the band in a
+  missed ticks would take one step each, at once: ER_T would climb the band in a
   fraction of a second. The protocol's last tick is never missed.
 
 Alarms: those of the safety rules, plus the runtime's own technical alarms:
@@ -130,6 +130,7 @@ _REST_WINDOW_S = 120.0
 _ER_MISSING_S = 5.0
 _FAULT_ALARM_EVERY_S = 10.0
 _MAX_STEP_HZ = 0.1  # ER_T's largest rise per tick
+_MAX_FALL_HZ = 0.5  # ER_T's largest fall per tick in an HR protocol (see SessionRunner)
 _HR_LATENCY_S = 1.5
 _DATA_LATENCY_S = 2.0
 _WALL_SLACK_S = 0.1
@@ -327,15 +328,16 @@ class SessionRunner:
         # How late a tick may start: half a tick, plus the wall slack, but always less
         # than a tick, so that two ticks never run back to back
         self._tick_grace_s = min(0.5 * TS + self._slack_s, 0.9 * TS)
-        # In HR protocols ER_T may fall across the band in one tick: slowing down is the
-        # safe direction, and a fall limited to _MAX_STEP_HZ held the cadence up while HR
-        # overshot (README, "Closed loop": the cohort under the service's limits). The VO2
-        # and PRBS protocols keep the symmetric limit: their cadence targets were not
-        # measured so (the SBF rule's target can start below the cadence the subject
-        # already has, and a free fall would cue SLOW DOWN while VO2 is below its target).
-        self._max_fall_hz: float | None = (
-            self.band[1] - self.band[0] if config.protocol.mode == "hr" else None
-        )
+        # In HR protocols ER_T may fall by _MAX_FALL_HZ in one tick (30 steps, revolutions
+        # or strokes per minute: about half the walking and cycling band, more than the
+        # whole rowing band): a fall limited to _MAX_STEP_HZ held the cadence up while HR
+        # overshot (README, "The service's rate limit, made one-sided"). It is not the
+        # band's width: from the top, one tick may not cue the subject nearly to a halt
+        # (abrupt stopping is what a cool-down avoids). The VO2 and PRBS protocols keep
+        # the symmetric limit: their cadence targets were not measured so (the SBF rule's
+        # target can start below the cadence the subject already has, and a free fall
+        # would cue SLOW DOWN while VO2 is below its target).
+        self._max_fall_hz: float | None = _MAX_FALL_HZ if config.protocol.mode == "hr" else None
         self.safety = sf.safety_init(
             sf.SafetyConfig(
                 band=self.band,

@@ -90,9 +90,9 @@ class ControlContext:
         Largest change of ER_T per tick (None: no limit).
     max_fall_hz : float or None, Hz
         Largest fall of ER_T per tick, where it differs from ``max_step_hz`` (None: the
-        limit is ``max_step_hz`` both ways). The service's HR protocols set it to the band's
-        width: a slower cadence is the safe direction, and a fall limited like a rise holds
-        the cadence up while HR overshoots (README, "The service's rate limit, made
+        limit is ``max_step_hz`` both ways). The service's HR protocols set it to 0.5 Hz: a
+        slower cadence is the safe direction, and a fall limited like a rise holds the
+        cadence up while HR overshoots (README, "The service's rate limit, made
         one-sided").
     theta0 : tuple of 4 float
         Model to start from (the thesis mean model by default).

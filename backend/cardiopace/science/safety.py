@@ -25,14 +25,15 @@ The rules (issue #4, part 5 "The safety supervisor", unless stated):
    5 bpm per tick, so climbing the walking / cycling band (1.04 Hz) takes at least 11
    ticks (110 s) and the rowing band (0.40 Hz) 4 ticks; a metronome change of 6 /min is
    one a person follows within a few beats. In HR protocols the service sets
-   ``max_fall_hz`` to the band's width, so a fall is limited only by the band: a slower
-   cadence is the safe direction, and on issue #3's cohort a fall limited like a rise
-   held the cadence up while HR overshot its target (README, "Closed loop", the cohort
-   under the service's limits).
+   ``max_fall_hz`` to 0.5 Hz: a slower cadence is the safe direction, and on issue #3's
+   cohort a fall limited like a rise held the cadence up while HR overshot its target
+   (README, "The service's rate limit, made one-sided"); but not to the band's width,
+   so that one tick never cues the subject from the top nearly to a halt.
 2. **HR ceiling.** HR strictly above the ceiling on every plausible sample for
    ``ceiling_hold_s`` (10 s) raises the high-priority alarm ``hr_ceiling``; while it is
-   active every cue is SLOW DOWN and ER_T falls by ``max_step_hz`` per tick (to the
-   band's lower edge at most). The alarm clears once every plausible sample for
+   active every cue is SLOW DOWN and ER_T falls by at least ``max_step_hz`` per tick
+   (more if the controller asks for it and ``max_fall_hz`` allows; to the band's lower
+   edge at most). The alarm clears once every plausible sample for
    ``ceiling_clear_s`` (10 s, one control tick) was at or below the ceiling: the same hold
    as on the way up, so that HR hovering at the ceiling does not hand the cues back to
    the controller after one sample, only to raise the alarm again 10 s later (alarm
@@ -703,7 +704,7 @@ def supervise(
     """Apply the rules to the controller's ER_T at a control tick.
 
     Runs :func:`check` first. Then, in order of precedence: after :func:`stop`, STOP;
-    with ``hr_ceiling`` active, SLOW DOWN with ER_T one ``max_step_hz`` below the last
+    with ``hr_ceiling`` active, SLOW DOWN with ER_T at least one ``max_step_hz`` below the last
     (and no higher than the missing-HR fallback if HR is also missing); with HR missing,
     MAINTAIN at :func:`~cardiopace.science.controllers.hold_on_missing` of the last ER_T
     (at most the band's midpoint); with no controller in charge, MAINTAIN at the last

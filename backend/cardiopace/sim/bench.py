@@ -186,9 +186,9 @@ def run_bench(
         Their horizon in ticks (thesis-facts' causal reference uses 30).
     max_fall_hz : float, optional, Hz
         Largest fall of every cue after the first, where it differs from ``max_step_hz``
-        (the service lets ER_T fall across the band: any value at least the band's width
-        is its rule). For the controllers only: the floor search and the references limit
-        both ways alike, so it needs ``oracle=False`` and ``references=False``.
+        (the service's HR protocols: 0.5 Hz). For the controllers only: the floor search
+        and the references limit both ways alike, so it needs ``oracle=False`` and
+        ``references=False``.
     """
     if max_step_hz is not None and not (math.isfinite(max_step_hz) and max_step_hz > 0):
         raise InvalidInputError(f"max_step_hz must be > 0 Hz, got {max_step_hz}")

@@ -171,7 +171,7 @@ def run_closed_loop(
         HAS dead band (default: :data:`cardiopace.science.cues.HAS_DEAD_BAND`).
     max_fall_hz : float, optional
         Largest fall of ER_T per tick, where it differs from ``max_step_hz`` (the
-        service's is the band's width), passed to the controller.
+        service's HR protocols: 0.5 Hz), passed to the controller.
     """
     lo, hi = check_band(band, "band")
     check_positive(ts, "ts", unit="s")
