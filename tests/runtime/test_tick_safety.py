@@ -11,9 +11,9 @@ from __future__ import annotations
 import asyncio
 import itertools
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -72,6 +72,20 @@ class _SlowOnce:
         return 0.5 if t < 50.0 else HI
 
 
+_C = TypeVar("_C", bound=Controller)
+
+
+def _recording(make: Callable[[], _C]) -> tuple[list[_C], Callable[[str], Controller]]:
+    """A controller factory for the runtime that keeps every controller it made."""
+    made: list[_C] = []
+
+    def factory(name: str) -> Controller:
+        made.append(make())
+        return made[-1]
+
+    return made, factory
+
+
 def _check_no_burst(run: Run) -> None:
     cues = _cues(run)
     assert len(cues) > 10
@@ -83,12 +97,7 @@ def _check_no_burst(run: Run) -> None:
 
 
 def test_a_tick_held_up_by_the_controller_skips_the_ticks_it_missed(tmp_path: Path) -> None:
-    made: list[_SlowOnce] = []
-
-    def factory(name: str) -> Controller:
-        made.append(_SlowOnce())
-        return made[-1]
-
+    made, factory = _recording(_SlowOnce)
     run = run_session(tmp_path, SIM, controller_factory=factory)
     assert run.final == "finished"
     assert len(run.log) == 36  # every tick has its row, the missed ones too
@@ -134,12 +143,7 @@ def test_in_an_hr_protocol_the_cue_rises_by_a_step_and_falls_by_more(tmp_path: P
     # the service's rate limit: a rise of STEP per tick, a fall of 0.5 Hz (slowing down is
     # the safe direction), in the controller's context and in the supervisor alike
     fall = 0.5
-    made: list[_BottomTopBottom] = []
-
-    def factory(name: str) -> Controller:
-        made.append(_BottomTopBottom())
-        return made[-1]
-
+    made, factory = _recording(_BottomTopBottom)
     run = run_session(tmp_path, SIM, controller_factory=factory)
     assert run.final == "finished"
     ctx = made[-1].context
