@@ -27,11 +27,10 @@ MARGIN_BPM = 1.0
 def reference_rmse(subject: str, exercise: str, controller: str, seed: int = 0) -> float:
     """RMSE (bpm) of measured HR against HR_T of the in-process loop."""
     plant = make_plant(subject, exercise, human=True, sensors=True, seed=seed)
-    lo, hi = exercise_spec(exercise).band
     r = run_closed_loop(
         plant,
         make_controller(controller),
-        band=(lo, hi),
+        band=exercise_spec(exercise).band,
         max_step_hz=0.1,
         max_fall_hz=_MAX_FALL_HZ,
         seed=seed,
