@@ -119,6 +119,21 @@ def test_kill9_at_random_moments_loses_nothing_acknowledged(any_db_server: Serve
     assert len(ticks) == len(set(ticks))  # every resumed run continued the tick numbers
     times = [r["t"] for r in log]
     assert times == sorted(times)
+    # every resumed run went on from the cue in force: across each kill too, a cue rose
+    # by at most 0.1 Hz a tick and fell by at most 0.5 Hz, unless HR went missing (rule 3
+    # brings ER_T to the band's midpoint at once). The rest cues no cadence: the first cue
+    # after it is the climb from rest, and free
+    prev: float | None = None
+    for r in log:
+        if r["er_target"] is None:
+            if r["reason"] != "tick_missed":  # a missed tick cues nothing and keeps the last
+                prev = None
+            continue
+        if prev is not None:
+            assert r["er_target"] <= prev + 0.1 + 1e-9, (r["t"], prev, r["er_target"])
+            if r["reason"] != "hr_missing":
+                assert r["er_target"] >= prev - 0.5 - 1e-9, (r["t"], prev, r["er_target"])
+        prev = r["er_target"]
     # each resumed run replays from its last logged tick but stores no sample twice: one
     # row per stream and time, however many runs stored samples past their last tick
     for stream in STREAMS:

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import sqlalchemy as sa
+from sqlalchemy.orm import Session, sessionmaker
 
 from cardiopace.devices.base import DeviceClient
 from cardiopace.runtime.bus import Bus, cues_topic, live_topic
@@ -41,21 +42,20 @@ class Run:
         return [x for x in self.live if x.get("type") == "tick"]
 
 
-def run_session(
+def create_session(
     tmp_path: Path,
     device: dict[str, Any],
     *,
     exercise: str = "cycling",
     controller: str = "adaptive-hinf",
-    controller_factory: Callable[[str], Controller] | None = None,
-    device_factory: Callable[[Mapping[str, Any]], DeviceClient] | None = None,
     phases: list[dict[str, Any]] | None = None,
     time_scale: float = 50.0,
-    during: Callable[[Any], Any] | None = None,
     hr_ceiling_bpm: float | None = None,
     protocol: str = "custom",
     subject: dict[str, Any] | None = None,
-) -> Run:
+) -> tuple[sa.Engine, sessionmaker[Session], int]:
+    """A real SQLite file (``tmp_path/runtime.db``) at the head migration, holding one
+    clinician, one subject and one created session: ``(engine, sessionmaker, id)``."""
     url = f"sqlite:///{tmp_path / 'runtime.db'}"
     upgrade_to_head(url)
     engine = make_engine(url)
@@ -88,6 +88,48 @@ def run_session(
         db.add(row)
         db.commit()
         sid = row.id
+    return engine, sm, sid
+
+
+def read_log(sm: sessionmaker[Session], sid: int) -> list[dict[str, Any]]:
+    """The session's control log, in tick order, one dict per row."""
+    with sm() as db:
+        return [
+            {c.name: getattr(r, c.name) for c in m.ControlLogEntry.__table__.columns}
+            for r in db.scalars(
+                sa.select(m.ControlLogEntry)
+                .where(m.ControlLogEntry.session_id == sid)
+                .order_by(m.ControlLogEntry.tick)
+            )
+        ]
+
+
+def run_session(
+    tmp_path: Path,
+    device: dict[str, Any],
+    *,
+    exercise: str = "cycling",
+    controller: str = "adaptive-hinf",
+    controller_factory: Callable[[str], Controller] | None = None,
+    device_factory: Callable[[Mapping[str, Any]], DeviceClient] | None = None,
+    phases: list[dict[str, Any]] | None = None,
+    time_scale: float = 50.0,
+    during: Callable[[Any], Any] | None = None,
+    hr_ceiling_bpm: float | None = None,
+    protocol: str = "custom",
+    subject: dict[str, Any] | None = None,
+) -> Run:
+    engine, sm, sid = create_session(
+        tmp_path,
+        device,
+        exercise=exercise,
+        controller=controller,
+        phases=phases,
+        time_scale=time_scale,
+        hr_ceiling_bpm=hr_ceiling_bpm,
+        protocol=protocol,
+        subject=subject,
+    )
 
     async def main() -> tuple[str, list[dict[str, Any]], list[dict[str, Any]], dict[str, Any]]:
         bus = Bus(maxsize=100_000)
@@ -108,15 +150,8 @@ def run_session(
         return final or "", out_live, out_cues, snap
 
     final, live, cues, snap = asyncio.run(main())
+    log = read_log(sm, sid)
     with sm() as db:
-        log = [
-            {c.name: getattr(r, c.name) for c in m.ControlLogEntry.__table__.columns}
-            for r in db.scalars(
-                sa.select(m.ControlLogEntry)
-                .where(m.ControlLogEntry.session_id == sid)
-                .order_by(m.ControlLogEntry.tick)
-            )
-        ]
         alarms = [
             {c.name: getattr(r, c.name) for c in m.Alarm.__table__.columns}
             for r in db.scalars(sa.select(m.Alarm).where(m.Alarm.session_id == sid))

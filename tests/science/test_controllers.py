@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -70,6 +71,69 @@ def test_a_fall_may_have_its_own_limit() -> None:
         ControlContext(BAND, 70.0, max_step_hz=0.1, max_fall_hz=0.0)
     with pytest.raises(InvalidInputError, match="needs max_step_hz"):
         ControlContext(BAND, 70.0, max_fall_hz=0.5)
+
+
+# --- a session that continues (resumed, or taken over): ControlContext.er_start ---------
+
+
+def _continuing(er0: float) -> tuple[ControlContext, float]:
+    """A context that starts from the cue er0, and the HR at which the mean model is in
+    steady state under it (HR_rest + K er0, K = (b1 + b2) / (1 + a1 + a2))."""
+    a1, a2, b1, b2 = MEAN_MODEL
+    hr = 70.0 + (b1 + b2) / (1.0 + a1 + a2) * er0
+    ctx = ControlContext(
+        BAND, 70.0, target=lambda t: hr, max_step_hz=0.1, max_fall_hz=0.5, er_start=er0
+    )
+    return ctx, hr
+
+
+@pytest.mark.parametrize("make", [PiController, FixedHinfController, AdaptiveHinfController])
+def test_a_law_that_continues_starts_from_the_cue_in_force(make: Callable[[], object]) -> None:
+    # bumpless: with HR on its target, each law goes on giving the cue in force. With its
+    # past outputs all er0 and its past errors 0, den(z) u = num(z) e gives
+    # u = (1 - den(1)) er0 for a monic den: den(1) = 0 for PI's integrator; the H∞ law's
+    # W1 pole sits just inside z = 1, so its den(1) is small but not 0, and the cue creeps
+    ctx, hr = _continuing(0.9)
+    c = make()
+    c.reset(ctx)  # type: ignore[attr-defined]
+    den1 = float(np.sum(c.law.den))  # type: ignore[attr-defined]
+    assert abs(den1) < 1e-3
+    assert c.update(hr, 0.9, 0.0) == pytest.approx((1.0 - den1) * 0.9, rel=1e-12)  # type: ignore[attr-defined]
+    for k in (1, 2):
+        assert c.update(hr, 0.9, 10.0 * k) == pytest.approx(0.9, abs=1e-3)  # type: ignore[attr-defined]
+    # from rest the same law's first answer to no error is no cadence: the band's edge
+    c.reset(replace(ctx, er_start=None))  # type: ignore[attr-defined]
+    assert c.update(hr, 0.9, 0.0) == pytest.approx(BAND[0])  # type: ignore[attr-defined]
+
+
+def test_a_law_that_continues_is_rate_limited_from_the_cue_in_force() -> None:
+    ctx, hr = _continuing(0.9)
+    c = PiController()
+    c.reset(ctx)
+    assert c.update(hr + 100.0, 0.9, 0.0) == pytest.approx(0.9 - 0.5)  # the fall limit
+    c.reset(ctx)
+    assert c.update(hr - 100.0, 0.9, 0.0) == pytest.approx(0.9 + 0.1)  # the rise limit
+    with pytest.raises(InvalidInputError, match="er_start"):
+        replace(ctx, er_start=1.5)  # outside the band
+    with pytest.raises(InvalidInputError, match="er_start"):
+        replace(ctx, er_start=math.nan)
+
+
+def test_the_adaptive_model_waits_for_a_past_it_knows() -> None:
+    # y[k] = -a1 y[k-1] - a2 y[k-2] + b1 u[k-1] + b2 u[k-2]: a session that continues does
+    # not know y and u before its first tick, so RLS waits for two of its own samples; from
+    # rest they are known (0), and the first sample updates the model at once
+    ctx, hr = _continuing(0.9)
+    c = AdaptiveHinfController(first=50)  # no redesign in this test
+    c.reset(ctx)
+    for k in range(2):
+        c.update(hr + 5.0, 0.9, 10.0 * k)  # HR off the model: an update would move θ
+        assert c.theta == pytest.approx(MEAN_MODEL, abs=0.0)
+    c.update(hr + 5.0, 0.9, 20.0)
+    assert c.theta != pytest.approx(MEAN_MODEL, abs=1e-6)
+    c.reset(replace(ctx, er_start=None))
+    c.update(hr + 5.0, 0.9, 0.0)
+    assert c.theta != pytest.approx(MEAN_MODEL, abs=1e-6)
 
 
 def test_simc_gains_by_hand() -> None:

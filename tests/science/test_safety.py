@@ -204,6 +204,27 @@ def test_a_fall_limit_is_checked() -> None:
         assert first.er_target == 1.4 and out.er_target == pytest.approx(want)
 
 
+def test_a_session_that_continues_is_limited_from_its_last_cue() -> None:
+    # rule 1: a session that starts from rest has a free first cue (0 -> the band's top is
+    # the climb from rest); one resumed from a cue of 1.0 Hz rises 0.1 and falls 0.5 Hz
+    for last, asked, want in ((None, 1.4, 1.4), (1.0, 1.4, 1.1), (1.0, 0.36, 0.5)):
+        s = safety_init(_cfg(max_fall_hz=0.5), 0.0, last_er_target=last)
+        s, _ = _feed(s, 1.0, 10.0)
+        s, out = supervise(s, 10.0, asked, 1.0)
+        assert out.er_target == pytest.approx(want), (last, asked)
+    # rule 3, before a controller answers: MAINTAIN at the last cue, not at the lower edge
+    s = safety_init(_cfg(), 0.0, last_er_target=1.0)
+    s, _ = _feed(s, 1.0, 10.0)
+    s, out = supervise(s, 10.0, None, 1.0, control_ok=False)
+    assert out.cue is Cue.MAINTAIN and out.er_target == pytest.approx(1.0)
+    # a last cue outside the band (a narrower band now) is taken at its nearer edge
+    assert safety_init(_cfg(), 0.0, last_er_target=2.0).last_er_target == BAND[1]
+    assert safety_init(_cfg(), 0.0, last_er_target=0.0).last_er_target == BAND[0]
+    for bad in (math.nan, math.inf, -0.1, "fast"):
+        with pytest.raises(InvalidInputError, match="last_er_target"):
+            safety_init(_cfg(), 0.0, last_er_target=bad)  # type: ignore[arg-type]
+
+
 @settings(max_examples=150, deadline=None)
 @given(
     ticks=st.lists(

@@ -3,7 +3,8 @@
 It is the runtime's entry point for the API. At start-up it marks every session that was
 ``running`` when the last process died as ``interrupted`` (its data stay as they were).
 An interrupted session can be resumed (a new runner continues from its last logged
-time, with its measured HR_rest and the last identified model) or ended.
+time, with its measured HR_rest, the last identified model and its last cue, which its
+first cue is rate limited from) or ended.
 
 With a :class:`~cardiopace.runtime.cluster.Cluster` (several processes on one database and
 one Redis), a session runs in the process holding its lease. Nothing is interrupted at
@@ -98,6 +99,21 @@ def _view_of(runner: SessionRunner) -> dict[str, Any]:
         "now": runner.clock.now(),
         "time_scale": runner.config.time_scale,
     }
+
+
+def _last_cue(db: Session, session_id: int) -> float | None:
+    """The ER_T of a session's last cue, for a runner that continues it: the supervisor's
+    memory as it stood (missed ticks, which cue nothing, are passed over). None when the
+    last tick logged cued no cadence (the rest phase, or none logged)."""
+    log = m.ControlLogEntry
+    er = db.execute(
+        sa.select(log.er_target)
+        .where(log.session_id == session_id)
+        .where(sa.or_(log.reason.is_(None), log.reason != "tick_missed"))
+        .order_by(log.tick.desc())
+        .limit(1)
+    ).scalar()
+    return float(er) if er is not None and math.isfinite(er) else None
 
 
 def _default_device_factory(config: Mapping[str, Any]) -> DeviceClient:
@@ -258,6 +274,7 @@ class SessionManager:
         if resume is not None:
             cfg.t_start = float(resume["t"])
             cfg.stored_until = dict(resume.get("stored_until") or {})
+            cfg.last_er_target = resume.get("last_er_target")
             cfg.hr_rest = row.hr_rest
             cfg.resp_rest = row.resp_rest
             cfg.loop_on = bool(row.loop_on)
@@ -358,6 +375,7 @@ class SessionManager:
                     if t_max is not None:
                         until[kind] = float(t_max)
                 info["stored_until"] = until
+                info["last_er_target"] = _last_cue(db, session_id)
             return self._config(row, subject, resume=info)
 
         cfg, device_cfg = await self.writer.submit(load)

@@ -28,9 +28,10 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
   follows it) and to the subject screen, and one control-log row is stored.
   The first controller design (``controller.reset``) runs in a worker thread too, with
   the same deadline (and a third of a tick at most): until it succeeds no controller is
-  in charge, the cue is MAINTAIN at the band's lower edge and the high alarm
-  ``controller_unavailable`` is active; a failed design is made again at the next tick,
-  a late one is waited for without holding the ticks up.
+  in charge, the cue is MAINTAIN at the band's lower edge (at the last ER_T in a
+  resumed session) and the high alarm ``controller_unavailable`` is active; a failed
+  design is made again at the next tick, a late one is waited for without holding the
+  ticks up.
   Ticks keep to their schedule: a tick that would start more than ``_tick_grace_s``
   after its time (half a tick plus the wall slack, under a tick) or sooner than
   ``_MIN_TICK_GAP_S`` = 4 s after the end of the one before (the loop was held up: a slow
@@ -79,7 +80,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 import numpy as np
@@ -223,6 +224,11 @@ class RunnerConfig:
         the runner before may have stored samples past its last logged tick, and this
         one starts from that tick, so its samples up to these times are not stored
         again (one row per stream and time).
+    last_er_target : float or None, Hz
+        A resumed or taken-over session's last cued ER_T (None: the session starts
+        from rest, or was interrupted before its first cue). The supervisor limits the
+        first cue against it, and the controller starts from it
+        (``ControlContext.er_start``), as if the session had not stopped.
     """
 
     session_id: int
@@ -244,6 +250,7 @@ class RunnerConfig:
     subject: SubjectInfo | None = None
     vo2_model: HammersteinModel | None = None
     stored_until: dict[str, float] = field(default_factory=dict)
+    last_er_target: float | None = None
 
 
 @dataclass(slots=True)
@@ -349,6 +356,8 @@ class SessionRunner:
             ),
             # a belt needs a few beats before its first HR: the no-HR watchdog starts later
             config.t_start + _START_GRACE_S,
+            # a session that continues: its first cue is limited against its last one
+            last_er_target=config.last_er_target,
         )
         self.sid = config.session_id
         self.clock_start = config.t_start
@@ -1136,11 +1145,17 @@ class SessionRunner:
             return True
         ctx = self._control_ctx
         assert ctx is not None
-        lo = self.band[0]
-        hold = f"ER_T held at {lo:g} Hz (the band's lower edge), cue MAINTAIN"
+        held = self.safety.last_er_target  # the supervisor's hold (rule 3)
+        if held is None:
+            hold = f"ER_T held at {self.band[0]:g} Hz (the band's lower edge), cue MAINTAIN"
+        else:
+            hold = f"ER_T held at {held:g} Hz (the last ER_T), cue MAINTAIN"
         fut = self._design
         if fut is None:
             self._design_attempts += 1
+            # the controller starts from the cue in force (a resumed session's last, or
+            # the hold of a design that came late), which the supervisor limits it from
+            ctx = replace(ctx, er_start=held)
             try:
                 ctrl = self._controller_factory(self.config.controller)
             except Exception as exc:

@@ -96,6 +96,13 @@ class ControlContext:
         one-sided").
     theta0 : tuple of 4 float
         Model to start from (the thesis mean model by default).
+    er_start : float or None, Hz
+        The cue in force when the controller takes charge, inside the band: a resumed
+        or taken-over session's last ER_T. The first output is then rate limited against
+        it, the laws start as if they had been giving it (bumpless), and the model is
+        not updated until two ticks of the new run have filled its regressor (the
+        samples before are not known to the controller). None (the default): the
+        profile starts from rest, at ER = 0 and HR = HR_rest, and the first cue is free.
     """
 
     band: tuple[float, float]
@@ -105,6 +112,7 @@ class ControlContext:
     max_step_hz: float | None = None
     theta0: tuple[float, float, float, float] = MEAN_MODEL
     max_fall_hz: float | None = None
+    er_start: float | None = None
 
     def __post_init__(self) -> None:
         check_band(self.band, "band")
@@ -116,6 +124,15 @@ class ControlContext:
             check_positive(self.max_fall_hz, "max_fall_hz", unit="Hz")
             if self.max_step_hz is None:
                 raise InvalidInputError("max_fall_hz needs max_step_hz (the limit on a rise)")
+        if self.er_start is not None:
+            lo, hi = self.band
+            v = self.er_start
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if not ok or not math.isfinite(v) or not lo <= v <= hi:
+                raise InvalidInputError(
+                    f"er_start must be a cadence inside the band [{lo:g}, {hi:g}] Hz or "
+                    f"None, got {v!r}"
+                )
 
     def hr_target(self, t: float) -> float:
         """HR_T at ``t`` (bpm)."""
@@ -418,6 +435,18 @@ class _LinearController:
                 law.recommit(er_target)
         self._u_prev = er_target
 
+    def _start(self, law: PolyLaw) -> None:
+        """Put ``law`` in charge at the profile's start (``reset``): from rest, or, with
+        ``context.er_start``, as if it had been giving that cue (bumpless: with no error
+        a law with integral action goes on giving it)."""
+        er0 = self.context.er_start
+        if er0 is not None:
+            law.seed([], [er0] * law.order)
+        self._law = law
+        self._u_prev = er0
+        self._fading = []
+        self._committed = False
+
     def _switch_law(self, law: PolyLaw, hr_meas: float, t: float) -> None:
         """Install ``law`` with bumpless transfer (see the module docstring).
 
@@ -446,10 +475,7 @@ class PiController(_LinearController):
     def reset(self, context: ControlContext) -> None:
         self._ctx = context
         # u[k] = u[k-1] + (kp + ki) e[k] - kp e[k-1]: PI in velocity (polynomial) form
-        self._law = PolyLaw(np.array([self.kp + self.ki, -self.kp]), np.array([1.0, -1.0]))
-        self._u_prev = None
-        self._fading = []
-        self._committed = False
+        self._start(PolyLaw(np.array([self.kp + self.ki, -self.kp]), np.array([1.0, -1.0])))
 
     def update(self, hr_meas: float, er_est: float, t: float) -> float:
         return self._apply(hr_meas, t)
@@ -481,10 +507,7 @@ class FixedHinfController(_LinearController):
         if self._design is None or self._design.theta != tuple(context.theta0):
             start_worker()  # warm the synthesis worker (blocking), so no design deadline pays it
             self._design = design_hinf(context.theta0, ts=context.ts, deadline_s=self._deadline)
-        self._law = _law_from_design(self._design)
-        self._u_prev = None
-        self._fading = []
-        self._committed = False
+        self._start(_law_from_design(self._design))
         if self.reference is not None:
             self.reference.reset()
 
@@ -586,6 +609,7 @@ class AdaptiveHinfController(_LinearController):
         self._tick = 0
         self._y_hist = [0.0, 0.0]
         self._u_hist = [0.0, 0.0]
+        self._known = 2  # past samples of the regressor known (see reset)
         self._waiting = False
         self._due_tick = -1
         self._postponed: list[tuple[int, str]] = []
@@ -608,16 +632,16 @@ class AdaptiveHinfController(_LinearController):
         self._tick = 0
         self._y_hist = [0.0, 0.0]
         self._u_hist = [0.0, 0.0]
+        # past samples of the regressor known: from rest both are (ER = 0, HR = HR_rest);
+        # a session that continues knows none of them until it has measured two
+        self._known = 2 if context.er_start is None else 0
         self._waiting = False
         self._due_tick = -1
         self._postponed = []
         if self._design_fn is _default_design:
             start_worker()  # a session start is where the worker's start-up belongs
         self.design = self._design_fn(context.theta0, context.ts, self.deadline_s)
-        self._law = _law_from_design(self.design)
-        self._u_prev = None
-        self._fading = []
-        self._committed = False
+        self._start(_law_from_design(self.design))
         if self.reference is not None:
             self.reference.reset()
 
@@ -665,11 +689,13 @@ class AdaptiveHinfController(_LinearController):
             # er_est at tick k is the cadence performed over the last period, u[k-1]
             self._u_hist = [er_est, self._u_hist[0]]
             y = hr_meas - ctx.hr_rest
-            phi = hr_regressor(
-                (self._y_hist[0], self._y_hist[1]), (self._u_hist[0], self._u_hist[1])
-            )
-            self.rls = rls_update(self.rls, phi, y, self.rls_config).state
+            if self._known >= 2:
+                phi = hr_regressor(
+                    (self._y_hist[0], self._y_hist[1]), (self._u_hist[0], self._u_hist[1])
+                )
+                self.rls = rls_update(self.rls, phi, y, self.rls_config).state
             self._y_hist = [y, self._y_hist[0]]
+            self._known = min(self._known + 1, 2)
         if self._due():
             self._waiting = True
         if self._waiting:

@@ -146,6 +146,7 @@ class MpcController:
         self._y = [0.0, 0.0]
         self._u_prev = 0.0
         self._applied: float | None = None
+        self._known = 2
         self._ym = [0.0, 0.0]
         self._d = 0.0
         self._x_warm: NDArray[np.float64] | None = None
@@ -161,9 +162,19 @@ class MpcController:
         self._ctx = context
         self.rls = rls_init(context.theta0)
         self._y = [0.0, 0.0]
-        self._u_prev = 0.0
-        self._applied = None
+        # from rest (ER = 0, HR = HR_rest) the regressor's past is known; a session that
+        # continues (context.er_start) knows it after two ticks, and starts from its cue
+        er0 = context.er_start
+        self._known = 2 if er0 is None else 0
+        self._u_prev = 0.0 if er0 is None else er0
+        self._applied = er0
         self._ym = [0.0, 0.0]
+        th0 = context.theta0
+        if er0 is not None and _usable(th0):
+            # the internal model as it would stand after holding er0: the disturbance
+            # estimate is then HR's departure from that, not the whole climb from rest
+            y_ss = (th0[2] + th0[3]) / (1.0 + th0[0] + th0[1]) * er0
+            self._ym = [y_ss, y_ss]
         self._d = 0.0
         self._x_warm = None
         self.n_fallback = 0
@@ -189,9 +200,10 @@ class MpcController:
             return self._applied
         y = hr_meas - ctx.hr_rest
         u_last = er_est if math.isfinite(er_est) else self._u_prev
-        if self.adapt:
+        if self.adapt and self._known >= 2:
             phi = hr_regressor((self._y[0], self._y[1]), (u_last, self._u_prev))
             self.rls = rls_update(self.rls, phi, y, self.rls_config).state
+        self._known = min(self._known + 1, 2)
         theta = self.theta if self.adapt else ctx.theta0
         if not _usable(theta):
             theta = ctx.theta0 if _usable(ctx.theta0) else MEAN_MODEL
@@ -206,8 +218,9 @@ class MpcController:
 
         f, g = prediction_matrices(theta, self._ym[0], self._ym[1], u_last, self.horizon)
         r = self._targets(t) - self._d
-        # the first cue of a session starts from rest: no previous cue to limit or
-        # penalise it against (the safety supervisor's rule, ``science/safety.py``)
+        # the first cue of a session that starts from rest has no previous cue to limit
+        # or penalise it against (the safety supervisor's rule, ``science/safety.py``);
+        # one that continues has context.er_start
         step, fall = ctx.max_step_hz, ctx.max_fall_hz
         u_opt = self._solve(f, g, r, self._applied, (lo, hi), step, fall)
         u = clamp_to_band(float(u_opt[0]), (lo, hi), self._applied, step, fall)

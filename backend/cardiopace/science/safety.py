@@ -17,7 +17,10 @@ The rules (issue #4, part 5 "The safety supervisor", unless stated):
 
 1. **Band and rate limit.** ER_T never leaves the exercise band; it rises by at most
    ``max_step_hz`` per tick, and falls by at most ``max_fall_hz`` (by default
-   ``max_step_hz``) unless a rule below asks for a slower cadence at once. A non-finite
+   ``max_step_hz``) unless a rule below asks for a slower cadence at once. The first
+   cue of a session that starts from rest is free (the subject starts from no cadence
+   at all); a session that continues (resumed, or taken over) is limited from its last
+   cue (``safety_init(..., last_er_target=...)``). A non-finite
    or missing ER_T from the controller holds the last ER_T (the band's lower edge before
    the first tick) and raises the technical alarm ``er_target_invalid``. Default 0.1 Hz
    per 10-s tick: 6 steps, pedal revolutions or strokes per minute, which on the
@@ -546,7 +549,9 @@ def _flat_duration(history: tuple[tuple[float, float], ...], spread: float) -> f
     return t_new - t_start
 
 
-def safety_init(config: SafetyConfig, t: float) -> SafetyState:
+def safety_init(
+    config: SafetyConfig, t: float, *, last_er_target: float | None = None
+) -> SafetyState:
     """A fresh supervisor for a session that starts at ``t``.
 
     Parameters
@@ -554,6 +559,12 @@ def safety_init(config: SafetyConfig, t: float) -> SafetyState:
     config : SafetyConfig
     t : float, s
         Session start: the no-HR watchdog counts from here until the first sample.
+    last_er_target : float or None, Hz
+        The ER_T last cued before ``t``, for a session that continues (resumed, or taken
+        over by another process): the first cue is then rate limited against it (rule
+        1), and a hold before a controller answers is at it (rule 3), as if the
+        supervisor had never stopped. None (a session that starts from rest): the first
+        cue is free. A value outside the band is taken at the band's nearer edge.
 
     Returns
     -------
@@ -562,7 +573,20 @@ def safety_init(config: SafetyConfig, t: float) -> SafetyState:
     """
     if not isinstance(config, SafetyConfig):
         raise InvalidInputError(f"config must be a SafetyConfig, got {type(config).__name__}")
-    return SafetyState(config=config, started_at=_time(t), loop_on=not config.start_in_advisory)
+    last: float | None = None
+    if last_er_target is not None:
+        v = _float_or_nan(last_er_target)
+        if not math.isfinite(v) or v < 0:
+            raise InvalidInputError(
+                f"last_er_target must be a cadence >= 0 Hz or None, got {last_er_target!r}"
+            )
+        last = min(max(v, config.band[0]), config.band[1])
+    return SafetyState(
+        config=config,
+        started_at=_time(t),
+        loop_on=not config.start_in_advisory,
+        last_er_target=last,
+    )
 
 
 def on_hr_sample(

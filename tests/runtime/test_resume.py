@@ -1,0 +1,150 @@
+"""A session that continues (resumed after the server stopped, or taken over in a cluster)
+is limited from its last cue, as if it had never stopped.
+
+Each test runs the real runtime on a real SQLite file (``tests/runtime/conftest.py``):
+one manager runs the session into its controlled phase and shuts down, which leaves it
+``interrupted``; a second manager on the same file resumes it. Until this was fixed the
+new runner's supervisor and controller started with no previous cue, so its first cue
+was free: on S1 cycling the resumed H∞ law jumped from 1.17 Hz to the band's top (1.4 Hz)
+in one tick, and the MPC from 1.19 Hz too.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+from pathlib import Path
+from typing import Any
+
+import pytest
+import sqlalchemy as sa
+
+from cardiopace.runtime.bus import Bus
+from cardiopace.runtime.manager import SessionManager, _last_cue
+from cardiopace.science.controllers import Controller
+from cardiopace.science.presets import exercise_spec
+from cardiopace.sim.registry import make_controller
+from cardiopace.store import models as m
+from tests.runtime.conftest import create_session, read_log
+
+pytestmark = pytest.mark.slow
+
+LO, HI = exercise_spec("cycling").band
+STEP, FALL = 0.1, 0.5  # the service's limits in an HR protocol (runtime/session.py)
+SIM = {"kind": "simulated", "subject": "S1", "exercise": "cycling"}
+PHASES = [
+    {"name": "rest", "duration_s": 120.0, "target_bpm": None},
+    {"name": "exercise", "duration_s": 1200.0, "target_bpm": 100.0},
+]
+
+
+async def _until(cond: Any, timeout_s: float = 60.0) -> None:
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while not cond():
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError("timed out")
+        await asyncio.sleep(0.02)
+
+
+def _interrupt_and_resume(
+    tmp_path: Path, controller: str
+) -> tuple[list[dict[str, Any]], float, list[Controller]]:
+    """Run to a cue well above the band's lower edge, interrupt, resume for 6 ticks.
+    Returns the control log, the session time the resumed run starts from and the
+    controllers the runtime made (the first run's, then the resumed run's)."""
+    _, sm, sid = create_session(
+        tmp_path, SIM, controller=controller, phases=PHASES, time_scale=50.0
+    )
+    resumed_at: list[float] = []
+    made: list[Controller] = []
+
+    def factory(name: str) -> Controller:
+        made.append(make_controller(name))
+        return made[-1]
+
+    async def main() -> None:
+        bus = Bus(maxsize=100_000)
+        first = SessionManager(sm, bus, controller_factory=factory)
+        await first.startup()
+        runner = await first.start(sid)
+
+        def high() -> bool:
+            cue = runner.cue
+            # mid-band, HR near its target: a free first cue may go either way from here
+            return (
+                runner.ticks >= 30
+                and cue is not None
+                and LO + 0.6 < (cue.er_target or 0) < HI - 0.15
+            )
+
+        await _until(high)
+        await first.shutdown()
+        second = SessionManager(sm, bus, controller_factory=factory)
+        await second.startup()
+        with sm() as db:  # the first manager's shutdown left it interrupted
+            assert db.get(m.ExerciseSession, sid).state == "interrupted"  # type: ignore[union-attr]
+        runner = await second.start(sid, resume=True)
+        resumed_at.append(runner.clock_start)
+        await _until(lambda: runner.ticks >= 6)
+        await second.shutdown()
+
+    asyncio.run(main())
+    return read_log(sm, sid), resumed_at[0], made
+
+
+@pytest.mark.parametrize("controller", ["adaptive-hinf", "mpc"])
+def test_a_resumed_session_is_limited_from_its_last_cue(tmp_path: Path, controller: str) -> None:
+    log, t0, made = _interrupt_and_resume(tmp_path, controller)
+    cued = [r for r in log if r["er_target"] is not None]
+    before = [r for r in cued if r["t"] <= t0 + 1e-9]
+    after = [r for r in cued if r["t"] > t0 + 1e-9]
+    assert before and len(after) >= 5, (len(before), len(after))
+    last = before[-1]["er_target"]
+    assert last > LO + 0.6
+    # every move, across the interruption too, within the rise and fall limits; nothing
+    # here takes HR away (the simulator's belt keeps beating), so no rule may fall faster
+    for a, b in itertools.pairwise(cued):
+        assert b["er_target"] <= a["er_target"] + STEP + 1e-9, (a["t"], b["t"])
+        assert b["er_target"] >= a["er_target"] - FALL - 1e-9, (a["t"], b["t"])
+    # the resumed run's controller was told the cue in force (it starts from it, and
+    # does not update its model from a past it does not know: tests/science/
+    # test_controllers.py and test_mpc.py check what it does with it)
+    assert len(made) == 2, made
+    first, resumed = (c._ctx for c in made)  # type: ignore[attr-defined]
+    assert first.er_start is None  # the session started from rest: its first cue was free
+    assert resumed.er_start == pytest.approx(last)
+    # the resumed run continues the tick numbers
+    ticks = [r["tick"] for r in log]
+    assert ticks == sorted(set(ticks))
+
+
+def test_the_last_cue_passes_over_missed_ticks_and_not_over_the_rest(tmp_path: Path) -> None:
+    _, sm, sid = create_session(tmp_path, SIM, phases=PHASES)
+
+    def add(tick: int, er: float | None, reason: str | None, phase: str) -> None:
+        with sm() as db:
+            db.execute(
+                sa.insert(m.ControlLogEntry),
+                [
+                    {
+                        "session_id": sid,
+                        "tick": tick,
+                        "t": 10.0 * tick,
+                        "er_target": er,
+                        "reason": reason,
+                        "phase": phase,
+                    }
+                ],
+            )
+            db.commit()
+
+    with sm() as db:
+        assert _last_cue(db, sid) is None  # nothing logged
+    add(11, None, None, "rest")
+    with sm() as db:
+        assert _last_cue(db, sid) is None  # the rest cues no cadence
+    add(13, 0.9, "control", "exercise")
+    add(14, None, "tick_missed", "exercise")
+    add(15, None, "tick_missed", "exercise")
+    with sm() as db:
+        assert _last_cue(db, sid) == pytest.approx(0.9)
