@@ -556,6 +556,17 @@ def test_unknown_cadence_lets_er_target_fall_rate_limited_and_control_resume() -
     assert out.er_target == pytest.approx(1.0) and out.reason is CueReason.CONTROL
 
 
+def test_unknown_cadence_falls_no_faster_than_a_step_under_maintain() -> None:
+    # the service lets a cue fall 0.5 Hz a tick; with the cadence unknown the word is
+    # MAINTAIN, and under it the metronome falls by a rise's step (0.1 Hz) at most
+    cfg = _cfg(max_fall_hz=0.5)
+    for est, want, cue in ((None, 0.9, Cue.MAINTAIN), (1.0, 0.5, Cue.SLOW_DOWN)):
+        s = _running(cfg)  # ER_T 1.0 Hz
+        s, _ = _feed(s, 31.0, 40.0)
+        s, out = supervise(s, 40.0, 0.36, est)
+        assert out.er_target == pytest.approx(want) and out.cue is cue, est
+
+
 def test_unknown_cadence_yields_to_the_hr_rules() -> None:
     s = _running()
     s, _ = _feed(s, 31.0, 40.0)

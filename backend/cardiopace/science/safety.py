@@ -65,7 +65,8 @@ The rules (issue #4, part 5 "The safety supervisor", unless stated):
    accelerometer stopped), the cue is MAINTAIN and ER_T never rises: the controller's ER_T
    is taken only where it is at or below the last one (the band's lower edge before the
    first tick), since a cadence the subject may not be following is no basis for a faster
-   metronome. The runtime raises ``er_missing`` for it.
+   metronome. It falls by at most ``max_step_hz`` per tick, not ``max_fall_hz``: under
+   the word MAINTAIN the beat may only drift. The runtime raises ``er_missing`` for it.
    With no controller in charge (``control_ok=False``: its first design failed or has not
    answered yet), the cue is MAINTAIN at the last ER_T (the band's lower edge before the
    first tick); the runtime raises the alarm, with the reason.
@@ -800,7 +801,10 @@ def supervise(
     if missing:
         u = hold_on_missing(prev, cfg.band)
     else:
-        u = clamp_to_band(base, cfg.band, prev, cfg.max_step_hz, cfg.max_fall_hz)
+        # with the cadence unknown the cue is MAINTAIN: its metronome then falls no faster
+        # than a rise's step, as a slower beat under that word should (rule 3)
+        fall = cfg.max_fall_hz if est_known is not None else None
+        u = clamp_to_band(base, cfg.band, prev, cfg.max_step_hz, fall)
     if est_known is None or not control_ok:
         # the metronome must not run ahead of a cadence nobody measures, nor of a
         # controller that is not there: at most the last ER_T
