@@ -6,7 +6,9 @@ one manager runs the session into its controlled phase and shuts down, which lea
 ``interrupted``; a second manager on the same file resumes it. Until this was fixed the
 new runner's supervisor and controller started with no previous cue, so its first cue
 was free: on S1 cycling the resumed H∞ law jumped from 1.17 Hz to the band's top (1.4 Hz)
-in one tick, and the MPC from 1.19 Hz too.
+in one tick, and the MPC from 1.19 Hz too. (The simulated device starts its virtual
+subject from rest again on a resume: what a subject who rested during the outage would
+give.)
 """
 
 from __future__ import annotations
@@ -48,19 +50,30 @@ async def _until(cond: Any, timeout_s: float = 60.0) -> None:
 
 def _interrupt_and_resume(
     tmp_path: Path, controller: str
-) -> tuple[list[dict[str, Any]], float, list[Controller]]:
-    """Run to a cue well above the band's lower edge, interrupt, resume for 6 ticks.
-    Returns the control log, the session time the resumed run starts from and the
-    controllers the runtime made (the first run's, then the resumed run's)."""
-    _, sm, sid = create_session(
+) -> tuple[list[dict[str, Any]], float, list[Controller], list[tuple[float, float]]]:
+    """Run to a cue inside the band, interrupt, resume for 6 ticks. Returns the control
+    log, the session time the resumed run starts from, the controllers the runtime made
+    (the first run's, then the resumed run's) and every ``(profile time, ER_T)`` a
+    controller answered."""
+    engine, sm, sid = create_session(
         tmp_path, SIM, controller=controller, phases=PHASES, time_scale=50.0
     )
     resumed_at: list[float] = []
     made: list[Controller] = []
+    asked: list[tuple[float, float]] = []  # (profile time, the controller's own ER_T)
 
     def factory(name: str) -> Controller:
-        made.append(make_controller(name))
-        return made[-1]
+        c = make_controller(name)
+        update = c.update
+
+        def recorded(hr: float, er: float, t: float) -> float:
+            u = update(hr, er, t)
+            asked.append((t, u))
+            return u
+
+        c.update = recorded  # type: ignore[method-assign]
+        made.append(c)
+        return c
 
     async def main() -> None:
         bus = Bus(maxsize=100_000)
@@ -89,12 +102,14 @@ def _interrupt_and_resume(
         await second.shutdown()
 
     asyncio.run(main())
-    return read_log(sm, sid), resumed_at[0], made
+    log = read_log(sm, sid)
+    engine.dispose()
+    return log, resumed_at[0], made, asked
 
 
 @pytest.mark.parametrize("controller", ["adaptive-hinf", "mpc"])
 def test_a_resumed_session_is_limited_from_its_last_cue(tmp_path: Path, controller: str) -> None:
-    log, t0, made = _interrupt_and_resume(tmp_path, controller)
+    log, t0, made, asked = _interrupt_and_resume(tmp_path, controller)
     cued = [r for r in log if r["er_target"] is not None]
     before = [r for r in cued if r["t"] <= t0 + 1e-9]
     after = [r for r in cued if r["t"] > t0 + 1e-9]
@@ -113,13 +128,20 @@ def test_a_resumed_session_is_limited_from_its_last_cue(tmp_path: Path, controll
     first, resumed = (c._ctx for c in made)  # type: ignore[attr-defined]
     assert first.er_start is None  # the session started from rest: its first cue was free
     assert resumed.er_start == pytest.approx(last)
+    # and the resumed controller itself kept to the limits from it: its first answer is
+    # the cue given, with nothing for the supervisor to change. (The simulator's subject
+    # starts the resumed run from rest, 30 bpm below the target, so both controllers
+    # climb; a free controller asked for the band's top at once.)
+    t_first = after[0]["t"] - PHASES[0]["duration_s"]  # profile time of that tick
+    own = [u for t, u in asked if t == pytest.approx(t_first)]
+    assert own and own[-1] == pytest.approx(after[0]["er_target"]), (own, after[0])
     # the resumed run continues the tick numbers
     ticks = [r["tick"] for r in log]
     assert ticks == sorted(set(ticks))
 
 
-def test_the_last_cue_passes_over_missed_ticks_and_not_over_the_rest(tmp_path: Path) -> None:
-    _, sm, sid = create_session(tmp_path, SIM, phases=PHASES)
+def test_the_last_cue_passes_over_missed_ticks(tmp_path: Path) -> None:
+    engine, sm, sid = create_session(tmp_path, SIM, phases=PHASES)
 
     def add(tick: int, er: float | None, reason: str | None, phase: str) -> None:
         with sm() as db:
@@ -148,3 +170,4 @@ def test_the_last_cue_passes_over_missed_ticks_and_not_over_the_rest(tmp_path: P
     add(15, None, "tick_missed", "exercise")
     with sm() as db:
         assert _last_cue(db, sid) == pytest.approx(0.9)
+    engine.dispose()

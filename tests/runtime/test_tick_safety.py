@@ -258,13 +258,23 @@ class _FlakyFirstDesign(PiController):
         self.n = type(self).made
         self.fails = fails
         self.late_s = late_s
+        self.went_on_from: list[float] = []
+        self.started_from: float | None = None
 
     def reset(self, context: ControlContext) -> None:
         if self.late_s:
             time.sleep(self.late_s)
         if self.n <= self.fails:
             raise DesignError(f"injected: first design {self.n} failed")
+        self.started_from = context.er_start
+        self._resetting = True  # (reset starts from context.er_start by continue_from)
         super().reset(context)
+        self._resetting = False
+
+    def continue_from(self, er_target: float) -> None:
+        if not getattr(self, "_resetting", False):
+            self.went_on_from.append(er_target)  # the runtime's call
+        super().continue_from(er_target)
 
 
 def _run_exercise_ticks(run: Run) -> list[float]:
@@ -297,8 +307,12 @@ def _check_held_until_control(run: Run) -> list[dict[str, Any]]:
 
 def test_a_failed_first_design_holds_the_lower_edge_and_is_tried_again(tmp_path: Path) -> None:
     _FlakyFirstDesign.made = 0
-    run = run_session(tmp_path, SIM, controller_factory=lambda name: _FlakyFirstDesign(3))
+    made, factory = _recording(lambda: _FlakyFirstDesign(3))
+    run = run_session(tmp_path, SIM, controller_factory=factory)
     held = _check_held_until_control(run)
+    # the design that worked was launched after the hold began: it starts from the cue
+    # held, as its context says, and needs no continue_from
+    assert made[-1].started_from == pytest.approx(LO) and made[-1].went_on_from == []
     # a new design, from a fresh controller, at every tick run: three fail, the fourth works
     assert [r["t"] for r in held] == _run_exercise_ticks(run)[:3]
     assert _FlakyFirstDesign.made == 4
@@ -308,8 +322,12 @@ def test_a_failed_first_design_holds_the_lower_edge_and_is_tried_again(tmp_path:
 def test_a_late_first_design_does_not_hold_the_ticks_up(tmp_path: Path) -> None:
     _FlakyFirstDesign.made = 0
     # 1.5 s of wall time: 75 session seconds, seven ticks
-    run = run_session(tmp_path, SIM, controller_factory=lambda n: _FlakyFirstDesign(0, 1.5))
+    made, factory = _recording(lambda: _FlakyFirstDesign(0, 1.5))
+    run = run_session(tmp_path, SIM, controller_factory=factory)
     held = _check_held_until_control(run)
+    # launched from rest, it came late: it goes on from the cue the supervisor held
+    assert made[-1].started_from is None
+    assert made[-1].went_on_from == [pytest.approx(LO)]
     # the ticks went on, with the safe cue, while it ran (the ones a loaded machine missed
     # are logged, not replayed)
     control_t = next(r["t"] for r in run.log if r["reason"] == "control")

@@ -119,6 +119,38 @@ def test_a_law_that_continues_is_rate_limited_from_the_cue_in_force() -> None:
         replace(ctx, er_start=math.nan)
 
 
+@pytest.mark.parametrize("make", [PiController, AdaptiveHinfController])
+def test_continue_from_after_reset_is_a_start_from_the_cue(make: Callable[[], object]) -> None:
+    # the runtime's late first design: reset from rest, then told the cue held meanwhile
+    ctx, hr = _continuing(0.9)
+    a, b = make(), make()
+    a.reset(ctx)  # type: ignore[attr-defined]
+    b.reset(replace(ctx, er_start=None))  # type: ignore[attr-defined]
+    b.continue_from(0.9)  # type: ignore[attr-defined]
+    for k in range(5):
+        ua = a.update(hr + 3.0 * k, 0.9, 10.0 * k)  # type: ignore[attr-defined]
+        assert b.update(hr + 3.0 * k, 0.9, 10.0 * k) == ua  # type: ignore[attr-defined]
+    with pytest.raises(InvalidInputError, match="er_target"):
+        b.continue_from(2.0)  # type: ignore[attr-defined]
+    with pytest.raises(InvalidInputError, match="reset"):
+        make().continue_from(0.9)  # type: ignore[attr-defined]
+
+
+def test_a_prefilter_first_called_late_is_replayed_from_the_profile_start() -> None:
+    # a resumed 2-DOF law: its prefilter, first called at t = 200 s, is where an
+    # uninterrupted one called at every tick from t = 0 would be, after a step at 180 s
+    ctx = _ctx()
+    ctx = replace(ctx, target=lambda t: 100.0 if t < 180.0 else 115.0)
+    whole, late = ReferenceFilter(40.0), ReferenceFilter(40.0)
+    for k in range(20):
+        whole(ctx, 10.0 * k)
+    # by hand: 100 bpm until the step, then the lag's three ticks at 180, 190 and 200 s
+    # (each advance holds the target of its own time), e^(-10/40) each
+    want = 115.0 - 15.0 * math.exp(-10.0 / 40.0) ** 3
+    assert whole(ctx, 200.0) == pytest.approx(want, rel=1e-12)
+    assert late(ctx, 200.0) == pytest.approx(want, rel=1e-12)
+
+
 def test_the_adaptive_model_waits_for_a_past_it_knows() -> None:
     # y[k] = -a1 y[k-1] - a2 y[k-2] + b1 u[k-1] + b2 u[k-2]: a session that continues does
     # not know y and u before its first tick, so RLS waits for two of its own samples; from
@@ -128,7 +160,7 @@ def test_the_adaptive_model_waits_for_a_past_it_knows() -> None:
     c.reset(ctx)
     for k in range(2):
         c.update(hr + 5.0, 0.9, 10.0 * k)  # HR off the model: an update would move θ
-        assert c.theta == pytest.approx(MEAN_MODEL, abs=0.0)
+        assert c.theta == MEAN_MODEL  # exactly: not updated
     c.update(hr + 5.0, 0.9, 20.0)
     assert c.theta != pytest.approx(MEAN_MODEL, abs=1e-6)
     c.reset(replace(ctx, er_start=None))

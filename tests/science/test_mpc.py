@@ -78,24 +78,38 @@ def test_a_fall_limit_of_its_own_reaches_the_plan() -> None:
     assert np.all((free >= BAND[0] - 1e-12) & (free <= BAND[1] + 1e-12))
 
 
-@pytest.mark.parametrize("preview", [True, False])
-def test_a_session_that_continues_holds_the_cue_in_force_on_target(preview: bool) -> None:
+@pytest.mark.parametrize(
+    "theta0",
+    [MEAN_MODEL, (-0.9698, 0.1119, -9.1032, 1.4981)],  # the mean model; one with gain < 0
+    ids=["mean", "unusable"],
+)
+def test_a_session_that_continues_holds_the_cue_in_force_on_target(
+    theta0: tuple[float, float, float, float],
+) -> None:
     # a resumed session (ControlContext.er_start): HR at the mean model's steady state for
     # the cue in force, HR_rest + K er0 with K = (b1 + b2) / (1 + a1 + a2), and the target
     # there. The internal model starts in that steady state, so the plan is to hold er0;
     # started from rest it would see the whole 48-bpm rise as a disturbance to cancel.
-    # Its RLS waits for two of the session's own samples (its regressor's past).
+    # Its RLS waits for two of the session's own samples (its regressor's past). A
+    # resumed session's theta0 is its last logged estimate, which may be one the MPC
+    # cannot use (a negative gain); it then runs on the mean model, and starts from there.
     a1, a2, b1, b2 = MEAN_MODEL
     er0 = 0.9
     hr = 70.0 + (b1 + b2) / (1.0 + a1 + a2) * er0
     ctx = ControlContext(
-        BAND, 70.0, target=lambda t: hr, max_step_hz=0.1, max_fall_hz=0.5, er_start=er0
+        BAND,
+        70.0,
+        target=lambda t: hr,
+        max_step_hz=0.1,
+        max_fall_hz=0.5,
+        er_start=er0,
+        theta0=theta0,
     )
-    c = MpcController(preview=preview)
+    c = MpcController()
     c.reset(ctx)
     for k in range(2):
         assert c.update(hr, er0, 10.0 * k) == pytest.approx(er0, abs=1e-6)
-        assert c.theta == pytest.approx(MEAN_MODEL, abs=0.0)
+        assert c.theta == theta0  # exactly: not updated
     # far above its target, the first move falls by the fall limit and no more
     c.reset(ctx)
     assert c.update(hr + 60.0, er0, 0.0) == pytest.approx(er0 - 0.5)

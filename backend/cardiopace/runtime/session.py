@@ -400,6 +400,7 @@ class SessionRunner:
         self._control_ctx: ControlContext | None = None
         self._design: asyncio.Future[None] | None = None  # the first design, in flight
         self._design_ctrl: Controller | None = None
+        self._design_er_start: float | None = None  # the er_start it was designed with
         self._design_attempts = 0
         self.ticks_missed = 0
         # device clock: each stream's last record in session time (restart detection)
@@ -1139,7 +1140,8 @@ class SessionRunner:
         returns keeps the alarm on for the session: a second thread for the same design
         would only add to the load that made it late). Until then the high alarm
         ``controller_unavailable`` is active and the supervisor cues MAINTAIN at the
-        band's lower edge.
+        band's lower edge (at the last ER_T in a resumed session). A design that came
+        late goes on from the cue held meanwhile (``continue_from``).
         """
         if self.controller is not None:
             return True
@@ -1154,13 +1156,15 @@ class SessionRunner:
         if fut is None:
             self._design_attempts += 1
             # the controller starts from the cue in force (a resumed session's last, or
-            # the hold of a design that came late), which the supervisor limits it from
+            # the hold after a first design that failed), which the supervisor limits
+            # its first cue from
             ctx = replace(ctx, er_start=held)
             try:
                 ctrl = self._controller_factory(self.config.controller)
             except Exception as exc:
                 return self._design_failed(exc, t, hold)
             self._design_ctrl = ctrl
+            self._design_er_start = held
             warm = "hinf" in self.config.controller
             fut = self._design = asyncio.ensure_future(
                 asyncio.to_thread(_first_design, ctrl, ctx, warm)
@@ -1188,7 +1192,20 @@ class SessionRunner:
         err = fut.exception() if not fut.cancelled() else asyncio.CancelledError()
         if err is not None:
             return self._design_failed(err, t, hold)
-        self.controller = self._design_ctrl
+        done = self._design_ctrl
+        assert done is not None
+        if held is not None and held != self._design_er_start:
+            # a design that came late: the supervisor held a cue meanwhile, and the
+            # controller goes on from it (a controller without continue_from is still
+            # limited from it by the supervisor)
+            go_on = getattr(done, "continue_from", None)
+            if go_on is not None:
+                try:
+                    go_on(held)
+                except Exception as exc:
+                    self._design_ctrl = None
+                    return self._design_failed(exc, t, hold)
+        self.controller = done
         self._design_ctrl = None
         _log.info(
             "session %s: controller in charge (first design, attempt %d)",

@@ -99,10 +99,11 @@ class ControlContext:
     er_start : float or None, Hz
         The cue in force when the controller takes charge, inside the band: a resumed
         or taken-over session's last ER_T. The first output is then rate limited against
-        it, the laws start as if they had been giving it (bumpless), and the model is
-        not updated until two ticks of the new run have filled its regressor (the
-        samples before are not known to the controller). None (the default): the
-        profile starts from rest, at ER = 0 and HR = HR_rest, and the first cue is free.
+        it, the laws start as if they had been giving it (bumpless in steady state; see
+        ``continue_from``), and the model is not updated until two ticks of the new run
+        have filled its regressor (the samples before are not known to the controller).
+        None (the default): the profile starts from rest, at ER = 0 and HR = HR_rest,
+        and the first cue is free.
     """
 
     band: tuple[float, float]
@@ -125,14 +126,17 @@ class ControlContext:
             if self.max_step_hz is None:
                 raise InvalidInputError("max_fall_hz needs max_step_hz (the limit on a rise)")
         if self.er_start is not None:
-            lo, hi = self.band
-            v = self.er_start
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
-            if not ok or not math.isfinite(v) or not lo <= v <= hi:
-                raise InvalidInputError(
-                    f"er_start must be a cadence inside the band [{lo:g}, {hi:g}] Hz or "
-                    f"None, got {v!r}"
-                )
+            self.check_cue(self.er_start)
+
+    def check_cue(self, er: object, name: str = "er_start") -> float:
+        """``er`` as a cadence inside the band, Hz (else InvalidInputError)."""
+        lo, hi = self.band
+        ok = isinstance(er, (int, float)) and not isinstance(er, bool)
+        if not ok or not math.isfinite(er) or not lo <= er <= hi:  # type: ignore[operator,arg-type]
+            raise InvalidInputError(
+                f"{name} must be a cadence inside the band [{lo:g}, {hi:g}] Hz, got {er!r}"
+            )
+        return float(er)  # type: ignore[arg-type]
 
     def hr_target(self, t: float) -> float:
         """HR_T at ``t`` (bpm)."""
@@ -144,6 +148,11 @@ class ControlContext:
 @runtime_checkable
 class Controller(Protocol):
     """The controller interface of the closed loop and of the session runtime.
+
+    A controller may also have ``continue_from(er_target)``: the runtime calls it, before
+    the first update, when the cue in force as the controller takes charge is not
+    ``context.er_start`` (a first design that came late, while the supervisor held a
+    cue).
 
     A controller may also have ``applied(er_target)``: the runtime calls it after an
     update whose ER_T the safety rules changed (a hold, the HR ceiling, the rate limit),
@@ -237,15 +246,31 @@ class ReferenceFilter:
         self._t = None
 
     def __call__(self, ctx: ControlContext, t: float) -> float:
-        """``r_f(t)``, bpm, for calls at non-decreasing ``t``."""
-        target = ctx.hr_target(t + self.lead_ticks * ctx.ts)
+        """``r_f(t)``, bpm, for calls at non-decreasing ``t``.
+
+        The filter starts at the profile's start (``t = 0``). Called first at a later
+        ``t`` (a controller that takes charge in a resumed session), it is replayed to
+        ``t`` tick by tick from the profile, as an uninterrupted run would have advanced
+        it.
+        """
+        lead = self.lead_ticks * ctx.ts
         if self._value is None or self._t is None:
-            self._value = target
-        elif t > self._t:
+            t0 = min(t, 0.0)
+            self._value = ctx.hr_target(t0 + lead)
+            self._t = t0
+            tj = t0 + ctx.ts
+            while tj < t - 1e-9:
+                self._advance(ctx.hr_target(tj + lead), tj)
+                tj += ctx.ts
+        self._advance(ctx.hr_target(t + lead), t)
+        return self._value
+
+    def _advance(self, target: float, t: float) -> None:
+        assert self._value is not None and self._t is not None
+        if t > self._t:
             alpha = 1.0 - math.exp(-(t - self._t) / self.tau_s)
             self._value += alpha * (target - self._value)
-        self._t = t if self._t is None else max(self._t, t)
-        return self._value
+            self._t = t
 
 
 #: The prefilter's time constant, s: with it, HR_T's step reaches the loop 98 % within
@@ -436,14 +461,31 @@ class _LinearController:
         self._u_prev = er_target
 
     def _start(self, law: PolyLaw) -> None:
-        """Put ``law`` in charge at the profile's start (``reset``): from rest, or, with
-        ``context.er_start``, as if it had been giving that cue (bumpless: with no error
-        a law with integral action goes on giving it)."""
-        er0 = self.context.er_start
-        if er0 is not None:
-            law.seed([], [er0] * law.order)
+        """Put ``law`` in charge at the profile's start (``reset``): from rest, or from
+        ``context.er_start`` (:meth:`continue_from`)."""
         self._law = law
-        self._u_prev = er0
+        self._u_prev = None
+        self._fading = []
+        self._committed = False
+        if self.context.er_start is not None:
+            self.continue_from(self.context.er_start)
+
+    def continue_from(self, er_target: float) -> None:
+        """Go on from the cue ``er_target`` (Hz, inside the band), in force when this
+        controller takes charge: a resumed session's last cue, or the hold of a first
+        design that came late. Before its first update only.
+
+        The law's past outputs become ``er_target`` and its past errors 0, so that with
+        HR on its target a law with integral action goes on giving that cue (bumpless in
+        steady state; the errors before are not known to it). The next output is rate
+        limited from it.
+        """
+        er = self.context.check_cue(er_target, "er_target")
+        law = self._law
+        if law is None:
+            raise InvalidInputError(f"{self.name}: call reset(context) before continue_from()")
+        law.seed([], [er] * law.order)
+        self._u_prev = er
         self._fading = []
         self._committed = False
 
@@ -633,8 +675,8 @@ class AdaptiveHinfController(_LinearController):
         self._y_hist = [0.0, 0.0]
         self._u_hist = [0.0, 0.0]
         # past samples of the regressor known: from rest both are (ER = 0, HR = HR_rest);
-        # a session that continues knows none of them until it has measured two
-        self._known = 2 if context.er_start is None else 0
+        # a controller that continues (continue_from) knows none until it measured two
+        self._known = 2
         self._waiting = False
         self._due_tick = -1
         self._postponed = []
@@ -644,6 +686,14 @@ class AdaptiveHinfController(_LinearController):
         self._start(_law_from_design(self.design))
         if self.reference is not None:
             self.reference.reset()
+
+    def continue_from(self, er_target: float) -> None:
+        """As :meth:`_LinearController.continue_from`; and the RLS regressor's past is not
+        known: the model is updated from the third update on, once two samples of the
+        new run fill it. The redesign schedule counts from the first update, so the
+        first redesign (``first`` = 3 ticks) is made on two updates of the model."""
+        super().continue_from(er_target)
+        self._known = 0
 
     def _due(self) -> bool:
         # tick k is at t = k ts: the first design at k = first (N = 3: t = 30 s, the

@@ -162,22 +162,39 @@ class MpcController:
         self._ctx = context
         self.rls = rls_init(context.theta0)
         self._y = [0.0, 0.0]
-        # from rest (ER = 0, HR = HR_rest) the regressor's past is known; a session that
-        # continues (context.er_start) knows it after two ticks, and starts from its cue
-        er0 = context.er_start
-        self._known = 2 if er0 is None else 0
-        self._u_prev = 0.0 if er0 is None else er0
-        self._applied = er0
+        # from rest (ER = 0, HR = HR_rest) the regressor's past is known
+        self._known = 2
+        self._u_prev = 0.0
+        self._applied = None
         self._ym = [0.0, 0.0]
-        th0 = context.theta0
-        if er0 is not None and _usable(th0):
-            # the internal model as it would stand after holding er0: the disturbance
-            # estimate is then HR's departure from that, not the whole climb from rest
-            y_ss = (th0[2] + th0[3]) / (1.0 + th0[0] + th0[1]) * er0
-            self._ym = [y_ss, y_ss]
         self._d = 0.0
         self._x_warm = None
         self.n_fallback = 0
+        if context.er_start is not None:
+            self.continue_from(context.er_start)
+
+    def continue_from(self, er_target: float) -> None:
+        """Go on from the cue ``er_target`` (Hz, inside the band), in force when this
+        controller takes charge (a resumed session's last cue, or the hold of a first
+        design that came late); before the first update only.
+
+        The next move is limited and penalised against it; the internal model starts as
+        it would stand after holding it (on the model :meth:`update` will use), so that
+        the disturbance estimate is HR's departure from that and not the whole climb
+        from rest; and the RLS regressor's past is not known, so the model is updated
+        from the third update on.
+        """
+        ctx = self._ctx
+        if ctx is None:
+            raise InvalidInputError("mpc: call reset(context) before continue_from()")
+        er = ctx.check_cue(er_target, "er_target")
+        self._known = 0
+        self._u_prev = er
+        self._applied = er
+        th = ctx.theta0 if _usable(ctx.theta0) else MEAN_MODEL  # as update() falls back
+        y_ss = (th[2] + th[3]) / (1.0 + th[0] + th[1]) * er
+        self._ym = [y_ss, y_ss]
+        self._d = 0.0
 
     def _targets(self, t: float) -> NDArray[np.float64]:
         ctx = self._ctx

@@ -17,21 +17,22 @@ The rules (issue #4, part 5 "The safety supervisor", unless stated):
 
 1. **Band and rate limit.** ER_T never leaves the exercise band; it rises by at most
    ``max_step_hz`` per tick, and falls by at most ``max_fall_hz`` (by default
-   ``max_step_hz``) unless a rule below asks for a slower cadence at once. The first
-   cue of a session that starts from rest is free (the subject starts from no cadence
-   at all); a session that continues (resumed, or taken over) is limited from its last
-   cue (``safety_init(..., last_er_target=...)``). A non-finite
-   or missing ER_T from the controller holds the last ER_T (the band's lower edge before
-   the first tick) and raises the technical alarm ``er_target_invalid``. Default 0.1 Hz
-   per 10-s tick: 6 steps, pedal revolutions or strokes per minute, which on the
-   thesis's mean model (static gain 53.5 bpm/Hz) moves the steady-state HR by about
-   5 bpm per tick, so climbing the walking / cycling band (1.04 Hz) takes at least 11
-   ticks (110 s) and the rowing band (0.40 Hz) 4 ticks; a metronome change of 6 /min is
-   one a person follows within a few beats. In HR protocols the service sets
-   ``max_fall_hz`` to 0.5 Hz: a slower cadence is the safe direction, and on issue #3's
-   cohort a fall limited like a rise held the cadence up while HR overshot its target
-   (README, "The service's rate limit, made one-sided"); but not to the band's width,
-   so that one tick never cues the subject from the top nearly to a halt.
+   ``max_step_hz``) unless a rule below asks for a slower cadence at once. The first cue of
+   a session that starts from rest is free (the subject starts from no cadence at all); a
+   session that continues (resumed, or taken over) is limited from its last cue
+   (``safety_init(..., last_er_target=...)``). Below, "the last ER_T" is that cue before
+   the first tick of a session that continues, and the band's lower edge before the first
+   tick of one that starts from rest. A non-finite or missing ER_T from the controller
+   holds the last ER_T and raises the technical alarm ``er_target_invalid``. Default 0.1 Hz
+   per 10-s tick: 6 steps, pedal revolutions or strokes per minute, which on the thesis's
+   mean model (static gain 53.5 bpm/Hz) moves the steady-state HR by about 5 bpm per tick,
+   so climbing the walking / cycling band (1.04 Hz) takes at least 11 ticks (110 s) and the
+   rowing band (0.40 Hz) 4 ticks; a metronome change of 6 /min is one a person follows
+   within a few beats. In HR protocols the service sets ``max_fall_hz`` to 0.5 Hz: a slower
+   cadence is the safe direction, and on issue #3's cohort a fall limited like a rise held
+   the cadence up while HR overshot its target (README, "The service's rate limit, made
+   one-sided"); but not to the band's width, so that one tick never cues the subject from
+   the top nearly to a halt.
 2. **HR ceiling.** HR strictly above the ceiling on every plausible sample for
    ``ceiling_hold_s`` (10 s) raises the high-priority alarm ``hr_ceiling``; while it is
    active every cue is SLOW DOWN and ER_T falls by at least ``max_step_hz`` per tick
@@ -63,13 +64,13 @@ The rules (issue #4, part 5 "The safety supervisor", unless stated):
    once (a slower cadence is the safe direction).
    With HR usable but the cadence unknown (``er_est`` None, NaN or negative: the
    accelerometer stopped), the cue is MAINTAIN and ER_T never rises: the controller's ER_T
-   is taken only where it is at or below the last one (the band's lower edge before the
-   first tick), since a cadence the subject may not be following is no basis for a faster
-   metronome. It falls by at most ``max_step_hz`` per tick, not ``max_fall_hz``: under
-   the word MAINTAIN the beat may only drift. The runtime raises ``er_missing`` for it.
+   is taken only where it is at or below the last one, since a cadence the subject may
+   not be following is no basis for a faster metronome. It falls by at most
+   ``max_step_hz`` per tick, not ``max_fall_hz``: under the word MAINTAIN the beat may
+   only drift. The runtime raises ``er_missing`` for it.
    With no controller in charge (``control_ok=False``: its first design failed or has not
-   answered yet), the cue is MAINTAIN at the last ER_T (the band's lower edge before the
-   first tick); the runtime raises the alarm, with the reason.
+   answered yet), the cue is MAINTAIN at the last ER_T; the runtime raises the alarm,
+   with the reason.
 4. **Expiry.** Every cue carries ``issued_at`` and ``expires_at = issued_at +
    cue_ttl_s``; :func:`is_stale` tells the subject screen to drop it. Default 15 s: one
    10-s tick plus 5 s for transport and a late tick, so a fresh cue never expires before
@@ -737,7 +738,8 @@ def supervise(
     controller's ER_T, saturated to the band and rate-limited
     (:func:`~cardiopace.science.controllers.clamp_to_band`), with the HAS cue
     (:func:`~cardiopace.science.cues.has_cue`). No input, NaN and inf included, takes
-    ER_T out of the band. Before the first tick "the last ER_T" is the band's lower edge.
+    ER_T out of the band. Before the first tick "the last ER_T" is the band's lower edge,
+    or the cue a session that continues was seeded with (:func:`safety_init`).
 
     Parameters
     ----------
