@@ -275,6 +275,7 @@ class SessionManager:
             cfg.t_start = float(resume["t"])
             cfg.stored_until = dict(resume.get("stored_until") or {})
             cfg.last_er_target = resume.get("last_er_target")
+            cfg.continued = resume.get("how")
             cfg.hr_rest = row.hr_rest
             cfg.resp_rest = row.resp_rest
             cfg.loop_on = bool(row.loop_on)
@@ -376,6 +377,7 @@ class SessionManager:
                         until[kind] = float(t_max)
                 info["stored_until"] = until
                 info["last_er_target"] = _last_cue(db, session_id)
+                info["how"] = "taken over" if takeover else "resumed"
             return self._config(row, subject, resume=info)
 
         cfg, device_cfg = await self.writer.submit(load)

@@ -228,7 +228,12 @@ class RunnerConfig:
         A resumed or taken-over session's last cued ER_T (None: the session starts
         from rest, or was interrupted before its first cue). The supervisor limits the
         first cue against it, and the controller starts from it
-        (``ControlContext.er_start``), as if the session had not stopped.
+        (``ControlContext.er_start``).
+    continued : str or None
+        ``"resumed"`` (by a clinician, after an interruption) or ``"taken over"`` (by
+        this process, in a cluster) for a session that continues; None for one that
+        starts. A session that continues puts a marker at ``t_start`` on its timeline,
+        by ``system``, so that its report shows where and how it went on.
     """
 
     session_id: int
@@ -251,6 +256,7 @@ class RunnerConfig:
     vo2_model: HammersteinModel | None = None
     stored_until: dict[str, float] = field(default_factory=dict)
     last_er_target: float | None = None
+    continued: str | None = None
 
 
 @dataclass(slots=True)
@@ -657,6 +663,8 @@ class SessionRunner:
     async def run(self) -> str:
         """Run the session to its end; returns the final state."""
         self._spawn(self._store_session(state="running", started=True))
+        if self.config.continued is not None:
+            self._spawn(self._store_continued_marker())
         if "hinf" in self.config.controller:
             # warm the H∞ synthesis worker (about 1.2 s to start, its warm-up synthesis
             # included) during the rest phase, so the first design at the end of rest does
@@ -778,6 +786,31 @@ class SessionRunner:
             pass
         except Exception:
             _log.exception("session %s: cannot store its state", self.sid)
+
+    async def _store_continued_marker(self) -> None:
+        """The marker of a session that continues (``RunnerConfig.continued``)."""
+        cfg = self.config
+        how = cfg.continued or "resumed"
+        t0 = cfg.t_start
+        mm, ss = divmod(round(t0), 60)
+        why = "by another server process" if how == "taken over" else "after an interruption"
+        note = f"{how.capitalize()} at {mm}:{ss:02d} {why}"
+        if cfg.last_er_target is not None:
+            note += (
+                f": the cues go on from the last one ({cfg.last_er_target:.2f} Hz), rate "
+                "limited from it"
+            )
+        sid = self.sid
+
+        def job(db: Session) -> None:
+            db.add(m.Marker(session_id=sid, t=t0, note=note, author="system"))
+
+        try:
+            await self._submit(job)
+        except Fenced:
+            pass
+        except Exception:
+            _log.exception("session %s: cannot store its resume marker", self.sid)
 
     # -- writer ------------------------------------------------------------------------
 
