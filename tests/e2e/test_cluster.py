@@ -155,6 +155,10 @@ def test_two_processes_share_sessions_and_take_over_after_kill9(
     log = api_s.get(f"/api/sessions/{sid}/log?offset=0&limit=5000")["items"]
     ticks = [row["tick"] for row in log]
     assert len(ticks) == len(set(ticks))  # the takeover continued the tick numbers
+    # and its timeline says so, where it went on (the report shows markers)
+    notes = survivor.sql("SELECT note, author FROM markers WHERE session_id = :sid", sid=sid)
+    assert len(notes) == 1 and notes[0][1] == "system", notes
+    assert notes[0][0].startswith("Taken over at ") and "by another server process" in notes[0][0]
     assert _lease(r, sid) is None  # released at the end
     with httpx2.Client(timeout=10) as c:
         assert c.get(f"{survivor.base}/api/health").status_code == 200
