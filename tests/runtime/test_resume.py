@@ -154,6 +154,10 @@ def test_a_resumed_session_is_limited_from_its_last_cue(tmp_path: Path, controll
             "system",
         )
     ]
+    # the session was created with its loop on: the resumed run keeps delivering cues
+    # (it read the loop's state back; until this was fixed it went on in advisory mode,
+    # since a loop on from the start was never stored)
+    assert all(r["delivered"] is True for r in cued), [r["t"] for r in cued if not r["delivered"]]
     # the resumed run continues the tick numbers
     ticks = [r["tick"] for r in log]
     assert ticks == sorted(set(ticks))

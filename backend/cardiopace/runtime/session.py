@@ -662,7 +662,10 @@ class SessionRunner:
 
     async def run(self) -> str:
         """Run the session to its end; returns the final state."""
-        self._spawn(self._store_session(state="running", started=True))
+        # the loop's state is stored from the start (a session created with
+        # loop_on_at_start is on without a loop_on call): a runner that continues the
+        # session reads it back, and keeps delivering cues or not, as before
+        self._spawn(self._store_session(state="running", started=True, loop_on=self.loop_is_on))
         if self.config.continued is not None:
             self._spawn(self._store_continued_marker())
         if "hinf" in self.config.controller:
