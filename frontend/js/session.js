@@ -140,7 +140,7 @@ async function makePlots() {
         line: { color: "#d1242f", width: 1.5, dash: "dot" },
       }),
     ],
-    baseLayout("bpm"),
+    baseLayout("bpm", { shapes: markerShapes() }),
     PLOT_CONFIG,
   );
   await Plotly.newPlot(
@@ -922,6 +922,11 @@ async function main() {
   setState(s.state);
   view.loopOn = s.loop_on;
   view.stored = new Map(s.alarms.map((a) => [a.id, a]));
+  // the notes already on the timeline (a clinician's, or the runtime's on a resume)
+  view.markers = (s.markers || []).map((m) => ({ id: m.id, t: m.t, note: m.note }));
+  for (const m of view.markers) {
+    $("marker-list").prepend(el("li", {}, `${fmtDuration(m.t)}: ${m.note}`));
+  }
   try {
     view.subject = await api(`/api/subjects/${s.subject_id}`);
   } catch {

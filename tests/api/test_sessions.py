@@ -565,6 +565,15 @@ def test_malformed_markers_are_422_and_change_nothing(
     assert [(m.note, m.author) for m in db.scalars(sa.select(Marker))] == [
         ("started late", clinician_a.who)
     ]
+    # the session's own view lists its markers in time order, the runtime's too (a resume
+    # puts one by system), so the live page can show them when it opens
+    db.add(Marker(session_id=sid, t=-1.0, note="Resumed at 0:00", author="system"))
+    db.commit()
+    got = client.get(f"/api/sessions/{sid}", headers=clinician_a.headers).json()["markers"]
+    assert [(k["t"], k["note"], k["author"]) for k in got] == [
+        (-1.0, "Resumed at 0:00", "system"),
+        (0.0, "started late", clinician_a.who),
+    ]
 
 
 def test_bad_ids_and_paging_are_422(

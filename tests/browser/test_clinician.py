@@ -324,6 +324,12 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     page.click("#btn-marker")
     expect(page.locator("#marker-list")).to_contain_text("subject reports leg fatigue")
     assert page.evaluate("() => document.getElementById('hr-plot').layout.shapes.length") == 1
+    # a page opened later shows the markers already on the timeline (a resumed session's
+    # is put there by the runtime), in the list and on the HR plot
+    page.reload()
+    page.wait_for_function("() => document.getElementById('hr-plot').layout !== undefined")
+    expect(page.locator("#marker-list")).to_contain_text("subject reports leg fatigue")
+    assert page.evaluate("() => document.getElementById('hr-plot').layout.shapes.length") == 1
 
     # the overview's tile of this running session: HR against HR_T as a label
     overview.page.bring_to_front()

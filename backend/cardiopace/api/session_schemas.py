@@ -166,6 +166,11 @@ class SessionOut(BaseModel):
     vo2_model_id: int | None = Field(None, description="the personal VO2 model it uses")
     live: dict[str, Any] | None = None
     alarms: list[dict[str, Any]] = []
+    markers: list[dict[str, Any]] = Field(
+        [],
+        description="the notes on its timeline, in time order: {id, t, note, author}; author "
+        "system for the runtime's own (a resume or a takeover)",
+    )
     created_at: str
     started_at: str | None
     ended_at: str | None

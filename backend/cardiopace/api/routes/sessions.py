@@ -163,6 +163,14 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
             sa.select(m.Alarm).where(m.Alarm.session_id == row.id).order_by(m.Alarm.id)
         )
     ]
+    markers = [
+        {"id": k.id, "t": k.t, "note": k.note, "author": k.author}
+        for k in db.scalars(
+            sa.select(m.Marker)
+            .where(m.Marker.session_id == row.id)
+            .order_by(m.Marker.t, m.Marker.id)
+        )
+    ]
     return SessionOut(
         id=row.id,
         subject_id=row.subject_id,
@@ -185,6 +193,7 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
         vo2_model_id=params.get("vo2_model_id"),
         live=live,
         alarms=alarms,
+        markers=markers,
         created_at=row.created_at.isoformat(),
         started_at=_iso(row.started_at),
         ended_at=_iso(row.ended_at),
