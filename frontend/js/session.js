@@ -924,8 +924,9 @@ async function main() {
   view.stored = new Map(s.alarms.map((a) => [a.id, a]));
   // the notes already on the timeline (a clinician's, or the runtime's on a resume)
   view.markers = (s.markers || []).map((m) => ({ id: m.id, t: m.t, note: m.note }));
-  for (const m of view.markers) {
-    $("marker-list").prepend(el("li", {}, `${fmtDuration(m.t)}: ${m.note}`));
+  for (const m of s.markers || []) {
+    const who = m.author === "system" ? " (system)" : "";
+    $("marker-list").prepend(el("li", {}, `${fmtDuration(m.t)}: ${m.note}${who}`));
   }
   try {
     view.subject = await api(`/api/subjects/${s.subject_id}`);

@@ -562,6 +562,7 @@ def test_malformed_markers_are_422_and_change_nothing(
     response = client.post(url, json={"note": "  started late  "}, headers=clinician_a.headers)
     assert response.status_code == 201, response.text
     assert response.json()["note"] == "started late"
+    assert response.json()["author"] == clinician_a.who
     assert [(m.note, m.author) for m in db.scalars(sa.select(Marker))] == [
         ("started late", clinician_a.who)
     ]
@@ -574,6 +575,9 @@ def test_malformed_markers_are_422_and_change_nothing(
         (-1.0, "Resumed at 0:00", "system"),
         (0.0, "started late", clinician_a.who),
     ]
+    # the list, which the overview polls, leaves them out
+    listed = client.get("/api/sessions", headers=clinician_a.headers).json()
+    assert [s["markers"] for s in listed if s["id"] == sid] == [[]]
 
 
 def test_bad_ids_and_paging_are_422(

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,23 +49,30 @@ async def _until(cond: Any, timeout_s: float = 60.0) -> None:
         await asyncio.sleep(0.02)
 
 
-markers: list[tuple[float, str, str]] = []  # (t, note, author) of the last run's session
+@dataclass
+class Continued:
+    """What a run that was interrupted and continued left behind."""
+
+    log: list[dict[str, Any]]
+    t0: float  # the session time the second run starts from
+    made: list[Controller]  # the first run's controller, then the second run's
+    asked: list[tuple[Controller, float, float]]  # (controller, profile time, its ER_T)
+    markers: list[tuple[float, str, str]]  # (t, note, author)
+    loop_on_stored: bool | None  # the row's loop_on right after the loop call, if any
 
 
-def _interrupt_and_resume(
-    tmp_path: Path, controller: str
-) -> tuple[list[dict[str, Any]], float, list[Controller], list[tuple[float, float]]]:
-    """Run to a cue inside the band, interrupt, resume for 6 ticks. Returns the control
-    log, the session time the resumed run starts from, the controllers the runtime made
-    (the first run's, then the resumed run's) and every ``(profile time, ER_T)`` a
-    controller answered."""
+def _interrupt_and_continue(
+    tmp_path: Path, controller: str, how: str, *, loop_off_first: bool = False
+) -> Continued:
+    """Run to a cue inside the band, stop the process, and continue the session for 6
+    ticks in a second manager on the same file: ``how`` = "resume" (a clinician's, after
+    a graceful shutdown left it interrupted) or "takeover" (the session left running, as
+    a killed process leaves it, and taken over). With ``loop_off_first`` the clinician
+    switches the loop off just before the process stops."""
     engine, sm, sid = create_session(
         tmp_path, SIM, controller=controller, phases=PHASES, time_scale=50.0
     )
-    resumed_at: list[float] = []
-    made: list[Controller] = []
-    asked: list[tuple[float, float]] = []  # (profile time, the controller's own ER_T)
-    markers.clear()
+    out = Continued([], 0.0, [], [], [], None)
 
     def factory(name: str) -> Controller:
         c = make_controller(name)
@@ -72,12 +80,18 @@ def _interrupt_and_resume(
 
         def recorded(hr: float, er: float, t: float) -> float:
             u = update(hr, er, t)
-            asked.append((t, u))
+            out.asked.append((c, t, u))
             return u
 
         c.update = recorded  # type: ignore[method-assign]
-        made.append(c)
+        out.made.append(c)
         return c
+
+    def row() -> m.ExerciseSession:
+        with sm() as db:
+            r = db.get(m.ExerciseSession, sid)
+            assert r is not None
+            return r
 
     async def main() -> None:
         bus = Bus(maxsize=100_000)
@@ -85,82 +99,124 @@ def _interrupt_and_resume(
         await first.startup()
         runner = await first.start(sid)
 
-        def high() -> bool:
+        def mid_band() -> bool:
             cue = runner.cue
-            # mid-band, HR near its target: a free first cue may go either way from here
+            # HR near its target: a free first cue may go either way from here
             return (
                 runner.ticks >= 30
                 and cue is not None
                 and LO + 0.6 < (cue.er_target or 0) < HI - 0.15
             )
 
-        await _until(high)
+        await _until(mid_band)
+        if loop_off_first:
+            await first.loop(sid, False, "clinician:1")
+            # answered once stored: what a process that takes over reads back
+            out.loop_on_stored = row().loop_on
         await first.shutdown()
+        assert row().state == "interrupted"
         second = SessionManager(sm, bus, controller_factory=factory)
         await second.startup()
-        with sm() as db:  # the first manager's shutdown left it interrupted
-            assert db.get(m.ExerciseSession, sid).state == "interrupted"  # type: ignore[union-attr]
-        runner = await second.start(sid, resume=True)
-        resumed_at.append(runner.clock_start)
+        if how == "takeover":
+            # as a cluster member finds a session its killed owner left running (this
+            # manager has no cluster: its start-up does not look for one)
+            with sm() as db:
+                db.execute(
+                    sa.update(m.ExerciseSession)
+                    .where(m.ExerciseSession.id == sid)
+                    .values(state="running")
+                )
+                db.commit()
+        runner = await second.start(sid, resume=how == "resume", takeover=how == "takeover")
+        out.t0 = runner.clock_start
         await _until(lambda: runner.ticks >= 6)
         await second.shutdown()
 
     asyncio.run(main())
-    log = read_log(sm, sid)
+    out.log = read_log(sm, sid)
     with sm() as db:
-        markers.extend(
+        out.markers = [
             (r.t, r.note, r.author)
             for r in db.scalars(sa.select(m.Marker).where(m.Marker.session_id == sid))
-        )
+        ]
     engine.dispose()
-    return log, resumed_at[0], made, asked
+    return out
+
+
+def _split(run: Continued) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    cued = [r for r in run.log if r["er_target"] is not None]
+    before = [r for r in cued if r["t"] <= run.t0 + 1e-9]
+    after = [r for r in cued if r["t"] > run.t0 + 1e-9]
+    assert before and len(after) >= 3, (len(before), len(after))  # (a loaded machine misses some)
+    return before, after
 
 
 @pytest.mark.parametrize("controller", ["adaptive-hinf", "mpc"])
 def test_a_resumed_session_is_limited_from_its_last_cue(tmp_path: Path, controller: str) -> None:
-    log, t0, made, asked = _interrupt_and_resume(tmp_path, controller)
-    cued = [r for r in log if r["er_target"] is not None]
-    before = [r for r in cued if r["t"] <= t0 + 1e-9]
-    after = [r for r in cued if r["t"] > t0 + 1e-9]
-    assert before and len(after) >= 3, (len(before), len(after))  # (a loaded machine misses some)
+    run = _interrupt_and_continue(tmp_path, controller, "resume")
+    before, after = _split(run)
     last = before[-1]["er_target"]
     assert last > LO + 0.6
     # every move, across the interruption too, within the rise and fall limits; nothing
     # here takes HR away (the simulator's belt keeps beating), so no rule may fall faster
+    cued = before + after
     for a, b in itertools.pairwise(cued):
         assert b["er_target"] <= a["er_target"] + STEP + 1e-9, (a["t"], b["t"])
         assert b["er_target"] >= a["er_target"] - FALL - 1e-9, (a["t"], b["t"])
     # the resumed run's controller was told the cue in force (it starts from it, and
     # does not update its model from a past it does not know: tests/science/
     # test_controllers.py and test_mpc.py check what it does with it)
-    assert len(made) == 2, made
-    first, resumed = (c._ctx for c in made)  # type: ignore[attr-defined]
+    assert len(run.made) == 2, run.made
+    first, resumed = (c._ctx for c in run.made)  # type: ignore[attr-defined]
     assert first.er_start is None  # the session started from rest: its first cue was free
     assert resumed.er_start == pytest.approx(last)
     # and the resumed controller itself kept to the limits from it: its first answer
     # needs nothing from the supervisor. (The simulator's subject starts the resumed run
     # from rest, 30 bpm below the target, so both controllers climb; one that started
     # free asked for the band's top at once.)
-    t_prof0 = t0 - PHASES[0]["duration_s"]  # the profile time the resumed run starts at
-    own = [u for t, u in asked if t > t_prof0 + 1e-9]
+    own = [u for c, _, u in run.asked if c is run.made[1]]
     assert own and last - FALL - 1e-9 <= own[0] <= last + STEP + 1e-9, (last, own[:3])
     # the timeline says where and how the session went on (the report shows markers)
-    mm, ss = divmod(round(t0), 60)
-    assert markers == [
+    mm, ss = divmod(round(run.t0), 60)
+    assert run.markers == [
         (
-            pytest.approx(t0),
-            f"Resumed at {mm}:{ss:02d} after an interruption: the cues go on from the last "
-            f"one ({last:.2f} Hz), rate limited from it",
+            pytest.approx(run.t0),
+            f"Resumed at {mm}:{ss:02d} after an interruption, advisory until the loop is "
+            f"on: the cues go on from the last one ({last:.2f} Hz), rate limited from it",
             "system",
         )
     ]
-    # the session was created with its loop on: the resumed run keeps delivering cues
-    # (it read the loop's state back; until this was fixed it went on in advisory mode,
-    # since a loop on from the start was never stored)
-    assert all(r["delivered"] is True for r in cued), [r["t"] for r in cued if not r["delivered"]]
+    # a clinician's resume, after an outage of any length, is advisory again until the
+    # clinician switches the loop on (the session was created with its loop on)
+    assert all(r["delivered"] is True for r in before)
+    assert all(r["delivered"] is False for r in after), [r["t"] for r in after]
     # the resumed run continues the tick numbers
-    ticks = [r["tick"] for r in log]
+    ticks = [r["tick"] for r in run.log]
     assert ticks == sorted(set(ticks))
+
+
+def test_a_takeover_goes_on_with_the_loop_as_it_was(tmp_path: Path) -> None:
+    # a takeover comes seconds later, with no clinician there: the loop stays on. Until
+    # this was fixed a loop on from the start (loop_on_at_start) was never stored, and the
+    # new owner went on in advisory mode: the subject got no more cues
+    run = _interrupt_and_continue(tmp_path, "adaptive-hinf", "takeover")
+    before, after = _split(run)
+    assert all(r["delivered"] is True for r in before + after)
+    for a, b in itertools.pairwise(before + after):
+        assert b["er_target"] <= a["er_target"] + STEP + 1e-9, (a["t"], b["t"])
+        assert b["er_target"] >= a["er_target"] - FALL - 1e-9, (a["t"], b["t"])
+    [(t, note, author)] = run.markers
+    mm, ss = divmod(round(run.t0), 60)
+    assert t == pytest.approx(run.t0) and author == "system"
+    assert note.startswith(f"Taken over at {mm}:{ss:02d} by another server process: ")
+
+
+def test_a_loop_switched_off_is_stored_before_the_answer(tmp_path: Path) -> None:
+    # and a process that takes over then goes on advisory, as the clinician left it
+    run = _interrupt_and_continue(tmp_path, "pi", "takeover", loop_off_first=True)
+    assert run.loop_on_stored is False
+    _, after = _split(run)
+    assert all(r["delivered"] is False for r in after)
 
 
 def test_the_last_cue_passes_over_missed_ticks(tmp_path: Path) -> None:

@@ -134,6 +134,18 @@ class SessionCreated(BaseModel):
     cue_url: str
 
 
+class MarkerOut(BaseModel):
+    """A note on a session's timeline."""
+
+    id: int
+    t: float = Field(description="session time, s")
+    note: str
+    author: str = Field(
+        description="who put it there: clinician:N, or system for the runtime's own (a "
+        "resume or a takeover)"
+    )
+
+
 class SessionOut(BaseModel):
     """A session's state and, while it runs, its latest values."""
 
@@ -166,10 +178,10 @@ class SessionOut(BaseModel):
     vo2_model_id: int | None = Field(None, description="the personal VO2 model it uses")
     live: dict[str, Any] | None = None
     alarms: list[dict[str, Any]] = []
-    markers: list[dict[str, Any]] = Field(
+    markers: list[MarkerOut] = Field(
         [],
-        description="the notes on its timeline, in time order: {id, t, note, author}; author "
-        "system for the runtime's own (a resume or a takeover)",
+        description="the notes on its timeline, in time order (GET of one session only: "
+        "the list leaves them out)",
     )
     created_at: str
     started_at: str | None

@@ -49,6 +49,9 @@ __all__ = ["LiveView", "SessionError", "SessionManager"]
 
 _log = logging.getLogger(__name__)
 
+#: How long a loop on / off waits for its store write before it answers, s (wall).
+_LOOP_STORE_WAIT_S = 5.0
+
 
 class SessionError(RuntimeError):
     """A session cannot do what was asked in its state; the message says why.
@@ -278,7 +281,10 @@ class SessionManager:
             cfg.continued = resume.get("how")
             cfg.hr_rest = row.hr_rest
             cfg.resp_rest = row.resp_rest
-            cfg.loop_on = bool(row.loop_on)
+            # a takeover goes on as the session was (seconds later, no clinician there);
+            # a clinician's resume, after an outage of any length, is advisory again
+            # until the clinician switches the loop on, as a new session is
+            cfg.loop_on = bool(row.loop_on) if resume.get("how") == "taken over" else False
             theta = resume.get("theta")
             if theta is not None and all(x is not None and math.isfinite(x) for x in theta):
                 cfg.theta0 = (float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3]))
@@ -563,10 +569,13 @@ class SessionManager:
         """
         runner = self.runners.get(session_id)
         if runner is not None:
-            if on:
-                runner.loop_on(who)
-            else:
-                runner.loop_off(who)
+            stored = runner.loop_on(who) if on else runner.loop_off(who)
+            # answered once the loop's state is stored: a process that takes the session
+            # over reads it back, and must not deliver cues the clinician switched off
+            # (a write that hangs does not hold the answer up for long; it is logged)
+            done, _ = await asyncio.wait({stored}, timeout=_LOOP_STORE_WAIT_S)
+            if not done:
+                _log.warning("session %s: the loop's state is not stored yet", session_id)
             return
         await self._forward(session_id, "loop", {"on": on, "who": who})
 

@@ -624,24 +624,26 @@ class SessionRunner:
         with contextlib.suppress(Fenced):
             await self._submit(job)
 
-    def _spawn(self, coro: Any) -> None:
-        task = asyncio.ensure_future(coro)
+    def _spawn(self, coro: Any) -> asyncio.Future[Any]:
+        task: asyncio.Future[Any] = asyncio.ensure_future(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+        return task
 
     # -- controls from the API ---------------------------------------------------------
 
-    def loop_on(self, who: str) -> None:
-        """Deliver cues to the subject from the next tick."""
+    def loop_on(self, who: str) -> asyncio.Future[Any]:
+        """Deliver cues to the subject from the next tick. Returns the store write of the
+        loop's state (a runner that takes the session over reads it back)."""
         self.safety, events = sf.loop_on(self.safety, self.clock.now(), who)
         self._safety_events(events)
-        self._spawn(self._store_session(loop_on=True))
+        return self._spawn(self._store_session(loop_on=True))
 
-    def loop_off(self, who: str) -> None:
-        """Back to advisory mode."""
+    def loop_off(self, who: str) -> asyncio.Future[Any]:
+        """Back to advisory mode. Returns the store write, as :meth:`loop_on`."""
         self.safety, events = sf.loop_off(self.safety, self.clock.now(), who)
         self._safety_events(events)
-        self._spawn(self._store_session(loop_on=False))
+        return self._spawn(self._store_session(loop_on=False))
 
     def stop(self, who: str) -> None:
         """End cues at once (STOP to the subject) and end the session."""
@@ -795,9 +797,13 @@ class SessionRunner:
         cfg = self.config
         how = cfg.continued or "resumed"
         t0 = cfg.t_start
-        mm, ss = divmod(round(t0), 60)
-        why = "by another server process" if how == "taken over" else "after an interruption"
-        note = f"{how.capitalize()} at {mm}:{ss:02d} {why}"
+        hh, rest = divmod(round(t0), 3600)
+        mm, ss = divmod(rest, 60)
+        at = f"{hh}:{mm:02d}:{ss:02d}" if hh else f"{mm}:{ss:02d}"
+        if how == "taken over":
+            note = f"Taken over at {at} by another server process"
+        else:
+            note = f"Resumed at {at} after an interruption, advisory until the loop is on"
         if cfg.last_er_target is not None:
             note += (
                 f": the cues go on from the last one ({cfg.last_er_target:.2f} Hz), rate "

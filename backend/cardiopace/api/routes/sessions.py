@@ -31,6 +31,7 @@ from cardiopace.api.session_schemas import (
     AlarmOut,
     ControlLogPage,
     MarkerIn,
+    MarkerOut,
     SessionCreated,
     SessionIn,
     SessionOut,
@@ -150,8 +151,11 @@ def _start_models(
     return ids[0], ids[1]
 
 
-def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) -> SessionOut:
-    """The response body of one session (live values when it runs)."""
+def session_out(
+    row: m.ExerciseSession, manager: SessionManager, db: DbSession, *, markers: bool = False
+) -> SessionOut:
+    """The response body of one session (live values when it runs); with ``markers``,
+    the notes on its timeline too (one session's page: the list leaves them out)."""
     params = row.params or {}
     protocol = get_protocol(row.protocol, params.get("phases"), exercise=row.exercise)
     band = params.get("band") or exercise_spec(row.exercise).band
@@ -163,12 +167,16 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
             sa.select(m.Alarm).where(m.Alarm.session_id == row.id).order_by(m.Alarm.id)
         )
     ]
-    markers = [
-        {"id": k.id, "t": k.t, "note": k.note, "author": k.author}
-        for k in db.scalars(
-            sa.select(m.Marker)
-            .where(m.Marker.session_id == row.id)
-            .order_by(m.Marker.t, m.Marker.id)
+    notes = [
+        MarkerOut(id=k.id, t=k.t, note=k.note, author=k.author)
+        for k in (
+            db.scalars(
+                sa.select(m.Marker)
+                .where(m.Marker.session_id == row.id)
+                .order_by(m.Marker.t, m.Marker.id)
+            )
+            if markers
+            else ()
         )
     ]
     return SessionOut(
@@ -193,7 +201,7 @@ def session_out(row: m.ExerciseSession, manager: SessionManager, db: DbSession) 
         vo2_model_id=params.get("vo2_model_id"),
         live=live,
         alarms=alarms,
-        markers=markers,
+        markers=notes,
         created_at=row.created_at.isoformat(),
         started_at=_iso(row.started_at),
         ended_at=_iso(row.ended_at),
@@ -307,11 +315,11 @@ def list_sessions(request: Request, db: DbSession, me: CurrentClinician) -> list
 def get_session(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> SessionOut:
-    """State, phase, latest values and alarms of one session."""
+    """State, phase, latest values, alarms and markers of one session."""
     row = owned_session(db, me, session_id)
     audit(db, me, "session.read", "session", session_id)
     db.commit()
-    return session_out(row, _manager(request), db)
+    return session_out(row, _manager(request), db, markers=True)
 
 
 @router.get("/{session_id}/log")
@@ -427,7 +435,7 @@ def add_marker(
     db.flush()
     audit(db, me, "session.marker", "session", session_id, {"marker_id": marker.id})
     db.commit()
-    return {"id": marker.id, "t": t, "note": marker.note}
+    return {"id": marker.id, "t": t, "note": marker.note, "author": marker.author}
 
 
 @router.post("/{session_id}/alarms/{alarm_id}/ack")
