@@ -24,6 +24,7 @@ from typing import Any
 from cardiopace.reports.figures import Figure, report_figures
 from cardiopace.reports.metrics import HR_TOL_BPM, NOMINAL_RATE_HZ, VO2_TOL_FRACTION, BlockMetrics
 from cardiopace.reports.model import Report
+from cardiopace.runtime.clock import mmss
 
 __all__ = ["BASE_CSS", "fmt", "mmss", "page_html", "report_html", "utc"]
 
@@ -96,16 +97,6 @@ def fmt(x: float | None, digits: int = 2, unit: str = "") -> str:
         return "not reached"
     s = f"{x:.{digits}f}"
     return f"{s} {unit}" if unit else s
-
-
-def mmss(t: float | None) -> str:
-    """Session time in s as ``m:ss`` (``h:mm:ss`` from an hour)."""
-    if t is None or not math.isfinite(t):
-        return "—"
-    s = round(t)
-    h, rem = divmod(s, 3600)
-    mnt, sec = divmod(rem, 60)
-    return f"{h}:{mnt:02d}:{sec:02d}" if h else f"{mnt}:{sec:02d}"
 
 
 def utc(x: dt.datetime | None) -> str:

@@ -12,10 +12,20 @@ import math
 import time
 from collections.abc import Callable
 
-__all__ = ["MAX_TIME_SCALE", "SessionClock"]
+__all__ = ["MAX_TIME_SCALE", "SessionClock", "mmss"]
 
 MAX_TIME_SCALE = 1000.0
 """Fastest allowed clock, x real time."""
+
+
+def mmss(t: float | None) -> str:
+    """Session time in s as ``m:ss`` (``h:mm:ss`` from an hour); "—" for none."""
+    if t is None or not math.isfinite(t):
+        return "—"
+    s = round(t)
+    h, rem = divmod(s, 3600)
+    mnt, sec = divmod(rem, 60)
+    return f"{h}:{mnt:02d}:{sec:02d}" if h else f"{mnt}:{sec:02d}"
 
 
 class SessionClock:

@@ -97,7 +97,7 @@ from cardiopace.devices.samples import (
     Sample,
 )
 from cardiopace.runtime.bus import Bus, cues_topic, live_topic
-from cardiopace.runtime.clock import SessionClock
+from cardiopace.runtime.clock import SessionClock, mmss
 from cardiopace.runtime.pipeline import OUT_OF_ORDER, SignalPipeline
 from cardiopace.runtime.protocols import Phase, Protocol
 from cardiopace.runtime.writer import Fenced, FenceLike, StoreWriter
@@ -785,21 +785,24 @@ class SessionRunner:
                 if subj is not None and subj.resp_rest is None:
                     subj.resp_rest = resp_rest
 
+        await self._store_logged(job, "its state")
+
+    async def _store_logged(self, job: Callable[[Session], None], what: str) -> None:
+        """A store write the session goes on without: a fenced one is dropped, a failed
+        one logged."""
         try:
             await self._submit(job)
         except Fenced:
             pass
         except Exception:
-            _log.exception("session %s: cannot store its state", self.sid)
+            _log.exception("session %s: cannot store %s", self.sid, what)
 
     async def _store_continued_marker(self) -> None:
         """The marker of a session that continues (``RunnerConfig.continued``)."""
         cfg = self.config
         how = cfg.continued or "resumed"
         t0 = cfg.t_start
-        hh, rest = divmod(round(t0), 3600)
-        mm, ss = divmod(rest, 60)
-        at = f"{hh}:{mm:02d}:{ss:02d}" if hh else f"{mm}:{ss:02d}"
+        at = mmss(t0)
         if how == "taken over":
             note = f"Taken over at {at} by another server process"
         else:
@@ -814,12 +817,7 @@ class SessionRunner:
         def job(db: Session) -> None:
             db.add(m.Marker(session_id=sid, t=t0, note=note, author="system"))
 
-        try:
-            await self._submit(job)
-        except Fenced:
-            pass
-        except Exception:
-            _log.exception("session %s: cannot store its resume marker", self.sid)
+        await self._store_logged(job, "its resume marker")
 
     # -- writer ------------------------------------------------------------------------
 
