@@ -42,6 +42,7 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from cardiopace.science.arx import ArxModel
 from cardiopace.science.controllers import ControlContext, clamp_to_band, hold_on_missing
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import MEAN_MODEL
@@ -192,7 +193,7 @@ class MpcController:
         self._u_prev = er
         self._applied = er
         th = ctx.theta0 if _usable(ctx.theta0) else MEAN_MODEL  # as update() falls back
-        y_ss = (th[2] + th[3]) / (1.0 + th[0] + th[1]) * er
+        y_ss = ArxModel(th[:2], th[2:]).static_gain() * er
         self._ym = [y_ss, y_ss]
         self._d = 0.0
 
