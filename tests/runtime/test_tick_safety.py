@@ -36,6 +36,7 @@ pytestmark = pytest.mark.slow
 LO, HI = exercise_spec("cycling").band
 STEP = 0.1
 SCALE = 50.0
+TICK = 10.0  # s, the control tick
 SIM = {"kind": "simulated", "subject": "S1", "exercise": "cycling"}
 
 
@@ -417,3 +418,88 @@ def test_shutdown_keeps_the_control_log_rows_of_the_ticks_run(tmp_path: Path) ->
     ticks = [x["tick"] for x in live if x.get("type") == "tick"]
     assert ticks and max(ticks) * 10.0 >= 200.0  # ticks ran during the stall
     assert set(ticks) <= stored, sorted(set(ticks) - stored)
+
+
+def _watch_commands(
+    runner: Any, seen: Callable[[float, float | None, str], None]
+) -> list[tuple[float, float | None, str]]:
+    """Wrap the device's ``command`` (the cue reaching the subject): ``seen(t, er, cue)``
+    runs first, on the event loop, at the moment of the call. Returns the calls."""
+    calls: list[tuple[float, float | None, str]] = []
+    command = runner.device.command
+
+    def watched(er_target_hz: float | None, cue: str) -> None:
+        t = runner.clock.now()
+        seen(t, er_target_hz, cue)
+        calls.append((t, er_target_hz, cue))
+        command(er_target_hz, cue)
+
+    runner.device.command = watched
+    return calls
+
+
+def test_each_cue_is_stored_before_the_subject_gets_it(tmp_path: Path) -> None:
+    """A resumed session is rate limited from the last cue its log holds
+    (``runtime/manager.py``, ``_last_cue``). Were a cue sent before its row is stored, a
+    process that died between the two would leave the subject with a cue the log does
+    not hold, and the first cue after the resume could step from it by more than the
+    limits (up to 0.5 Hz down and 0.1 Hz up, 0.6 Hz). So at the moment each cue reaches
+    the device its own row must already be in the SQLite file: read here, on another
+    connection, inside the device's ``command``."""
+    url = f"sqlite:///{tmp_path / 'runtime.db'}"
+    wrong: list[tuple[float, Any]] = []
+    out: list[list[tuple[float, float | None, str]]] = []
+
+    async def during(runner: Any) -> None:
+        reader = sa.create_engine(url)
+
+        def seen(t: float, er: float | None, cue: str) -> None:
+            with reader.connect() as conn:
+                last = conn.execute(
+                    sa.select(
+                        m.ControlLogEntry.t, m.ControlLogEntry.er_target, m.ControlLogEntry.cue
+                    )
+                    .where(m.ControlLogEntry.session_id == runner.sid)
+                    .order_by(m.ControlLogEntry.tick.desc())
+                    .limit(1)
+                ).first()
+            # the row of the tick that cues (t = 10 k, computed 2 s after it)
+            if last is None:
+                wrong.append((t, None))
+                return
+            t_row, er_row, cue_row = last
+            if not (0.0 <= t - t_row < TICK) or er_row != er or cue_row != cue:
+                wrong.append((t, tuple(last)))
+
+        out.append(_watch_commands(runner, seen))
+
+    run = run_session(tmp_path, SIM, controller="pi", during=during)
+    assert run.final == "finished"
+    calls = [c for c in out[0] if c[2] != "stop"]
+    control = [r for r in run.log if r["reason"] == "control"]
+    assert len(calls) >= 20 and len(calls) >= len(control) - 1, (len(calls), len(control))
+    assert not wrong, wrong[:5]
+
+
+def test_a_stalled_store_does_not_hold_the_cues_up(tmp_path: Path) -> None:
+    """The cue waits for its row's commit a moment only (``_CUE_LOG_WAIT_S``, a twentieth
+    of a tick on this sped-up clock): with the writer held for 1 s of wall time (50 s of
+    session time, five ticks) the cues go on, each with its row not yet stored, and every
+    row is stored afterwards."""
+    out: list[list[tuple[float, float | None, str]]] = []
+    window: list[float] = []
+
+    async def during(runner: Any) -> None:
+        out.append(_watch_commands(runner, lambda t, er, cue: None))
+        await runner.clock.sleep_until(195.0)
+        window.append(runner.clock.now())
+        await runner.writer.submit(lambda db: time.sleep(1.0))
+        window.append(runner.clock.now())
+
+    run = run_session(tmp_path, SIM, controller="pi", during=during)
+    assert run.final == "finished"
+    t0, t1 = window
+    assert t1 - t0 >= 40.0  # the stall lasted
+    during_stall = {round(t / TICK) for t, _, cue in out[0] if t0 + 2.5 < t < t1 and cue != "stop"}
+    assert len(during_stall) >= 3, (t0, t1, sorted(during_stall))
+    assert [r["tick"] for r in run.log] == list(range(1, 37))  # none lost

@@ -25,7 +25,11 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
   issue #3 runs in a worker thread with a wall-clock deadline (an H∞ redesign never blocks
   the event loop; a late call leaves ER_T held and raises an alarm), the safety rules turn
   its ER_T into the cue, the cue goes to the device (the simulator's virtual subject
-  follows it) and to the subject screen, and one control-log row is stored.
+  follows it) and to the subject screen. The tick's control-log row is stored before
+  the cue is sent (waited for ``_CUE_LOG_WAIT_S`` = 0.25 s of wall time at most, and at
+  most a twentieth of a tick on a sped-up clock), so that a process that dies in
+  between has stored every cue the subject saw, and a resumed session is rate limited
+  from the last of them.
   The first controller design (``controller.reset``) runs in a worker thread too, with
   the same deadline (and a third of a tick at most): until it succeeds no controller is
   in charge, the cue is MAINTAIN at the band's lower edge (at the last ER_T in a
@@ -142,6 +146,8 @@ _MIN_TICK_GAP_S = 0.4 * TS
 _CLOCK_RESTART_S = 5.0  # a whole batch this far behind its streams: the device clock restarted
 
 
+_CUE_LOG_WAIT_S = 0.25  # wall s at most that a cue waits for its control-log row's commit
+_CUE_LOG_WAIT_TICKS = 0.05  # and at most this share of a tick, on a sped-up clock
 _FINISH_RETRIES = 3  # last attempts at storing what is waiting when the session ends
 _FINISH_RETRY_WAIT_S = 0.5  # wall s between them
 _RESP_REST_DEFAULT = 12.0  # breaths/min, a resting adult's typical rate (12-20)
@@ -341,6 +347,9 @@ class SessionRunner:
         # How late a tick may start: half a tick, plus the wall slack, but always less
         # than a tick, so that two ticks never run back to back
         self._tick_grace_s = min(0.5 * TS + self._slack_s, 0.9 * TS)
+        # wall s a control tick waits for its log row's commit before it cues: a commit
+        # takes ms; a slow or failing store must not hold the cue up for long
+        self._cue_log_wait_s = min(_CUE_LOG_WAIT_S, _CUE_LOG_WAIT_TICKS * TS / config.time_scale)
         # In HR protocols ER_T may fall by _MAX_FALL_HZ in one tick (30 steps, revolutions
         # or strokes per minute: about half the walking and cycling band, more than the
         # whole rowing band): a fall limited to _MAX_STEP_HZ held the cadence up while HR
@@ -1389,8 +1398,6 @@ class SessionRunner:
         if mode == "hr":
             self._tell_controller(u, cue.er_target)
         self._check_designs(t)
-        bit = phase.bit if mode == "prbs" else None
-        self._send_cue(cue, t, phase=phase.name, left=left, prbs_bit=bit)
         target = self._period_target(t_prof) if mode == "hr" else None
         row = self._log_row(
             k,
@@ -1405,7 +1412,12 @@ class SessionRunner:
             vo2_target=self._period_vo2_target(t_prof),
             prbs_bit=self._prbs_bit_logged(t_prof),
         )
-        self._store_tick(row)
+        # the row first, then the cue: a process that dies between the two has stored
+        # every cue the subject saw, and a resumed run is rate limited from the one they
+        # saw last. A slow store holds the cue up by _cue_log_wait_s at most.
+        await wait_done(self._store_tick(row), self._cue_log_wait_s)
+        bit = phase.bit if mode == "prbs" else None
+        self._send_cue(cue, t, phase=phase.name, left=left, prbs_bit=bit)
 
     def _tell_controller(self, asked: float | None, cued: float | None) -> None:
         """Give the controller the ER_T the rules cued when they changed its answer (a
@@ -1560,16 +1572,17 @@ class SessionRunner:
         self.bus.publish(live_topic(self.sid), {"type": "tick", **self.last_tick})
         return row
 
-    def _store_tick(self, row: dict[str, Any]) -> None:
+    def _store_tick(self, row: dict[str, Any]) -> asyncio.Future[Any]:
         """Queue the tick's control-log row, and write it with any row still waiting.
 
         The write is a task of its own, not part of the tick: a slow store does not hold
         the ticks up, and a cancelled session (server shutdown) does not cancel it;
-        :meth:`_finish` waits for it.
+        :meth:`_finish` waits for it. Returns the write (a control tick waits a moment for
+        it before it cues).
         """
         self._log_pending.append(row)
         self._log_unconfirmed += 1
-        self._spawn(self._write_log())
+        return self._spawn(self._write_log())
 
     async def _write_log(self) -> None:
         rows, self._log_pending = self._log_pending, []
