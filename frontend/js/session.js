@@ -254,6 +254,16 @@ function redesignShapes() {
   }));
 }
 
+// one marker on the list and the HR plot, once: it can come from the page's own POST,
+// from the socket (another tab's, or the runtime's on a resume) and from the session's load
+function showMarker(m) {
+  if (view.markers.some((x) => x.id === m.id)) return;
+  view.markers.push({ id: m.id, t: m.t, note: m.note });
+  const who = m.author === "system" ? " (system)" : "";
+  $("marker-list").prepend(el("li", {}, `${fmtDuration(m.t)}: ${m.note}${who}`));
+  if (view.plotsReady) Plotly.relayout("hr-plot", { shapes: markerShapes() });
+}
+
 function markerShapes() {
   return view.markers.map((m) => ({
     type: "line",
@@ -395,6 +405,9 @@ function handle(msg) {
       logEvent(`${fmtDuration(msg.t)} ${msg.kind.replace("_", " ")} by ${msg.who}`);
       if (msg.kind === "loop_on") view.loopOn = true;
       if (msg.kind === "loop_off") view.loopOn = false;
+      break;
+    case "marker":
+      showMarker(msg);
       break;
     case "end":
       setState(msg.state);
@@ -807,11 +820,9 @@ async function addMarker(event) {
   }
   try {
     const m = await api(`/api/sessions/${sid}/markers`, { method: "POST", body: { note } });
-    view.markers.push(m);
-    $("marker-list").prepend(el("li", {}, `${fmtDuration(m.t)}: ${m.note}`));
+    showMarker(m);
     input.value = "";
     showError("page-error", null);
-    if (view.plotsReady) Plotly.relayout("hr-plot", { shapes: markerShapes() });
   } catch (exc) {
     showError("page-error", exc);
   }
@@ -923,11 +934,7 @@ async function main() {
   view.loopOn = s.loop_on;
   view.stored = new Map(s.alarms.map((a) => [a.id, a]));
   // the notes already on the timeline (a clinician's, or the runtime's on a resume)
-  view.markers = (s.markers || []).map((m) => ({ id: m.id, t: m.t, note: m.note }));
-  for (const m of s.markers || []) {
-    const who = m.author === "system" ? " (system)" : "";
-    $("marker-list").prepend(el("li", {}, `${fmtDuration(m.t)}: ${m.note}${who}`));
-  }
+  for (const m of s.markers || []) showMarker(m);
   try {
     view.subject = await api(`/api/subjects/${s.subject_id}`);
   } catch {

@@ -19,6 +19,7 @@ from cardiopace.api.security import create_access_token
 from cardiopace.api.ws import MAX_CLIENT_MESSAGE_BYTES
 from cardiopace.devices.websocket import MAX_MESSAGE_BYTES
 from cardiopace.settings import Settings
+from cardiopace.store.models import Marker
 from tests.api.conftest import Account, audit_rows
 
 EVIL_ORIGIN = "https://evil.example"
@@ -171,6 +172,26 @@ def test_live_accepts_the_owner_with_a_backfill_first(
     assert first["session"] is None  # not running: no live snapshot
     (row,) = audit_rows(db, "session.live")
     assert (row.who, row.object_id) == (clinician_a.who, str(sid))
+
+
+def test_live_carries_each_marker_once_it_is_stored(
+    client: TestClient, setup: dict[str, Any], clinician_a: Account, db: Session
+) -> None:
+    """A page open on the session adds a marker put there by another tab (or, on a
+    resume, by the runtime: ``tests/runtime/test_resume.py``) without a reload."""
+    sid = setup["sid"]
+    with client.websocket_connect(f"/ws/sessions/{sid}/live?token={setup['a']}") as ws:
+        assert ws.receive_json()["type"] == "backfill"
+        response = client.post(
+            f"/api/sessions/{sid}/markers", json={"note": "cramp"}, headers=clinician_a.headers
+        )
+        assert response.status_code == 201, response.text
+        got = ws.receive_json()
+        _hang_up(ws)
+    posted = response.json()
+    assert got == {"type": "marker", **posted}
+    stored = db.scalars(sa.select(Marker).where(Marker.id == posted["id"])).one()
+    assert (stored.session_id, stored.note, stored.author) == (sid, "cramp", clinician_a.who)
 
 
 def test_live_closes_on_a_message_too_large(client: TestClient, setup: dict[str, Any]) -> None:

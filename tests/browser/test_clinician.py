@@ -324,12 +324,19 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     page.click("#btn-marker")
     expect(page.locator("#marker-list")).to_contain_text("subject reports leg fatigue")
     assert page.evaluate("() => document.getElementById('hr-plot').layout.shapes.length") == 1
+    # a marker put there elsewhere (another tab; the runtime's on a resume) comes over the
+    # socket, once, without a reload
+    api.post(f"/api/sessions/{sid}/markers", {"note": "ankle strap loose"}, expect=201)
+    expect(page.locator("#marker-list")).to_contain_text("ankle strap loose")
+    page.wait_for_function("() => document.getElementById('hr-plot').layout.shapes.length === 2")
+    expect(page.locator("#marker-list li")).to_have_count(2)
     # a page opened later shows the markers already on the timeline (a resumed session's
     # is put there by the runtime), in the list and on the HR plot
     page.reload()
     page.wait_for_function("() => document.getElementById('hr-plot').layout !== undefined")
     expect(page.locator("#marker-list")).to_contain_text("subject reports leg fatigue")
-    assert page.evaluate("() => document.getElementById('hr-plot').layout.shapes.length") == 1
+    expect(page.locator("#marker-list")).to_contain_text("ankle strap loose")
+    assert page.evaluate("() => document.getElementById('hr-plot').layout.shapes.length") == 2
 
     # the overview's tile of this running session: HR against HR_T as a label
     overview.page.bring_to_front()

@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 import sqlalchemy as sa
 
-from cardiopace.runtime.bus import Bus
+from cardiopace.runtime.bus import Bus, live_topic
 from cardiopace.runtime.manager import SessionManager, _last_cue
 from cardiopace.science.controllers import Controller
 from cardiopace.science.presets import exercise_spec
@@ -58,6 +58,8 @@ class Continued:
     made: list[Controller]  # the first run's controller, then the second run's
     asked: list[tuple[Controller, float, float]]  # (controller, profile time, its ER_T)
     markers: list[tuple[float, str, str]]  # (t, note, author)
+    marker_ids: list[int]  # the stored markers' ids
+    published: list[dict[str, Any]]  # the "marker" messages on the live bus
     loop_on_stored: bool | None  # the row's loop_on right after the loop call, if any
 
 
@@ -72,7 +74,7 @@ def _interrupt_and_continue(
     engine, sm, sid = create_session(
         tmp_path, SIM, controller=controller, phases=PHASES, time_scale=50.0
     )
-    out = Continued([], 0.0, [], [], [], None)
+    out = Continued([], 0.0, [], [], [], [], [], None)
 
     def factory(name: str) -> Controller:
         c = make_controller(name)
@@ -117,6 +119,7 @@ def _interrupt_and_continue(
         assert row().state == "interrupted"
         second = SessionManager(sm, bus, controller_factory=factory)
         await second.startup()
+        live = bus.subscribe(live_topic(sid), maxsize=100_000)
         if how == "takeover":
             # as a cluster member finds a session its killed owner left running (this
             # manager has no cluster: its start-up does not look for one)
@@ -131,14 +134,17 @@ def _interrupt_and_continue(
         out.t0 = runner.clock_start
         await _until(lambda: runner.ticks >= 6)
         await second.shutdown()
+        for _ in range(live.queue.qsize()):
+            msg = live.queue.get_nowait()
+            if msg.get("type") == "marker":
+                out.published.append(msg)
 
     asyncio.run(main())
     out.log = read_log(sm, sid)
     with sm() as db:
-        out.markers = [
-            (r.t, r.note, r.author)
-            for r in db.scalars(sa.select(m.Marker).where(m.Marker.session_id == sid))
-        ]
+        stored = list(db.scalars(sa.select(m.Marker).where(m.Marker.session_id == sid)))
+        out.markers = [(r.t, r.note, r.author) for r in stored]
+        out.marker_ids = [r.id for r in stored]
     engine.dispose()
     return out
 
@@ -185,6 +191,11 @@ def test_a_resumed_session_is_limited_from_its_last_cue(tmp_path: Path, controll
             f"on: the cues go on from the last one ({last:.2f} Hz), rate limited from it",
             "system",
         )
+    ]
+    # and an open session page is told, as it is of a clinician's marker
+    (t, note, author), marker_id = run.markers[0], run.marker_ids[0]
+    assert run.published == [
+        {"type": "marker", "id": marker_id, "t": t, "note": note, "author": author}
     ]
     # a clinician's resume, after an outage of any length, is advisory again until the
     # clinician switches the loop on (the session was created with its loop on)

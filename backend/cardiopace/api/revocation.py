@@ -26,8 +26,7 @@ import contextlib
 from collections.abc import Awaitable, Callable
 from typing import Any
 
-import anyio.from_thread
-
+from cardiopace.api.publish import publish_from_route
 from cardiopace.runtime.bus import Bus, Subscription
 
 __all__ = [
@@ -73,15 +72,9 @@ def announce_revoked(bus: Bus | None, topic: str, old_hash: str | None) -> None:
     old_hash : str or None
         sha256 hex of the replaced token; None (there was none) does nothing.
     """
-    if bus is None or old_hash is None:
+    if old_hash is None:
         return
-    message: dict[str, Any] = {"type": _REVOKED, "token_hash": old_hash}
-    try:
-        asyncio.get_running_loop()
-    except RuntimeError:  # a sync route's worker thread
-        anyio.from_thread.run_sync(bus.publish, topic, message)
-    else:
-        bus.publish(topic, message)
+    publish_from_route(bus, topic, {"type": _REVOKED, "token_hash": old_hash})
 
 
 class TokenWatch:

@@ -15,7 +15,7 @@ one of the allowed origins. A refused handshake is closed with a code that says 
 
 ``/ws/sessions/{id}/live`` (clinician): a ``backfill`` message with the session so far
 (its state and every control-log row), then every ``samples``, ``tick``, ``alarm``,
-``stored`` and ``state`` message as it happens. ``/ws/sessions/{id}/cues`` (subject
+``marker``, ``stored`` and ``state`` message as it happens. ``/ws/sessions/{id}/cues`` (subject
 screen, share token): the current cue, then each new one; the screen may send
 ``{"type": "stop"}`` (the subject's stop button). ``/ws/ingest`` (device token): JSON
 messages of samples, each answered with ``{"type": "accepted", "accepted": n,

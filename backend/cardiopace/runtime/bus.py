@@ -17,7 +17,7 @@ import logging
 from collections import defaultdict
 from typing import Any
 
-__all__ = ["Bus", "Subscription", "cues_topic", "live_topic"]
+__all__ = ["Bus", "Subscription", "cues_topic", "live_topic", "marker_message"]
 
 _log = logging.getLogger(__name__)
 
@@ -32,6 +32,12 @@ def live_topic(session_id: int) -> str:
 def cues_topic(session_id: int) -> str:
     """The subject-cue topic of a session."""
     return f"cues:{session_id}"
+
+
+def marker_message(marker_id: int, t: float, note: str, author: str) -> Message:
+    """The live-topic message of a marker just stored (a clinician's, or the runtime's
+    ``system`` one on a resume): an open session page adds it to its timeline."""
+    return {"type": "marker", "id": marker_id, "t": t, "note": note, "author": author}
 
 
 class Subscription:

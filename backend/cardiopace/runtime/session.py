@@ -100,7 +100,7 @@ from cardiopace.devices.samples import (
     RrSample,
     Sample,
 )
-from cardiopace.runtime.bus import Bus, cues_topic, live_topic
+from cardiopace.runtime.bus import Bus, cues_topic, live_topic, marker_message
 from cardiopace.runtime.clock import SessionClock, mmss
 from cardiopace.runtime.pipeline import OUT_OF_ORDER, SignalPipeline
 from cardiopace.runtime.protocols import Phase, Protocol
@@ -796,15 +796,16 @@ class SessionRunner:
 
         await self._store_logged(job, "its state")
 
-    async def _store_logged(self, job: Callable[[Session], None], what: str) -> None:
+    async def _store_logged(self, job: Callable[[Session], _T], what: str) -> _T | None:
         """A store write the session goes on without: a fenced one is dropped, a failed
-        one logged."""
+        one logged (both return None)."""
         try:
-            await self._submit(job)
+            return await self._submit(job)
         except Fenced:
-            pass
+            return None
         except Exception:
             _log.exception("session %s: cannot store %s", self.sid, what)
+            return None
 
     async def _store_continued_marker(self) -> None:
         """The marker of a session that continues (``RunnerConfig.continued``)."""
@@ -823,10 +824,15 @@ class SessionRunner:
             )
         sid = self.sid
 
-        def job(db: Session) -> None:
-            db.add(m.Marker(session_id=sid, t=t0, note=note, author="system"))
+        def job(db: Session) -> int:
+            marker = m.Marker(session_id=sid, t=t0, note=note, author="system")
+            db.add(marker)
+            db.flush()
+            return marker.id
 
-        await self._store_logged(job, "its resume marker")
+        marker_id = await self._store_logged(job, "its resume marker")
+        if marker_id is not None:  # an open session page adds it to its timeline
+            self.bus.publish(live_topic(sid), marker_message(marker_id, t0, note, "system"))
 
     # -- writer ------------------------------------------------------------------------
 

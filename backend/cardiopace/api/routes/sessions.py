@@ -25,6 +25,7 @@ from cardiopace.api.deps import (
     owned_session,
     owned_subject,
 )
+from cardiopace.api.publish import publish_from_route
 from cardiopace.api.revocation import announce_revoked, share_token_topic
 from cardiopace.api.security import new_share_token
 from cardiopace.api.session_schemas import (
@@ -36,6 +37,7 @@ from cardiopace.api.session_schemas import (
     SessionIn,
     SessionOut,
 )
+from cardiopace.runtime.bus import live_topic, marker_message
 from cardiopace.runtime.manager import SessionError, SessionManager
 from cardiopace.runtime.measurements import (
     GasImportError,
@@ -435,6 +437,13 @@ def add_marker(
     db.flush()
     audit(db, me, "session.marker", "session", session_id, {"marker_id": marker.id})
     db.commit()
+    # every page open on the session adds it (this clinician's other tabs, or the
+    # process's that runs the session, through the bus)
+    publish_from_route(
+        _manager(request).bus,
+        live_topic(session_id),
+        marker_message(marker.id, t, marker.note, marker.author),
+    )
     return {"id": marker.id, "t": t, "note": marker.note, "author": marker.author}
 
 
