@@ -26,6 +26,7 @@ from cardiopace.runtime.bus import Bus, live_topic
 from cardiopace.runtime.manager import SessionManager, _last_cue
 from cardiopace.science.controllers import Controller
 from cardiopace.science.presets import exercise_spec
+from cardiopace.science.vo2_control import Vo2ModelController
 from cardiopace.sim.registry import make_controller
 from cardiopace.store import models as m
 from tests.runtime.conftest import create_session, read_log
@@ -261,3 +262,68 @@ def test_the_last_cue_passes_over_missed_ticks(tmp_path: Path) -> None:
     with sm() as db:
         assert _last_cue(db, sid) == pytest.approx(0.9)
     engine.dispose()
+
+
+VO2_SUBJECT = {"age": 40, "sex": "male", "mass_kg": 75.0, "height_cm": 178.0}
+VO2_PHASES = [
+    {"name": "rest", "duration_s": 120.0},
+    {"name": "high", "duration_s": 1200.0, "target_vo2": 20.0},
+]
+VO2_STEP = 0.1  # the service's limit both ways in a VO2 protocol (runtime/session.py)
+
+
+def test_a_resumed_vo2_session_goes_on_from_its_last_cue(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the VO2 controller is told the cue in force too (Vo2ControlContext.er_start): its
+    # own first answer after the resume is rate limited from it. Before, it started from
+    # rest, and only the supervisor kept its first cue within the limit
+    engine, sm, sid = create_session(
+        tmp_path,
+        SIM,
+        phases=VO2_PHASES,
+        protocol="vo2-control",
+        subject=VO2_SUBJECT,
+        time_scale=50.0,
+    )
+    answers: list[tuple[Vo2ModelController, float, float]] = []
+    update = Vo2ModelController.update
+
+    def recorded(self: Vo2ModelController, *args: Any, **kwargs: Any) -> float:
+        u = update(self, *args, **kwargs)
+        answers.append((self, args[2], u))
+        return u
+
+    monkeypatch.setattr(Vo2ModelController, "update", recorded)
+    t0: list[float] = []
+
+    async def main() -> None:
+        bus = Bus(maxsize=100_000)
+        first = SessionManager(sm, bus)
+        await first.startup()
+        runner = await first.start(sid)
+        await _until(lambda: runner.ticks >= 26)  # 14 ticks into the exercise
+        await first.shutdown()
+        second = SessionManager(sm, bus)
+        await second.startup()
+        runner = await second.start(sid, resume=True)
+        t0.append(runner.clock_start)
+        await _until(lambda: runner.ticks >= 6)
+        await second.shutdown()
+
+    asyncio.run(main())
+    log = read_log(sm, sid)
+    engine.dispose()
+    cued = [r for r in log if r["er_target"] is not None]
+    before = [r for r in cued if r["t"] <= t0[0] + 1e-9]
+    after = [r for r in cued if r["t"] > t0[0] + 1e-9]
+    assert len(before) >= 5 and len(after) >= 3, (len(before), len(after))
+    last = before[-1]["er_target"]
+    for a, b in itertools.pairwise(before + after):
+        assert abs(b["er_target"] - a["er_target"]) <= VO2_STEP + 1e-9, (a["t"], b["t"])
+    made = list(dict.fromkeys(c for c, _, _ in answers))
+    assert len(made) == 2, made  # one controller per run
+    own = [u for c, _, u in answers if c is made[1]]
+    # the subject starts the resumed run from rest, far below the VO2 target: a free
+    # first answer asks for much more
+    assert own and abs(own[0] - last) <= VO2_STEP + 1e-9, (last, own[:3])

@@ -8,6 +8,7 @@ reference, and the thesis's SBF rule U(n).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -130,6 +131,52 @@ def test_sbf_holds_without_er_est() -> None:
     assert c.update(15.0, math.nan, 0.0) == pytest.approx((0.36 + 1.4) / 2)
     u = c.update(15.0, 1.0, 10.0)
     assert c.update(15.0, math.nan, 20.0) == u
+
+
+def test_a_vo2_controller_goes_on_from_the_cue_in_force() -> None:
+    # a resumed session's last cue (er_start): the model-based controller is rate limited
+    # from it at once, as the supervisor would limit its cue; the SBF rule holds it, not
+    # the band's middle, while the cadence is unknown
+    ctx = replace(_ctx(), er_start=0.5)
+    free, cont = Vo2ModelController(), Vo2ModelController()
+    free.reset(_ctx())
+    cont.reset(ctx)
+    # VO2 far below its target of 20: the inversion asks for much more than 0.5 Hz
+    assert free.update(8.0, 0.5, 0.0) > 0.5 + 0.1 + 1e-6  # from rest: free
+    assert cont.update(8.0, 0.5, 0.0) == pytest.approx(0.6)
+    assert cont.snapshot_integrator() == pytest.approx(0.6 - cont.u_ff)  # tracks it
+    sbf = SbfController()
+    sbf.reset(ctx)
+    assert sbf.update(8.0, math.nan, 0.0) == 0.5
+    for bad in (math.nan, 0.1, 2.0, "0.5"):
+        with pytest.raises(InvalidInputError, match="er_start"):
+            replace(_ctx(), er_start=bad)
+
+
+def test_a_vo2_controller_remembers_the_cue_applied() -> None:
+    # the supervisor held the cue at 0.5 Hz for 20 ticks (the HR ceiling, say) while VO2
+    # stayed below target: the controller is told (applied), its integrator tracks the
+    # cue given, and when the hold ends it climbs from 0.5 Hz by the rate limit, not from
+    # the band's top it would have wound up to
+    c = Vo2ModelController()
+    c.reset(_ctx())
+    u = c.update(8.0, 0.5, 0.0)
+    for k in range(1, 21):
+        c.applied(0.5)
+        assert c.snapshot_integrator() == pytest.approx(0.5 - c.u_ff)
+        u = c.update(8.0, 0.5, 10.0 * k)
+        assert u == pytest.approx(0.6)  # asked for one step above the cue given
+    c.applied(0.5)
+    assert c.update(8.0, 0.5, 210.0) == pytest.approx(0.6)
+    sbf = SbfController()
+    sbf.reset(_ctx())
+    sbf.update(15.0, 1.0, 0.0)
+    sbf.applied(0.7)
+    assert sbf.update(15.0, math.nan, 10.0) == 0.7  # the hold is of the cue given
+    for ctl in (c, sbf):
+        ctl.applied(math.nan)  # ignored
+        ctl.applied(5.0)  # outside the band: ignored
+    assert sbf.update(15.0, math.nan, 20.0) == 0.7
 
 
 @pytest.mark.parametrize("controller", [SbfController, Vo2ModelController])

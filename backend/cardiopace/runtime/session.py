@@ -1152,6 +1152,8 @@ class SessionRunner:
                 max_step_hz=_MAX_STEP_HZ,
                 model=self._vo2.model,
                 baseline=self.vo2_baseline,
+                # a resumed session's last cue: the controller goes on from it
+                er_start=self.safety.last_er_target,
             )
             vctl: SbfController | Vo2ModelController = (
                 SbfController() if mode == "vo2-sbf" else Vo2ModelController()
@@ -1403,6 +1405,8 @@ class SessionRunner:
         self._safety_events(cue.events)
         if mode == "hr":
             self._tell_controller(u, cue.er_target)
+        elif mode in ("vo2-sbf", "vo2-control"):
+            self._tell_vo2_controller(u, cue.er_target)
         self._check_designs(t)
         target = self._period_target(t_prof) if mode == "hr" else None
         row = self._log_row(
@@ -1440,6 +1444,17 @@ class SessionRunner:
             tell(float(cued))
         except Exception:  # the cue is given already; a controller's bug must not stop ticks
             _log.exception("session %s: controller.applied failed", self.sid)
+
+    def _tell_vo2_controller(self, asked: float | None, cued: float | None) -> None:
+        """As :meth:`_tell_controller`, for the VO2 controller (it runs on the event loop:
+        nothing to race)."""
+        ctl = self._vo2_controller
+        if ctl is None or asked is None or cued is None or cued == asked:
+            return
+        try:
+            ctl.applied(float(cued))
+        except Exception:  # the cue is given already; a controller's bug must not stop ticks
+            _log.exception("session %s: the VO2 controller's applied failed", self.sid)
 
     def _prbs_bit_logged(self, t_prof: float) -> int | None:
         """The PRBS bit of the period (t - 10, t] a tick logs (None outside a PRBS

@@ -141,6 +141,11 @@ class Vo2ControlContext:
     ts : float, s
     max_step_hz : float or None, Hz
         Largest change of ER_T per tick.
+    er_start : float or None, Hz
+        The cue in force when the controller takes charge, inside the band (a resumed or
+        taken-over session's last ER_T): the model-based controller is rate limited from
+        it at once, and the SBF rule holds it while the cadence is unknown. None: the
+        exercise starts from rest.
     """
 
     band: tuple[float, float]
@@ -149,6 +154,7 @@ class Vo2ControlContext:
     target: Callable[[float], float]
     ts: float = TS
     max_step_hz: float | None = None
+    er_start: float | None = None
 
     def __post_init__(self) -> None:
         check_band(self.band, "band")
@@ -157,6 +163,12 @@ class Vo2ControlContext:
             check_positive(self.max_step_hz, "max_step_hz", unit="Hz")
         if self.model.nu != 3:
             raise InvalidInputError(f"model must have 3 inputs, got {self.model.nu}")
+        if self.er_start is not None and _in_band(self.er_start, self.band) is None:
+            lo, hi = self.band
+            raise InvalidInputError(
+                f"er_start must be a cadence inside the band [{lo:g}, {hi:g}] Hz, "
+                f"got {self.er_start!r}"
+            )
 
     def vo2_target(self, t: float) -> float:
         """The target at ``t``, checked to be a finite positive number."""
@@ -169,6 +181,14 @@ def _finite(x: object) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) else None
+
+
+def _in_band(x: object, band: tuple[float, float]) -> float | None:
+    """``x`` as a cadence inside ``band`` (Hz), else None (a string is not a cadence)."""
+    if isinstance(x, (str, bytes, bool)):
+        return None
+    v = _finite(x)
+    return v if v is not None and band[0] <= v <= band[1] else None
 
 
 class SbfController:
@@ -184,7 +204,8 @@ class SbfController:
     band's top *speed up* becomes *maintain*, which is the safe reading). No rate limit
     is applied here: ER_T is always within 10 % of the cadence performed, and the
     supervisor applies ``max_step_hz`` on its own. With ER_est unknown (None, NaN,
-    <= 0) the last ER_T is held (the band's middle at the first tick).
+    <= 0) the last ER_T cued is held (``ctx.er_start``, or the band's middle, at the
+    first tick).
 
     References
     ----------
@@ -200,10 +221,16 @@ class SbfController:
         self.cue: Cue = Cue.MAINTAIN
 
     def reset(self, ctx: Vo2ControlContext) -> None:
-        """Start a new exercise phase."""
+        """Start a new exercise phase (from ``ctx.er_start`` when it is set)."""
         self._ctx = ctx
-        self._u_prev = None
+        self._u_prev = ctx.er_start
         self.cue = Cue.MAINTAIN
+
+    def applied(self, er_target: float) -> None:
+        """The ER_T actually cued after the last update (the safety rules may change it):
+        a hold while the cadence is unknown holds it. Not a cadence in the band: ignored."""
+        if self._ctx is not None and (u := _in_band(er_target, self._ctx.band)) is not None:
+            self._u_prev = u
 
     def update(
         self,
@@ -432,7 +459,9 @@ class Vo2ModelController:
     3. **Limits.** ``ER_T = u_ff + v`` is clipped to the band and rate-limited by
        ``ctx.max_step_hz`` (:func:`~cardiopace.science.controllers.clamp_to_band`); the
        integrator then tracks what was applied, ``v = ER_T - u_ff`` (anti-windup by
-       tracking), so it never winds up at a band edge.
+       tracking), so it never winds up at a band edge. When the safety rules cue
+       something else (a hold, the HR ceiling), :meth:`applied` makes the rate limit and
+       the integrator go on from the cue given instead.
 
     A missing VO2_est (NaN) holds the last ER_T, never faster than the band's middle
     (:func:`~cardiopace.science.controllers.hold_on_missing`). ``er_est`` is not used:
@@ -481,7 +510,7 @@ class Vo2ModelController:
             )
         self._ctx = ctx
         self._min_gain = 0.25 * secant
-        self._u_prev = None
+        self._u_prev = ctx.er_start
         self._v = 0.0
         self._y_prev = None
         self._d_resp = 0.0
@@ -491,6 +520,17 @@ class Vo2ModelController:
         self.tuning = None
         self._er_lp = 0.0
         self._ls = [0.0, 0.0, 0.0]
+
+    def applied(self, er_target: float) -> None:
+        """The ER_T actually cued after the last update (the safety rules may change it:
+        a hold, the HR ceiling, their rate limit). The rate limit goes on from it and the
+        integrator tracks it (``v = ER_T - u_ff``), so a cue held below what was asked
+        does not wind the integrator up. Not a cadence in the band: ignored."""
+        if self._ctx is None or (u := _in_band(er_target, self._ctx.band)) is None:
+            return
+        self._u_prev = u
+        if math.isfinite(self.u_ff):
+            self._v = u - self.u_ff
 
     @property
     def coupling_gains(self) -> tuple[float, float]:
