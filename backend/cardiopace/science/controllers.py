@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cardiopace.science._checks import as_1d_finite, check_band, check_positive
+from cardiopace.science.arx import ArxModel
 from cardiopace.science.errors import DesignError, InvalidInputError
 from cardiopace.science.hinf import (
     HinfDesign,
@@ -383,11 +384,11 @@ def simc_pi_gains(
     ``tau_c`` = 40 s aims at a closed-loop time constant that settles (4 tau_c) well within
     the thesis's 200 s.
     """
-    a1, a2, b1, b2 = theta
+    a1, a2 = theta[0], theta[1]
     poles = np.sort(np.abs(np.roots([1.0, a1, a2])))[::-1]
     if not (0 < poles[0] < 1) or (poles.size > 1 and not (0 <= poles[1] < 1)):
         raise DesignError(f"SIMC needs a stable model with positive real poles, got {poles}")
-    gain = (b1 + b2) / (1.0 + a1 + a2)
+    gain = ArxModel(theta[:2], theta[2:]).static_gain()
     if gain <= 0:
         raise DesignError(f"SIMC needs a positive static gain, got {gain:.3g} bpm/Hz")
     tau = -ts / math.log(poles[0])

@@ -92,6 +92,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cardiopace.science._checks import check_positive, check_range
 from cardiopace.science._hinf_worker import design_via_worker, shutdown_worker, start_worker
+from cardiopace.science.arx import ArxModel
 from cardiopace.science.errors import DesignError, InvalidInputError
 from cardiopace.science.metrics import overshoot_pct, settling_time
 from cardiopace.science.presets import MEAN_MODEL, TS
@@ -387,7 +388,7 @@ def design_model_problem(theta: ArrayLike) -> str | None:
 
 def _check_design_model(theta: tuple[float, float, float, float]) -> None:
     """Raise DesignError if the model cannot be designed for."""
-    a1, a2, b1, b2 = theta
+    a1, a2 = theta[0], theta[1]
     if not all(math.isfinite(v) for v in theta):
         raise DesignError(f"model theta must be finite, got {theta}")
     radius = float(np.max(np.abs(np.roots([1.0, a1, a2]))))
@@ -396,7 +397,7 @@ def _check_design_model(theta: tuple[float, float, float, float]) -> None:
             f"model must be stable (pole radius < 1), got pole radius {radius:.4g} "
             f"for theta={theta}"
         )
-    gain = (b1 + b2) / (1.0 + a1 + a2)
+    gain = ArxModel(theta[:2], theta[2:]).static_gain()
     if not (math.isfinite(gain) and gain > 0.0):
         raise DesignError(
             f"model static gain (b1 + b2)/(1 + a1 + a2) must be > 0 bpm/Hz, got {gain:.4g}"

@@ -98,12 +98,11 @@ def prediction_matrices(
 
 
 def _usable(theta: tuple[float, float, float, float]) -> bool:
-    a1, a2, b1, b2 = theta
     if not all(math.isfinite(v) for v in theta):
         return False
-    if np.max(np.abs(np.roots([1.0, a1, a2]))) >= 0.999:
+    if np.max(np.abs(np.roots([1.0, theta[0], theta[1]]))) >= 0.999:
         return False
-    return (b1 + b2) / (1.0 + a1 + a2) > 0
+    return ArxModel(theta[:2], theta[2:]).static_gain() > 0
 
 
 class MpcController:
