@@ -451,6 +451,10 @@ def test_each_cue_is_stored_before_the_subject_gets_it(tmp_path: Path) -> None:
     out: list[list[tuple[float, float | None, str]]] = []
 
     async def during(runner: Any) -> None:
+        # the order, not the machine's disk, is under test: a loaded CI worker's commit
+        # may take longer than the 10 ms this clock's bound gives it (the
+        # bound itself: test_a_stalled_store_does_not_hold_the_cues_up)
+        runner._cue_log_wait_s = 5.0
         reader = sa.create_engine(url)
 
         def seen(t: float, er: float | None, cue: str) -> None:
