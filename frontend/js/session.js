@@ -373,6 +373,8 @@ function handle(msg) {
       const snap = msg.session;
       setState(snap ? snap.state : msg.state);
       for (const row of msg.log || []) onTick(row);
+      // the markers stored while the socket was away (a resume's, another tab's)
+      for (const m of msg.markers || []) showMarker(m);
       if (snap) {
         view.loopOn = snap.loop_on;
         if (Number.isFinite(snap.t) && (view.sessionT === null || snap.t > view.sessionT)) view.sessionT = snap.t;

@@ -168,7 +168,7 @@ def test_live_accepts_the_owner_with_a_backfill_first(
         first = ws.receive_json()
         _hang_up(ws)
     assert first["type"] == "backfill"
-    assert first["state"] == "created" and first["log"] == []
+    assert first["state"] == "created" and first["log"] == [] and first["markers"] == []
     assert first["session"] is None  # not running: no live snapshot
     (row,) = audit_rows(db, "session.live")
     assert (row.who, row.object_id) == (clinician_a.who, str(sid))
@@ -192,6 +192,25 @@ def test_live_carries_each_marker_once_it_is_stored(
     assert got == {"type": "marker", **posted}
     stored = db.scalars(sa.select(Marker).where(Marker.id == posted["id"])).one()
     assert (stored.session_id, stored.note, stored.author) == (sid, "cramp", clinician_a.who)
+    # a socket opened later (a page that reconnects, after a resume say) has every marker
+    # in its backfill, the runtime's too
+    db.add(Marker(session_id=sid, t=-1.0, note="Resumed at 0:00", author="system"))
+    db.commit()
+    system = db.scalars(sa.select(Marker).where(Marker.author == "system")).one()
+    with client.websocket_connect(f"/ws/sessions/{sid}/live?token={setup['a']}") as ws:
+        backfill = ws.receive_json()
+        _hang_up(ws)
+    assert backfill["type"] == "backfill"
+    assert backfill["markers"] == [
+        {
+            "type": "marker",
+            "id": system.id,
+            "t": -1.0,
+            "note": "Resumed at 0:00",
+            "author": "system",
+        },
+        got,
+    ]
 
 
 def test_live_closes_on_a_message_too_large(client: TestClient, setup: dict[str, Any]) -> None:

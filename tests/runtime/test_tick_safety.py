@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -29,7 +30,7 @@ from cardiopace.science.errors import DesignError
 from cardiopace.science.presets import exercise_spec
 from cardiopace.store import models as m
 from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
-from tests.runtime.conftest import SHORT, Run, run_session
+from tests.runtime.conftest import SHORT, Run, create_session, read_log, run_session
 
 pytestmark = pytest.mark.slow
 
@@ -438,14 +439,27 @@ def _watch_commands(
     return calls
 
 
-def test_each_cue_is_stored_before_the_subject_gets_it(tmp_path: Path) -> None:
+PRBS_PHASES = [{"name": "rest", "duration_s": 60.0}] + [
+    {"name": f"bit {i + 1}", "duration_s": 40.0, "er_hz": 1.0 if b else 0.8, "bit": b}
+    for i, b in enumerate([1, 0, 0, 1, 1, 0])
+]
+SUBJECT = {"age": 40, "sex": "male", "mass_kg": 75.0, "height_cm": 178.0}
+
+
+@pytest.mark.parametrize("protocol", ["custom", "prbs"])
+def test_each_cue_is_stored_before_the_subject_gets_it(tmp_path: Path, protocol: str) -> None:
     """A resumed session is rate limited from the last cue its log holds
     (``runtime/manager.py``, ``_last_cue``). Were a cue sent before its row is stored, a
     process that died between the two would leave the subject with a cue the log does
     not hold, and the first cue after the resume could step from it by more than the
     limits (up to 0.5 Hz down and 0.1 Hz up, 0.6 Hz). So at the moment each cue reaches
     the device its own row must already be in the SQLite file: read here, on another
-    connection, inside the device's ``command``."""
+    connection, inside the device's ``command``.
+
+    The PRBS run also stalls the event loop, so that ticks are missed: their rows' writes
+    are queued, not yet started, when the next tick (a PRBS tick does not yield before it
+    stores) queues its own. A tick that waited for the write it spawned, not for its own
+    row, was then answered by an empty write while an older one carried its row."""
     url = f"sqlite:///{tmp_path / 'runtime.db'}"
     wrong: list[tuple[float, Any]] = []
     out: list[list[tuple[float, float | None, str]]] = []
@@ -461,27 +475,39 @@ def test_each_cue_is_stored_before_the_subject_gets_it(tmp_path: Path) -> None:
             with reader.connect() as conn:
                 last = conn.execute(
                     sa.select(
-                        m.ControlLogEntry.t, m.ControlLogEntry.er_target, m.ControlLogEntry.cue
+                        m.ControlLogEntry.tick,
+                        m.ControlLogEntry.er_target,
+                        m.ControlLogEntry.cue,
                     )
                     .where(m.ControlLogEntry.session_id == runner.sid)
                     .order_by(m.ControlLogEntry.tick.desc())
                     .limit(1)
                 ).first()
-            # the row of the tick that cues (t = 10 k, computed 2 s after it)
+            # the row of the tick that cues: the last one the runner made
             if last is None:
                 wrong.append((t, None))
                 return
-            t_row, er_row, cue_row = last
-            if not (0.0 <= t - t_row < TICK) or er_row != er or cue_row != cue:
-                wrong.append((t, tuple(last)))
+            tick_row, er_row, cue_row = last
+            if tick_row != runner.last_tick["tick"] or er_row != er or cue_row != cue:
+                wrong.append((t, (runner.last_tick["tick"], *last)))
 
         out.append(_watch_commands(runner, seen))
+        if protocol == "prbs":
+            await runner.clock.sleep_until(130.0)
+            time.sleep(0.6)  # the whole event loop blocked: 30 session seconds
 
-    run = run_session(tmp_path, SIM, controller="pi", during=during)
+    if protocol == "prbs":
+        run = run_session(
+            tmp_path, SIM, phases=PRBS_PHASES, protocol="prbs", subject=SUBJECT, during=during
+        )
+    else:
+        run = run_session(tmp_path, SIM, controller="pi", during=during)
     assert run.final == "finished"
     calls = [c for c in out[0] if c[2] != "stop"]
-    control = [r for r in run.log if r["reason"] == "control"]
-    assert len(calls) >= 20 and len(calls) >= len(control) - 1, (len(calls), len(control))
+    delivered = [r for r in run.log if r["delivered"] and r["cue"] != "stop"]
+    assert len(calls) >= 15 and len(calls) == len(delivered), (len(calls), len(delivered))
+    if protocol == "prbs":
+        assert any(r["reason"] == "tick_missed" for r in run.log)
     assert not wrong, wrong[:5]
 
 
@@ -507,3 +533,135 @@ def test_a_stalled_store_does_not_hold_the_cues_up(tmp_path: Path) -> None:
     during_stall = {round(t / TICK) for t, _, cue in out[0] if t0 + 2.5 < t < t1 and cue != "stop"}
     assert len(during_stall) >= 3, (t0, t1, sorted(during_stall))
     assert [r["tick"] for r in run.log] == list(range(1, 37))  # none lost
+
+
+def _hold_a_control_row(runner: Any, after_t: float, hold_s: float) -> threading.Event:
+    """Hold the writer ``hold_s`` s of wall time on the first control-log insert after
+    session time ``after_t``: the tick that queued it then waits to cue. Returns the
+    event set (from the writer thread) once the hold has begun."""
+    engine = runner.writer._sessionmaker.kw["bind"]
+    begun = threading.Event()
+    runner._cue_log_wait_s = 5.0  # longer than the hold: the tick waits for the commit
+
+    def hold(conn: Any, cursor: Any, statement: str, params: Any, context: Any, many: bool) -> None:
+        if (
+            statement.startswith("INSERT INTO control_log")
+            and runner.clock.now() >= after_t
+            and not begun.is_set()
+        ):
+            begun.set()
+            time.sleep(hold_s)
+
+    sa.event.listen(engine, "before_cursor_execute", hold)
+    return begun
+
+
+async def _until_set(ev: threading.Event, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not ev.is_set():
+        assert time.monotonic() < deadline, "the hold never began"
+        await asyncio.sleep(0.005)
+
+
+@pytest.mark.parametrize("action", ["stop", "loop-off"])
+def test_a_stop_or_loop_off_while_a_cue_waits_for_its_row_wins(tmp_path: Path, action: str) -> None:
+    """The tick waits for its row's commit before it cues, and the API may act in that
+    moment. A stop then stays the last thing the subject is told (the tick's cadence cue
+    is not sent after the STOP), and a loop switched off makes the waiting cue advisory;
+    either way the tick's row says its cue was not delivered."""
+    out: list[list[tuple[float, float | None, str]]] = []
+    seen_at: list[float] = []
+
+    async def during(runner: Any) -> None:
+        out.append(_watch_commands(runner, lambda t, er, cue: None))
+        begun = _hold_a_control_row(runner, 150.0, 0.3)
+        await _until_set(begun)
+        seen_at.append(runner.clock.now())
+        if action == "stop":
+            runner.stop("clinician:1")
+        else:
+            runner.loop_off("clinician:1")
+
+    run = run_session(tmp_path, SIM, controller="pi", during=during)
+    calls = out[0]
+    at = seen_at[0]
+    # the tick whose row was held: the first row at or after 150 s that was not missed
+    held = next(r for r in run.log if r["t"] >= 150.0 - 1e-9 and r["reason"] != "tick_missed")
+    assert held["delivered"] is False, held
+    assert held["er_target"] is not None  # it had a cue: the rules made it
+    if action == "stop":
+        assert run.final == "stopped"
+        assert calls[-1] == (pytest.approx(calls[-1][0]), None, "stop")
+        assert all(c[2] != "stop" for c in calls[:-1])
+        assert [c for c in calls if c[0] > at and c[2] != "stop"] == []
+    else:
+        assert run.final == "finished"
+        # nothing more reached the subject after the loop went off, the waiting cue
+        # included; the subject screen got it as advisory
+        assert [c for c in calls if c[0] > at] == []
+        advisory = [c for c in run.cues if c.get("t") == held["t"]]
+        assert [c["cue"] for c in advisory] == ["advisory"], advisory
+        later = [r for r in run.log if r["t"] > held["t"] and r["er_target"] is not None]
+        assert later and all(r["delivered"] is False for r in later)
+
+
+def test_a_shutdown_while_a_cue_waits_for_its_row_still_sends_it(tmp_path: Path) -> None:
+    """A session cancelled (a server's shutdown) while its tick waits for the row: the row
+    is stored (the write is not cancelled) as delivered, and its cue goes out too, so the
+    log a resumed run is limited from is what the subject last got."""
+    engine, sm, sid = create_session(tmp_path, SIM, controller="pi")
+    calls: list[list[tuple[float, float | None, str]]] = []
+
+    async def main() -> None:
+        bus = Bus(maxsize=100_000)
+        mgr = SessionManager(sm, bus)
+        await mgr.startup()
+        runner = await mgr.start(sid)
+        calls.append(_watch_commands(runner, lambda t, er, cue: None))
+        begun = _hold_a_control_row(runner, 150.0, 0.3)
+        await _until_set(begun)
+        await mgr.shutdown()
+
+    asyncio.run(main())
+    log = read_log(sm, sid)
+    engine.dispose()
+    last = [r for r in log if r["er_target"] is not None][-1]
+    assert last["t"] >= 150.0 and last["delivered"] is True, last
+    cadence = [c for c in calls[0] if c[1] is not None]
+    assert cadence[-1][1] == pytest.approx(last["er_target"]), (cadence[-3:], last)
+
+
+class _Switch:
+    """A fence (``runtime/writer.py``, ``FenceLike``) that fails when told to."""
+
+    def __init__(self, session_id: int) -> None:
+        self.session_id = session_id
+        self.valid = threading.Event()
+        self.valid.set()
+
+    def is_valid(self) -> bool:
+        return self.valid.is_set()
+
+
+def test_a_fenced_tick_does_not_cue(tmp_path: Path) -> None:
+    """Once the session's lease is no longer held for sure, its rows are dropped, and the
+    cue of a tick whose row was dropped is not sent: the session's next owner cues from
+    the log it holds, which lacks that cue. (In a cluster the manager also abandons the
+    runner; this one runs on, fenced, to show the rule alone.)"""
+    out: list[list[tuple[float, float | None, str]]] = []
+    flipped: list[float] = []
+
+    async def during(runner: Any) -> None:
+        out.append(_watch_commands(runner, lambda t, er, cue: None))
+        fence = _Switch(runner.sid)
+        runner.fence = fence
+        await runner.clock.sleep_until(180.0)
+        fence.valid.clear()
+        flipped.append(runner.clock.now())
+
+    run = run_session(tmp_path, SIM, controller="pi", during=during)
+    at = flipped[0]
+    assert [r for r in run.log if r["t"] > at] == []  # dropped
+    before = [c for c in out[0] if c[0] < at and c[1] is not None]
+    assert len(before) >= 4  # cues went out while the fence held
+    assert [c for c in out[0] if c[0] > at + 2.5 and c[1] is not None] == []

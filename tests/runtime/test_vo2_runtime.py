@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from cardiopace.science.physiology import hr_max, vo2_max, vo2_rest
 from cardiopace.science.presets import exercise_spec
+from cardiopace.science.vo2_control import Vo2ModelController
 from cardiopace.science.vo2_presets import vo2_preset
 from tests.runtime.conftest import Run, run_session
 
@@ -117,6 +119,50 @@ def test_vo2_protocols_log_vo2_and_cue_inside_the_band(tmp_path: Path, protocol:
             pair = {rule, r["cue"]}
             opposite += pair == {"speed_up", "slow_down"}
         assert opposite == 0
+
+
+def test_the_vo2_controller_goes_on_from_the_cue_the_rules_gave(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A clinician's HR ceiling of 90 bpm (50 % of HRmax at 40, the lowest allowed) under
+    a VO2 target of 20 ml/min/kg: the ceiling rule lowers the cue while the controller
+    asks for more. The runtime tells the controller the cue given (``applied``), so each
+    of its answers is within its rate limit (0.1 Hz) of the cue before; untold, it went
+    on from its own last answer, up at the band's top."""
+    answers: list[tuple[float, float]] = []  # (profile time, ER_T asked)
+    update = Vo2ModelController.update
+
+    def recorded(self: Vo2ModelController, *args: Any, **kwargs: Any) -> float:
+        u = update(self, *args, **kwargs)
+        answers.append((float(args[2]), u))
+        return u
+
+    monkeypatch.setattr(Vo2ModelController, "update", recorded)
+    phases = [
+        {"name": "rest", "duration_s": 120.0},
+        {"name": "high", "duration_s": 600.0, "target_vo2": 20.0},
+    ]
+    run = run_session(
+        tmp_path,
+        SIM,
+        phases=phases,
+        protocol="vo2-control",
+        subject=SUBJECT,
+        hr_ceiling_bpm=90.0,
+    )
+    assert run.final == "finished"
+    assert "hr_ceiling" in run.alarm_kinds()
+    cued = [r for r in run.log if r["er_target"] is not None and r["phase"] != "rest"]
+    lowered = [r for r in cued if r["reason"] != "control"]
+    assert len(lowered) >= 3, [(r["t"], r["reason"]) for r in cued]
+    checked = 0
+    for t_prof, u in answers:
+        before = [r for r in cued if r["t"] < t_prof + 120.0 - 1e-9]
+        if not before:
+            continue
+        assert abs(u - before[-1]["er_target"]) <= 0.1 + 1e-9, (t_prof, u, before[-1])
+        checked += 1
+    assert checked >= 30
 
 
 def test_missed_first_exercise_ticks_still_log_vo2(tmp_path: Path) -> None:

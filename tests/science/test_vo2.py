@@ -167,7 +167,17 @@ def test_a_vo2_controller_remembers_the_cue_applied() -> None:
         u = c.update(8.0, 0.5, 10.0 * k)
         assert u == pytest.approx(0.6)  # asked for one step above the cue given
     c.applied(0.5)
-    assert c.update(8.0, 0.5, 210.0) == pytest.approx(0.6)
+    # the hold ends as VO2 reaches its target: told, the controller asks for no more
+    # than one step above the cue given; a controller never told has wound its own
+    # output up to the band's top meanwhile, and comes down from it one step at a time
+    untold = Vo2ModelController()
+    untold.reset(_ctx())
+    for k in range(21):
+        untold.update(8.0, 0.5, 10.0 * k)
+    at_target_told = c.update(20.0, 0.5, 210.0)
+    at_target_untold = untold.update(20.0, 0.5, 210.0)
+    assert at_target_told <= 0.6 + 1e-9
+    assert at_target_untold >= 1.4 - 0.1 - 1e-9  # a step below the band's top (cycling)
     sbf = SbfController()
     sbf.reset(_ctx())
     sbf.update(15.0, 1.0, 0.0)

@@ -14,7 +14,7 @@ one of the allowed origins. A refused handshake is closed with a code that says 
   rate): ingest replies with an error message first and closes only after repeated abuse.
 
 ``/ws/sessions/{id}/live`` (clinician): a ``backfill`` message with the session so far
-(its state and every control-log row), then every ``samples``, ``tick``, ``alarm``,
+(its state, every control-log row and every marker), then every ``samples``, ``tick``, ``alarm``,
 ``marker``, ``stored`` and ``state`` message as it happens. ``/ws/sessions/{id}/cues`` (subject
 screen, share token): the current cue, then each new one; the screen may send
 ``{"type": "stop"}`` (the subject's stop button). ``/ws/ingest`` (device token): JSON
@@ -52,7 +52,7 @@ from cardiopace.api.deps import (
 from cardiopace.api.revocation import TokenWatch, device_token_topic, share_token_topic
 from cardiopace.api.routes.sessions import _LOG_COLUMNS
 from cardiopace.api.security import TokenError, access_token_expiry, hash_token
-from cardiopace.runtime.bus import Subscription, cues_topic, live_topic
+from cardiopace.runtime.bus import Subscription, cues_topic, live_topic, marker_message
 from cardiopace.runtime.manager import SessionManager
 from cardiopace.settings import Settings
 from cardiopace.store import models as m
@@ -223,6 +223,22 @@ async def live(ws: WebSocket, session_id: int) -> None:
     await ws.accept()
     view = await run_in_threadpool(manager.live_view, session_id)
     snapshot = view.snapshot if view is not None else None
+
+    def markers() -> list[dict[str, Any]]:
+        # read once subscribed: a marker stored meanwhile comes in both (the page keeps
+        # one of each id), none in neither: a page that resumes the session reconnects
+        # after the runtime stored its resume marker
+        with sessionmaker() as db:
+            return [
+                marker_message(k.id, k.t, k.note, k.author)
+                for k in db.scalars(
+                    sa.select(m.Marker)
+                    .where(m.Marker.session_id == session_id)
+                    .order_by(m.Marker.t, m.Marker.id)
+                )
+            ]
+
+    backfill["markers"] = await run_in_threadpool(markers)
     try:
         await _send(ws, {"type": "backfill", "session": snapshot, **backfill})
     except (WebSocketDisconnect, RuntimeError):

@@ -29,7 +29,9 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
   the cue is sent (waited for ``_CUE_LOG_WAIT_S`` = 0.25 s of wall time at most, and at
   most a twentieth of a tick on a sped-up clock), so that a process that dies in
   between has stored every cue the subject saw, and a resumed session is rate limited
-  from the last of them.
+  from the last of them. The cue then goes out as things stand after the wait
+  (:meth:`SessionRunner._send_tick_cue`: not after a stop or a fenced row, advisory
+  after a loop-off, and still sent when the session is cancelled meanwhile).
   The first controller design (``controller.reset``) runs in a worker thread too, with
   the same deadline (and a third of a tick at most): until it succeeds no controller is
   in charge, the cue is MAINTAIN at the band's lower edge (at the last ER_T in a
@@ -234,7 +236,7 @@ class RunnerConfig:
         A resumed or taken-over session's last cued ER_T (None: the session starts
         from rest, or was interrupted before its first cue). The supervisor limits the
         first cue against it, and the controller starts from it
-        (``ControlContext.er_start``).
+        (``ControlContext.er_start``; ``Vo2ControlContext.er_start`` in a VO2 protocol).
     continued : str or None
         ``"resumed"`` (by a clinician, after an interruption) or ``"taken over"`` (by
         this process, in a cluster) for a session that continues; None for one that
@@ -423,6 +425,8 @@ class SessionRunner:
         # store: failures not yet made good
         self._samples_failing = False
         self._log_pending: list[dict[str, Any]] = []
+        # each waiting row's outcome, by the row's id(): what its tick waits for
+        self._log_outcome: dict[int, asyncio.Future[str]] = {}
         self._log_unconfirmed = 0  # control-log rows queued, not yet known stored
         self._log_lost = 0
 
@@ -1145,20 +1149,20 @@ class SessionRunner:
                     t,
                 )
                 return
-            vctx = Vo2ControlContext(
-                band=self.band,
-                ts=TS,
-                target=self._vo2_target_fn,
-                max_step_hz=_MAX_STEP_HZ,
-                model=self._vo2.model,
-                baseline=self.vo2_baseline,
-                # a resumed session's last cue: the controller goes on from it
-                er_start=self.safety.last_er_target,
-            )
             vctl: SbfController | Vo2ModelController = (
                 SbfController() if mode == "vo2-sbf" else Vo2ModelController()
             )
             try:
+                vctx = Vo2ControlContext(
+                    band=self.band,
+                    ts=TS,
+                    target=self._vo2_target_fn,
+                    max_step_hz=_MAX_STEP_HZ,
+                    model=self._vo2.model,
+                    baseline=self.vo2_baseline,
+                    # a resumed session's last cue: the controller goes on from it
+                    er_start=self.safety.last_er_target,
+                )
                 vctl.reset(vctx)
             except Exception as exc:
                 # the session goes on, as without a VO2 estimate: ER_T at the midpoint
@@ -1425,9 +1429,79 @@ class SessionRunner:
         # the row first, then the cue: a process that dies between the two has stored
         # every cue the subject saw, and a resumed run is rate limited from the one they
         # saw last. A slow store holds the cue up by _cue_log_wait_s at most.
-        await wait_done(self._store_tick(row), self._cue_log_wait_s)
-        bit = phase.bit if mode == "prbs" else None
-        self._send_cue(cue, t, phase=phase.name, left=left, prbs_bit=bit)
+        written = self._store_tick(row)
+        send = functools.partial(
+            self._send_tick_cue,
+            cue,
+            row,
+            written,
+            self.safety,
+            phase=phase.name,
+            left=left,
+            prbs_bit=phase.bit if mode == "prbs" else None,
+        )
+        try:
+            await wait_done(written, self._cue_log_wait_s)
+        except asyncio.CancelledError:
+            # the session is ending (a shutdown, a handover): the row is stored or on its
+            # way, so its cue goes out, as it would have a moment later (a run that goes
+            # on from this log is limited from it)
+            send()
+            raise
+        send()
+
+    def _send_tick_cue(
+        self,
+        cue: sf.SupervisedCue,
+        row: dict[str, Any],
+        written: asyncio.Future[str],
+        before: sf.SafetyState,
+        *,
+        phase: str,
+        left: float,
+        prbs_bit: int | None,
+    ) -> None:
+        """Send a control tick's cue once its row is stored (or the wait for it is over),
+        as things stand *now*: the wait lets the API run in between. ``before`` is the
+        safety state the cue was made in.
+
+        - Its row was fenced (dropped: the session's lease is lost), or its write is
+          still on its way with the fence failed: not sent; the session's new owner
+          cues.
+        - The session was stopped meanwhile: not sent (the STOP went out already).
+        - The loop was switched off meanwhile: sent as advisory.
+
+        A cue not delivered after all has its row's ``delivered`` set false again (in
+        the row still waiting, and in the store).
+        """
+        if written.done() and not written.cancelled():
+            if written.result() == "fenced":
+                return
+        elif self.fence is not None and not self.fence.is_valid():
+            return
+        now = self.safety
+        stopped = now.stopped and not before.stopped
+        loop_off = before.loop_on and not now.loop_on
+        if cue.deliver_to_subject and cue.cue is not Cue.STOP and (stopped or loop_off):
+            self._undeliver(row)
+            cue = replace(cue, deliver_to_subject=False)
+        if stopped:
+            return
+        self._send_cue(cue, row["t"], phase=phase, left=left, prbs_bit=prbs_bit)
+
+    def _undeliver(self, row: dict[str, Any]) -> None:
+        """Mark a stored or waiting control-log row's cue as not delivered."""
+        row["delivered"] = False  # a row still waiting is written so
+        sid, tick = self.sid, row["tick"]
+
+        def job(db: Session) -> None:
+            db.execute(
+                sa.update(m.ControlLogEntry)
+                .where(m.ControlLogEntry.session_id == sid, m.ControlLogEntry.tick == tick)
+                .values(delivered=False)
+            )
+
+        self._spawn(self._store_logged(job, "a cue not delivered after all"))
 
     def _tell_controller(self, asked: float | None, cued: float | None) -> None:
         """Give the controller the ER_T the rules cued when they changed its answer (a
@@ -1442,7 +1516,7 @@ class SessionRunner:
             return
         try:
             tell(float(cued))
-        except Exception:  # the cue is given already; a controller's bug must not stop ticks
+        except Exception:  # the cue is decided already; a controller's bug must not stop ticks
             _log.exception("session %s: controller.applied failed", self.sid)
 
     def _tell_vo2_controller(self, asked: float | None, cued: float | None) -> None:
@@ -1453,7 +1527,7 @@ class SessionRunner:
             return
         try:
             ctl.applied(float(cued))
-        except Exception:  # the cue is given already; a controller's bug must not stop ticks
+        except Exception:  # the cue is decided already; a controller's bug must not stop ticks
             _log.exception("session %s: the VO2 controller's applied failed", self.sid)
 
     def _prbs_bit_logged(self, t_prof: float) -> int | None:
@@ -1593,17 +1667,28 @@ class SessionRunner:
         self.bus.publish(live_topic(self.sid), {"type": "tick", **self.last_tick})
         return row
 
-    def _store_tick(self, row: dict[str, Any]) -> asyncio.Future[Any]:
+    def _store_tick(self, row: dict[str, Any]) -> asyncio.Future[str]:
         """Queue the tick's control-log row, and write it with any row still waiting.
 
-        The write is a task of its own, not part of the tick: a slow store does not hold
-        the ticks up, and a cancelled session (server shutdown) does not cancel it;
-        :meth:`_finish` waits for it. Returns the write (a control tick waits a moment for
-        it before it cues).
+        The write is a task of its own, not part of the tick: a cancelled session (server
+        shutdown) does not cancel it, and :meth:`_finish` waits for it. A control tick
+        waits for it a moment (``_cue_log_wait_s``) before it cues; the other ticks do
+        not wait. Returns the row's own outcome, whichever write carries it: "stored",
+        "fenced" (dropped for good) or "failed" (kept, and written again with the next
+        tick's row).
         """
+        outcome: asyncio.Future[str] = asyncio.get_running_loop().create_future()
+        self._log_outcome[id(row)] = outcome
         self._log_pending.append(row)
         self._log_unconfirmed += 1
-        return self._spawn(self._write_log())
+        self._spawn(self._write_log())
+        return outcome
+
+    def _log_outcomes(self, rows: Sequence[dict[str, Any]], outcome: str) -> None:
+        for row in rows:
+            fut = self._log_outcome.pop(id(row), None)
+            if fut is not None and not fut.done():
+                fut.set_result(outcome)
 
     async def _write_log(self) -> None:
         rows, self._log_pending = self._log_pending, []
@@ -1617,8 +1702,10 @@ class SessionRunner:
         error: Exception | None = None
         try:
             await self._submit(job, rows=len(rows))
+            self._log_outcomes(rows, "stored")
         except Fenced:
-            pass  # dropped for good: the session's new owner logs its own ticks
+            # dropped for good: the session's new owner logs its own ticks
+            self._log_outcomes(rows, "fenced")
         except Exception as exc:
             if len(rows) == 1:
                 failed, error = rows, exc
@@ -1627,12 +1714,15 @@ class SessionRunner:
                 for row in rows:
                     try:
                         await self._submit(functools.partial(_insert_log_row, row))
+                        self._log_outcomes([row], "stored")
                     except Fenced:
-                        pass
+                        self._log_outcomes([row], "fenced")
                     except Exception as exc_row:
                         failed.append(row)
                         error = exc_row
         self._log_unconfirmed -= len(rows) - len(failed)
+        # a row that failed is kept for the next write; its tick does not wait for that
+        self._log_outcomes(failed, "failed")
         if failed:
             self._log_pending[:0] = failed  # written again with the next tick's row
             self._raise(

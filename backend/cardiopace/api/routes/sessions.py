@@ -8,6 +8,7 @@ sockets opened with the old one (4401, :mod:`cardiopace.api.revocation`).
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Annotated, Any
 
@@ -53,6 +54,7 @@ from cardiopace.store import models as m
 
 __all__ = ["router"]
 
+_log = logging.getLogger(__name__)
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
 
 _LOG_COLUMNS = (
@@ -438,12 +440,16 @@ def add_marker(
     audit(db, me, "session.marker", "session", session_id, {"marker_id": marker.id})
     db.commit()
     # every page open on the session adds it (this clinician's other tabs, or the
-    # process's that runs the session, through the bus)
-    publish_from_route(
-        _manager(request).bus,
-        live_topic(session_id),
-        marker_message(marker.id, t, marker.note, marker.author),
-    )
+    # process's that runs the session, through the bus). It is stored: a page that
+    # misses the message has it from its next backfill, and the answer is not an error
+    try:
+        publish_from_route(
+            _manager(request).bus,
+            live_topic(session_id),
+            marker_message(marker.id, t, marker.note, marker.author),
+        )
+    except Exception:
+        _log.exception("session %s: marker %s stored but not announced", session_id, marker.id)
     return {"id": marker.id, "t": t, "note": marker.note, "author": marker.author}
 
 
