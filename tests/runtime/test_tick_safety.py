@@ -535,32 +535,44 @@ def test_a_stalled_store_does_not_hold_the_cues_up(tmp_path: Path) -> None:
     assert [r["tick"] for r in run.log] == list(range(1, 37))  # none lost
 
 
-def _hold_a_control_row(runner: Any, after_t: float, hold_s: float) -> threading.Event:
-    """Hold the writer ``hold_s`` s of wall time on the first control-log insert after
-    session time ``after_t``: the tick that queued it then waits to cue. Returns the
-    event set (from the writer thread) once the hold has begun."""
-    engine = runner.writer._sessionmaker.kw["bind"]
-    begun = threading.Event()
-    runner._cue_log_wait_s = 5.0  # longer than the hold: the tick waits for the commit
+class _Hold:
+    """Holds the writer on the insert of the first control tick's row from tick
+    ``first_tick`` on (not a missed tick's): the tick that queued it then waits to cue.
+    :attr:`begun` is set (from the writer thread) once the hold has begun, with the held
+    tick in :attr:`tick`; the hold lasts until :meth:`release` (30 s at most)."""
 
-    def hold(conn: Any, cursor: Any, statement: str, params: Any, context: Any, many: bool) -> None:
-        if (
-            statement.startswith("INSERT INTO control_log")
-            and runner.clock.now() >= after_t
-            and not begun.is_set()
-        ):
-            begun.set()
-            time.sleep(hold_s)
+    def __init__(self, runner: Any, first_tick: int, *, fail: bool = False) -> None:
+        self.first_tick = first_tick
+        self.fail = fail  # the held insert then fails (once; the retries succeed)
+        self.begun = threading.Event()
+        self._release = threading.Event()
+        self.tick: int | None = None
+        runner._cue_log_wait_s = 60.0  # longer than any hold: the tick waits for the commit
+        engine = runner.writer._sessionmaker.kw["bind"]
+        sa.event.listen(engine, "before_cursor_execute", self._hook)
 
-    sa.event.listen(engine, "before_cursor_execute", hold)
-    return begun
+    def _hook(
+        self, conn: Any, cursor: Any, statement: str, params: Any, context: Any, many: bool
+    ) -> None:
+        if self.begun.is_set() or not statement.startswith("INSERT INTO control_log"):
+            return
+        for p in context.compiled_parameters:
+            if p.get("tick", 0) >= self.first_tick and p.get("reason") != "tick_missed":
+                self.tick = int(p["tick"])
+                self.begun.set()
+                self._release.wait(30.0)
+                if self.fail:
+                    raise RuntimeError("injected: the held control-log insert failed")
+                return
 
+    async def started(self, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self.begun.is_set():
+            assert time.monotonic() < deadline, "the hold never began"
+            await asyncio.sleep(0.005)
 
-async def _until_set(ev: threading.Event, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not ev.is_set():
-        assert time.monotonic() < deadline, "the hold never began"
-        await asyncio.sleep(0.005)
+    def release(self) -> None:
+        self._release.set()
 
 
 @pytest.mark.parametrize("action", ["stop", "loop-off"])
@@ -572,22 +584,29 @@ def test_a_stop_or_loop_off_while_a_cue_waits_for_its_row_wins(tmp_path: Path, a
     out: list[list[tuple[float, float | None, str]]] = []
     seen_at: list[float] = []
 
+    holds: list[_Hold] = []
+
     async def during(runner: Any) -> None:
         out.append(_watch_commands(runner, lambda t, er, cue: None))
-        begun = _hold_a_control_row(runner, 150.0, 0.3)
-        await _until_set(begun)
+        hold = _Hold(runner, 15)
+        holds.append(hold)
+        await hold.started()
         seen_at.append(runner.clock.now())
         if action == "stop":
             runner.stop("clinician:1")
         else:
             runner.loop_off("clinician:1")
+        hold.release()
 
     run = run_session(tmp_path, SIM, controller="pi", during=during)
     calls = out[0]
     at = seen_at[0]
-    # the tick whose row was held: the first row at or after 150 s that was not missed
-    held = next(r for r in run.log if r["t"] >= 150.0 - 1e-9 and r["reason"] != "tick_missed")
-    assert held["delivered"] is False, held
+    # the tick whose row was held, while its cue waited
+    held = next(r for r in run.log if r["tick"] == holds[0].tick)
+    assert held["reason"] != "tick_missed" and held["delivered"] is False, held
+    # and the clinician was shown it so
+    shown = [x for x in run.ticks() if x["tick"] == held["tick"]]
+    assert [x["delivered"] for x in shown] == [False], shown
     assert held["er_target"] is not None  # it had a cue: the rules made it
     if action == "stop":
         assert run.final == "stopped"
@@ -605,12 +624,18 @@ def test_a_stop_or_loop_off_while_a_cue_waits_for_its_row_wins(tmp_path: Path, a
         assert later and all(r["delivered"] is False for r in later)
 
 
-def test_a_shutdown_while_a_cue_waits_for_its_row_still_sends_it(tmp_path: Path) -> None:
-    """A session cancelled (a server's shutdown) while its tick waits for the row: the row
-    is stored (the write is not cancelled) as delivered, and its cue goes out too, so the
-    log a resumed run is limited from is what the subject last got."""
+@pytest.mark.parametrize("write", ["stored", "failed"])
+def test_a_shutdown_while_a_cue_waits_for_its_row_sends_it_once_stored(
+    tmp_path: Path, write: str
+) -> None:
+    """A session cancelled (a server's shutdown) while its tick waits for the row waits
+    for it a moment more: stored (the write is not cancelled), the row says delivered and
+    its cue goes out, so the log a resumed run is limited from is what the subject last
+    got. A write that fails instead holds the cue back, and the row (stored by the
+    session's last retries) says it was not delivered."""
     engine, sm, sid = create_session(tmp_path, SIM, controller="pi")
     calls: list[list[tuple[float, float | None, str]]] = []
+    holds: list[_Hold] = []
 
     async def main() -> None:
         bus = Bus(maxsize=100_000)
@@ -618,17 +643,30 @@ def test_a_shutdown_while_a_cue_waits_for_its_row_still_sends_it(tmp_path: Path)
         await mgr.startup()
         runner = await mgr.start(sid)
         calls.append(_watch_commands(runner, lambda t, er, cue: None))
-        begun = _hold_a_control_row(runner, 150.0, 0.3)
-        await _until_set(begun)
-        await mgr.shutdown()
+        hold = _Hold(runner, 15, fail=write == "failed")
+        holds.append(hold)
+        await hold.started()
+        down = asyncio.ensure_future(mgr.shutdown())
+        await asyncio.sleep(0.2)  # the tick is cancelled, and waits again for its row
+        assert not down.done()
+        hold.release()
+        await down
 
     asyncio.run(main())
     log = read_log(sm, sid)
     engine.dispose()
     last = [r for r in log if r["er_target"] is not None][-1]
-    assert last["t"] >= 150.0 and last["delivered"] is True, last
+    assert last["tick"] == holds[0].tick, (last, holds[0].tick)
     cadence = [c for c in calls[0] if c[1] is not None]
-    assert cadence[-1][1] == pytest.approx(last["er_target"]), (cadence[-3:], last)
+    before = [r for r in log if r["er_target"] is not None and r["tick"] < last["tick"]][-1]
+    if write == "stored":
+        assert last["delivered"] is True, last
+        assert cadence[-1][1] == pytest.approx(last["er_target"]), (cadence[-3:], last)
+    else:
+        assert last["delivered"] is False, last
+        # the subject's last cue is the tick before's
+        assert cadence[-1][1] == pytest.approx(before["er_target"]), (cadence[-3:], before)
+        assert last["er_target"] != pytest.approx(before["er_target"])  # (it moved)
 
 
 class _Switch:
@@ -643,11 +681,14 @@ class _Switch:
         return self.valid.is_set()
 
 
-def test_a_fenced_tick_does_not_cue(tmp_path: Path) -> None:
+@pytest.mark.parametrize("how", ["fenced", "failed as the fence failed"])
+def test_a_fenced_tick_does_not_cue(tmp_path: Path, how: str) -> None:
     """Once the session's lease is no longer held for sure, its rows are dropped, and the
     cue of a tick whose row was dropped is not sent: the session's next owner cues from
-    the log it holds, which lacks that cue. (In a cluster the manager also abandons the
-    runner; this one runs on, fenced, to show the rule alone.)"""
+    the log it holds, which lacks that cue. The same holds for a row whose write failed
+    (a store outage often comes with a lost lease: a partition) while the fence failed:
+    it can no longer be stored. (In a cluster the manager also abandons the runner; this
+    one runs on, fenced, to show the rule alone.)"""
     out: list[list[tuple[float, float | None, str]]] = []
     flipped: list[float] = []
 
@@ -655,13 +696,34 @@ def test_a_fenced_tick_does_not_cue(tmp_path: Path) -> None:
         out.append(_watch_commands(runner, lambda t, er, cue: None))
         fence = _Switch(runner.sid)
         runner.fence = fence
-        await runner.clock.sleep_until(180.0)
-        fence.valid.clear()
-        flipped.append(runner.clock.now())
+        if how == "fenced":
+            await runner.clock.sleep_until(180.0)
+            fence.valid.clear()
+            flipped.append(runner.clock.now())
+            return
+        engine = runner.writer._sessionmaker.kw["bind"]
+
+        def fail(
+            conn: Any, cursor: Any, statement: str, params: Any, context: Any, many: bool
+        ) -> None:
+            # the first control-log insert from 180 s on fails, and the fence with it
+            if (
+                statement.startswith("INSERT INTO control_log")
+                and fence.valid.is_set()
+                and runner.clock.now() >= 180.0
+            ):
+                flipped.append(runner.clock.now())
+                fence.valid.clear()
+                raise RuntimeError("injected: the store went away with the lease")
+
+        sa.event.listen(engine, "before_cursor_execute", fail)
 
     run = run_session(tmp_path, SIM, controller="pi", during=during)
     at = flipped[0]
     assert [r for r in run.log if r["t"] > at] == []  # dropped
     before = [c for c in out[0] if c[0] < at and c[1] is not None]
     assert len(before) >= 4  # cues went out while the fence held
-    assert [c for c in out[0] if c[0] > at + 2.5 and c[1] is not None] == []
+    # (fenced from outside, a tick whose row was stored just before may still cue just
+    # after; a write that fails as the fence fails comes before its tick's cue)
+    margin = 2.5 if how == "fenced" else 0.0
+    assert [c for c in out[0] if c[0] > at + margin and c[1] is not None] == []

@@ -220,31 +220,36 @@ async def live(ws: WebSocket, session_id: int) -> None:
         return
     # subscribe before the backfill is sent, so nothing falls between the two
     sub = manager.bus.subscribe(live_topic(session_id))
-    await ws.accept()
-    view = await run_in_threadpool(manager.live_view, session_id)
+    try:
+        await ws.accept()
+        view = await run_in_threadpool(manager.live_view, session_id)
+        backfill["markers"] = await run_in_threadpool(_markers, sessionmaker, session_id)
+    except BaseException:  # a socket gone, or the store failing: no subscription left
+        sub.close()
+        raise
     snapshot = view.snapshot if view is not None else None
-
-    def markers() -> list[dict[str, Any]]:
-        # read once subscribed: a marker stored meanwhile comes in both (the page keeps
-        # one of each id), none in neither: a page that resumes the session reconnects
-        # after the runtime stored its resume marker
-        with sessionmaker() as db:
-            return [
-                marker_message(k.id, k.t, k.note, k.author)
-                for k in db.scalars(
-                    sa.select(m.Marker)
-                    .where(m.Marker.session_id == session_id)
-                    .order_by(m.Marker.t, m.Marker.id)
-                )
-            ]
-
-    backfill["markers"] = await run_in_threadpool(markers)
     try:
         await _send(ws, {"type": "backfill", "session": snapshot, **backfill})
     except (WebSocketDisconnect, RuntimeError):
         sub.close()
         return
     await _serve(ws, sub, expires_at=expires_at)
+
+
+def _markers(sessionmaker: Any, session_id: int) -> list[dict[str, Any]]:
+    """The session's markers as live messages. The live socket reads them once
+    subscribed: a marker stored meanwhile comes in both (the page keeps one of each id),
+    none in neither (a page that resumes a session reconnects after the runtime stored
+    its resume marker)."""
+    with sessionmaker() as db:
+        return [
+            marker_message(k.id, k.t, k.note, k.author)
+            for k in db.scalars(
+                sa.select(m.Marker)
+                .where(m.Marker.session_id == session_id)
+                .order_by(m.Marker.t, m.Marker.id)
+            )
+        ]
 
 
 @router.websocket("/ws/sessions/{session_id}/cues")

@@ -31,7 +31,8 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
   between has stored every cue the subject saw, and a resumed session is rate limited
   from the last of them. The cue then goes out as things stand after the wait
   (:meth:`SessionRunner._send_tick_cue`: not after a stop or a fenced row, advisory
-  after a loop-off, and still sent when the session is cancelled meanwhile).
+  after a loop-off, and, when the session is cancelled meanwhile, sent only once its
+  row is stored).
   The first controller design (``controller.reset``) runs in a worker thread too, with
   the same deadline (and a third of a tick at most): until it succeeds no controller is
   in charge, the cue is MAINTAIN at the band's lower edge (at the last ER_T in a
@@ -1425,6 +1426,7 @@ class SessionRunner:
             vo2=vo2,
             vo2_target=self._period_vo2_target(t_prof),
             prbs_bit=self._prbs_bit_logged(t_prof),
+            publish=False,
         )
         # the row first, then the cue: a process that dies between the two has stored
         # every cue the subject saw, and a resumed run is rate limited from the one they
@@ -1443,10 +1445,12 @@ class SessionRunner:
         try:
             await wait_done(written, self._cue_log_wait_s)
         except asyncio.CancelledError:
-            # the session is ending (a shutdown, a handover): the row is stored or on its
-            # way, so its cue goes out, as it would have a moment later (a run that goes
-            # on from this log is limited from it)
-            send()
+            # the session is ending (a shutdown, a handover) while the row is on its way:
+            # its cue goes out only once the row is stored (within the same bound), so
+            # that a run going on from this log is limited from what the subject got
+            with contextlib.suppress(asyncio.CancelledError):
+                await wait_done(written, self._cue_log_wait_s)
+            send(only_if_stored=True)
             raise
         send()
 
@@ -1460,38 +1464,47 @@ class SessionRunner:
         phase: str,
         left: float,
         prbs_bit: int | None,
+        only_if_stored: bool = False,
     ) -> None:
         """Send a control tick's cue once its row is stored (or the wait for it is over),
         as things stand *now*: the wait lets the API run in between. ``before`` is the
-        safety state the cue was made in.
+        safety state the cue was made in. Then publish the tick to the clinician.
 
-        - Its row was fenced (dropped: the session's lease is lost), or its write is
-          still on its way with the fence failed: not sent; the session's new owner
-          cues.
+        - The lease is no longer held for sure (the fence failed) and the row is not
+          known stored, or the row was dropped by the fence: not sent; the session's
+          new owner cues.
+        - ``only_if_stored`` (the session is being cancelled) and the row not stored:
+          not sent.
         - The session was stopped meanwhile: not sent (the STOP went out already).
         - The loop was switched off meanwhile: sent as advisory.
 
         A cue not delivered after all has its row's ``delivered`` set false again (in
-        the row still waiting, and in the store).
+        the row still waiting, in the store, and in the tick the clinician sees).
         """
-        if written.done() and not written.cancelled():
-            if written.result() == "fenced":
-                return
-        elif self.fence is not None and not self.fence.is_valid():
-            return
+        outcome = written.result() if written.done() and not written.cancelled() else None
+        fenced = outcome == "fenced" or (
+            outcome != "stored" and self.fence is not None and not self.fence.is_valid()
+        )
         now = self.safety
         stopped = now.stopped and not before.stopped
         loop_off = before.loop_on and not now.loop_on
-        if cue.deliver_to_subject and cue.cue is not Cue.STOP and (stopped or loop_off):
-            self._undeliver(row)
+        held_back = fenced or stopped or (only_if_stored and outcome != "stored")
+        if cue.deliver_to_subject and cue.cue is not Cue.STOP and (held_back or loop_off):
+            self._undeliver(row, in_store=not fenced)
             cue = replace(cue, deliver_to_subject=False)
-        if stopped:
-            return
-        self._send_cue(cue, row["t"], phase=phase, left=left, prbs_bit=prbs_bit)
+        if not held_back:
+            self._send_cue(cue, row["t"], phase=phase, left=left, prbs_bit=prbs_bit)
+        self._publish_tick()
 
-    def _undeliver(self, row: dict[str, Any]) -> None:
-        """Mark a stored or waiting control-log row's cue as not delivered."""
-        row["delivered"] = False  # a row still waiting is written so
+    def _undeliver(self, row: dict[str, Any], *, in_store: bool = True) -> None:
+        """Mark a control-log row's cue as not delivered: in the row (a row still waiting
+        is written so), in the tick the clinician is shown, and (``in_store``) in the
+        row already stored or being written."""
+        row["delivered"] = False
+        if self.last_tick is not None and self.last_tick.get("tick") == row["tick"]:
+            self.last_tick["delivered"] = False
+        if not in_store:
+            return  # fenced: nothing of this runner's reaches the store
         sid, tick = self.sid, row["tick"]
 
         def job(db: Session) -> None:
@@ -1619,7 +1632,11 @@ class SessionRunner:
         vo2: float | None = None,
         vo2_target: float | None = None,
         prbs_bit: int | None = None,
+        publish: bool = True,
     ) -> dict[str, Any]:
+        """The control-log row of tick ``k``, kept as :attr:`last_tick`; with
+        ``publish``, sent to the clinician's live view (a control tick sends it once
+        its cue is decided for good: :meth:`_send_tick_cue`)."""
         row: dict[str, Any] = {
             "session_id": self.sid,
             "tick": k,
@@ -1664,8 +1681,14 @@ class SessionRunner:
             "alarms": list(self.alarms.values()),
             "loop_on": self.loop_is_on,
         }
-        self.bus.publish(live_topic(self.sid), {"type": "tick", **self.last_tick})
+        if publish:
+            self._publish_tick()
         return row
+
+    def _publish_tick(self) -> None:
+        """The last tick made (:attr:`last_tick`) to the clinician's live view."""
+        if self.last_tick is not None:
+            self.bus.publish(live_topic(self.sid), {"type": "tick", **self.last_tick})
 
     def _store_tick(self, row: dict[str, Any]) -> asyncio.Future[str]:
         """Queue the tick's control-log row, and write it with any row still waiting.
