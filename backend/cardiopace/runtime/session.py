@@ -426,7 +426,7 @@ class SessionRunner:
         # store: failures not yet made good
         self._samples_failing = False
         self._log_pending: list[dict[str, Any]] = []
-        # each waiting row's outcome, by the row's id(): what its tick waits for
+        # each waiting row's outcome, by its tick (one row each): what the tick waits for
         self._log_outcome: dict[int, asyncio.Future[str]] = {}
         self._log_unconfirmed = 0  # control-log rows queued, not yet known stored
         self._log_lost = 0
@@ -1701,7 +1701,7 @@ class SessionRunner:
         tick's row).
         """
         outcome: asyncio.Future[str] = asyncio.get_running_loop().create_future()
-        self._log_outcome[id(row)] = outcome
+        self._log_outcome[row["tick"]] = outcome
         self._log_pending.append(row)
         self._log_unconfirmed += 1
         self._spawn(self._write_log())
@@ -1709,7 +1709,7 @@ class SessionRunner:
 
     def _log_outcomes(self, rows: Sequence[dict[str, Any]], outcome: str) -> None:
         for row in rows:
-            fut = self._log_outcome.pop(id(row), None)
+            fut = self._log_outcome.pop(row["tick"], None)
             if fut is not None and not fut.done():
                 fut.set_result(outcome)
 
