@@ -244,11 +244,7 @@ def _markers(sessionmaker: Any, session_id: int) -> list[dict[str, Any]]:
     with sessionmaker() as db:
         return [
             marker_message(k.id, k.t, k.note, k.author)
-            for k in db.scalars(
-                sa.select(m.Marker)
-                .where(m.Marker.session_id == session_id)
-                .order_by(m.Marker.t, m.Marker.id)
-            )
+            for k in db.scalars(m.Marker.timeline(session_id))
         ]
 
 

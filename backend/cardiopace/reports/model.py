@@ -532,10 +532,7 @@ def build_report(db: Session, session_id: int) -> Report:
         )
     )
     markers = tuple(
-        MarkerItem(k.t, k.note, k.author)
-        for k in db.scalars(
-            sa.select(m.Marker).where(m.Marker.session_id == session_id).order_by(m.Marker.t)
-        )
+        MarkerItem(k.t, k.note, k.author) for k in db.scalars(m.Marker.timeline(session_id))
     )
     stopped_by = None
     if row.state == "stopped":

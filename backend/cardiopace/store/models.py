@@ -416,6 +416,11 @@ class Marker(Base):
     note: Mapped[str] = mapped_column(sa.Text)
     author: Mapped[str] = mapped_column(sa.String(320))  # who, e.g. clinician:3
 
+    @classmethod
+    def timeline(cls, session_id: int) -> sa.Select[Marker]:
+        """The session's markers in time order (ties by id): the query of every view."""
+        return sa.select(cls).where(cls.session_id == session_id).order_by(cls.t, cls.id)
+
 
 class AuditLogEntry(Base):
     """Who did or read what, when (table ``audit_log``). Rows are never updated."""

@@ -173,15 +173,7 @@ def session_out(
     ]
     notes = [
         MarkerOut(id=k.id, t=k.t, note=k.note, author=k.author)
-        for k in (
-            db.scalars(
-                sa.select(m.Marker)
-                .where(m.Marker.session_id == row.id)
-                .order_by(m.Marker.t, m.Marker.id)
-            )
-            if markers
-            else ()
-        )
+        for k in (db.scalars(m.Marker.timeline(row.id)) if markers else ())
     ]
     return SessionOut(
         id=row.id,
