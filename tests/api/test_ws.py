@@ -18,6 +18,7 @@ from starlette.websockets import WebSocketDisconnect
 from cardiopace.api.security import create_access_token
 from cardiopace.api.ws import MAX_CLIENT_MESSAGE_BYTES
 from cardiopace.devices.websocket import MAX_MESSAGE_BYTES
+from cardiopace.runtime.bus import live_topic
 from cardiopace.settings import Settings
 from cardiopace.store.models import Marker
 from tests.api.conftest import Account, audit_rows
@@ -180,12 +181,23 @@ def test_live_carries_each_marker_once_it_is_stored(
     """A page open on the session adds a marker put there by another tab (or, on a
     resume, by the runtime: ``tests/runtime/test_resume.py``) without a reload."""
     sid = setup["sid"]
+    bus = client.app.state.manager.bus  # type: ignore[attr-defined]
+    assert client.portal is not None
+    # a subscription of the test's own, on the app's event loop: without the message the
+    # test fails here, rather than wait for ever on the socket below
+    sub = client.portal.call(bus.subscribe, live_topic(sid))
     with client.websocket_connect(f"/ws/sessions/{sid}/live?token={setup['a']}") as ws:
         assert ws.receive_json()["type"] == "backfill"
         response = client.post(
             f"/api/sessions/{sid}/markers", json={"note": "cramp"}, headers=clinician_a.headers
         )
         assert response.status_code == 201, response.text
+        # published before the answer
+        queued = client.portal.call(
+            lambda: [sub.queue.get_nowait() for _ in range(sub.queue.qsize())]
+        )
+        client.portal.call(sub.close)
+        assert [q["type"] for q in queued] == ["marker"], queued
         got = ws.receive_json()
         _hang_up(ws)
     posted = response.json()
