@@ -357,6 +357,33 @@ def test_bench_cases_and_references(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "S1:walking" in capsys.readouterr().err  # the message names the known cases
 
 
+def test_bench_references_with_a_fixed_first_er(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the references cue the given ER first: the row of the same controller run directly
+    # (KnownPlantRecedingController(first_er=...)) has the same RMSE
+    from cardiopace.sim.loop import run_closed_loop
+    from cardiopace.sim.receding import KnownPlantRecedingController
+    from cardiopace.sim.subjects import switch_model
+
+    more = ["--cases", "S2:rowing", "--references", "--reference-horizon", "2"]
+    cases = _bench_json(tmp_path, *more, "--reference-first-er", "0.5")["cases"]
+    rows = {c["controller"]: c for c in cases}
+    assert sorted(rows) == ["oracle-rh-causal-first-0.5", "oracle-rh-first-0.5", "pi"]
+    direct = run_closed_loop(
+        switch_model("S2", "rowing"),
+        KnownPlantRecedingController(switch_model("S2", "rowing"), horizon=2, first_er=0.5),
+        band=(0.27, 0.666),
+    )
+    assert direct.er_target[0] == 0.5
+    assert rows["oracle-rh-first-0.5"]["rmse_bpm"] == pytest.approx(direct.rmse_bpm, rel=1e-12)
+    # outside the rowing band, or without --references: refused with the reason
+    assert main([*_BENCH, *more, "--reference-first-er", "0.7"]) == 2
+    assert "inside the band [0.27, 0.666] Hz of S2 rowing" in capsys.readouterr().err
+    assert main([*_BENCH, "--reference-first-er", "0.5"]) == 2
+    assert "needs references" in capsys.readouterr().err
+
+
 def _can_sign_in(data_dir: Path, email: str, password: str) -> bool:
     from cardiopace.api.accounts import authenticate
     from cardiopace.serve import make_settings

@@ -455,6 +455,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         max_fall_hz=args.max_fall_hz,
         references=args.references,
         reference_horizon=args.reference_horizon,
+        reference_first_er=args.reference_first_er,
     )
     cohort_runs = (
         run_cohort(
@@ -498,8 +499,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             Path(args.html).write_text(page, encoding="utf-8")
         except OSError as exc:
             raise CliError(f"--html {args.html}: cannot write ({exc})") from exc
+    width = max([21, *(len(r.controller) for r in rows)])
     head = (
-        f"{'case':<13} {'variant':<8} {'controller':<21} {'RMSE':>6} {'/floor':>7} "
+        f"{'case':<13} {'variant':<8} {'controller':<{width}} {'RMSE':>6} {'/floor':>7} "
         f"{'/causal':>8} {'over%':>6} {'dER_T':>7} {'ER range (Hz)':>14} {'rej':>4} "
         f"{'stable':>6}"
     )
@@ -507,7 +509,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     for r in rows:
         d = r.as_dict()
         lines.append(
-            f"{r.subject + ' ' + r.exercise:<13} {r.variant:<8} {r.controller:<21} "
+            f"{r.subject + ' ' + r.exercise:<13} {r.variant:<8} {r.controller:<{width}} "
             f"{r.rmse_bpm:6.2f} {d['ratio_floor']:7.2f} {d['ratio_causal_ref']:8.2f} "
             f"{r.overshoot_pct:6.1f} {r.d_er_rms:7.4f} "
             f"{r.er_min_hz:6.3f}-{r.er_max_hz:<7.3f} {r.rejected_designs:4d} "
@@ -755,6 +757,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--reference-horizon", type=int, default=30, help="their horizon in ticks (default 30)"
+    )
+    s.add_argument(
+        "--reference-first-er",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="with --references: they cue this ER first and plan every later one (what the "
+        "plant is worth from the second cue on)",
     )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")

@@ -117,6 +117,72 @@ def test_bench_adds_the_references_on_the_clean_variant() -> None:
     assert seen[-1] == (4, 4)
 
 
+class _FirstInputs:
+    """A controller that records what it is told before its first cue, then cues one ER."""
+
+    name = "spy"
+
+    def __init__(self, er: float) -> None:
+        self.er = er
+        self.seen: list[object] = []
+
+    def reset(self, ctx: ControlContext) -> None:
+        assert ctx.target is not None
+        targets = [ctx.target(10.0 * k) for k in range(180)]
+        self.seen.append((ctx.band, ctx.hr_rest, ctx.ts, ctx.theta0, ctx.max_step_hz, targets))
+
+    def update(self, hr_meas: float, er_est: float, t: float) -> float:
+        if t == 0.0:
+            self.seen.append((hr_meas, er_est))
+        return self.er
+
+
+def test_no_first_cue_brings_both_rowing_subjects_within_a_tenth_of_the_floor() -> None:
+    # The README's "blocked" for the preview target (<= 1.10 x the floor on every clean
+    # case). (1) Before its first cue a controller is told the same on S1 and S2 rowing:
+    # the band, the profile and a rest phase at ER = 0 whose HR is 70 bpm on both, noise
+    # and all. Any controller then cues the same first ER on both. (2) On S1 rowing every
+    # sequence that starts at or below the row-2/row-3 threshold (0.42 Hz) ends more than
+    # 10 % above the floor, and on S2 rowing every one that starts above it does. The
+    # sequences are searched with the floor's own search, the first ER fixed, from the
+    # same starts that find the floor without it (so the ratio is not the search's
+    # shortfall), on a grid of first ERs over each side.
+    band = exercise_spec("rowing").band
+    threshold = switch_model("S1", "rowing").switch_hi
+    assert threshold == switch_model("S2", "rowing").switch_hi == 0.42
+    for noise in (False, True):
+        told = []
+        for subject in ("S1", "S2"):
+            spy = _FirstInputs(band[1])
+            run_closed_loop(make_plant(subject, "rowing", noise=noise), spy, band=band)
+            told.append(spy.seen)
+        assert told[0] == told[1]
+
+    starts = (0.3, 0.38, 0.5, 0.6, 0.666)
+
+    def best(subject: str, first: float | None) -> float:
+        problem = floor_problem(subject, "rowing")
+        n = problem.n
+        found = math.inf
+        for s in starts:
+            u = np.full(n, s)
+            if first is not None:
+                u[0] = first
+            _, cost = window_search(problem, u, (0 if first is None else 1, n), max_rounds=200)
+            found = min(found, problem.rmse_of(cost))
+        return found
+
+    # reference: thesis-facts' floor for S1 rowing (2.382 bpm); on S2 rowing our oracle
+    # improves on the table's 4.127 bpm by 24 % (README), so its floor is the one to beat
+    floor_s1, floor_s2 = best("S1", None), best("S2", None)
+    assert floor_s1 == pytest.approx(2.382, rel=0.02)
+    assert floor_s2 < 4.127 * 0.8
+    for first in np.linspace(band[0], threshold, 6):
+        assert best("S1", float(first)) > 1.10 * floor_s1, first
+    for first in np.linspace(threshold + 1e-6, band[1], 6):
+        assert best("S2", float(first)) > 1.10 * floor_s2, first
+
+
 def test_bad_input_raises() -> None:
     plant = switch_model("S1", "walking")
     with pytest.raises(InvalidInputError, match="SwitchModelPlant"):

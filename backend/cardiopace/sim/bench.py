@@ -155,6 +155,7 @@ def run_bench(
     references: bool = False,
     reference_horizon: int = 30,
     max_fall_hz: float | None = None,
+    reference_first_er: float | None = None,
 ) -> list[BenchRow]:
     """Run every case x variant x controller (and the oracle) once.
 
@@ -189,6 +190,10 @@ def run_bench(
         (the service's HR protocols: 0.5 Hz). For the controllers only: the floor search
         and the references limit both ways alike, so it needs ``oracle=False`` and
         ``references=False``.
+    reference_first_er : float, optional, Hz
+        With ``references``: the references cue this ER first and plan every later one
+        (``KnownPlantRecedingController(first_er=...)``; inside every case's band). Their
+        rows are named ``oracle-rh-first-<ER>`` and ``oracle-rh-causal-first-<ER>``.
     """
     if max_step_hz is not None and not (math.isfinite(max_step_hz) and max_step_hz > 0):
         raise InvalidInputError(f"max_step_hz must be > 0 Hz, got {max_step_hz}")
@@ -212,6 +217,16 @@ def run_bench(
         if tuple(case) not in CASES:
             known = ", ".join(f"{a}:{b}" for a, b in CASES)
             raise InvalidInputError(f"case must be one of {known}, got {case!r}")
+    if reference_first_er is not None:
+        if not references:
+            raise InvalidInputError("reference_first_er needs references")
+        for case in cases:
+            lo, hi = exercise_spec(case[1]).band
+            if not (math.isfinite(reference_first_er) and lo <= reference_first_er <= hi):
+                raise InvalidInputError(
+                    f"reference_first_er must be inside the band [{lo:g}, {hi:g}] Hz of "
+                    f"{case[0]} {case[1]}, got {reference_first_er}"
+                )
     for n in names:
         make_controller(n)  # validates the name
     n_refs = 2 if references and "clean" in variants else 0
@@ -242,7 +257,10 @@ def run_bench(
 
             for preview in (True, False):
                 ref = KnownPlantRecedingController(
-                    switch_model(subject, exercise), horizon=reference_horizon, preview=preview
+                    switch_model(subject, exercise),
+                    horizon=reference_horizon,
+                    preview=preview,
+                    first_er=reference_first_er,
                 )
                 r = run_closed_loop(
                     _variant_plant(subject, exercise, "clean", seed),

@@ -94,7 +94,8 @@ class KnownPlantRecedingController:
         if first_er is not None and not (math.isfinite(first_er) and first_er > 0):
             raise InvalidInputError(f"first_er must be a finite ER > 0 Hz, got {first_er!r}")
         self.first_er = first_er
-        self.name = "oracle-rh" if preview else "oracle-rh-causal"
+        base = "oracle-rh" if preview else "oracle-rh-causal"
+        self.name = base if first_er is None else f"{base}-first-{first_er:g}"
         self._ctx: ControlContext | None = None
         self._u: list[float] = []
         self._plan: NDArray[np.float64] | None = None
