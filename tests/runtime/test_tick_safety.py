@@ -624,6 +624,45 @@ def test_a_stop_or_loop_off_while_a_cue_waits_for_its_row_wins(tmp_path: Path, a
         assert later and all(r["delivered"] is False for r in later)
 
 
+def test_a_cue_not_delivered_after_all_is_marked_so_once_the_store_takes_it(
+    tmp_path: Path,
+) -> None:
+    """The row of a cue made advisory while it waited (the loop switched off) is stored
+    first, then marked not delivered. When that UPDATE fails, ``store_error`` is raised
+    and the mark is tried again with the next control-log writes, so the log never says
+    the subject got a cue they did not; the alarm clears once the mark is stored."""
+    holds: list[_Hold] = []
+    failed: list[float] = []
+
+    async def during(runner: Any) -> None:
+        engine = runner.writer._sessionmaker.kw["bind"]
+
+        def fail_update(
+            conn: Any, cursor: Any, statement: str, params: Any, context: Any, many: bool
+        ) -> None:
+            if statement.startswith("UPDATE control_log") and len(failed) < 3:
+                failed.append(runner.clock.now())
+                raise RuntimeError("injected: control_log update failed")
+
+        sa.event.listen(engine, "before_cursor_execute", fail_update)
+        hold = _Hold(runner, 15)
+        holds.append(hold)
+        await hold.started()
+        runner.loop_off("clinician:1")
+        hold.release()
+
+    run = run_session(tmp_path, SIM, controller="pi", during=during)
+    assert run.final == "finished"
+    held = next(r for r in run.log if r["tick"] == holds[0].tick)
+    assert held["er_target"] is not None and held["delivered"] is False, held
+    assert len(failed) == 3  # the first mark and two retries failed; the third held
+    assert failed[-1] > failed[0] + TICK / 2  # retried with later ticks, not at once
+    alarms = [a for a in _alarms(run, "store_error") if "not delivered" in a["message"]]
+    assert len(alarms) == 1, _alarms(run, "store_error")
+    assert alarms[0]["cleared_t"] is not None and alarms[0]["cleared_t"] >= failed[-1]
+    assert "store_error" not in {a["kind"] for a in run.snapshot["alarms"]}
+
+
 @pytest.mark.parametrize("write", ["stored", "failed"])
 def test_a_shutdown_while_a_cue_waits_for_its_row_sends_it_once_stored(
     tmp_path: Path, write: str

@@ -430,6 +430,8 @@ class SessionRunner:
         self._log_outcome: dict[int, asyncio.Future[str]] = {}
         self._log_unconfirmed = 0  # control-log rows queued, not yet known stored
         self._log_lost = 0
+        # ticks whose stored row must still be marked not delivered (the UPDATE failed)
+        self._undeliver_waiting: set[int] = set()
 
     # -- the device sink ---------------------------------------------------------------
 
@@ -723,12 +725,15 @@ class SessionRunner:
         await self._settle()
         for _ in range(_FINISH_RETRIES):
             # what failed to store is still held: a few more tries before it is lost
-            if not (self._samples_failing or self._log_pending) or self.abandoned:
+            waiting = self._samples_failing or self._log_pending or self._undeliver_waiting
+            if not waiting or self.abandoned:
                 break
             await asyncio.sleep(_FINISH_RETRY_WAIT_S)
             await self._flush()
             if self._log_pending:
                 await self._write_log()
+            if self._undeliver_waiting:
+                await self._write_undelivered()
             await self._settle()
         lost_rows = sum(len(v) for v in self._buf.take().values())
         if lost_rows or self._log_pending:
@@ -738,6 +743,12 @@ class SessionRunner:
                 self.sid,
                 lost_rows,
                 len(self._log_pending),
+            )
+        if self._undeliver_waiting and not self.abandoned:
+            _log.error(
+                "session %s ends with control-log ticks %s stored as delivered, not sent",
+                self.sid,
+                sorted(self._undeliver_waiting),
             )
         if self.abandoned:
             self.finished.set()
@@ -1505,16 +1516,42 @@ class SessionRunner:
             self.last_tick["delivered"] = False
         if not in_store:
             return  # fenced: nothing of this runner's reaches the store
-        sid, tick = self.sid, row["tick"]
+        self._undeliver_waiting.add(int(row["tick"]))
+        self._spawn(self._write_undelivered())
+
+    async def _write_undelivered(self) -> None:
+        """Mark the stored rows of :attr:`_undeliver_waiting` not delivered. A failure
+        keeps them waiting, raises ``store_error`` and is tried again with the next
+        control-log write, so the log never says a cue went out that did not."""
+        ticks = sorted(self._undeliver_waiting)
+        if not ticks:
+            return
+        sid = self.sid
 
         def job(db: Session) -> None:
             db.execute(
                 sa.update(m.ControlLogEntry)
-                .where(m.ControlLogEntry.session_id == sid, m.ControlLogEntry.tick == tick)
+                .where(m.ControlLogEntry.session_id == sid, m.ControlLogEntry.tick.in_(ticks))
                 .values(delivered=False)
             )
 
-        self._spawn(self._store_logged(job, "a cue not delivered after all"))
+        try:
+            await self._submit(job)
+        except Fenced:
+            self._undeliver_waiting.difference_update(ticks)  # the new owner's log now
+            return
+        except Exception as exc:
+            _log.exception("session %s: cannot mark cues not delivered", self.sid)
+            self._raise(
+                "store_error",
+                "high",
+                f"cannot mark {len(ticks)} control-log cue(s) as not delivered (tried again "
+                f"with every control-log write): {exc}",
+                self.clock.now(),
+            )
+            return
+        self._undeliver_waiting.difference_update(ticks)
+        self._store_caught_up()
 
     def _tell_controller(self, asked: float | None, cued: float | None) -> None:
         """Give the controller the ER_T the rules cued when they changed its answer (a
@@ -1755,12 +1792,17 @@ class SessionRunner:
                 f"tried again every tick): {error}",
                 self.clock.now(),
             )
-            return
-        self._store_caught_up()
+        if self._undeliver_waiting and len(failed) < len(rows):
+            # the store took a row again: mark the cues not delivered that waited on it
+            await self._write_undelivered()
+        if not failed:
+            self._store_caught_up()
 
     def _store_caught_up(self) -> None:
         """Clear ``store_error`` once nothing waits on a failed write and nothing was lost."""
         if self._samples_failing or self._log_unconfirmed or self._log_lost:
+            return
+        if self._undeliver_waiting:
             return
         self._clear("store_error", "every sample and control-log row stored", self.clock.now())
 
