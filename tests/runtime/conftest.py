@@ -104,6 +104,13 @@ def read_log(sm: sessionmaker[Session], sid: int) -> list[dict[str, Any]]:
         ]
 
 
+async def start_manager(sm: sessionmaker[Session], bus: Bus, **kw: Any) -> SessionManager:
+    """A session manager on the test's SQLite file, started up (``kw``: its options)."""
+    mgr = SessionManager(sm, bus, **kw)
+    await mgr.startup()
+    return mgr
+
+
 def run_session(
     tmp_path: Path,
     device: dict[str, Any],
@@ -133,10 +140,9 @@ def run_session(
 
     async def main() -> tuple[str, list[dict[str, Any]], list[dict[str, Any]], dict[str, Any]]:
         bus = Bus(maxsize=100_000)
-        mgr = SessionManager(
+        mgr = await start_manager(
             sm, bus, device_factory=device_factory, controller_factory=controller_factory
         )
-        await mgr.startup()
         live = bus.subscribe(live_topic(sid), maxsize=100_000)
         cues = bus.subscribe(cues_topic(sid), maxsize=100_000)
         runner = await mgr.start(sid)

@@ -23,13 +23,13 @@ import pytest
 import sqlalchemy as sa
 
 from cardiopace.runtime.bus import Bus, live_topic
-from cardiopace.runtime.manager import SessionManager, _last_cue
+from cardiopace.runtime.manager import _last_cue
 from cardiopace.science.controllers import Controller
 from cardiopace.science.presets import exercise_spec
 from cardiopace.science.vo2_control import Vo2ModelController
 from cardiopace.sim.registry import make_controller
 from cardiopace.store import models as m
-from tests.runtime.conftest import create_session, read_log
+from tests.runtime.conftest import create_session, read_log, start_manager
 
 pytestmark = pytest.mark.slow
 
@@ -98,8 +98,7 @@ def _interrupt_and_continue(
 
     async def main() -> None:
         bus = Bus(maxsize=100_000)
-        first = SessionManager(sm, bus, controller_factory=factory)
-        await first.startup()
+        first = await start_manager(sm, bus, controller_factory=factory)
         runner = await first.start(sid)
 
         def mid_band() -> bool:
@@ -118,8 +117,7 @@ def _interrupt_and_continue(
             out.loop_on_stored = row().loop_on
         await first.shutdown()
         assert row().state == "interrupted"
-        second = SessionManager(sm, bus, controller_factory=factory)
-        await second.startup()
+        second = await start_manager(sm, bus, controller_factory=factory)
         live = bus.subscribe(live_topic(sid), maxsize=100_000)
         if how == "takeover":
             # as a cluster member finds a session its killed owner left running (this
@@ -299,13 +297,11 @@ def test_a_resumed_vo2_session_goes_on_from_its_last_cue(
 
     async def main() -> None:
         bus = Bus(maxsize=100_000)
-        first = SessionManager(sm, bus)
-        await first.startup()
+        first = await start_manager(sm, bus)
         runner = await first.start(sid)
         await _until(lambda: runner.ticks >= 26)  # 14 ticks into the exercise
         await first.shutdown()
-        second = SessionManager(sm, bus)
-        await second.startup()
+        second = await start_manager(sm, bus)
         runner = await second.start(sid, resume=True)
         t0.append(runner.clock_start)
         await _until(lambda: runner.ticks >= 6)

@@ -24,13 +24,19 @@ from cardiopace.devices.base import DeviceClient, DeviceFault, DeviceKind, Sampl
 from cardiopace.devices.samples import HrSample, RrSample, Sample
 from cardiopace.devices.simulated import SimulatedDevice
 from cardiopace.runtime.bus import Bus, live_topic
-from cardiopace.runtime.manager import SessionManager
 from cardiopace.science.controllers import ControlContext, Controller, PiController
 from cardiopace.science.errors import DesignError
 from cardiopace.science.presets import exercise_spec
 from cardiopace.store import models as m
 from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
-from tests.runtime.conftest import SHORT, Run, create_session, read_log, run_session
+from tests.runtime.conftest import (
+    SHORT,
+    Run,
+    create_session,
+    read_log,
+    run_session,
+    start_manager,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -396,8 +402,7 @@ def test_shutdown_keeps_the_control_log_rows_of_the_ticks_run(tmp_path: Path) ->
 
     async def main() -> tuple[str, list[dict[str, Any]]]:
         bus = Bus(maxsize=100_000)
-        mgr = SessionManager(sm, bus)
-        await mgr.startup()
+        mgr = await start_manager(sm, bus)
         live = bus.subscribe(live_topic(sid), maxsize=100_000)
         runner = await mgr.start(sid)
         await runner.clock.sleep_until(195.0)
@@ -678,8 +683,7 @@ def test_a_shutdown_while_a_cue_waits_for_its_row_sends_it_once_stored(
 
     async def main() -> None:
         bus = Bus(maxsize=100_000)
-        mgr = SessionManager(sm, bus)
-        await mgr.startup()
+        mgr = await start_manager(sm, bus)
         runner = await mgr.start(sid)
         calls.append(_watch_commands(runner, lambda t, er, cue: None))
         hold = _Hold(runner, 15, fail=write == "failed")
