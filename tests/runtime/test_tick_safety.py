@@ -24,6 +24,7 @@ from cardiopace.devices.base import DeviceClient, DeviceFault, DeviceKind, Sampl
 from cardiopace.devices.samples import HrSample, RrSample, Sample
 from cardiopace.devices.simulated import SimulatedDevice
 from cardiopace.runtime.bus import Bus, live_topic
+from cardiopace.runtime.manager import _last_cue
 from cardiopace.science.controllers import ControlContext, Controller, PiController
 from cardiopace.science.errors import DesignError
 from cardiopace.science.presets import exercise_spec
@@ -609,9 +610,13 @@ def test_a_stop_or_loop_off_while_a_cue_waits_for_its_row_wins(tmp_path: Path, a
     # the tick whose row was held, while its cue waited
     held = next(r for r in run.log if r["tick"] == holds[0].tick)
     assert held["reason"] != "tick_missed" and held["delivered"] is False, held
+    # held back after a stop (a resume would pass it over); shown as advisory after a
+    # loop-off
+    assert held["sent"] is (action != "stop"), held
     # and the clinician was shown it so
     shown = [x for x in run.ticks() if x["tick"] == held["tick"]]
     assert [x["delivered"] for x in shown] == [False], shown
+    assert [x["sent"] for x in shown] == [action != "stop"], shown
     assert held["er_target"] is not None  # it had a cue: the rules made it
     if action == "stop":
         assert run.final == "stopped"
@@ -697,19 +702,23 @@ def test_a_shutdown_while_a_cue_waits_for_its_row_sends_it_once_stored(
 
     asyncio.run(main())
     log = read_log(sm, sid)
-    engine.dispose()
     last = [r for r in log if r["er_target"] is not None][-1]
     assert last["tick"] == holds[0].tick, (last, holds[0].tick)
     cadence = [c for c in calls[0] if c[1] is not None]
     before = [r for r in log if r["er_target"] is not None and r["tick"] < last["tick"]][-1]
+    with sm() as db:
+        resumed_from = _last_cue(db, sid)  # what a resumed run is rate limited from
+    engine.dispose()
     if write == "stored":
-        assert last["delivered"] is True, last
+        assert last["delivered"] is True and last["sent"] is True, last
         assert cadence[-1][1] == pytest.approx(last["er_target"]), (cadence[-3:], last)
+        assert resumed_from == pytest.approx(last["er_target"])
     else:
-        assert last["delivered"] is False, last
-        # the subject's last cue is the tick before's
+        assert last["delivered"] is False and last["sent"] is False, last
+        # the subject's last cue is the tick before's, and a resume goes on from it
         assert cadence[-1][1] == pytest.approx(before["er_target"]), (cadence[-3:], before)
         assert last["er_target"] != pytest.approx(before["er_target"])  # (it moved)
+        assert resumed_from == pytest.approx(before["er_target"])
 
 
 class _Switch:

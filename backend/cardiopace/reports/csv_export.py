@@ -65,7 +65,16 @@ COLUMNS: dict[str, list[tuple[str, str]]] = {
         ("controller_num", "JSON list, controller numerator (redesign ticks)"),
         ("controller_den", "JSON list, controller denominator (redesign ticks)"),
         ("cue", "cue shown: speed_up, slow_down, maintain, stop, ..."),
-        ("delivered", "true if the cue reached the subject (loop on), false if advisory"),
+        (
+            "delivered",
+            "true if the cue reached the subject as a command (loop on); false if advisory "
+            "or held back",
+        ),
+        (
+            "sent",
+            "false if the cue was held back, not even shown as advisory (the session "
+            "stopped, or shut down, before its row was stored); empty before this column",
+        ),
         ("reason", "which rule chose the cue (control, hr_ceiling, ...)"),
     ],
     "hr_samples.csv": [("t", "s since the session start"), ("bpm", "beats/min, 1-Hz HR")],

@@ -106,13 +106,15 @@ def _view_of(runner: SessionRunner) -> dict[str, Any]:
 
 def _last_cue(db: Session, session_id: int) -> float | None:
     """The ER_T of a session's last cue, for a runner that continues it: the supervisor's
-    memory as it stood (missed ticks, which cue nothing, are passed over). None when the
-    last tick logged cued no cadence (the rest phase, or none logged)."""
+    memory as it stood (missed ticks, which cue nothing, and cues held back, which never
+    went out, are passed over). None when the last tick logged cued no cadence (the rest
+    phase, or none logged)."""
     log = m.ControlLogEntry
     er = db.execute(
         sa.select(log.er_target)
         .where(log.session_id == session_id)
         .where(sa.or_(log.reason.is_(None), log.reason != "tick_missed"))
+        .where(sa.or_(log.sent.is_(None), log.sent.is_(True)))
         .order_by(log.tick.desc())
         .limit(1)
     ).scalar()

@@ -430,8 +430,9 @@ class SessionRunner:
         self._log_outcome: dict[int, asyncio.Future[str]] = {}
         self._log_unconfirmed = 0  # control-log rows queued, not yet known stored
         self._log_lost = 0
-        # ticks whose stored row must still be marked not delivered (the UPDATE failed)
-        self._undeliver_waiting: set[int] = set()
+        # ticks whose stored row must still be marked not delivered (the UPDATE failed),
+        # and whether as held back (not sent at all)
+        self._undeliver_waiting: dict[int, bool] = {}
 
     # -- the device sink ---------------------------------------------------------------
 
@@ -1501,56 +1502,71 @@ class SessionRunner:
         loop_off = before.loop_on and not now.loop_on
         held_back = fenced or stopped or (only_if_stored and outcome != "stored")
         if cue.deliver_to_subject and cue.cue is not Cue.STOP and (held_back or loop_off):
-            self._undeliver(row, in_store=not fenced)
+            self._undeliver(row, in_store=not fenced, held_back=held_back)
             cue = replace(cue, deliver_to_subject=False)
         if not held_back:
             self._send_cue(cue, row["t"], phase=phase, left=left, prbs_bit=prbs_bit)
         self._publish_tick()
 
-    def _undeliver(self, row: dict[str, Any], *, in_store: bool = True) -> None:
-        """Mark a control-log row's cue as not delivered: in the row (a row still waiting
-        is written so), in the tick the clinician is shown, and (``in_store``) in the
-        row already stored or being written."""
-        row["delivered"] = False
+    def _undeliver(
+        self, row: dict[str, Any], *, in_store: bool = True, held_back: bool = False
+    ) -> None:
+        """Mark a control-log row's cue as not delivered (``held_back``: not sent at all,
+        not even as advisory): in the row (a row still waiting is written so), in the
+        tick the clinician is shown, and (``in_store``) in the row already stored or
+        being written."""
+        marks = {"delivered": False, **({"sent": False} if held_back else {})}
+        row.update(marks)
         if self.last_tick is not None and self.last_tick.get("tick") == row["tick"]:
-            self.last_tick["delivered"] = False
+            self.last_tick.update(marks)
         if not in_store:
             return  # fenced: nothing of this runner's reaches the store
-        self._undeliver_waiting.add(int(row["tick"]))
+        tick = int(row["tick"])
+        self._undeliver_waiting[tick] = self._undeliver_waiting.get(tick, False) or held_back
         self._spawn(self._write_undelivered())
 
     async def _write_undelivered(self) -> None:
         """Mark the stored rows of :attr:`_undeliver_waiting` not delivered. A failure
         keeps them waiting, raises ``store_error`` and is tried again with the next
         control-log write, so the log never says a cue went out that did not."""
-        ticks = sorted(self._undeliver_waiting)
-        if not ticks:
+        marks = dict(self._undeliver_waiting)
+        if not marks:
             return
         sid = self.sid
+        log = m.ControlLogEntry
 
         def job(db: Session) -> None:
-            db.execute(
-                sa.update(m.ControlLogEntry)
-                .where(m.ControlLogEntry.session_id == sid, m.ControlLogEntry.tick.in_(ticks))
-                .values(delivered=False)
-            )
+            for held_back in (False, True):
+                ticks = sorted(k for k, h in marks.items() if h is held_back)
+                if ticks:
+                    values = {"delivered": False, **({"sent": False} if held_back else {})}
+                    db.execute(
+                        sa.update(log)
+                        .where(log.session_id == sid, log.tick.in_(ticks))
+                        .values(**values)
+                    )
+
+        def done() -> None:
+            for k, h in marks.items():
+                if self._undeliver_waiting.get(k) is h:
+                    del self._undeliver_waiting[k]
 
         try:
             await self._submit(job)
         except Fenced:
-            self._undeliver_waiting.difference_update(ticks)  # the new owner's log now
+            done()  # the new owner's log now
             return
         except Exception as exc:
             _log.exception("session %s: cannot mark cues not delivered", self.sid)
             self._raise(
                 "store_error",
                 "high",
-                f"cannot mark {len(ticks)} control-log cue(s) as not delivered (tried again "
+                f"cannot mark {len(marks)} control-log cue(s) as not delivered (tried again "
                 f"with every control-log write): {exc}",
                 self.clock.now(),
             )
             return
-        self._undeliver_waiting.difference_update(ticks)
+        done()
         self._store_caught_up()
 
     def _tell_controller(self, asked: float | None, cued: float | None) -> None:
@@ -1687,6 +1703,8 @@ class SessionRunner:
             "resp_rate": _f(resp),
             "cue": cue.cue.value if cue else None,
             "delivered": (cue.deliver_to_subject or cue.cue is Cue.STOP) if cue else None,
+            # stored before the cue goes out; set false if it is held back after all
+            "sent": True if cue else None,
             "reason": cue.reason.value if cue else None,
             "vo2_est": _f(vo2),
             "vo2_target": vo2_target,

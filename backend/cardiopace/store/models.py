@@ -375,6 +375,9 @@ class ControlLogEntry(Base):
     phase: Mapped[str | None] = mapped_column(sa.String(32))
     resp_rate: Mapped[float | None]  # breaths/min
     delivered: Mapped[bool | None]  # cue shown to the subject (loop on), not advisory only
+    # the cue went out at all, as a command or advisory (false: held back; NULL: before
+    # revision 0004, when every logged cue went out)
+    sent: Mapped[bool | None]
     reason: Mapped[str | None] = mapped_column(sa.String(16))  # which safety rule chose it
 
 

@@ -69,6 +69,7 @@ _LOG_COLUMNS = (
     "resp_rate",
     "cue",
     "delivered",
+    "sent",
     "reason",
     "a1",
     "a2",
