@@ -50,7 +50,7 @@ EXPECTED_TABLES = {t.name for t in Base.metadata.sorted_tables} | {"alembic_vers
 def test_programmatic_upgrade_downgrade_upgrade(db_url: str) -> None:
     upgrade_to_head(db_url)
     assert _tables(db_url) == EXPECTED_TABLES
-    assert _revision(db_url) == "0004"
+    assert _revision(db_url) == "0005"
     command.downgrade(alembic_config(db_url), "base")
     assert _tables(db_url) == {"alembic_version"}
     assert _revision(db_url) is None

@@ -31,6 +31,7 @@ another clinician's object as for a missing one.
 
 from __future__ import annotations
 
+import datetime as dt
 import logging
 import re
 from collections.abc import Iterator
@@ -47,12 +48,21 @@ from cardiopace.api.security import (
     MAX_TOKEN_LENGTH,
     SHARE_TOKEN_PREFIX,
     TokenError,
+    access_token_expiry,
     decode_access_token,
     hash_token,
     token_kind,
 )
 from cardiopace.settings import Settings
-from cardiopace.store.models import AuditLogEntry, Clinician, Device, ExerciseSession, Subject
+from cardiopace.store.models import (
+    AuditLogEntry,
+    Clinician,
+    Device,
+    ExerciseSession,
+    RevokedToken,
+    Subject,
+    utcnow,
+)
 
 __all__ = [
     "COOKIE_NAME",
@@ -78,7 +88,10 @@ __all__ = [
     "owned_device",
     "owned_session",
     "owned_subject",
+    "request_token",
+    "revoke_access_token",
     "session_from_share_token",
+    "token_revoked",
     "unauthorized",
     "ws_token",
 ]
@@ -153,12 +166,48 @@ def _resolve_clinician(db: Session, settings: Settings, token: str) -> Clinician
     except TokenError as exc:
         _log.info("refused access token: %s", exc)
         raise _AuthFailure("invalid or expired token") from exc
+    if token_revoked(db, token):
+        raise _AuthFailure("this token was signed out: sign in again")
     clinician = db.get(Clinician, clinician_id)
     if clinician is None:
         raise _AuthFailure("invalid or expired token")
     if not clinician.active:
         raise _AuthFailure("this account is disabled")
     return clinician
+
+
+def token_revoked(db: Session, token: str) -> bool:
+    """Whether access token ``token`` was signed out (:func:`revoke_access_token`)."""
+    return db.get(RevokedToken, hash_token(token)) is not None
+
+
+def revoke_access_token(db: Session, settings: Settings, clinician: Clinician, token: str) -> str:
+    """Sign out the valid access token ``token`` of ``clinician``: it is refused from now
+    on, until it would have expired. Rows of tokens expired by now are removed. The
+    caller commits. Returns the token's hash (to close the sockets it opened)."""
+    token_hash = hash_token(token)
+    expires = dt.datetime.fromtimestamp(access_token_expiry(settings, token), dt.UTC)
+    now = utcnow()
+    db.execute(sa.delete(RevokedToken).where(RevokedToken.expires_at < now))
+    if db.get(RevokedToken, token_hash) is None:
+        db.add(
+            RevokedToken(
+                token_hash=token_hash,
+                clinician_id=clinician.id,
+                expires_at=expires,
+                revoked_at=now,
+            )
+        )
+    return token_hash
+
+
+def request_token(request: Request) -> str | None:
+    """The access token a request carries: ``Authorization: Bearer``, else the cookie."""
+    header = request.headers.get("authorization")
+    if header is not None:
+        scheme, _, token = header.strip().partition(" ")
+        return token.strip() if scheme.lower() == "bearer" and token.strip() else None
+    return request.cookies.get(COOKIE_NAME) or None
 
 
 def clinician_from_token(db: Session, settings: Settings, token: str | None) -> Clinician | None:

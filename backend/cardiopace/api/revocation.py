@@ -1,4 +1,5 @@
-"""Closing the sockets of a replaced token: share tokens (cue screen) and device tokens.
+"""Closing the sockets of a replaced token: share tokens (cue screen), device tokens, and
+clinicians' access tokens once signed out (the live view).
 
 A WebSocket checks its token once, at the handshake. When a clinician rotates a session's
 share token or a device's ingest token (or deletes the device), the sockets opened with the
@@ -32,6 +33,7 @@ from cardiopace.runtime.bus import Bus, Subscription
 __all__ = [
     "RECHECK_S",
     "TokenWatch",
+    "access_token_topic",
     "announce_revoked",
     "device_token_topic",
     "share_token_topic",
@@ -44,6 +46,11 @@ _REVOKED = "token-revoked"
 _QUEUE = 16  # announcements are rare: a few per rotation at most
 
 StillValid = Callable[[], Awaitable[bool]]
+
+
+def access_token_topic(clinician_id: int) -> str:
+    """The bus topic announcing a signed-out access token of clinician ``clinician_id``."""
+    return f"token:access:{clinician_id}"
 
 
 def share_token_topic(session_id: int) -> str:

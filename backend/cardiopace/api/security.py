@@ -176,6 +176,9 @@ def create_access_token(
         "typ": ACCESS_TOKEN_TYPE,
         "iat": int(now.timestamp()),
         "exp": int((now + ttl).timestamp()),
+        # unique per sign-in: two in the same second must not be one token (signing one
+        # out would sign out the other)
+        "jti": secrets.token_urlsafe(12),
     }
     return jwt.encode(claims, _key(settings), algorithm=JWT_ALGORITHM)
 

@@ -38,6 +38,7 @@ from typing import Any
 
 import sqlalchemy as sa
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketState
 
@@ -47,9 +48,15 @@ from cardiopace.api.deps import (
     clinician_from_token,
     device_from_token,
     session_from_share_token,
+    token_revoked,
     ws_token,
 )
-from cardiopace.api.revocation import TokenWatch, device_token_topic, share_token_topic
+from cardiopace.api.revocation import (
+    TokenWatch,
+    access_token_topic,
+    device_token_topic,
+    share_token_topic,
+)
 from cardiopace.api.routes.sessions import _LOG_COLUMNS
 from cardiopace.api.security import TokenError, access_token_expiry, hash_token
 from cardiopace.runtime.bus import Subscription, cues_topic, live_topic, marker_message
@@ -109,6 +116,7 @@ async def _reader(ws: WebSocket, on_message: Any) -> None:
 
 _SHARE_REPLACED = "this share link was replaced: open the new one"
 _DEVICE_REPLACED = "this device token was replaced: pair the device again"
+_SIGNED_OUT = "signed out: sign in again"
 
 
 async def _close(ws: WebSocket, code: int, reason: str) -> None:
@@ -218,22 +226,37 @@ async def live(ws: WebSocket, session_id: int) -> None:
     except TokenError:  # expired in the meantime
         await _refuse(ws, 4401, "a clinician token is required")
         return
-    # subscribe before the backfill is sent, so nothing falls between the two
-    sub = manager.bus.subscribe(live_topic(session_id))
-    try:
-        await ws.accept()
-        view = await run_in_threadpool(manager.live_view, session_id)
-        backfill["markers"] = await run_in_threadpool(_markers, sessionmaker, session_id)
-    except BaseException:  # a socket gone, or the store failing: no subscription left
-        sub.close()
-        raise
-    snapshot = view.snapshot if view is not None else None
-    try:
-        await _send(ws, {"type": "backfill", "session": snapshot, **backfill})
-    except (WebSocketDisconnect, RuntimeError):
-        sub.close()
-        return
-    await _serve(ws, sub, expires_at=expires_at)
+    signed_in = token
+
+    async def serve(watch: TokenWatch) -> None:
+        # subscribe before the backfill is sent, so nothing falls between the two
+        sub = manager.bus.subscribe(live_topic(session_id))
+        try:
+            await ws.accept()
+            view = await run_in_threadpool(manager.live_view, session_id)
+            backfill["markers"] = await run_in_threadpool(_markers, sessionmaker, session_id)
+        except BaseException:  # a socket gone, or the store failing: no subscription left
+            sub.close()
+            raise
+        snapshot = view.snapshot if view is not None else None
+        try:
+            await _send(ws, {"type": "backfill", "session": snapshot, **backfill})
+        except (WebSocketDisconnect, RuntimeError):
+            sub.close()
+            return
+        await _serve(ws, sub, expires_at=expires_at, watch=watch, revoked_reason=_SIGNED_OUT)
+
+    # a sign-out (POST /api/auth/logout) of this token closes the stream too
+    await _while_token_valid(
+        ws,
+        manager,
+        sessionmaker,
+        access_token_topic(clinician_id),
+        hash_token(token),
+        lambda db: not token_revoked(db, signed_in),
+        "a clinician token is required",
+        serve,
+    )
 
 
 def _markers(sessionmaker: Any, session_id: int) -> list[dict[str, Any]]:
@@ -298,13 +321,13 @@ async def _while_token_valid(
     sessionmaker: Any,
     topic: str,
     token_hash: str,
-    stored: sa.Select[Any],
+    stored: sa.Select[Any] | Callable[[Session], bool],
     refusal: str,
     serve: Callable[[TokenWatch], Awaitable[None]],
 ) -> None:
     """Serve ``ws`` for as long as ``stored`` (the token hash in the database) is still
-    ``token_hash``: a rotation announced on ``topic``, or seen by the watch's re-check,
-    revokes it.
+    ``token_hash``, or (a callable) ``stored(db)`` is true: a rotation or sign-out
+    announced on ``topic``, or seen by the watch's re-check, revokes it.
 
     The watch starts before the socket is accepted, and the hash is looked at again once
     watching: a rotation between the first look-up and the subscription would otherwise
@@ -314,6 +337,8 @@ async def _while_token_valid(
     async def still_valid() -> bool:
         def check() -> bool:
             with sessionmaker() as db:
+                if callable(stored):
+                    return bool(stored(db))
                 return bool(db.scalar(stored) == token_hash)
 
         return await run_in_threadpool(check)

@@ -152,6 +152,19 @@ class Clinician(Base):
         return value.strip().lower()
 
 
+class RevokedToken(Base):
+    """An access token signed out before it expired, by its hash: refused until it would
+    have expired, then forgotten (:func:`cardiopace.api.deps.revoke_access_token`)."""
+
+    __tablename__ = "revoked_tokens"
+    __table_args__ = (sa.Index("ix_revoked_tokens_expires_at", "expires_at"),)
+
+    token_hash: Mapped[str] = mapped_column(sa.String(64), primary_key=True)  # sha256 hex
+    clinician_id: Mapped[int] = mapped_column(sa.ForeignKey("clinicians.id", ondelete="CASCADE"))
+    expires_at: Mapped[dt.datetime]
+    revoked_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 class Subject(Base):
     """An exerciser, owned by one clinician; resting values once measured."""
 

@@ -1,7 +1,8 @@
 """``/api/auth``: log in (bearer token and cookie), log out, who am I.
 
-Access tokens are stateless JWTs: logging out clears the cookie of this browser, but a copy
-of the token stays valid until it expires (12 h).
+Access tokens are signed JWTs valid for 12 h. Logging out signs the token out for good:
+its hash is stored (``revoked_tokens``) and refused by every request from then on, the
+live sockets it opened are closed with 4401, and the browser's cookie is cleared.
 
 Failed logins are rate limited per e-mail and per client address
 (:mod:`cardiopace.api.ratelimit`): over the limit, a login is a 429 with ``Retry-After``,
@@ -23,9 +24,12 @@ from cardiopace.api.deps import (
     SettingsDep,
     audit,
     clinician_from_token,
+    request_token,
+    revoke_access_token,
     unauthorized,
 )
 from cardiopace.api.ratelimit import get_login_limiter
+from cardiopace.api.revocation import access_token_topic, announce_revoked
 from cardiopace.api.schemas import ClinicianOut, LoginIn, TokenOut
 from cardiopace.api.security import ACCESS_TOKEN_TTL, create_access_token
 
@@ -114,11 +118,18 @@ def login(
 
 @router.post("/logout", status_code=status.HTTP_204_NO_CONTENT)
 def logout(request: Request, db: DbSession, settings: SettingsDep) -> Response:
-    """Clear the token cookie. Needs no valid token, so an expired session can log out too."""
-    clinician = clinician_from_token(db, settings, request.cookies.get(COOKIE_NAME))
-    if clinician is not None:
+    """Sign out the request's access token (``Authorization: Bearer``, else the cookie) and
+    clear the cookie. Needs no valid token, so an expired session can log out too."""
+    token = request_token(request)
+    clinician = clinician_from_token(db, settings, token)
+    if clinician is not None and token is not None:
+        token_hash = revoke_access_token(db, settings, clinician, token)
         audit(db, clinician, "auth.logout", "clinician", clinician.id)
         db.commit()
+        manager = getattr(request.app.state, "manager", None)
+        announce_revoked(
+            None if manager is None else manager.bus, access_token_topic(clinician.id), token_hash
+        )
     response = Response(status_code=status.HTTP_204_NO_CONTENT)
     response.delete_cookie(
         COOKIE_NAME,
