@@ -628,9 +628,25 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from cardiopace.serve import serve
+    from pydantic import ValidationError
 
-    return serve(host=args.host, port=args.port, data_dir=args.data_dir, demo=args.demo)
+    from cardiopace.serve import DataDirBusy, serve
+
+    try:
+        return serve(host=args.host, port=args.port, data_dir=args.data_dir, demo=args.demo)
+    except DataDirBusy as exc:
+        raise CliError(str(exc)) from exc
+    except ValidationError as exc:  # a setting out of range (--port 99999, an env variable)
+        raise CliError(_settings_errors(exc)) from exc
+
+
+def _settings_errors(exc: Any) -> str:
+    """A pydantic settings error in one line: ``port: Input should be ... ; ...``."""
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(x) for x in err.get("loc", ())) or "settings"
+        parts.append(f"{where}: {err.get('msg', 'invalid')}")
+    return "; ".join(parts) or str(exc)
 
 
 def _read_password(args: argparse.Namespace) -> str:

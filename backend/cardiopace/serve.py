@@ -21,7 +21,15 @@ from fastapi import FastAPI
 
 from cardiopace.settings import Settings
 
-__all__ = ["DEMO_EMAIL", "create_clinician_command", "make_settings", "serve"]
+__all__ = [
+    "DEMO_EMAIL",
+    "LOCK_NAME",
+    "DataDirBusy",
+    "create_clinician_command",
+    "lock_data_dir",
+    "make_settings",
+    "serve",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -208,6 +216,56 @@ def _demo_setup(app: FastAPI) -> dict[str, Any]:
     return info
 
 
+LOCK_NAME = "server.lock"
+"""File under the data directory that one ``serve`` process holds locked (no cluster)."""
+
+
+class DataDirBusy(ValueError):
+    """Another ``cardiopace serve`` runs on the data directory (see :func:`lock_data_dir`)."""
+
+
+def lock_data_dir(settings: Settings) -> Any:
+    """Hold the data directory for this process: an exclusive ``flock`` on
+    :data:`LOCK_NAME`, kept while the returned file stays open (the process's life).
+
+    Without a cluster (no ``redis_url``) one process owns the sessions of a database. A
+    second ``serve`` on the same data directory used to mark the first one's running
+    sessions interrupted at its start-up, and a resume through it ran a session twice.
+    Now it stops before it touches the database. With ``redis_url`` several processes
+    share the database by design (fenced leases): no lock is taken, and None is returned.
+
+    Raises
+    ------
+    DataDirBusy
+        The lock is held by another process (its pid, as it wrote it, is in the message).
+    """
+    if settings.redis_url:
+        return None
+    import fcntl
+    import os
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    path = settings.data_dir / LOCK_NAME
+    fh = open(path, "a+", encoding="utf-8")  # noqa: SIM115 (held for the process's life)
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        pid = fh.read().strip() or "?"
+        fh.close()
+        raise DataDirBusy(
+            f"another cardiopace server (pid {pid}) is using the data directory "
+            f"{settings.data_dir}; stop it first, or give this one its own --data-dir "
+            "(several servers share one database only as a cluster, with "
+            "CARDIOPACE_REDIS_URL)"
+        ) from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    return fh
+
+
 def serve(
     *,
     host: str | None = None,
@@ -223,6 +281,7 @@ def serve(
     from cardiopace.api.service import create_service_app
 
     settings = make_settings(data_dir=data_dir, host=host, port=port)
+    lock = lock_data_dir(settings)  # before the database is touched
     base = f"http://{settings.host}:{settings.port}"
 
     async def on_started(app: FastAPI) -> None:
@@ -262,6 +321,8 @@ def serve(
         log_level=log_level,
         log_config=uvicorn_log_config(),
     )
+    if lock is not None:
+        lock.close()
     return 0
 
 

@@ -183,3 +183,40 @@ def test_demo_prints_credentials_once_and_runs_a_live_session(tmp_path: Path) ->
     finally:
         proc.terminate()
         proc.wait(20)
+
+
+def test_a_second_server_on_the_same_data_directory_refuses_to_start(server: Server) -> None:
+    # Found by an exploratory review: a second `serve` on a data directory in use marked
+    # the first one's running session interrupted at its start-up (and, on another port,
+    # a resume through it ran the session twice). Now it stops first, with the reason.
+    api = login(server)
+    subject = api.post(
+        "/api/subjects",
+        {"name": "Lock", "age": 40, "sex": "female", "mass_kg": 65.0, "height_cm": 168.0},
+        expect=201,
+    )
+    sid = api.post(
+        "/api/sessions",
+        {
+            "subject_id": subject["id"],
+            "exercise": "cycling",
+            "protocol": "hr-thesis",
+            "controller": "pi",
+            "device": {"kind": "simulated", "subject": "S1", "time_scale": 10},
+        },
+        expect=201,
+    )["id"]
+    api.post(f"/api/sessions/{sid}/start", {}, expect=200)
+    assert server.proc is not None
+    cmd = [sys.executable, "-m", "cardiopace.cli", "serve", "--data-dir", str(server.data_dir)]
+    second = subprocess.run(
+        [*cmd, "--port", str(free_port())], capture_output=True, text=True, timeout=60
+    )
+    assert second.returncode == 2, (second.stdout, second.stderr)
+    assert f"another cardiopace server (pid {server.proc.pid})" in second.stderr, second.stderr
+    assert second.stderr.count("\n") == 1  # one line, no traceback
+    assert server.sql("SELECT state FROM sessions WHERE id = :i", i=sid) == [("running",)]
+    assert api.get(f"/api/sessions/{sid}")["state"] == "running"
+    # a setting out of range is one line with exit status 2 too, not a traceback
+    bad = subprocess.run([*cmd, "--port", "99999"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.startswith("cardiopace serve: error: port:"), bad
