@@ -284,6 +284,10 @@ def test_simulate_with_a_user_plant(
         assert abs(s["hr_true"][end] - s["hr_target"][end]) < 1.0
     assert main(["simulate", "--plant", "no_such_module_xyz:make"]) == 2
     assert "cannot import module" in capsys.readouterr().err
+    # a factory that takes arguments (found by an exploratory review: a TypeError traceback)
+    assert main(["simulate", "--plant", "os:system", "--controller", "pi"]) == 2
+    err = capsys.readouterr().err
+    assert "--plant: os:system() failed (TypeError" in err and err.count("\n") == 1, err
 
 
 def test_argparse_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
@@ -439,3 +443,34 @@ def test_create_clinician_without_a_password_is_a_one_line_error(
     assert not (tmp_path / "cardiopace.db").exists() or not _can_sign_in(
         tmp_path, "a@b.org", "0123456789"
     )
+
+
+def test_commands_on_a_services_data_refuse_a_data_directory_without_a_database(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # found by an exploratory review: a mistyped --data-dir got a new, empty database,
+    # and the command then said the session did not exist
+    typo = tmp_path / "no-such-data"
+    out = tmp_path / "x.tcx"
+    assert main(["report", "3", "--format", "tcx", "--out", str(out), "--data-dir", str(typo)]) == 2
+    err = capsys.readouterr().err
+    assert "no database at" in err and "data directory" in err and err.count("\n") == 1, err
+    assert main(["identify", "--session", "3", "--data-dir", str(typo)]) == 2
+    assert "no database at" in capsys.readouterr().err
+    assert not typo.exists() and not out.exists()
+
+
+def test_a_new_sqlite_database_is_readable_by_its_owner_only(tmp_path: Path) -> None:
+    from cardiopace.store.db import make_engine, upgrade_to_head
+
+    url = f"sqlite:///{tmp_path / 'fresh' / 'cardiopace.db'}"
+    upgrade_to_head(url)
+    engine = make_engine(url)
+    with engine.connect() as conn:  # a write opens the WAL file
+        conn.exec_driver_sql("CREATE TABLE t (x INTEGER)")
+        conn.commit()
+        files = sorted((tmp_path / "fresh").iterdir())
+        assert {f.name for f in files} >= {"cardiopace.db", "cardiopace.db-wal"}
+        for f in files:
+            assert f.stat().st_mode & 0o777 == 0o600, (f.name, oct(f.stat().st_mode))
+    engine.dispose()

@@ -72,6 +72,17 @@ def create_clinician_command(email: str, password: str, data_dir: str | None) ->
     return 0
 
 
+def require_database(settings: Settings) -> None:
+    """Refuse a command on a service's data when its SQLite database does not exist (a
+    mistyped ``--data-dir`` would otherwise get a new, empty one), with ValueError."""
+    from cardiopace.store.db import StoreError, make_engine
+
+    try:
+        make_engine(settings.database_url, must_exist=True).dispose()
+    except StoreError as exc:
+        raise ValueError(str(exc)) from exc
+
+
 def identify_session_command(session_id: int, data_dir: str | None) -> list[dict[str, Any]]:
     """Fit and store the personal models of a recorded session (``cardiopace identify
     --session``), on the service's database; returns the stored models.
@@ -87,6 +98,7 @@ def identify_session_command(session_id: int, data_dir: str | None) -> list[dict
     from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
 
     settings = make_settings(data_dir=data_dir)
+    require_database(settings)
     upgrade_to_head(settings.database_url)
     engine = make_engine(settings.database_url)
     try:
@@ -135,6 +147,7 @@ def report_command(session_id: int, fmt: str, data_dir: str | None) -> bytes:
     from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
 
     settings = make_settings(data_dir=data_dir)
+    require_database(settings)
     upgrade_to_head(settings.database_url)
     engine = make_engine(settings.database_url)
     try:

@@ -456,11 +456,14 @@ function connect() {
   ws.addEventListener("close", async (ev) => {
     ws = null;
     if (view.gone) {
-      if (!opened) $("nf-socket").textContent = "The live connection was refused.";
+      if (!opened || REFUSED.has(ev.code)) {
+        $("nf-socket").textContent = "The live connection was refused.";
+      }
       return;
     }
     if (REFUSED.has(ev.code) || !opened) {
-      // a browser sees a refused handshake as 1006 without the server's reason: ask the API
+      // the server refuses a handshake by accepting it and closing at once with 4401,
+      // 4403 or 4404; a server that cannot be reached gives 1006: ask the API either way
       try {
         const s = await api(`/api/sessions/${sid}`);
         setState(s.state);

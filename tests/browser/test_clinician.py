@@ -582,12 +582,9 @@ def test_another_clinician_cannot_open_the_session(context: Any, srv: Server) ->
     expect(page.locator("body")).not_to_contain_text("Owned")
     w.screenshot("clinician-not-found")
 
-    # the page's own socket was refused at the handshake (HTTP 403, not 101)
-    ws_errors = [e for e in w.console_errors if "WebSocket connection" in e]
-    assert len(ws_errors) == 1, w.console_errors
-    assert f"/ws/sessions/{sid}/live" in ws_errors[0]
-    assert "403" in ws_errors[0]
-    _expected_console(w, "WebSocket connection")
+    # the page's own socket was refused: accepted and closed at once with 4404 (an HTTP
+    # 403, as before, reached the page as a console error without a code)
+    assert [e for e in w.console_errors if "WebSocket connection" in e] == [], w.console_errors
     _expected_console(w, "status of 404", count=None)
 
     # nor does the session show on this clinician's overview

@@ -240,23 +240,21 @@ def test_cue_screen_follows_a_live_session(server: Server, context: Any) -> None
     watched.check()
 
 
-def test_cue_screen_with_a_bad_token_says_it_cannot_connect(server: Server, context: Any) -> None:
+def test_cue_screen_with_a_bad_token_says_the_link_does_not_work(
+    server: Server, context: Any
+) -> None:
     watched = watch(context, server, width=768, height=1024)
     page = watched.page
     page.goto(f"{server.base}/cue/cps_not-a-token")
-    # the server refuses the handshake (4401 before accept); a browser sees only a failed
-    # connection, so after a few the screen says so, and keeps retrying
-    page.wait_for_function(_is(("unreachable",)), timeout=10000)
-    assert page.locator("#command-text").inner_text() == "Cannot connect"
-    assert re.fullmatch(
-        r"Cannot connect · retrying in \d+ s", page.locator("#connection").inner_text()
-    )
+    # the server accepts the handshake and closes at once with 4401: the screen says the
+    # link does not work, and stops trying. (Before, the refusal was an HTTP 403, which a
+    # browser reports without a code: the screen said "Cannot connect" and retried for
+    # ever, found by an exploratory review.)
+    page.wait_for_function(_is(("invalid",)), timeout=10000)
+    assert page.locator("#command-text").inner_text() == "This link does not work"
+    assert page.locator("#connection").inner_text() == "Not connected: the link is not valid"
     assert page.evaluate("() => window.cardiopaceMetronome.running") is False
-    # the refused handshakes are chromium's only console errors
-    errors = watched.console_errors
-    assert errors and all("WebSocket" in e and "403" in e for e in errors), errors
-    errors.clear()
-    watched.check()
+    watched.check()  # and no console error
 
 
 def test_cue_screen_waits_for_the_start_and_shows_the_end(server: Server, context: Any) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import httpx2
 import pytest
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from cardiopace.api.redaction import (
@@ -101,13 +101,15 @@ def test_the_served_log_holds_no_token(tmp_path: Path) -> None:
     try:
         for path in (f"/cue/{SHARE}", f"/sensor/{DEVICE}", f"/api/health?token={JWT}"):
             httpx2.get(server.base + path, timeout=10)
-        # refused handshakes (no such tokens), logged by uvicorn.error
+        # refused handshakes (no such tokens), logged by uvicorn.error: over real HTTP
+        # they close with 4401, which the pages read (an HTTP 403, as before, has no code)
         for path in (f"/ws/cues?token={SHARE}", f"/ws/ingest?token={DEVICE}"):
             with (
-                pytest.raises(InvalidStatus),
+                pytest.raises(ConnectionClosed) as closed,
                 connect(server.ws_base + path, open_timeout=10) as ws,
             ):
                 ws.recv(timeout=5)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 4401, path
     finally:
         server.stop()
     assert server.log is not None

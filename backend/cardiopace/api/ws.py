@@ -80,7 +80,13 @@ def _state(ws: WebSocket) -> tuple[Settings, Any, SessionManager]:
 
 
 async def _refuse(ws: WebSocket, code: int, reason: str) -> None:
-    await ws.close(code=code, reason=reason)
+    """Refuse a handshake with a close code the client can read: accept, then close at
+    once (nothing is sent). A close before the accept reaches a browser as an HTTP 403,
+    which carries no code, and the cue page could not tell a link that is no longer
+    valid (4401) from a server it cannot reach."""
+    with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
+        await ws.accept()
+        await ws.close(code=code, reason=reason)
 
 
 def _json_default(x: Any) -> Any:

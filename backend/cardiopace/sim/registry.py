@@ -96,7 +96,14 @@ def make_plant(
     the human does and what the heart does (``sensors``).
     """
     if plant is not None:
-        p: Plant = load_plant_factory(plant)()
+        factory = load_plant_factory(plant)
+        try:
+            p: Plant = factory()
+        except Exception as exc:  # the researcher's code: say whose failure it is
+            raise InvalidInputError(
+                f"--plant: {plant}() failed ({type(exc).__name__}: {exc}); it must take no "
+                "argument and return a Plant (README, 'Bring your own subject')"
+            ) from exc
         for attr in ("reset", "step", "hr_rest"):
             if not hasattr(p, attr):
                 raise InvalidInputError(f"--plant: the factory's object has no {attr!r}")

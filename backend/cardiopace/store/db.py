@@ -96,8 +96,14 @@ def _set_sqlite_pragmas(foreign_keys: bool) -> Any:
     return on_connect
 
 
-def make_engine(url: str | URL, *, foreign_keys: bool = True, **kwargs: Any) -> Engine:
+def make_engine(
+    url: str | URL, *, foreign_keys: bool = True, must_exist: bool = False, **kwargs: Any
+) -> Engine:
     """An engine for ``url``; for SQLite, WAL mode, ``synchronous=FULL`` and foreign keys.
+
+    A SQLite file that does not exist yet is created readable by its owner only (0600: it
+    holds health data and password hashes); SQLite gives its WAL and shared-memory files
+    the same mode.
 
     Parameters
     ----------
@@ -107,6 +113,9 @@ def make_engine(url: str | URL, *, foreign_keys: bool = True, **kwargs: Any) -> 
     foreign_keys : bool
         SQLite only: enforce foreign keys on every connection (default). Migrations turn
         them off, as Alembic's batch mode (copy, drop, rename a table) requires.
+    must_exist : bool
+        SQLite only: refuse a file that does not exist (a command that reads a service's
+        data, given a mistyped data directory, must not create an empty database there).
     **kwargs
         Passed to :func:`sqlalchemy.create_engine`.
 
@@ -121,10 +130,15 @@ def make_engine(url: str | URL, *, foreign_keys: bool = True, **kwargs: Any) -> 
         raise StoreError(f"database url is not a SQLAlchemy URL: {exc}") from exc
     path = _sqlite_file(parsed)
     if path is not None:
+        full = path.expanduser().absolute()
+        if must_exist and not full.is_file():
+            raise StoreError(f"no database at {full} (is the data directory right?)")
         try:
-            path.expanduser().absolute().parent.mkdir(parents=True, exist_ok=True)
+            full.parent.mkdir(parents=True, exist_ok=True)
+            if not full.exists():
+                os.close(os.open(full, os.O_CREAT | os.O_WRONLY, 0o600))
         except OSError as exc:
-            raise StoreError(f"cannot create the directory of {path}: {exc}") from exc
+            raise StoreError(f"cannot create the database file {path}: {exc}") from exc
     engine = sa.create_engine(parsed, **kwargs)
     if parsed.get_backend_name() == "sqlite":
         event.listen(engine, "connect", _set_sqlite_pragmas(foreign_keys))
