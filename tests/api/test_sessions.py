@@ -405,6 +405,36 @@ def _malformed_bodies(subject_id: int) -> list[tuple[str, Any, int, str]]:
         ("hr_ceiling above 95 % HRmax", {**ok, "hr_ceiling_bpm": 180}, 422, "50-95 % of HRmax"),
         ("hr_ceiling absurd", {**ok, "hr_ceiling_bpm": 1000}, 422, "hr_ceiling_bpm:"),
         ("hr_ceiling as a string", {**ok, "hr_ceiling_bpm": "150"}, 422, "hr_ceiling_bpm:"),
+        # targets the subject must not be steered to (found by an exploratory review: a
+        # 200-bpm target was accepted, and the ceiling's SLOW DOWN then fought the
+        # controller): at age 34 the default ceiling is 85 % of 186 = 158 bpm
+        (
+            "target at or above the default ceiling",
+            {
+                **ok,
+                "protocol": "custom",
+                "phases": [FAST_PHASES[0], {**FAST_PHASES[1], "target_bpm": 200}],
+            },
+            422,
+            "targets 200 bpm, at or above the HR ceiling of 158 bpm (85% of HRmax at age 34)",
+        ),
+        (
+            "target above the session's ceiling",
+            {
+                **ok,
+                "hr_ceiling_bpm": 120,
+                "protocol": "custom",
+                "phases": [FAST_PHASES[0], {**FAST_PHASES[1], "target_bpm": 125}],
+            },
+            422,
+            "the session's hr_ceiling_bpm",
+        ),
+        (
+            "the thesis protocol's 115 bpm above a 110-bpm ceiling",
+            {**ok, "hr_ceiling_bpm": 110},
+            422,
+            "targets 115 bpm, at or above the HR ceiling of 110 bpm",
+        ),
         ("time_scale 0", {**ok, "time_scale": 0}, 422, "time_scale:"),
         ("time_scale negative", {**ok, "time_scale": -5}, 422, "time_scale:"),
         ("time_scale 10000", {**ok, "time_scale": 10000}, 422, "time_scale:"),
@@ -746,3 +776,25 @@ def test_a_session_can_use_every_registry_controller(
         assert _create(client, clinician_a, subject_a, controller=name)["controller"] == name
         # what the runtime builds for it reports under the same name
         assert _default_controller_factory(name).name == name
+
+
+def test_a_vo2_target_at_or_above_the_measured_vo2max_is_refused(
+    client: TestClient, clinician_a: Account
+) -> None:
+    # found by an exploratory review: a subject with a measured VO2max of 10 ml/min/kg
+    # was accepted for the thesis's VO2 protocols (20 ml/min/kg, then 10)
+    body = {**SUBJECT_BODY, "vo2max": 15.0}
+    made = client.post("/api/subjects", json=body, headers=clinician_a.headers)
+    assert made.status_code == 201, made.text
+    sid = made.json()["id"]
+    for protocol in ("vo2-sbf", "vo2-control"):
+        response = client.post(
+            "/api/sessions", json=_body(sid, protocol=protocol), headers=clinician_a.headers
+        )
+        assert response.status_code == 422, response.text
+        assert "targets VO2 20 ml/min/kg, at or above the subject's measured VO2max of 15" in (
+            response.text
+        )
+    # without a measured VO2max (it is estimated after the rest phase) the preset is taken
+    plain = client.post("/api/subjects", json=SUBJECT_BODY, headers=clinician_a.headers)
+    assert _create(client, clinician_a, plain.json()["id"], protocol="vo2-sbf")["id"] > 0

@@ -205,6 +205,39 @@ def session_out(
     )
 
 
+def _check_targets(subject: m.Subject, protocol: Any, hr_ceiling_bpm: float | None) -> None:
+    """Refuse targets the subject must not be steered to (422, saying which and why).
+
+    - An HR target at or above the session's HR ceiling (its ``hr_ceiling_bpm``, else
+      85 % of HRmax): the controller would drive HR into the ceiling, whose SLOW DOWN
+      then fights it, tick after tick.
+    - A VO2 target at or above the subject's measured VO2max.
+    """
+    default = hr_ceiling_bpm is None
+    ceiling = CEILING_FRACTION * hr_max(subject.age) if hr_ceiling_bpm is None else hr_ceiling_bpm
+    for phase in protocol.phases:
+        target = phase.target_bpm
+        if target is not None and target >= ceiling:
+            where = (
+                f"{CEILING_FRACTION:.0%} of HRmax at age {subject.age}"
+                if default
+                else "the session's hr_ceiling_bpm"
+            )
+            raise HTTPException(
+                422,
+                f"phase {phase.name!r} targets {target:g} bpm, at or above the HR ceiling of "
+                f"{ceiling:.0f} bpm ({where}): lower the target, or set hr_ceiling_bpm (up "
+                "to 95 % of HRmax)",
+            )
+        vo2 = phase.target_vo2
+        if vo2 is not None and subject.vo2max is not None and vo2 >= subject.vo2max:
+            raise HTTPException(
+                422,
+                f"phase {phase.name!r} targets VO2 {vo2:g} ml/min/kg, at or above the "
+                f"subject's measured VO2max of {subject.vo2max:g} ml/min/kg",
+            )
+
+
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> SessionCreated:
     """Create a session for one of the clinician's subjects (state ``created``)."""
@@ -257,6 +290,7 @@ def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> Sess
                 f"hr_ceiling_bpm must lie within 50-95 % of HRmax ({0.5 * hmax:.0f} to "
                 f"{0.95 * hmax:.0f} bpm at age {subject.age}), got {body.hr_ceiling_bpm}",
             )
+    _check_targets(owned_subject(db, me, body.subject_id), protocol, body.hr_ceiling_bpm)
     token, token_hash = new_share_token()
     row = m.ExerciseSession(
         subject_id=body.subject_id,
