@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from cardiopace.devices.samples import HrSample, RrSample
-from cardiopace.runtime.pipeline import SignalPipeline
+from cardiopace.runtime.pipeline import OUT_OF_ORDER, SignalPipeline
 from cardiopace.science import safety as sf
 
 
@@ -54,3 +54,23 @@ def test_hr_from_beats_is_unchanged() -> None:
     p.advance(21.5)
     assert p.hr_mean(20.0) == 120.0
     assert p.implausible_hr == 0
+
+
+def test_direct_hr_buffered_across_a_lost_connection_is_taken_late() -> None:
+    # Found by an exploratory review: a phone that lost its connection for 15 s and then
+    # sent the buffered seconds had them answered "accepted", then dropped as out of
+    # order (its seconds' 1-Hz HR had gone out already), so they were never stored.
+    p = SignalPipeline("cycling", t0=0.0)
+    assert p.add([HrSample(0.5, 70.0)]) == [None]
+    p.advance(16.0)  # 15 s of missing HR go out meanwhile
+    late = [HrSample(0.5 + k, 70.0 + k) for k in range(1, 16)]
+    assert p.add(late) == [None] * 15  # taken: the session stores them
+    # seconds 2 to 14 had gone out (the stream waits 1.5 s): late, and missing for the
+    # estimate; seconds 15 and 16 had not, and count
+    assert p.late_hr == 13 and p.out_of_order == 0
+    assert all(math.isnan(v) for t, v in p.hr_hist if 2 <= t <= 14)
+    p.add([HrSample(16.5, 90.0)])
+    assert p.advance(19.0).hr == [(15.0, 84.0), (16.0, 85.0), (17.0, 90.0)]
+    # a record not after the stream's previous one is still out of order
+    assert p.add([HrSample(16.5, 91.0), HrSample(10.0, 80.0)]) == [OUT_OF_ORDER, OUT_OF_ORDER]
+    assert p.out_of_order == 2 and p.late_hr == 13

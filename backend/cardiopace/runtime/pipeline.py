@@ -143,6 +143,9 @@ class SignalPipeline:
         self._last_beat: float | None = None
         self._direct_hr: dict[int, float] = {}
         self._direct_next: int = math.floor(t0) + 1
+        self._direct_last: float | None = None
+        self.late_hr = 0
+        """Direct HR records taken after their second's 1-Hz HR was emitted (stored only)."""
         self._implausible: list[tuple[float, float]] = []
         self._cadence: list[tuple[float, float]] = []
         self._er_pending: list[tuple[float, float]] = []
@@ -239,11 +242,18 @@ class SignalPipeline:
             self._resp_last = t
             self._resp_buf.append(s.value)
         elif isinstance(s, HrSample):
-            sec = math.ceil(t)
-            if sec < self._direct_next:
+            if self._direct_last is not None and t <= self._direct_last:
                 self.out_of_order += 1
                 return OUT_OF_ORDER
-            self._direct_hr[sec] = s.bpm
+            self._direct_last = t
+            sec = math.ceil(t)
+            if sec >= self._direct_next:
+                self._direct_hr[sec] = s.bpm
+            else:
+                # in order, but after its second's 1-Hz HR went out (missing): a device
+                # that buffered it across a lost connection. Taken (so stored), counted,
+                # too late for the estimate
+                self.late_hr += 1
             if s.bpm > 0 and not _plausible(s.bpm):
                 self.implausible_hr += 1
                 self._implausible.append((t, s.bpm))

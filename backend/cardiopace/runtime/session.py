@@ -1853,6 +1853,9 @@ class SessionRunner:
             "device_faults": self.faults,
             "rejected": dict(self.rejected),
             "implausible_hr": self.pipeline.implausible_hr,
+            # direct HR records that came in order but after their second had gone out
+            # (buffered across a lost connection): stored, not in the estimate
+            "late_hr": self.pipeline.late_hr,
             "ticks_missed": self.ticks_missed,
             # session time minus device time (s), as mapped at the device's first batch
             # (or after a clock restart); None before any data
