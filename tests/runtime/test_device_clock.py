@@ -115,3 +115,29 @@ def test_implausible_direct_hr_is_stored_as_it_came() -> None:
     r, _ = _with_runner(steps)
     assert [row["bpm"] for row in r._buf.hr].count(20.0) == 1
     assert r.snapshot()["implausible_hr"] == 1
+
+
+def test_a_record_stamped_far_ahead_is_refused_and_a_clock_set_forward_is_remapped() -> None:
+    # Found by an exploratory review: an HR record stamped 1e12 s was taken and stored
+    # at that session time, and the report then said the session ran 277,777,777 hours.
+    sub: list[Any] = []
+
+    def steps(r: SessionRunner, now: list[float]) -> None:
+        sub.append(r.bus.subscribe(live_topic(1)))
+        _batch(r, now, 30.0, [HrSample(float(t), 70.0) for t in range(971, 1001)])
+        # one garbled time stamp among good ones: that record alone is refused
+        _batch(r, now, 31.0, [HrSample(1001.0, 71.0), HrSample(1e12, 72.0)])
+        # the device's clock set an hour forward: a whole batch ahead, mapped afresh
+        _batch(r, now, 40.0, [HrSample(4610.0 + k, 73.0) for k in range(5)])
+
+    r, _ = _with_runner(steps)
+    assert r.rejected == {"in-the-future": 1}
+    rows = r._buf.hr
+    assert max(row["t"] for row in rows) <= 40.0 + 1e-9
+    assert [row["bpm"] for row in rows].count(72.0) == 0
+    assert [row["t"] for row in rows if row["bpm"] == 73.0] == [36.0, 37.0, 38.0, 39.0, 40.0]
+    q = sub[0].queue
+    raised = [x for x in (q.get_nowait() for _ in range(q.qsize())) if x.get("action") == "raised"]
+    faults = [a["message"] for a in raised if a["kind"] == "device_fault"]
+    assert any("ahead of the session clock" in f for f in faults), faults
+    assert any("went forward" in f for f in faults), faults

@@ -147,6 +147,9 @@ _START_GRACE_S = 5.0
 # its whole 5-s deadline (real time) still leaves the next one its turn
 _MIN_TICK_GAP_S = 0.4 * TS
 _CLOCK_RESTART_S = 5.0  # a whole batch this far behind its streams: the device clock restarted
+_FUTURE_S = 60.0  # a record this far ahead of the session clock: a garbled time stamp
+FUTURE = "in-the-future"
+"""Why a record was refused: stamped more than :data:`_FUTURE_S` ahead of the session."""
 
 
 _CUE_LOG_WAIT_S = 0.25  # wall s at most that a cue waits for its control-log row's commit
@@ -450,16 +453,24 @@ class SessionRunner:
         now = self.clock.now()
         if self._offset is None:
             self._offset = now - max(s.t for s in samples)
-        elif self._clock_restarted(samples, self._offset):
+        elif self._clock_restarted(samples, self._offset) or self._clock_jumped(
+            samples, self._offset, now
+        ):
             old = self._offset
             self._offset = now - max(s.t for s in samples)
             self._clock_restart_fault(self._offset - old, now)
         off = self._offset
+        # a record stamped far ahead of the session (a garbled time stamp) is refused: it
+        # would be stored as hours or years of session and end up in the report
+        ahead = [s.t + off > now + _FUTURE_S for s in samples]
+        taken = [s for s, a in zip(samples, ahead, strict=True) if not a] if any(ahead) else samples
         try:
-            verdicts: Sequence[str | None] = self.pipeline.add(samples, off)
+            got: Sequence[str | None] = self.pipeline.add(taken, off)
         except ValueError as exc:  # a stream the estimators cannot take: keep the data
-            verdicts = [None] * len(samples)
+            got = [None] * len(taken)
             self._fault(DeviceFault("invalid-sample", f"records not processed: {exc}"))
+        it = iter(got)
+        verdicts = [FUTURE if a else next(it) for a in ahead]
         sid = self.sid
         buf = self._buf
         dropped: dict[str, int] = {}
@@ -497,6 +508,8 @@ class SessionRunner:
             what = (
                 "not after their stream's previous record (repeated or backward time stamps)"
                 if why == OUT_OF_ORDER
+                else f"stamped more than {_FUTURE_S:.0f} s ahead of the session clock"
+                if why == FUTURE
                 else "with values the estimators cannot take"
             )
             self._fault(DeviceFault(why, f"{n} records {what}: not stored nor processed"))
@@ -517,12 +530,20 @@ class SessionRunner:
             behind += 1
         return behind >= 2
 
+    @staticmethod
+    def _clock_jumped(samples: Sequence[Sample], off: float, now: float) -> bool:
+        """True if every record of a batch of two or more lies more than ``_FUTURE_S``
+        ahead of the session clock: the device clock was set forward. One such record
+        is a garbled time stamp, refused on its own."""
+        return len(samples) >= 2 and all(s.t + off > now + _FUTURE_S for s in samples)
+
     def _clock_restart_fault(self, back_s: float, t: float) -> None:
         # not rate-limited like other device faults: the clinician must learn of this one
         self.faults += 1
+        how = f"went back {back_s:.0f} s" if back_s >= 0 else f"went forward {-back_s:.0f} s"
         msg = (
-            f"device clock restarted (it went back {back_s:.0f} s: a sensor or gateway "
-            "reboot?): its records are mapped to session time afresh"
+            f"device clock restarted (it {how}: a sensor or gateway reboot, or its clock "
+            "set?): its records are mapped to session time afresh"
         )
         _log.warning("session %s: %s", self.sid, msg)
         self._last_fault_alarm = t
