@@ -287,6 +287,9 @@ def _device(db: Session, row: m.ExerciseSession) -> DeviceInfo:
         if dev is not None:
             return DeviceInfo(dev.kind, dev.name, dev.id, safe)
     kind = str(spec.get("kind", "unknown"))
+    kept = (row.params or {}).get("device_name")
+    if isinstance(kept, str) and kept:
+        return DeviceInfo(kind, f"{kept} (deleted since)", None, safe)
     name = f"{kind} ({spec['subject']})" if "subject" in spec else kind
     return DeviceInfo(kind, name, None, safe)
 

@@ -262,10 +262,12 @@ def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> Sess
     controller = _MODE_CONTROLLERS.get(protocol.mode, body.controller)
     hr_model_id, vo2_model_id = _start_models(db, body.subject_id, body.exercise, body)
     device_id = None
+    device_name = None
     if body.device_id is not None:
         dev = owned_device(db, me, body.device_id)
         device: dict[str, Any] = {**(dev.config or {}), "kind": dev.kind}
         device_id = dev.id
+        device_name = dev.name  # kept: the report names it after the device is deleted
     elif body.device is not None:
         device = body.device.model_dump()
     else:
@@ -301,6 +303,7 @@ def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> Sess
         controller=controller,
         params={
             "device": device,
+            "device_name": device_name,
             "phases": phases,
             "initial_model": body.initial_model,
             "hr_model_id": hr_model_id,
