@@ -325,6 +325,9 @@ def _timeline_html(r: Report) -> str:
         )
     for k in r.markers:
         items.append((k.t, [mmss(k.t), "marker", escape(k.author), escape(k.note), "—"]))
+    for act in r.actions:
+        what = "loop switched on" if act.kind == "loop_on" else "loop switched off: advisory"
+        items.append((act.t, [mmss(act.t), "loop", escape(act.who), what, "—"]))
     if r.interrupted_at_t is not None:
         items.append(
             (
@@ -338,11 +341,32 @@ def _timeline_html(r: Report) -> str:
                 ],
             )
         )
+    cues = _cues_text(r)
     if not items:
-        return "<p>No alarms and no markers.</p>"
+        return f"{cues}<p>No alarms and no markers.</p>"
     items.sort(key=lambda x: x[0])
-    return _table(
+    return cues + _table(
         ["Time", "Type", "Kind / author", "Message", "Cleared"], [i[1] for i in items], {0}
+    )
+
+
+def _cues_text(r: Report) -> str:
+    """How many control ticks cued the subject: a session run in advisory mode (the loop
+    off) reads very differently from one the subject followed."""
+    n, k = r.cues_logged, r.cues_delivered
+    if n == 0:
+        return ""
+    if k == 0:
+        return (
+            '<p class="banner stopped">The loop was never on: none of the '
+            f"{n} control ticks cued the subject (advisory only). The tracking figures "
+            "describe the subject's own pacing, not the controller's.</p>"
+        )
+    if k == n:
+        return f"<p>Every one of the {n} control ticks cued the subject (the loop on).</p>"
+    return (
+        f"<p>{k} of the {n} control ticks cued the subject; the other {n - k} were "
+        "advisory (the loop off) or held back.</p>"
     )
 
 
@@ -451,7 +475,7 @@ def report_html(report: Report) -> str:
         f"<section><h2>Protocol</h2>{_protocol_html(r)}</section>"
         f"<section><h2>Metrics</h2>{_metrics_html(r)}</section>"
         f"<section><h2>Data completeness</h2>{_completeness_html(r)}</section>"
-        f"<section><h2>Alarms and markers</h2>{_timeline_html(r)}</section>"
+        f"<section><h2>Alarms, markers and the loop</h2>{_timeline_html(r)}</section>"
         '<section class="figures"><h2>Figures</h2>'
         '<p class="sub">Time in minutes of session time; grey lines: phase changes'
         + (", red line: the interruption" if r.interrupted_at_t is not None else "")

@@ -33,6 +33,7 @@ from cardiopace.science.safety import CEILING_FRACTION
 from cardiopace.store import models as m
 
 __all__ = [
+    "ActionItem",
     "AlarmItem",
     "ControlSeries",
     "DeviceInfo",
@@ -98,6 +99,15 @@ class AlarmItem:
     message: str
     cleared_t: float | None
     acknowledged: bool
+
+
+@dataclass(frozen=True, slots=True)
+class ActionItem:
+    """A clinician's action on the timeline: the loop switched on or off."""
+
+    t: float
+    kind: str  # ``loop_on`` or ``loop_off``
+    who: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,7 +235,10 @@ class Report:
     hr_ceiling_bpm : float
     ceiling_is_default : bool
     loop_on : bool
-    alarms, markers : tuple
+    alarms, markers, actions : tuple
+    cues_delivered, cues_logged : int
+        Control ticks whose cue reached the subject as a command, and all control ticks
+        with a cue (the others were advisory, the loop off, or held back).
     series : ControlSeries
     metrics : SessionMetrics
     """
@@ -257,6 +270,9 @@ class Report:
     markers: tuple[MarkerItem, ...]
     series: ControlSeries = field(repr=False)
     metrics: SessionMetrics
+    actions: tuple[ActionItem, ...] = ()
+    cues_delivered: int = 0
+    cues_logged: int = 0
 
     def wall_time(self, t: float) -> dt.datetime | None:
         """The UTC time of session time ``t`` (None before the start)."""
@@ -292,6 +308,25 @@ def _device(db: Session, row: m.ExerciseSession) -> DeviceInfo:
         return DeviceInfo(kind, f"{kept} (deleted since)", None, safe)
     name = f"{kind} ({spec['subject']})" if "subject" in spec else kind
     return DeviceInfo(kind, name, None, safe)
+
+
+def _actions(db: Session, session_id: int) -> tuple[ActionItem, ...]:
+    """The loop switched on and off, from the audit log (the runtime writes each there,
+    with its session time)."""
+    kinds = {"session.loop_on": "loop_on", "session.loop_off": "loop_off"}
+    out = []
+    for e in db.scalars(
+        sa.select(m.AuditLogEntry)
+        .where(
+            m.AuditLogEntry.action.in_(tuple(kinds)),
+            m.AuditLogEntry.object_id == str(session_id),
+        )
+        .order_by(m.AuditLogEntry.id)
+    ):
+        t = (e.detail or {}).get("t")
+        if isinstance(t, int | float) and math.isfinite(t):
+            out.append(ActionItem(float(t), kinds[e.action], e.who))
+    return tuple(sorted(out, key=lambda a: a.t))
 
 
 def _protocol(row: m.ExerciseSession) -> Protocol:
@@ -552,6 +587,14 @@ def build_report(db: Session, session_id: int) -> Report:
             # older rows may lack the object id: fall back on the alarm's message
             stop = [a for a in alarms if a.kind == "stopped"]
             stopped_by = stop[0].message if stop else None
+    actions = _actions(db, session_id)
+    log = m.ControlLogEntry
+    delivered, logged = db.execute(
+        sa.select(
+            sa.func.count().filter(log.delivered.is_(True)),
+            sa.func.count(),
+        ).where(log.session_id == session_id, log.cue.is_not(None), log.cue != "stop")
+    ).one()
     phases = _phase_items(protocol, end_t, mode)
     rejected = sum(1 for a in alarms if a.kind == "design_rejected")
     ceiling = params.get("hr_ceiling_bpm")
@@ -591,6 +634,9 @@ def build_report(db: Session, session_id: int) -> Report:
         loop_on=bool(row.loop_on),
         alarms=alarms,
         markers=markers,
+        actions=actions,
+        cues_delivered=int(delivered or 0),
+        cues_logged=int(logged or 0),
         series=series,
         metrics=_metrics(series, phases, mode, band, counts, end_t, rejected),
     )
