@@ -141,3 +141,21 @@ def test_a_record_stamped_far_ahead_is_refused_and_a_clock_set_forward_is_remapp
     faults = [a["message"] for a in raised if a["kind"] == "device_fault"]
     assert any("ahead of the session clock" in f for f in faults), faults
     assert any("went forward" in f for f in faults), faults
+
+
+def test_an_alarm_is_never_cleared_before_it_was_raised() -> None:
+    # Found by an exploratory review (at 60x, under load): no_hr raised at 221.8 s by the
+    # watchdog, then cleared by an HR record stamped 221.0 s that came late, so the page,
+    # the report and the CSV said "3:42 ... cleared 3:41".
+    sub: list[Any] = []
+
+    def steps(r: SessionRunner, now: list[float]) -> None:
+        sub.append(r.bus.subscribe(live_topic(1)))
+        r._raise("no_hr", "high", "no HR for 10 s", 221.8)
+        r._clear("no_hr", "HR back", 221.0)
+
+    _with_runner(steps)
+    q = sub[0].queue
+    msgs = [q.get_nowait() for _ in range(q.qsize())]
+    cleared = [x for x in msgs if x.get("action") == "cleared"]
+    assert [x["t"] for x in cleared] == [221.8]

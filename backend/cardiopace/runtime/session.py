@@ -598,6 +598,9 @@ class SessionRunner:
     def _clear(self, kind: str, message: str, t: float) -> None:
         if kind not in self.alarms:
             return
+        # never before its raise: an alarm the watchdog raised at its clock's time can be
+        # cleared by a record stamped earlier that came late (HR waits for late beats)
+        t = max(t, float(self.alarms[kind]["t"]))
         del self.alarms[kind]
         self.bus.publish(
             live_topic(self.sid),
