@@ -450,6 +450,12 @@ def _malformed_bodies(subject_id: int) -> list[tuple[str, Any, int, str]]:
         ("device without a kind", {**ok, "device": {"subject": "S1"}}, 422, "device.kind:"),
         ("device not an object", {**ok, "device": "simulated"}, 422, "device:"),
         (
+            "a device spec and a registered device both",
+            {**ok, "device_id": 1},
+            422,
+            "give device_id (a registered device) or device (a spec), not both",
+        ),
+        (
             "simulated device, subject S9",
             {**ok, "device": {**device, "subject": "S9"}},
             422,

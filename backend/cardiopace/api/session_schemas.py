@@ -120,6 +120,14 @@ class SessionIn(_In):
             raise ValueError("device must serialise to at most 4096 bytes of JSON")
         return value
 
+    @model_validator(mode="after")
+    def _one_device(self) -> SessionIn:
+        # before, the spec was silently ignored when both came: the clinician could not
+        # tell which device the session would use
+        if self.device is not None and self.device_id is not None:
+            raise ValueError("give device_id (a registered device) or device (a spec), not both")
+        return self
+
 
 class SessionCreated(BaseModel):
     """A created session, with its share token for the subject screen (shown once)."""
