@@ -308,14 +308,15 @@ async def _cues(ws: WebSocket, wanted: int | None) -> None:
         await _refuse(ws, 4401, "this session's share token is required")
         return
     session_id = found
+    token_hash = hash_token(token)
     stored = sa.select(m.ExerciseSession.share_token_hash).where(m.ExerciseSession.id == session_id)
     await _while_token_valid(
         ws,
         manager,
         sessionmaker,
         share_token_topic(session_id),
-        hash_token(token),
-        stored,
+        token_hash,
+        lambda db: db.scalar(stored) == token_hash,
         "this session's share token is required",
         lambda watch: _serve_cues(ws, manager, session_id, watch),
     )
@@ -327,13 +328,13 @@ async def _while_token_valid(
     sessionmaker: Any,
     topic: str,
     token_hash: str,
-    stored: sa.Select[Any] | Callable[[Session], bool],
+    valid: Callable[[Session], bool],
     refusal: str,
     serve: Callable[[TokenWatch], Awaitable[None]],
 ) -> None:
-    """Serve ``ws`` for as long as ``stored`` (the token hash in the database) is still
-    ``token_hash``, or (a callable) ``stored(db)`` is true: a rotation or sign-out
-    announced on ``topic``, or seen by the watch's re-check, revokes it.
+    """Serve ``ws`` for as long as ``valid(db)`` holds (the database still holds
+    ``token_hash``, or has not signed it out): a rotation or sign-out announced on
+    ``topic``, or seen by the watch's re-check, revokes it.
 
     The watch starts before the socket is accepted, and the hash is looked at again once
     watching: a rotation between the first look-up and the subscription would otherwise
@@ -343,9 +344,7 @@ async def _while_token_valid(
     async def still_valid() -> bool:
         def check() -> bool:
             with sessionmaker() as db:
-                if callable(stored):
-                    return bool(stored(db))
-                return bool(db.scalar(stored) == token_hash)
+                return bool(valid(db))
 
         return await run_in_threadpool(check)
 
@@ -418,13 +417,15 @@ async def ingest(ws: WebSocket) -> None:
         await _refuse(ws, 4401, "a device token is required")
         return
     device_id, running_sid = found
+    device_hash = hash_token(token)
+    device_stored = sa.select(m.Device.token_hash).where(m.Device.id == device_id)
     await _while_token_valid(
         ws,
         manager,
         sessionmaker,
         device_token_topic(device_id),
-        hash_token(token),
-        sa.select(m.Device.token_hash).where(m.Device.id == device_id),
+        device_hash,
+        lambda db: db.scalar(device_stored) == device_hash,
         "a device token is required",
         lambda watch: _ingest(ws, manager, device_id, running_sid, watch),
     )

@@ -49,7 +49,7 @@ from cardiopace.runtime.measurements import (
 from cardiopace.runtime.protocols import ProtocolError, get_protocol
 from cardiopace.science.physiology import hr_max
 from cardiopace.science.presets import exercise_spec
-from cardiopace.science.safety import CEILING_FRACTION
+from cardiopace.science.safety import CEILING_FRACTION, SafetyConfig
 from cardiopace.store import models as m
 
 __all__ = ["router"]
@@ -205,16 +205,17 @@ def session_out(
     )
 
 
-def _check_targets(subject: m.Subject, protocol: Any, hr_ceiling_bpm: float | None) -> None:
+def _check_targets(subject: m.Subject, protocol: Any, ceiling: float, *, default: bool) -> None:
     """Refuse targets the subject must not be steered to (422, saying which and why).
 
     - An HR target at or above the session's HR ceiling (its ``hr_ceiling_bpm``, else
       85 % of HRmax): the controller would drive HR into the ceiling, whose SLOW DOWN
       then fights it, tick after tick.
     - A VO2 target at or above the subject's measured VO2max.
+
+    ``ceiling`` is the session's (``SafetyConfig.ceiling_bpm``); ``default``: it is 85 % of
+    HRmax, not the clinician's.
     """
-    default = hr_ceiling_bpm is None
-    ceiling = CEILING_FRACTION * hr_max(subject.age) if hr_ceiling_bpm is None else hr_ceiling_bpm
     for phase in protocol.phases:
         target = phase.target_bpm
         if target is not None and target >= ceiling:
@@ -292,7 +293,10 @@ def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> Sess
                 f"hr_ceiling_bpm must lie within 50-95 % of HRmax ({0.5 * hmax:.0f} to "
                 f"{0.95 * hmax:.0f} bpm at age {subject.age}), got {body.hr_ceiling_bpm}",
             )
-    _check_targets(owned_subject(db, me, body.subject_id), protocol, body.hr_ceiling_bpm)
+    subject = owned_subject(db, me, body.subject_id)
+    # the ceiling the session's supervisor will hold (its own rule, not a copy of it)
+    ceiling = SafetyConfig((lo, hi), subject.age, body.hr_ceiling_bpm).ceiling_bpm
+    _check_targets(subject, protocol, ceiling, default=body.hr_ceiling_bpm is None)
     token, token_hash = new_share_token()
     row = m.ExerciseSession(
         subject_id=body.subject_id,
