@@ -25,13 +25,18 @@ RUN if [ "$BUILD_FROM_SOURCE" = "1" ]; then \
 
 WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY requirements/run.txt requirements/
 COPY backend/ backend/
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1
 # A virtual environment, so that the runtime stage takes the installed packages in one COPY
-# and leaves pip's build trees behind.
+# and leaves pip's build trees behind. The packages are the lock's (requirements/run.txt: the
+# service with its ble, pdf, postgres and redis extras), every file checked against its hash;
+# then cardiopace itself, with no dependencies of its own and the lock's setuptools as its
+# build backend, so that nothing unlocked is fetched.
 RUN python -m venv /opt/venv \
     && if [ "$BUILD_FROM_SOURCE" != "1" ]; then export PIP_ONLY_BINARY=numpy,scipy,slycot,osqp; fi \
-    && /opt/venv/bin/pip install --no-cache-dir '.[pdf,postgres,redis]'
+    && /opt/venv/bin/pip install --no-cache-dir --require-hashes -r requirements/run.txt \
+    && /opt/venv/bin/pip install --no-cache-dir --no-deps --no-build-isolation .
 
 # ---------------------------------------------------------------- runtime stage
 FROM python:3.11-slim

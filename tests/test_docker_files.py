@@ -582,13 +582,21 @@ def test_alembic_dir_env_points_at_the_copied_migrations(
         assert (ROOT / "alembic" / needed).exists()
 
 
-def test_dockerfile_installs_the_project_without_pip_cache(
+def test_dockerfile_installs_the_lock_then_the_project_without_pip_cache(
     instructions: list[_Instruction],
 ) -> None:
     runs = " ".join(i.args for i in _named(instructions, "RUN"))
-    # the project with its PDF extra (Playwright, driving the image's chromium)
-    # ... and the scale-out extras (psycopg for PostgreSQL, redis-py for the bus and leases)
-    assert re.search(r"\bpip install --no-cache-dir '\.\[pdf,postgres,redis\]'(\s|$)", runs)
+    # the lock's packages, hash-checked (it holds the PDF extra: Playwright, driving the
+    # image's chromium; and the scale-out extras: psycopg and redis-py) ...
+    assert re.search(
+        r"\bpip install --no-cache-dir --require-hashes -r requirements/run\.txt(\s|$)", runs
+    )
+    # ... then the project alone, built by the lock's setuptools
+    assert re.search(r"\bpip install --no-cache-dir --no-deps --no-build-isolation \.(\s|$)", runs)
+    # exactly two installs: nothing else reaches the image unlocked
+    assert len(re.findall(r"\bpip install\b", runs)) == 2
+    build = [c for c in _copies(instructions) if "requirements/run.txt" in c.sources]
+    assert build, "the lock must be copied into the build stage"
     assert re.search(r"apt-get install -y --no-install-recommends chromium\b", runs)
     assert "--editable" not in runs and " -e " not in runs
     # The runtime stage gets the installed environment from the build stage.
