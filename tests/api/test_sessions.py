@@ -10,6 +10,7 @@ import json
 import time
 from typing import Any
 
+import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
@@ -804,3 +805,34 @@ def test_a_vo2_target_at_or_above_the_measured_vo2max_is_refused(
     # without a measured VO2max (it is estimated after the rest phase) the preset is taken
     plain = client.post("/api/subjects", json=SUBJECT_BODY, headers=clinician_a.headers)
     assert _create(client, clinician_a, plain.json()["id"], protocol="vo2-sbf")["id"] > 0
+
+
+@pytest.mark.parametrize("age", [5, 9, 101, 110])
+def test_every_subject_the_api_stores_can_have_a_session(
+    client: TestClient, clinician_a: Account, age: int
+) -> None:
+    # the API took ages 5 to 110 while HRmax takes 10 to 100: such a subject was stored,
+    # and a session for it was a 500; now one range holds, named in the 422
+    made = client.post(
+        "/api/subjects", json={**SUBJECT_BODY, "age": age}, headers=clinician_a.headers
+    )
+    assert made.status_code == 422, made.text
+    assert made.json()["detail"][0]["loc"] == ["body", "age"]
+
+
+@pytest.mark.parametrize(
+    ("column", "value"), [("age", 105), ("age", 7), ("mass_kg", 280.0), ("height_cm", 240.0)]
+)
+def test_a_stored_subject_outside_the_formulas_is_a_422_naming_the_field(
+    client: TestClient, clinician_a: Account, subject_a: int, db: Session, column: str, value: Any
+) -> None:
+    # a subject stored outside the ranges (by an older version, or by hand in the database)
+    db.execute(
+        sa.text(f"UPDATE subjects SET {column} = :v WHERE id = :id"), {"v": value, "id": subject_a}
+    )
+    db.commit()
+    before = _count(db, "sessions")
+    response = client.post("/api/sessions", json=_body(subject_a), headers=clinician_a.headers)
+    assert response.status_code == 422, response.text
+    assert f"{column} must satisfy" in response.json()["detail"][0]["msg"]
+    assert _count(db, "sessions") == before

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -11,6 +13,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 from cardiopace.api.app import MAX_BODY_BYTES
+from cardiopace.science.physiology import AGE_RANGE, HEIGHT_RANGE, MASS_RANGE
 from cardiopace.settings import Settings
 from cardiopace.store.models import ExerciseSession, Subject
 from tests.api.conftest import SUBJECT_BODY, Account, audit_rows, expired_headers
@@ -238,16 +241,16 @@ _BAD_CREATE = [
     ({"age": "34"}, "age"),
     ({"age": 34.0}, "age"),
     ({"age": True}, "age"),
-    ({"age": 4}, "greater than or equal to 5"),
-    ({"age": 111}, "less than or equal to 110"),
+    ({"age": 9}, "greater than or equal to 10"),
+    ({"age": 101}, "less than or equal to 100"),
     ({"age": 10**30}, "age"),
     ({"sex": "other"}, "'male' or 'female'"),
     ({"sex": None}, "sex"),
     ({"mass_kg": 19.9}, "greater than or equal to 20"),
-    ({"mass_kg": 300.1}, "less than or equal to 300"),
+    ({"mass_kg": 250.1}, "less than or equal to 250"),
     ({"mass_kg": "62"}, "mass_kg"),
     ({"height_cm": 99}, "greater than or equal to 100"),
-    ({"height_cm": 251}, "less than or equal to 250"),
+    ({"height_cm": 230.5}, "less than or equal to 230"),
     ({"hr_rest": 29}, "greater than or equal to 30"),
     ({"hr_rest": 121}, "less than or equal to 120"),
     ({"resp_rest": 3.9}, "greater than or equal to 4"),
@@ -385,3 +388,17 @@ def test_bad_ids_are_4xx(client: TestClient, clinician_a: Account, subject_id: s
         )
         assert response.status_code == 422, (method, subject_id)
         assert "subject_id" in response.json()["detail"][0]["msg"]
+
+
+def test_the_subject_form_offers_the_ranges_the_api_takes() -> None:
+    # one range per field, from the physiology formulas; the page's inputs and hints agree
+    page = (Path(__file__).resolve().parents[2] / "frontend" / "subjects.html").read_text()
+    for name, (lo, hi) in {
+        "age": AGE_RANGE,
+        "mass_kg": MASS_RANGE,
+        "height_cm": HEIGHT_RANGE,
+    }.items():
+        m = re.search(rf'<input[^>]* name="{name}"[^>]* min="([\d.]+)" max="([\d.]+)"', page)
+        assert m is not None, name
+        assert (float(m.group(1)), float(m.group(2))) == (lo, hi), name
+        assert re.search(rf'name="{name}"[^\n]*\n\s*<span class="hint">{lo:g}–{hi:g}\b', page), name

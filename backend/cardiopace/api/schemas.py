@@ -32,6 +32,7 @@ from pydantic import (
 )
 
 from cardiopace.devices.base import DeviceKind
+from cardiopace.science.physiology import AGE_RANGE, HEIGHT_RANGE, HR_REST_RANGE, MASS_RANGE
 from cardiopace.store.models import Device
 
 __all__ = [
@@ -145,10 +146,20 @@ Email = Annotated[
 ]
 Password = Annotated[str, StringConstraints(min_length=1, max_length=1024)]
 Sex = Literal["male", "female"]
-Age = Annotated[int, Field(strict=True, ge=5, le=110, description="years")]
-MassKg = Annotated[float, Field(strict=True, ge=20, le=300, allow_inf_nan=False)]
-HeightCm = Annotated[float, Field(strict=True, ge=100, le=250, allow_inf_nan=False)]
-HrRest = Annotated[float, Field(strict=True, ge=30, le=120, allow_inf_nan=False)]
+# the ranges the physiology formulas accept (HRmax, Harris-Benedict, Uth), so that every
+# subject the API stores can have a session
+Age = Annotated[
+    int, Field(strict=True, ge=int(AGE_RANGE[0]), le=int(AGE_RANGE[1]), description="years")
+]
+MassKg = Annotated[
+    float, Field(strict=True, ge=MASS_RANGE[0], le=MASS_RANGE[1], allow_inf_nan=False)
+]
+HeightCm = Annotated[
+    float, Field(strict=True, ge=HEIGHT_RANGE[0], le=HEIGHT_RANGE[1], allow_inf_nan=False)
+]
+HrRest = Annotated[
+    float, Field(strict=True, ge=HR_REST_RANGE[0], le=HR_REST_RANGE[1], allow_inf_nan=False)
+]
 RespRest = Annotated[float, Field(strict=True, ge=4, le=40, allow_inf_nan=False)]
 # measured VO2 (gas analyser), the ranges science.vo2.vo2_baseline accepts
 Vo2Max = Annotated[float, Field(strict=True, ge=10, le=95, allow_inf_nan=False)]
@@ -195,12 +206,12 @@ class SubjectIn(_In):
     name : str
         1-200 characters after stripping.
     age : int, years
-        5-110.
+        10-100.
     sex : {"male", "female"}
     mass_kg : float, kg
-        20-300.
+        20-250.
     height_cm : float, cm
-        100-250.
+        100-230.
     hr_rest : float, beats/min, optional
         30-120, when already measured.
     resp_rest : float, breaths/min, optional

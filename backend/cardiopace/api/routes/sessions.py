@@ -47,7 +47,8 @@ from cardiopace.runtime.measurements import (
     vo2_comparison,
 )
 from cardiopace.runtime.protocols import ProtocolError, get_protocol
-from cardiopace.science.physiology import hr_max
+from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.physiology import hr_max, vo2_max, vo2_rest
 from cardiopace.science.presets import exercise_spec
 from cardiopace.science.safety import CEILING_FRACTION, SafetyConfig
 from cardiopace.store import models as m
@@ -205,6 +206,20 @@ def session_out(
     )
 
 
+def _check_subject(subject: m.Subject) -> None:
+    """The session's formulas (HRmax, Harris-Benedict, Uth) accept the subject's stored
+    values. The API stores only such subjects; one stored otherwise (by an older version, or
+    in the database by hand) is refused by name until it is edited."""
+    try:
+        vo2_rest(subject.sex, subject.age, subject.mass_kg, subject.height_cm)
+        if subject.hr_rest is not None:
+            vo2_max(subject.age, subject.hr_rest)
+    except InvalidInputError as exc:
+        raise HTTPException(
+            422, f"subject {subject.id} cannot have a session until it is edited: {exc}"
+        ) from exc
+
+
 def _check_targets(subject: m.Subject, protocol: Any, ceiling: float, *, default: bool) -> None:
     """Refuse targets the subject must not be steered to (422, saying which and why).
 
@@ -242,7 +257,7 @@ def _check_targets(subject: m.Subject, protocol: Any, ceiling: float, *, default
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> SessionCreated:
     """Create a session for one of the clinician's subjects (state ``created``)."""
-    owned_subject(db, me, body.subject_id)
+    _check_subject(owned_subject(db, me, body.subject_id))
     lo, hi = exercise_spec(body.exercise).band
     band = None
     if body.band is not None:
