@@ -18,6 +18,10 @@ case "${1:-}" in
 esac
 common=(--quiet --generate-hashes --python-version 3.11 --python-platform linux
   --custom-compile-command "make lock")
+# both are replaced together, or neither: a failed compile puts the old ones back
+backup=$(mktemp -d)
+cp requirements/dev.txt requirements/run.txt "$backup"/
+trap 'rc=$?; [ $rc -eq 0 ] || cp "$backup"/dev.txt "$backup"/run.txt requirements/; rm -rf "$backup"' EXIT
 "$UV" pip compile pyproject.toml requirements/build.in --all-extras "${upgrade[@]}" \
   "${common[@]}" -o requirements/dev.txt
 "$UV" pip compile pyproject.toml requirements/build.in --extra ble --extra pdf \
