@@ -9,11 +9,13 @@
 # ---------------------------------------------------------------- build stage
 FROM python:3.11-slim AS build
 
-# numpy, scipy, slycot and osqp ship manylinux wheels for CPython 3.11 on x86_64, so by default
-# no compiler is installed and pip is forbidden to build those four from source: a missing wheel
-# then fails the build at once instead of after a long, doomed Fortran compile. Where no wheel
-# exists (another CPU architecture, say), build with --build-arg BUILD_FROM_SOURCE=1: that adds
-# the compilers and LAPACK here and the matching shared libraries in the runtime stage.
+# Every locked package ships a manylinux wheel for CPython 3.11 on x86_64, so by default no
+# compiler is installed and pip takes wheels only (PIP_ONLY_BINARY=:all:): a missing wheel then
+# fails the build at once, and no source build fetches its build dependencies (meson-python,
+# Cython, ...), which pip neither pins nor hash-checks. Where no wheel exists (another CPU
+# architecture, say), build with --build-arg BUILD_FROM_SOURCE=1: that adds the compilers and
+# LAPACK here and the matching shared libraries in the runtime stage, and lets pip build from
+# the locked, hash-checked source archives, with unpinned build dependencies.
 ARG BUILD_FROM_SOURCE=0
 # hadolint ignore=DL3008
 RUN if [ "$BUILD_FROM_SOURCE" = "1" ]; then \
@@ -34,7 +36,7 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1
 # then cardiopace itself, with no dependencies of its own and the lock's setuptools as its
 # build backend, so that nothing unlocked is fetched.
 RUN python -m venv /opt/venv \
-    && if [ "$BUILD_FROM_SOURCE" != "1" ]; then export PIP_ONLY_BINARY=numpy,scipy,slycot,osqp; fi \
+    && if [ "$BUILD_FROM_SOURCE" != "1" ]; then export PIP_ONLY_BINARY=:all:; fi \
     && /opt/venv/bin/pip install --no-cache-dir --require-hashes -r requirements/run.txt \
     && /opt/venv/bin/pip install --no-cache-dir --no-deps --no-build-isolation .
 

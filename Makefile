@@ -1,6 +1,7 @@
 # The two set-up commands: `make run` and `make test`. Each creates .venv on first use and
-# installs exactly the locked versions (requirements/dev.txt, hashes checked), then cardiopace
-# itself with no dependencies of its own and no build isolation, so nothing unlocked is fetched.
+# installs exactly the locked versions (requirements/dev.txt, hashes checked, wheels only),
+# then cardiopace itself with no dependencies of its own and no build isolation, so nothing
+# unlocked is fetched.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -11,10 +12,14 @@ LOCK := requirements/dev.txt
 
 # A changed lock gets a new environment: installing over the old one would keep packages
 # that the lock no longer has.
+# Wheels only (--only-binary): a source build would fetch its build dependencies unpinned.
 $(STAMP): $(LOCK) pyproject.toml
+	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || { \
+	  echo "the lock is for CPython 3.11, and $(PYTHON) is $$($(PYTHON) -V 2>&1): run with PYTHON=python3.11"; \
+	  exit 1; }
 	rm -rf $(VENV)
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --require-hashes -r $(LOCK)
+	$(BIN)/python -m pip install --quiet --require-hashes --only-binary :all: -r $(LOCK)
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 

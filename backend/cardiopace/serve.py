@@ -315,7 +315,7 @@ def serve(
             f"  session     {info['session_id']} (simulated subject S1, cycling, loop on)",
             f"  dashboard   {base}/  (sign in, then {base}/sessions/{info['session_id']})",
             f"  cue screen  {base}/cue/{info['share_token']}",
-            f"  API docs    {base}/docs",
+            f"  OpenAPI     {base}/openapi.json",
             f"  live        ws://{settings.host}:{settings.port}/ws/sessions/"
             f"{info['session_id']}/live?token=<access token>",
             f"  cues        ws://{settings.host}:{settings.port}/ws/sessions/"

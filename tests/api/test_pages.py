@@ -84,3 +84,20 @@ def test_every_page_is_served_with_the_policy(client: TestClient) -> None:
         r = client.get(path)
         assert r.status_code == 200, path
         assert r.headers["content-security-policy"] == plotly_page_csp(), path
+
+
+def test_static_files_carry_the_policy_too(client: TestClient) -> None:
+    # the pages' HTML is reachable under /static as well: not a way around the policy
+    for path in ("/static/session.html", "/static/index.html", "/static/css/app.css"):
+        r = client.get(path)
+        assert r.status_code == 200, path
+        assert r.headers["content-security-policy"] == plotly_page_csp(), path
+
+
+def test_no_page_loads_anything_from_another_host(client: TestClient) -> None:
+    # FastAPI's Swagger UI would load its script from a CDN: it is not served
+    assert client.get("/docs").status_code == 404
+    frontend = Path(__file__).resolve().parents[2] / "frontend"
+    for page in frontend.glob("*.html"):
+        text = page.read_text(encoding="utf-8")
+        assert not re.search(r"""(src|href)=["']?(https?:)?//""", text), page.name

@@ -216,7 +216,7 @@ def test_share_and_device_tokens_carry_their_prefix() -> None:
 def test_security_headers_on_every_response(client: TestClient) -> None:
     for response in (
         client.get("/api/auth/me"),  # 401
-        client.get("/docs"),  # 200 HTML
+        client.get("/openapi.json"),  # 200 JSON
         client.get("/no/such/page"),  # 404
         client.post("/api/subjects", content=b"x" * (MAX_BODY_BYTES + 1)),  # 413
     ):
@@ -224,11 +224,12 @@ def test_security_headers_on_every_response(client: TestClient) -> None:
         assert response.headers["referrer-policy"] == "no-referrer"
         assert response.headers["x-frame-options"] == "DENY"
     assert client.get("/api/auth/me").headers["cache-control"] == "no-store"
-    assert "cache-control" not in client.get("/docs").headers
+    assert "cache-control" not in client.get("/openapi.json").headers
 
 
 def test_openapi_documents_the_routes(client: TestClient) -> None:
-    assert client.get("/docs").status_code == 200
+    # no Swagger UI: FastAPI's loads its script from a CDN
+    assert client.get("/docs").status_code == 404
     spec = client.get("/openapi.json").json()
     for path in ("/api/auth/login", "/api/subjects", "/api/subjects/{subject_id}", "/api/devices"):
         assert path in spec["paths"]

@@ -23,7 +23,8 @@ What the app does around the routes
   ``Referrer-Policy: no-referrer`` and ``X-Frame-Options: DENY``; ``/api/`` responses also
   ``Cache-Control: no-store`` (they hold health data and tokens).
 - **CORS** for ``settings.allowed_origins``, with credentials (the cookie).
-- OpenAPI at ``/docs`` (and ``/openapi.json``).
+- The OpenAPI document at ``/openapi.json``. No Swagger UI page: FastAPI's loads its script
+  and styles from a CDN, which the pages' policy (nothing from another host) rules out.
 """
 
 from __future__ import annotations
@@ -321,7 +322,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=__version__,
         description="Heart-rate steered rhythmic exercise: subjects, devices, sessions, cues.",
         lifespan=_lifespan,
-        docs_url="/docs",
+        docs_url=None,
         redoc_url=None,
         openapi_url="/openapi.json",
     )

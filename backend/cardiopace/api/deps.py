@@ -111,8 +111,9 @@ MAX_LIMIT = 1000
 _WHO_CLINICIAN = re.compile(r"clinician:([1-9][0-9]{0,17})")
 _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
-# Declared only so that /docs shows both ways of authenticating; the header and the cookie
-# are read by get_current_clinician itself, which needs to tell "absent" from "malformed".
+# Declared only so that the OpenAPI document shows both ways of authenticating; the header
+# and the cookie are read by get_current_clinician itself, which needs to tell "absent" from
+# "malformed".
 _bearer_scheme = HTTPBearer(auto_error=False, description="Access token from /api/auth/login")
 _cookie_scheme = APIKeyCookie(name=COOKIE_NAME, auto_error=False)
 

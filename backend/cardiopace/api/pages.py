@@ -34,6 +34,8 @@ import plotly
 from fastapi import APIRouter, FastAPI, HTTPException
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.responses import Response
+from starlette.types import Scope
 
 __all__ = [
     "FRONTEND_DIR_ENV",
@@ -218,6 +220,16 @@ def _page(directory: Path, name: str) -> FileResponse:
     )
 
 
+class _StaticWithPolicy(StaticFiles):
+    """``/static`` with the pages' policy on every file: the pages' HTML is there too
+    (``/static/session.html``), and must not be a way around the policy."""
+
+    async def get_response(self, path: str, scope: Scope) -> Response:
+        response = await super().get_response(path, scope)
+        response.headers["Content-Security-Policy"] = plotly_page_csp()
+        return response
+
+
 def install_pages(app: FastAPI) -> None:
     """Add the page routes and ``/static`` to ``app`` (no-op without a frontend directory)."""
     try:
@@ -250,4 +262,4 @@ def install_pages(app: FastAPI) -> None:
         return FileResponse(_PLOTLY_JS, media_type="text/javascript")
 
     app.include_router(router)
-    app.mount("/static", StaticFiles(directory=directory), name="static")
+    app.mount("/static", _StaticWithPolicy(directory=directory), name="static")
