@@ -421,3 +421,62 @@ def test_ingest_into_a_live_session_refuses_malformed_messages(
     # Stopped, so flushed: of all those messages only the good one's single HR value can
     # have been stored (the refused ones held thousands of records).
     assert len(_snapshot(db)["hr_samples"]) - hr_before <= 1
+
+
+# --- binary frames ---------------------------------------------------------------------------
+
+
+def test_live_and_cues_refuse_a_binary_frame_with_1003(
+    client: TestClient, setup: dict[str, Any]
+) -> None:
+    for url, first in (
+        (f"/ws/sessions/{setup['sid']}/live?token={setup['a']}", "backfill"),
+        (f"/ws/sessions/{setup['sid']}/cues?token={setup['share']}", "hello"),
+    ):
+        with client.websocket_connect(url) as ws:
+            assert ws.receive_json()["type"] == first
+            ws.send_bytes(b"\x00\x01binary")
+            reply = ws.receive_json()
+            assert (reply["type"], reply["code"]) == ("error", "binary"), url
+            with pytest.raises(WebSocketDisconnect) as info:
+                ws.receive_text()
+        assert info.value.code == 1003, url
+
+
+def test_ingest_answers_a_binary_frame_and_closes_with_1003(
+    client: TestClient, clinician_a: Account, subject_a: int, db: Session
+) -> None:
+    # a binary frame crashed the handler (KeyError: 'text'): the socket dropped with 1006
+    # and no reply
+    device_id, device_token = _device(client, clinician_a)
+    sid = _session(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
+    response = client.post(f"/api/sessions/{sid}/start", headers=clinician_a.headers)
+    assert response.status_code == 200, response.text
+    manager = client.app.state.manager  # type: ignore[attr-defined]
+    try:
+        with client.websocket_connect(f"/ws/ingest?token={device_token}") as ws:
+            ws.send_text('{"type": "samples", "hr": [[1.0, 72]]}')
+            assert ws.receive_json() == {"type": "accepted", "accepted": 1, "duplicates": 0}
+            ws.send_bytes(b'{"type": "samples", "hr": [[2.0, 72]]}')
+            reply = ws.receive_json()
+            assert (reply["type"], reply["code"]) == ("error", "binary")
+            assert "JSON text" in reply["message"]
+            with pytest.raises(WebSocketDisconnect) as info:
+                ws.receive_text()
+            assert info.value.code == 1003
+        # the device is gone for the session: a technical alarm says so
+        _wait_for(
+            lambda: bool(
+                db.execute(
+                    sa.text(
+                        "SELECT count(*) FROM alarms"
+                        " WHERE session_id = :s AND kind = 'device_fault'"
+                    ),
+                    {"s": sid},
+                ).scalar()
+            )
+        )
+    finally:
+        response = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)
+        assert response.status_code == 200, response.text
+        _wait_for(lambda: manager.get(sid) is None)

@@ -111,9 +111,47 @@ async def _send(ws: WebSocket, msg: dict[str, Any]) -> None:
     await ws.send_text(json.dumps(_clean(msg), allow_nan=False, default=_json_default))
 
 
+_BINARY_REFUSED = "binary frames are not accepted: send JSON text"
+
+
+class _BinaryFrame(Exception):
+    """The peer sent a binary frame: every socket here speaks JSON text only."""
+
+
+async def _receive_text(ws: WebSocket) -> str:
+    """The next text frame (Starlette's ``receive_text`` fails with a KeyError on a binary
+    one).
+
+    Raises
+    ------
+    WebSocketDisconnect
+        When the peer has gone.
+    _BinaryFrame
+        On a binary frame.
+    """
+    message = await ws.receive()
+    if message["type"] == "websocket.disconnect":
+        raise WebSocketDisconnect(message.get("code", 1000), message.get("reason"))
+    text = message.get("text")
+    if text is None:
+        raise _BinaryFrame
+    return str(text)
+
+
+async def _refuse_binary(ws: WebSocket) -> None:
+    """Say why, then close with 1003 (unsupported data, RFC 6455 section 7.4.1)."""
+    with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
+        await _send(ws, {"type": "error", "code": "binary", "message": _BINARY_REFUSED})
+    await _close(ws, 1003, _BINARY_REFUSED)
+
+
 async def _reader(ws: WebSocket, on_message: Any) -> None:
     while True:
-        text = await ws.receive_text()
+        try:
+            text = await _receive_text(ws)
+        except _BinaryFrame:
+            await _refuse_binary(ws)
+            return
         if len(text) > MAX_CLIENT_MESSAGE_BYTES:
             await ws.close(code=1009, reason="message too large")
             return
@@ -498,7 +536,7 @@ async def _ingest_local(
     errors = 0
     try:
         while True:
-            text = await ws.receive_text()
+            text = await _receive_text(ws)
             if watch.revoked:
                 return  # sent with a replaced token: not taken (the caller closes)
             try:
@@ -522,12 +560,16 @@ async def _ingest_local(
             stored = _latest_stored(sub)
             if stored is not None:
                 await _send(ws, stored)
-    except WebSocketDisconnect:
+    except (WebSocketDisconnect, _BinaryFrame) as exc:
         # the phone may reconnect (a pocket, a tunnel): a technical alarm, not the end of
         # the device; the no-HR rule takes over if the data stay away
         from cardiopace.devices.base import DeviceFault
 
-        runner.on_fault(DeviceFault("disconnected", "the device's websocket closed"))
+        why = "the device's websocket closed"
+        if isinstance(exc, _BinaryFrame):
+            await _refuse_binary(ws)
+            why = "the device sent a binary frame: its websocket was closed"
+        runner.on_fault(DeviceFault("disconnected", why))
         return
     finally:
         sub.close()
@@ -552,7 +594,7 @@ async def _ingest_remote(
     errors = 0
     try:
         while True:
-            text = await ws.receive_text()
+            text = await _receive_text(ws)
             if watch.revoked:
                 return  # sent with a replaced token: not forwarded (the caller closes)
             if len(text.encode()) > MAX_MESSAGE_BYTES:
@@ -591,7 +633,9 @@ async def _ingest_remote(
             stored = _latest_stored(sub)
             if stored is not None:
                 await _send(ws, stored)
-    except WebSocketDisconnect:
+    except (WebSocketDisconnect, _BinaryFrame) as exc:
+        if isinstance(exc, _BinaryFrame):
+            await _refuse_binary(ws)
         with contextlib.suppress(SessionError):
             await manager.forward_ingest(sid, device_id, None)
         return
