@@ -163,7 +163,8 @@ def test_malformed_login_is_422(client: TestClient, db: Session, body: dict[str,
 def test_logout_clears_the_cookie(client: TestClient, clinician_a: Account, db: Session) -> None:
     _login(client, clinician_a.email, clinician_a.password)
     assert client.get("/api/auth/me").status_code == 200
-    response = client.post("/api/auth/logout")
+    # by the cookie, from the service's own page (its fetch sends the Origin)
+    response = client.post("/api/auth/logout", headers={"Origin": "http://testserver"})
     assert response.status_code == 204
     cookie = response.headers["set-cookie"].lower()
     assert cookie.startswith(f"{COOKIE_NAME}=")

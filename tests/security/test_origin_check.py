@@ -105,3 +105,20 @@ def test_the_header_wins_over_the_cookie_for_the_check_too(
 ) -> None:
     headers = {**clinician_a.headers, "Origin": "https://evil.example"}
     assert _post(cookie, **headers) == 201
+
+
+@pytest.mark.parametrize(
+    "headers",
+    [{"Origin": "https://evil.example"}, {"Sec-Fetch-Site": "cross-site"}, {}],
+    ids=["foreign", "cross-site", "none"],
+)
+def test_a_cookie_logout_from_elsewhere_is_403_and_signs_nobody_out(
+    cookie: TestClient, headers: dict[str, str]
+) -> None:
+    # another site could sign the clinician out and close their live views
+    r = cookie.post("/api/auth/logout", headers=headers)
+    assert r.status_code == 403, r.text
+    assert r.json()["detail"].startswith("cross-origin request refused")
+    assert cookie.get("/api/auth/me").status_code == 200  # still signed in
+    assert cookie.post("/api/auth/logout", headers={"Origin": OWN}).status_code == 204
+    assert cookie.get("/api/auth/me").status_code == 401

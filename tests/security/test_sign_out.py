@@ -81,7 +81,8 @@ def test_signing_out_by_cookie_ends_the_token_too(client: TestClient, clinician_
     )
     token = response.json()["access_token"]
     assert client.get("/api/auth/me").status_code == 200  # by the cookie
-    assert client.post("/api/auth/logout").status_code == 204
+    own = {"Origin": "http://testserver"}  # the TestClient's origin, as the page's fetch sends
+    assert client.post("/api/auth/logout", headers=own).status_code == 204
     assert client.get("/api/auth/me", headers=_bearer(token)).status_code == 401
 
 

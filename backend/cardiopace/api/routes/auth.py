@@ -23,6 +23,7 @@ from cardiopace.api.deps import (
     DbSession,
     SettingsDep,
     audit,
+    check_request_origin,
     clinician_from_token,
     request_token,
     revoke_access_token,
@@ -119,7 +120,16 @@ def login(
 @router.post("/logout", status_code=status.HTTP_204_NO_CONTENT)
 def logout(request: Request, db: DbSession, settings: SettingsDep) -> Response:
     """Sign out the request's access token (``Authorization: Bearer``, else the cookie) and
-    clear the cookie. Needs no valid token, so an expired session can log out too."""
+    clear the cookie. Needs no valid token, so an expired session can log out too.
+
+    By the cookie it must come from this service's pages, like every other state change
+    by cookie (:func:`~cardiopace.api.deps.check_request_origin`): else another site could
+    sign the clinician out and close their live views.
+    """
+    if request.headers.get("authorization") is None and request.cookies.get(COOKIE_NAME):
+        refusal = check_request_origin(request, settings)
+        if refusal is not None:
+            raise HTTPException(status_code=status.HTTP_403_FORBIDDEN, detail=refusal)
     token = request_token(request)
     clinician = clinician_from_token(db, settings, token)
     if clinician is not None and token is not None:
