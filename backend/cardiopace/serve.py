@@ -327,12 +327,16 @@ def serve(
     print(f"cardiopace: data in {settings.data_dir}, listening on {base}", flush=True)
     # the share, device and access tokens ride in URLs (?token=, /cue/..., /sensor/...),
     # which uvicorn logs: its logging configuration carries the filter that redacts them
+    # X-Forwarded-* only from the proxies named in settings (uvicorn would believe them
+    # from loopback by default, so anyone on the host could pick their address)
     uvicorn.run(
         app,
         host=settings.host,
         port=settings.port,
         log_level=log_level,
         log_config=uvicorn_log_config(),
+        proxy_headers=bool(settings.trusted_proxies),
+        forwarded_allow_ips=list(settings.trusted_proxies),
     )
     if lock is not None:
         lock.close()

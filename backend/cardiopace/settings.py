@@ -2,7 +2,8 @@
 
 Every field can be given as a keyword argument or as an environment variable named
 ``CARDIOPACE_<FIELD>`` (``CARDIOPACE_DATA_DIR``, ``CARDIOPACE_DATABASE_URL``, ``CARDIOPACE_PORT``,
-...). ``CARDIOPACE_ALLOWED_ORIGINS`` takes a JSON list or a comma-separated string.
+...). ``CARDIOPACE_ALLOWED_ORIGINS`` and ``CARDIOPACE_TRUSTED_PROXIES`` take a JSON list or a
+comma-separated string.
 
 The secret key is never a default constant: when it is not given, the first call of
 :meth:`Settings.get_secret_key` generates one with :func:`secrets.token_urlsafe` into
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import ipaddress
 import json
 import logging
 import os
@@ -101,6 +103,12 @@ class Settings(BaseSettings):
         connection wherever a clinician's device config says, and report the outcome.
         Local serial devices (``/dev/tty*``, ``/dev/serial/...``, ``/dev/pts/N``, ``COMn``)
         and ``loop://`` are always allowed.
+    trusted_proxies : list of str
+        Addresses or networks (``10.0.0.5``, ``10.0.0.0/24``, ``::1``) of reverse proxies
+        whose ``X-Forwarded-For`` and ``X-Forwarded-Proto`` are believed: the client's
+        address (the per-address login limit, the audit log) and scheme are then taken from
+        them. Empty (the default): those headers are ignored from every peer, loopback
+        included. Behind a proxy on the same host, set ``127.0.0.1`` (and ``::1``).
     """
 
     model_config = SettingsConfigDict(
@@ -120,6 +128,7 @@ class Settings(BaseSettings):
     redis_url: str = ""
     lease_ttl_s: float = Field(default=8.0, ge=2.0, le=60.0)
     serial_allow_network: bool = False
+    trusted_proxies: Annotated[list[str], NoDecode] = Field(default_factory=list)
 
     _secret_cache: SecretStr | None = PrivateAttr(default=None)
 
@@ -163,7 +172,24 @@ class Settings(BaseSettings):
             )
         return value
 
-    @field_validator("allowed_origins", mode="before")
+    @field_validator("trusted_proxies", mode="after")
+    @classmethod
+    def _check_proxies(cls, value: list[str]) -> list[str]:
+        out: list[str] = []
+        for entry in value:
+            try:
+                net = ipaddress.ip_network(entry.strip(), strict=False)
+            except ValueError as exc:
+                raise ValueError(
+                    "trusted_proxies entries must be IP addresses or networks such as "
+                    f"127.0.0.1 or 10.0.0.0/24, got {entry!r}"
+                ) from exc
+            text = str(net.network_address) if net.num_addresses == 1 else str(net)
+            if text not in out:
+                out.append(text)
+        return out
+
+    @field_validator("allowed_origins", "trusted_proxies", mode="before")
     @classmethod
     def _split_origins(cls, value: Any) -> Any:
         if isinstance(value, str):
@@ -172,7 +198,7 @@ class Settings(BaseSettings):
                 try:
                     return json.loads(text)
                 except json.JSONDecodeError as exc:
-                    raise ValueError(f"allowed_origins is not a valid JSON list: {exc}") from exc
+                    raise ValueError(f"not a valid JSON list: {exc}") from exc
             return [part.strip() for part in text.split(",") if part.strip()]
         return value
 
