@@ -278,7 +278,13 @@ class SessionManager:
             device_cfg["time_scale"] = cfg.time_scale
         if resume is not None:
             cfg.t_start = float(resume["t"])
-            cfg.stored_until = dict(resume.get("stored_until") or {})
+            # Only the simulator replays: it starts again from the last logged tick and
+            # makes the same samples the run before may have stored past it. A live device
+            # (serial, BLE, websocket) sends what is happening now; each record it sends is
+            # new and is stored, even where its session time falls before the last stored
+            # sample (the clock starts again from the last logged tick).
+            if device_cfg.get("kind") == "simulated":
+                cfg.stored_until = dict(resume.get("stored_until") or {})
             cfg.last_er_target = resume.get("last_er_target")
             cfg.continued = resume.get("how")
             cfg.hr_rest = row.hr_rest

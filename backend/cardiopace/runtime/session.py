@@ -232,10 +232,11 @@ class RunnerConfig:
     vo2_model : HammersteinModel or None
         The subject's personal VO2 model; None for the exercise's thesis preset.
     stored_until : dict of str to float, s
-        A resumed session's last stored sample time per stream (``hr``, ``rr``, ...):
-        the runner before may have stored samples past its last logged tick, and this
-        one starts from that tick, so its samples up to these times are not stored
-        again (one row per stream and time).
+        A resumed session's last stored sample time per stream (``hr``, ``rr``, ...),
+        for a replaying device (the simulator) only: the runner before may have stored
+        samples past its last logged tick, and this one starts from that tick and makes
+        them again, so its samples up to these times are not stored again. Empty for a
+        live device, whose every record is new.
     last_er_target : float or None, Hz
         A resumed or taken-over session's last cued ER_T (None: the session starts
         from rest, or was interrupted before its first cue). The supervisor limits the
