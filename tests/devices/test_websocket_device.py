@@ -22,7 +22,9 @@ from cardiopace.devices.websocket import (
     MAX_MESSAGE_BYTES,
     MAX_MESSAGES_PER_S,
     MAX_PENDING,
+    MAX_RECORD_BURST,
     MAX_RECORDS,
+    MAX_RECORDS_PER_S,
     IngestError,
     IngestResult,
     WebSocketDevice,
@@ -299,3 +301,43 @@ def test_from_config() -> None:
     assert isinstance(WebSocketDevice.from_config({"kind": "websocket"}), WebSocketDevice)
     with pytest.raises(DeviceConfigError, match=r"token: Extra inputs are not permitted"):
         WebSocketDevice.from_config({"kind": "websocket", "token": "x"})
+
+
+def _acc(t0: float, n: int) -> str:
+    return _msg(acc=[[t0 + i / 50.0, 0.1, 9.8, 0.2] for i in range(n)])
+
+
+def test_records_are_limited_too_with_a_burst_for_catching_up() -> None:
+    # one device sending 5,000-record messages at the message limit made the store's
+    # writer carry 100,000 records/s, and every other request waited on it
+    clock = Clock()
+    dev = WebSocketDevice(clock=clock)
+    t = 0.0
+    for _ in range(MAX_RECORD_BURST // MAX_RECORDS):  # a phone's buffer after a gap
+        assert dev.push_json(_acc(t, MAX_RECORDS)).accepted == MAX_RECORDS
+        t += MAX_RECORDS / 50.0
+    clock.now += 1.0  # message tokens back; one second of records only
+    with pytest.raises(IngestError) as info:
+        dev.push_json(_acc(t, MAX_RECORDS))
+    assert info.value.code == "rate-limited" and "records per second" in info.value.message
+    # a refused message costs no records: it goes through once they have refilled
+    clock.now += MAX_RECORDS / MAX_RECORDS_PER_S - 1.0
+    assert dev.push_json(_acc(t, MAX_RECORDS)).accepted == MAX_RECORDS
+    assert _code(dev, _acc(t + 200.0, 1)) == "rate-limited"
+
+
+def test_a_real_sensor_s_rate_is_never_refused() -> None:
+    # a 50-Hz accelerometer with HR and R-R, sent twice a second for 10 minutes
+    clock = Clock()
+    dev = WebSocketDevice(clock=clock)
+    for k in range(1200):
+        t = k * 0.5
+        text = _msg(
+            acc=[[t + i / 50.0, 0.1, 9.8, 0.2] for i in range(25)],
+            hr=[[t, 72]],
+            rr=[[t, 0.83]],
+        )
+        assert dev.push_json(text).accepted == 27
+        clock.now += 0.5
+        dev._pending.clear()  # the session's task takes the batches as they come
+    assert dev.rejected == 0

@@ -31,7 +31,10 @@ Limits
 At most :data:`MAX_MESSAGES_PER_S` messages per second, by a token bucket of that
 capacity refilled at that rate (a burst of 20 is accepted, then one message every
 50 ms); a rejected message still costs its token, so a flood of bad messages is throttled
-too. At most :data:`MAX_PENDING` accepted batches wait for ``run``; beyond that messages
+too. At most :data:`MAX_RECORDS_PER_S` records per second, by a second bucket of
+:data:`MAX_RECORD_BURST` records: a message that would overdraw it is refused whole with
+``"rate-limited"`` and costs no records, so the client sends it again a little later. At
+most :data:`MAX_PENDING` accepted batches wait for ``run``; beyond that messages
 are refused with ``"busy"`` until it catches up.
 
 Error codes: ``"closed"``, ``"rate-limited"``, ``"too-large"``, ``"busy"``,
@@ -77,6 +80,8 @@ __all__ = [
     "MAX_MESSAGE_BYTES",
     "MAX_PENDING",
     "MAX_RECORDS",
+    "MAX_RECORDS_PER_S",
+    "MAX_RECORD_BURST",
     "IngestError",
     "IngestMessage",
     "IngestResult",
@@ -90,6 +95,14 @@ MAX_MESSAGE_BYTES = 512 * 1024
 """Longest message, bytes of UTF-8 text."""
 MAX_MESSAGES_PER_S = 20
 """Sustained message rate, messages/s (also the burst size)."""
+MAX_RECORDS_PER_S = 500
+"""Sustained record rate, records/s: about 8 times what a 50-Hz accelerometer sends with
+its HR, R-R and respiration belt, so that a device catches up after a gap, but one device
+cannot make the store's writer work for many sessions (5,000-record messages at 20 a
+second are 100,000 records/s)."""
+MAX_RECORD_BURST = 4 * MAX_RECORDS
+"""Records accepted at once before the sustained rate applies: a phone's whole buffer
+after a gap (the phone page keeps at most 60 s, about 4,000 records), several times over."""
 MAX_PENDING = 256
 """Most accepted batches waiting for ``run``."""
 
@@ -204,6 +217,8 @@ class WebSocketDevice(DeviceClient):
         self._clock: Clock = time.monotonic if clock is None else clock
         self._tokens = float(MAX_MESSAGES_PER_S)
         self._refilled = self._clock()
+        self._record_tokens = float(MAX_RECORD_BURST)
+        self._records_refilled = self._refilled
         self._pending: collections.deque[list[Sample]] = collections.deque()
         self._wake: asyncio.Event | None = None
         self._closed = False
@@ -349,6 +364,18 @@ class WebSocketDevice(DeviceClient):
         self._tokens -= 1.0
         return True
 
+    def _take_records(self, n: int) -> bool:
+        now = self._clock()
+        elapsed = max(0.0, now - self._records_refilled)
+        self._records_refilled = now
+        self._record_tokens = min(
+            float(MAX_RECORD_BURST), self._record_tokens + elapsed * MAX_RECORDS_PER_S
+        )
+        if self._record_tokens < n:
+            return False
+        self._record_tokens -= n
+        return True
+
     def _validate(self, text: str) -> list[Sample]:
         if self._closed or self._lost is not None:
             raise IngestError("closed", "the device is closed; no more samples are accepted")
@@ -380,5 +407,11 @@ class WebSocketDevice(DeviceClient):
         if n > MAX_RECORDS:
             raise IngestError(
                 "too-many-records", f"a message may carry at most {MAX_RECORDS} records, got {n}"
+            )
+        if not self._take_records(n):
+            raise IngestError(
+                "rate-limited",
+                f"more than {MAX_RECORDS_PER_S} records per second (bursts up to "
+                f"{MAX_RECORD_BURST}); send this message again shortly",
             )
         return _build(msg)
