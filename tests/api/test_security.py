@@ -12,6 +12,7 @@ import datetime as dt
 import hashlib
 import json
 import secrets
+import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -394,3 +395,22 @@ def test_create_app_reads_the_environment_by_default(
         assert (tmp_path / "env-data" / "cardiopace.db").is_file()
     finally:
         get_settings.cache_clear()
+
+
+def test_a_read_while_a_writer_holds_the_database_is_503_not_500(
+    client: TestClient, settings: Settings, clinician_a: Account, subject_a: int
+) -> None:
+    # a read of health data is audited, a write: with another writer holding SQLite's lock
+    # past the busy timeout (5 s) it failed as a 500 ("database is locked")
+    url = f"/api/subjects/{subject_a}"
+    holder = sqlite3.connect(settings.data_dir / "cardiopace.db", isolation_level=None)
+    try:
+        holder.execute("BEGIN IMMEDIATE")  # the write lock; WAL readers go on
+        r = client.get(url, headers=clinician_a.headers)
+        assert r.status_code == 503, r.text
+        assert r.headers["retry-after"] == "1"
+        assert "busy" in r.json()["detail"]
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    assert client.get(url, headers=clinician_a.headers).status_code == 200

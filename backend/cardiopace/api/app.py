@@ -34,6 +34,7 @@ import json
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 
+import sqlalchemy as sa
 from fastapi import APIRouter, FastAPI, HTTPException, Request
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
@@ -272,6 +273,36 @@ async def _http_error(request: Request, exc: Exception) -> Response:
     return await http_exception_handler(request, exc)
 
 
+# SQLSTATEs of PostgreSQL's "try again" failures: lock_not_available, serialization_failure,
+# deadlock_detected, query_canceled (a statement or lock timeout)
+_PG_RETRY_STATES = frozenset({"55P03", "40001", "40P01", "57014"})
+_SQLITE_BUSY = ("database is locked", "database table is locked", "database is busy")
+
+
+def _is_busy(exc: BaseException) -> bool:
+    """Whether a database error says only "busy, try again": SQLite's lock wait ran out (its
+    busy timeout, 5 s), or PostgreSQL gave up on a lock or a serialisation."""
+    orig = getattr(exc, "orig", None)
+    state = getattr(orig, "sqlstate", None) or getattr(orig, "pgcode", None)
+    if state in _PG_RETRY_STATES:
+        return True
+    return any(s in str(orig or exc).lower() for s in _SQLITE_BUSY)
+
+
+async def _database_error(request: Request, exc: Exception) -> Response:
+    """503 with ``Retry-After`` when the database is busy (a writer held the lock past the
+    busy timeout), never a 500: the request changed nothing and may simply be sent again.
+    Any other database error stays a 500."""
+    if not isinstance(exc, sa.exc.OperationalError) or not _is_busy(exc):
+        raise exc
+    _log.warning("%s %s: the database is busy: %s", request.method, request.url.path, exc.orig)
+    return JSONResponse(
+        status_code=503,
+        content={"detail": "the database is busy: try again in a moment"},
+        headers={"Retry-After": "1"},
+    )
+
+
 async def _run_shutdown_hooks(app: FastAPI, hooks: list[Hook]) -> None:
     for hook in reversed(hooks):
         try:
@@ -335,6 +366,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(sa.exc.OperationalError, _database_error)
     # Added last = outermost: the 413 and the CORS preflight get the security headers too.
     app.add_middleware(_BodyLimitMiddleware, limit=MAX_BODY_BYTES)
     app.add_middleware(
