@@ -831,6 +831,32 @@ def _machine() -> dict[str, Any]:
     }
 
 
+def _main_flood(p: argparse.ArgumentParser, seconds: float, json_path: str | None) -> int:
+    from cardiopace.floodbench import FLOOD_GET_P99_BUDGET_MS, flood_table, run_flood
+
+    print(f"bench-load: flood for {seconds:g} s ...", file=sys.stderr, flush=True)  # noqa: T201
+    try:
+        report = run_flood(seconds)
+    except ValueError as exc:
+        p.error(str(exc))
+    except LoadBenchError as exc:
+        print(f"cardiopace bench-load: error: {exc}", file=sys.stderr)  # noqa: T201
+        return 1
+    print(flood_table(report))  # noqa: T201
+    if json_path:
+        doc = {"machine": _machine(), "flood": report}
+        Path(json_path).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    p99 = report["get_session_ms"][1]
+    held = (
+        report["server_errors"] == 0
+        and report["other_ticks_missed"] == 0
+        and not report["cue_expired"]
+        and p99 is not None
+        and p99 < FLOOD_GET_P99_BUDGET_MS
+    )
+    return 0 if held else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """``cardiopace bench-load``: run the benchmark for each N and print a table.
 
@@ -865,10 +891,20 @@ def main(argv: list[str] | None = None) -> int:
         help="sqlite: one server on SQLite (default); cluster: two servers on a throwaway "
         "PostgreSQL and Redis, each session watched through the other process",
     )
+    p.add_argument(
+        "--flood",
+        type=float,
+        metavar="SECONDS",
+        default=None,
+        help="instead: one websocket device at the ingest limits for SECONDS (10-600) beside "
+        "one live session at real time (cardiopace.floodbench)",
+    )
     p.add_argument("--json", metavar="FILE", help="write the reports as JSON to FILE")
     args = p.parse_args(argv)
     if args.full and args.duration is not None:
         p.error("--duration and --full exclude each other")
+    if args.flood is not None:
+        return _main_flood(p, args.flood, args.json)
     reports: list[dict[str, Any]] = []
     for n in args.sessions:
         print(f"bench-load: {n} sessions ...", file=sys.stderr, flush=True)  # noqa: T201
