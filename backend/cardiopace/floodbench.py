@@ -56,25 +56,33 @@ def _pct(values: list[float], q: float) -> float | None:
 
 
 async def _flood(ws_url: str, stop: asyncio.Event, out: Counter[str]) -> None:
+    """Send at the message limit until ``stop``; a socket the server closes (after 20
+    refused messages in a row) is opened again at once, as an attacker's client would."""
     from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed
 
     period = 1.0 / (MAX_MESSAGES_PER_S - 1)
     t = 0.0
-    async with connect(ws_url, max_size=2**22, open_timeout=30) as ws:
-        while not stop.is_set():
-            started = time.monotonic()
-            # densely stamped, so that nothing is refused for running ahead of the clock
-            acc = [[round(t + i * 1e-5, 6), 0.3, 9.7, 0.4] for i in range(MAX_RECORDS)]
-            t += 1.0 / (MAX_MESSAGES_PER_S - 1)
-            await ws.send(json.dumps({"type": "samples", "acc": acc}))
-            while True:
-                reply = json.loads(await ws.recv())
-                if reply.get("type") != "stored":
-                    break
-            key = reply["type"] if reply["type"] != "error" else f"error:{reply.get('code')}"
-            out[key] += 1
-            out["records accepted"] += int(reply.get("accepted", 0))
-            await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
+    while not stop.is_set():
+        try:
+            async with connect(ws_url, max_size=2**22, open_timeout=30) as ws:
+                out["connections"] += 1
+                while not stop.is_set():
+                    started = time.monotonic()
+                    # densely stamped, so that nothing is refused for running ahead
+                    acc = [[round(t + i * 1e-5, 6), 0.3, 9.7, 0.4] for i in range(MAX_RECORDS)]
+                    t += period
+                    await ws.send(json.dumps({"type": "samples", "acc": acc}))
+                    while True:
+                        reply = json.loads(await ws.recv())
+                        if reply.get("type") != "stored":
+                            break
+                    kind = reply["type"]
+                    out[kind if kind != "error" else f"error:{reply.get('code')}"] += 1
+                    out["records accepted"] += int(reply.get("accepted", 0))
+                    await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
+        except ConnectionClosed:
+            continue
 
 
 async def _read(
