@@ -142,3 +142,13 @@ def test_cluster_setup_runs_two_processes_and_loses_nothing(
     # both processes ran a session: each burnt CPU on its own, not only on the bus
     assert parts["server-1"] > 1.0 and parts["server-2"] > 1.0
     assert r["cpu_mean_pct"] == pytest.approx(parts["server-1"] + parts["server-2"])
+
+
+@pytest.mark.parametrize("value", ["5", "601", "nan"])
+def test_a_flood_out_of_range_exits_2_before_anything_starts(
+    value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["--flood", value])
+    assert info.value.code == 2
+    assert "flood_s must satisfy 10 <= flood_s <= 600" in capsys.readouterr().err
