@@ -19,10 +19,11 @@ Every operation of the schema is run three ways, each with a fixed Hypothesis se
 Deletions run last, so that the other operations still find A's device.
 
 Checks: ``not_a_server_error`` (no 5xx) and ``response_schema_conformance`` (every
-documented response matches its schema). No operation is excluded: logout does not revoke
-the bearer token (tokens are stateless JWTs; logout only clears the cookie), so it cannot
-spoil the other operations, and the PDF report is run once per mode with real ids (it
-needs the system chromium, and its request has nothing else to vary). Failures of all
+documented response matches its schema). No operation is excluded. Sign-out ends the token
+it is sent with, so it runs last of all, and every other operation must not meet a 401 (the
+run's token is valid until then; a 401 means the run lost its credentials and tests
+nothing). The PDF report is run once per mode with real ids (it needs the system chromium,
+and its request has nothing else to vary). Failures of all
 operations are collected and reported together.
 
 Around the run, the audit log is checked to be append-only (no row deleted or changed),
@@ -140,6 +141,10 @@ def _uses_ids(operation: Any) -> bool:
     )
 
 
+LOGOUT_PATH = "/api/auth/logout"
+_MAY_401 = frozenset({"/api/auth/login", LOGOUT_PATH})  # a wrong password; a spent token
+
+
 def _run(operation: Any, mode: str, fuzz: Fuzz) -> None:
     generation = GenerationMode.NEGATIVE if mode == "negative" else GenerationMode.POSITIVE
     strategy = operation.as_strategy(generation_mode=generation)
@@ -165,6 +170,8 @@ def _run(operation: Any, mode: str, fuzz: Fuzz) -> None:
     def check(case: Any) -> None:
         response = case.call(session=fuzz.client, headers=fuzz.headers)
         case.validate_response(response, checks=CHECKS, headers=fuzz.headers)
+        if operation.path not in _MAY_401:
+            assert response.status_code != 401, f"the run's token was refused: {response.text}"
 
     check()
 
@@ -178,8 +185,12 @@ def _operations(schema: Any) -> list[Any]:
 
 def test_no_server_error_and_every_response_conforms(fuzz: Fuzz) -> None:
     schema = schemathesis.openapi.from_asgi("/openapi.json", fuzz.app)
-    # deletions last, so that the other operations still find A's device
-    operations = sorted(_operations(schema), key=lambda op: op.method.upper() == "DELETE")
+    # deletions last, so that the other operations still find A's device; sign-out after
+    # them, as it ends the run's token
+    operations = sorted(
+        _operations(schema),
+        key=lambda op: (op.path == LOGOUT_PATH, op.method.upper() == "DELETE"),
+    )
     documented = {(op.method.upper(), op.path) for op in operations}
     # the schema documents the API, so the run reaches every /api/ route of the app
     routes = {
