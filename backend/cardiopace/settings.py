@@ -109,6 +109,12 @@ class Settings(BaseSettings):
         address (the per-address login limit, the audit log) and scheme are then taken from
         them. Empty (the default): those headers are ignored from every peer, loopback
         included. Behind a proxy on the same host, set ``127.0.0.1`` (and ``::1``).
+    report_workers : int
+        Worker processes that build reports, 1-8 (default 1); each renders one PDF at a
+        time, so this many chromium browsers run at most.
+    report_queue : int
+        Reports that may wait for a worker, 0-32 (default 4); a request beyond those is
+        a 503 with ``Retry-After``.
     """
 
     model_config = SettingsConfigDict(
@@ -129,6 +135,8 @@ class Settings(BaseSettings):
     lease_ttl_s: float = Field(default=8.0, ge=2.0, le=60.0)
     serial_allow_network: bool = False
     trusted_proxies: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    report_workers: int = Field(default=1, ge=1, le=8)
+    report_queue: int = Field(default=4, ge=0, le=32)
 
     _secret_cache: SecretStr | None = PrivateAttr(default=None)
 

@@ -103,6 +103,9 @@ def create_service_app(
         redis_bus = getattr(app.state, "redis_bus", None)
         if redis_bus is not None:
             await redis_bus.close()
+        pool = getattr(app.state, "report_pool", None)
+        if pool is not None:
+            pool.close()
 
     app.state.startup_hooks.append(start_runtime)
     app.state.shutdown_hooks.append(stop_runtime)

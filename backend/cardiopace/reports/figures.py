@@ -19,6 +19,7 @@ Figures:
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -29,11 +30,21 @@ from numpy.typing import NDArray
 
 from cardiopace.reports.model import Report
 
-__all__ = ["FIGURE_HEIGHT_PX", "FIGURE_WIDTH_PX", "Figure", "report_figures"]
+__all__ = [
+    "FIGURE_HEIGHT_PX",
+    "FIGURE_WIDTH_PX",
+    "MAX_LINE_POINTS",
+    "Figure",
+    "decimate_min_max",
+    "report_figures",
+]
 
 FIGURE_WIDTH_PX = 700
 """Figure width: fits the A4 page's text width (186 mm at 96 px/in)."""
 FIGURE_HEIGHT_PX = 250
+MAX_LINE_POINTS = 6000
+"""Most points of one line: a 1-Hz trace longer than that (100 min) is drawn from each
+bucket's lowest and highest value (:func:`decimate_min_max`)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,6 +55,58 @@ class Figure:
     title: str
     data: list[dict[str, Any]]
     layout: dict[str, Any]
+
+
+def decimate_min_max(
+    t: NDArray[np.float64], y: NDArray[np.float64], max_points: int = MAX_LINE_POINTS
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A long trace thinned for display, keeping its peaks and troughs.
+
+    The samples are cut into ``max_points // 2`` buckets of consecutive samples, and each
+    bucket gives its lowest and its highest sample, in time order. A figure is at most
+    ``FIGURE_WIDTH_PX`` wide, so each bucket is under a pixel, and the line drawn looks
+    the same. A bucket with no finite value gives one NaN, so a gap stays a gap. Written
+    here: the two libraries that do this (plotly-resampler, tsdownsample) need a server
+    or compiled code for what is a few lines of numpy.
+
+    Parameters
+    ----------
+    t, y : ndarray
+        Times (increasing) and values, of one length.
+    max_points : int
+        At least 2.
+
+    Returns
+    -------
+    t, y : ndarray
+        Unchanged if at most ``max_points`` long, else at most ``max_points``.
+
+    Examples
+    --------
+    >>> t = np.arange(10.0)
+    >>> decimate_min_max(t, np.sin(t), max_points=4)[0].tolist()
+    [2.0, 4.0, 5.0, 8.0]
+    """
+    if max_points < 2:
+        raise ValueError(f"max_points must be at least 2, got {max_points}")
+    n = t.size
+    if n <= max_points:
+        return t, y
+    edges = np.linspace(0, n, max_points // 2 + 1).astype(np.int64)
+    keep: list[int] = []
+    gaps: list[int] = []
+    for a, b in itertools.pairwise(edges):
+        seg = y[a:b]
+        if not np.isfinite(seg).any():
+            gaps.append(int(a))
+            keep.append(int(a))
+            continue
+        lo, hi = a + int(np.nanargmin(seg)), a + int(np.nanargmax(seg))
+        keep.extend(sorted({int(lo), int(hi)}))
+    idx = np.asarray(keep, dtype=np.int64)
+    out_y = y[idx].copy()
+    out_y[np.isin(idx, gaps)] = math.nan
+    return t[idx].copy(), out_y
 
 
 def _xs(t: NDArray[np.float64]) -> list[float]:
@@ -140,8 +203,9 @@ def _hr(report: Report) -> Figure:
     s = report.series
     end_min = max(report.end_t / 60.0, 0.5)
     ceil = report.hr_ceiling_bpm
+    hr_t, hr = decimate_min_max(s.hr_1hz_t, s.hr_1hz)
     data = [
-        _line("HR", "#b31b1b", _xs(s.hr_1hz_t), _ys(s.hr_1hz)),
+        _line("HR", "#b31b1b", _xs(hr_t), _ys(hr)),
         _line(
             "HR_T",
             "#1b1f24",

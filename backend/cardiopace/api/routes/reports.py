@@ -4,22 +4,19 @@ The owner clinician only (another clinician's session is a 404, as every session
 answers); each download is written to the audit log. A live or never started session has
 no report yet (409). The HTML report carries its own plotly.js and figure data inline, so
 it is served with a Content-Security-Policy that lets it run its inline scripts and
-fetch nothing.
+fetch nothing. Reports are built in worker processes, a few at a time
+(:mod:`cardiopace.api.report_pool`): a request beyond those is a 503 with ``Retry-After``.
 """
 
 from __future__ import annotations
 
-import importlib
-from types import ModuleType
-from typing import TYPE_CHECKING
+from typing import Any
 
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from cardiopace.api.deps import CurrentClinician, DbSession, IdPath, audit, owned_session
-
-if TYPE_CHECKING:
-    from cardiopace.reports import Report
+from cardiopace.api.report_pool import Format, ReportBusy, ReportFailed, ReportPool
 
 __all__ = ["REPORT_CSP", "router"]
 
@@ -35,27 +32,49 @@ REPORT_CSP = (
 _READY = ("finished", "stopped", "interrupted")
 
 
-def _reports() -> ModuleType:
-    # imported at the first report, not at the server's start: plotly's figure classes
-    # take about a second to import, which every start (and every restart after a crash)
-    # would otherwise pay
-    return importlib.import_module("cardiopace.reports")
+def _pool(request: Request) -> ReportPool:
+    pool: ReportPool | None = getattr(request.app.state, "report_pool", None)
+    if pool is None:  # an app without the service's start-up (tests of the routes alone)
+        settings = request.app.state.settings
+        pool = ReportPool(
+            settings.database_url, workers=settings.report_workers, queue=settings.report_queue
+        )
+        request.app.state.report_pool = pool
+    return pool
 
 
-def _report(db: DbSession, me: CurrentClinician, session_id: int, fmt: str) -> Report:
+def _authorise(db: DbSession, me: CurrentClinician, session_id: int) -> None:
     row = owned_session(db, me, session_id)
     if row.state not in _READY:
         raise HTTPException(
             409, f"session {session_id} is {row.state}: a report is made once it has ended"
         )
-    rep = _reports()
-    try:
-        report: Report = rep.build_report(db, session_id)
-    except rep.ReportError as exc:
-        raise HTTPException(409, str(exc)) from exc
+
+
+def _audit(db: DbSession, me: CurrentClinician, session_id: int, fmt: str) -> None:
     audit(db, me, "session.report", "session", session_id, {"format": fmt})
     db.commit()
-    return report
+
+
+async def _build(
+    request: Request, db: DbSession, me: CurrentClinician, session_id: int, fmt: Format
+) -> bytes:
+    """Authorise (the owner, an ended session), build in a worker, then audit the download.
+
+    The store is read and written on the threadpool, and the report is built in another
+    process (:mod:`cardiopace.api.report_pool`): nothing of it runs on the event loop.
+    """
+    await run_in_threadpool(_authorise, db, me, session_id)
+    try:
+        data = await _pool(request).build(session_id, fmt)
+    except ReportBusy as exc:
+        raise HTTPException(503, str(exc), headers={"Retry-After": "5"}) from exc
+    except ReportFailed as exc:
+        if fmt == "pdf":
+            raise HTTPException(503, f"cannot render the PDF here: {exc}") from exc
+        raise HTTPException(409, str(exc)) from exc
+    await run_in_threadpool(_audit, db, me, session_id, fmt)
+    return data
 
 
 def _disposition(session_id: int, ext: str, inline: bool) -> dict[str, str]:
@@ -63,48 +82,49 @@ def _disposition(session_id: int, ext: str, inline: bool) -> dict[str, str]:
     return {"Content-Disposition": f'{kind}; filename="cardiopace-session-{session_id}.{ext}"'}
 
 
-@router.get("/{session_id}/report.html", response_class=Response)
-def get_report_html(session_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
+_BUSY: dict[int | str, dict[str, Any]] = {
+    503: {"description": "every report worker is busy (Retry-After), or no renderer"}
+}
+
+
+@router.get("/{session_id}/report.html", response_class=Response, responses=_BUSY)
+async def get_report_html(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> Response:
     """The self-contained HTML report (figures, metrics, timeline, protocol)."""
-    html = _reports().report_html(_report(db, me, session_id, "html"))
+    html = await _build(request, db, me, session_id, "html")
     headers = {**_disposition(session_id, "html", True), "Content-Security-Policy": REPORT_CSP}
     return Response(html, media_type="text/html; charset=utf-8", headers=headers)
 
 
-@router.get("/{session_id}/report.pdf", response_class=Response)
-async def get_report_pdf(session_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
+@router.get("/{session_id}/report.pdf", response_class=Response, responses=_BUSY)
+async def get_report_pdf(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> Response:
     """The report on A4 pages (rendered by the system chromium); 503 without one."""
-    report = _report(db, me, session_id, "pdf")
-    rep = _reports()
-    try:
-        # Playwright's sync API must not run on the event loop's thread
-        pdf = await run_in_threadpool(rep.report_pdf, report)
-    except rep.ReportError as exc:
-        raise HTTPException(503, f"cannot render the PDF here: {exc}") from exc
+    pdf = await _build(request, db, me, session_id, "pdf")
     return Response(
         pdf, media_type="application/pdf", headers=_disposition(session_id, "pdf", True)
     )
 
 
-@router.get("/{session_id}/report.csv.zip", response_class=Response)
-def get_report_csv(session_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
+@router.get("/{session_id}/report.csv.zip", response_class=Response, responses=_BUSY)
+async def get_report_csv(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> Response:
     """A zip of the 10-s control log and of each raw stream, with a README.txt."""
-    _report(db, me, session_id, "csv")
-    data = _reports().session_csv_zip(db, session_id)
+    data = await _build(request, db, me, session_id, "csv")
     return Response(
         data, media_type="application/zip", headers=_disposition(session_id, "csv.zip", False)
     )
 
 
-@router.get("/{session_id}/report.tcx", response_class=Response)
-def get_report_tcx(session_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
+@router.get("/{session_id}/report.tcx", response_class=Response, responses=_BUSY)
+async def get_report_tcx(
+    session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
+) -> Response:
     """Training Center XML v2: HR and cadence per second, for training apps."""
-    report = _report(db, me, session_id, "tcx")
-    rep = _reports()
-    try:
-        data = rep.report_tcx(report)
-    except rep.ReportError as exc:
-        raise HTTPException(409, str(exc)) from exc
+    data = await _build(request, db, me, session_id, "tcx")
     return Response(
         data,
         media_type="application/vnd.garmin.tcx+xml",
