@@ -186,7 +186,7 @@ class Settings(BaseSettings):
         out: list[str] = []
         for entry in value:
             try:
-                net = ipaddress.ip_network(entry.strip(), strict=False)
+                net = ipaddress.ip_network(entry.strip())
             except ValueError as exc:
                 raise ValueError(
                     "trusted_proxies entries must be IP addresses or networks such as "

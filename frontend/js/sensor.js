@@ -13,7 +13,8 @@
 // Every 200 ms the new records become one batch in a queue. Batches leave in order, one
 // message at a time: the next goes when the server has answered the last, and takes every
 // batch queued meanwhile (at most MAX_RECORDS records; at most MAX_SENDS_PER_S messages a
-// second: the server allows 5000 and 20). Waiting for each answer keeps the order without
+// second: the server allows 5000 and 20, and 500 records a second after a burst of 20,000,
+// several times what the sensors here send). Waiting for each answer keeps the order without
 // sequence numbers: {"type": "accepted"} removes the message's batches; a "rate-limited" or
 // "busy" error puts them back at the head and pauses; another error drops them (their
 // records could never be accepted). When the socket drops, the message in flight goes back

@@ -171,8 +171,10 @@ def test_logout_clears_the_cookie(client: TestClient, clinician_a: Account, db: 
     assert "max-age=0" in cookie and "httponly" in cookie
     assert client.get("/api/auth/me").status_code == 401
     assert [r.who for r in audit_rows(db, "auth.logout")] == [clinician_a.who]
-    # Logging out again, with nothing left, is fine too.
-    assert client.post("/api/auth/logout").status_code == 204
+    # Logging out again, with nothing left, is fine too (from the service's own page).
+    assert (
+        client.post("/api/auth/logout", headers={"Origin": "http://testserver"}).status_code == 204
+    )
 
 
 # --- every clinician route refuses every bad credential --------------------------------------

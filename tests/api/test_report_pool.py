@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
+import subprocess
+import sys
+import time
 from typing import Any
 
+import psutil
 import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
@@ -72,3 +77,30 @@ def test_a_full_pool_refuses_at_once() -> None:
 def test_pool_sizes_are_checked(kwargs: dict[str, int], word: str) -> None:
     with pytest.raises(ValueError, match=word):
         ReportPool("sqlite:///unused.db", **kwargs)
+
+
+def test_a_worker_ends_when_its_server_is_killed(tmp_path: Any) -> None:
+    # a report worker of a server stopped by kill -9 lingered as an orphan
+    script = (
+        "import os, sys, time\n"
+        "from cardiopace.api.report_pool import ReportPool\n"
+        f"pool = ReportPool('sqlite:///{tmp_path / 'x.db'}', workers=1, queue=0)\n"
+        "print(pool._pool().submit(os.getpid).result(timeout=120), flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        worker = int(proc.stdout.readline())
+        assert psutil.pid_exists(worker)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    deadline = time.monotonic() + 10
+    while psutil.pid_exists(worker) and time.monotonic() < deadline:
+        with contextlib.suppress(psutil.Error):
+            if psutil.Process(worker).status() == psutil.STATUS_ZOMBIE:
+                break
+        time.sleep(0.2)
+    alive = psutil.pid_exists(worker) and psutil.Process(worker).status() != psutil.STATUS_ZOMBIE
+    assert not alive

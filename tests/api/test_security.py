@@ -23,6 +23,7 @@ from argon2 import PasswordHasher
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
+from starlette.websockets import WebSocketDisconnect
 
 from cardiopace.api.app import MAX_BODY_BYTES, create_app
 from cardiopace.api.security import (
@@ -414,3 +415,26 @@ def test_a_read_while_a_writer_holds_the_database_is_503_not_500(
         holder.execute("ROLLBACK")
         holder.close()
     assert client.get(url, headers=clinician_a.headers).status_code == 200
+
+
+def test_a_socket_handshake_while_a_writer_holds_the_database_closes_with_1013(
+    client: TestClient, settings: Settings, clinician_a: Account, subject_a: int
+) -> None:
+    # the live socket's handshake audits the read: its busy database was a 500
+    body = {
+        "subject_id": subject_a,
+        "exercise": "cycling",
+        "device": {"kind": "simulated", "subject": "S1"},
+    }
+    sid = client.post("/api/sessions", json=body, headers=clinician_a.headers).json()["id"]
+    token = clinician_a.headers["Authorization"].split()[1]
+    holder = sqlite3.connect(settings.data_dir / "cardiopace.db", isolation_level=None)
+    try:
+        holder.execute("BEGIN IMMEDIATE")
+        url = f"/ws/sessions/{sid}/live?token={token}"
+        with pytest.raises(WebSocketDisconnect) as info, client.websocket_connect(url) as ws:
+            ws.receive_text()
+        assert info.value.code == 1013
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()

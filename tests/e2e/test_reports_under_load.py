@@ -29,8 +29,8 @@ from tests.e2e.conftest import Server, create_clinician, free_port, login
 
 pytestmark = pytest.mark.slow
 
-N_ACC = 1_900_000
-N_HR = 100_000  # 1-Hz HR and ER: about 28 h of each
+N_ACC = 1_940_000
+N_HR = 30_000  # 1-Hz HR and ER: about 8 h of each
 CUE_EXPIRY_S = 15.0
 
 

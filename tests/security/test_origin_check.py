@@ -122,3 +122,12 @@ def test_a_cookie_logout_from_elsewhere_is_403_and_signs_nobody_out(
     assert cookie.get("/api/auth/me").status_code == 200  # still signed in
     assert cookie.post("/api/auth/logout", headers={"Origin": OWN}).status_code == 204
     assert cookie.get("/api/auth/me").status_code == 401
+
+
+def test_a_cross_site_logout_without_the_cookie_deletes_nothing(client: TestClient) -> None:
+    # another site's form post carries no SameSite=Strict cookie, but the browser would
+    # still apply the answer's cookie deletion, signing the clinician out
+    client.cookies.clear()
+    r = client.post("/api/auth/logout", headers={"Origin": "https://evil.example"})
+    assert r.status_code == 403, r.text
+    assert "set-cookie" not in r.headers

@@ -72,6 +72,7 @@ def test_a_trusted_proxy_s_forwarded_address_is_the_client_s(started: Server) ->
         ("", []),
         ("127.0.0.1", ["127.0.0.1"]),
         ("10.0.0.0/24, ::1,10.0.0.7/32", ["10.0.0.0/24", "::1", "10.0.0.7"]),
+        # (a network with host bits set, 10.0.0.5/24, is refused: it would widen silently)
         ('["192.168.1.0/24"]', ["192.168.1.0/24"]),
     ],
 )
@@ -79,7 +80,9 @@ def test_trusted_proxies_are_addresses_or_networks(given: str, kept: list[str]) 
     assert Settings(trusted_proxies=given).trusted_proxies == kept
 
 
-@pytest.mark.parametrize("given", ["*", "proxy.example", "10.0.0.0/33", "127.0.0.1:80"])
+@pytest.mark.parametrize(
+    "given", ["*", "proxy.example", "10.0.0.0/33", "127.0.0.1:80", "10.0.0.5/24"]
+)
 def test_anything_else_is_refused_naming_the_setting(given: str) -> None:
     with pytest.raises(ValueError, match="trusted_proxies entries must be IP addresses"):
         Settings(trusted_proxies=given)

@@ -43,6 +43,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.websockets import WebSocket, WebSocketState
 
 from cardiopace import __version__
 from cardiopace.api.routes import auth, devices, subjects
@@ -289,13 +290,21 @@ def _is_busy(exc: BaseException) -> bool:
     return any(s in str(orig or exc).lower() for s in _SQLITE_BUSY)
 
 
-async def _database_error(request: Request, exc: Exception) -> Response:
+async def _database_error(request: Request | WebSocket, exc: Exception) -> Response | None:
     """503 with ``Retry-After`` when the database is busy (a writer held the lock past the
     busy timeout), never a 500: the request changed nothing and may simply be sent again.
-    Any other database error stays a 500."""
+    A WebSocket handshake (its audit write, say) is closed with 1013, try again later. Any
+    other database error stays a 500."""
     if not isinstance(exc, sa.exc.OperationalError) or not _is_busy(exc):
         raise exc
-    _log.warning("%s %s: the database is busy: %s", request.method, request.url.path, exc.orig)
+    method = request.scope.get("method", "WEBSOCKET")
+    _log.warning("%s %s: the database is busy: %s", method, request.url.path, exc.orig)
+    if isinstance(request, WebSocket):
+        with contextlib.suppress(RuntimeError, OSError):
+            if request.application_state == WebSocketState.CONNECTING:
+                await request.accept()
+            await request.close(code=1013, reason="the database is busy: try again in a moment")
+        return None
     return JSONResponse(
         status_code=503,
         content={"detail": "the database is busy: try again in a moment"},
@@ -366,7 +375,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
-    app.add_exception_handler(sa.exc.OperationalError, _database_error)
+    app.add_exception_handler(sa.exc.OperationalError, _database_error)  # type: ignore[arg-type]
     # Added last = outermost: the 413 and the CORS preflight get the security headers too.
     app.add_middleware(_BodyLimitMiddleware, limit=MAX_BODY_BYTES)
     app.add_middleware(

@@ -18,6 +18,9 @@ import asyncio
 import concurrent.futures
 import logging
 import multiprocessing
+import os
+import threading
+import time
 from concurrent.futures.process import BrokenProcessPool
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -43,6 +46,18 @@ class ReportFailed(RuntimeError):
     """The report cannot be made (no data, no renderer): a worker's
     :class:`~cardiopace.reports.ReportError`, passed on without importing the reports
     package (plotly) into the server's process."""
+
+
+def _exit_with_parent(parent: int) -> None:
+    """In a worker: end it once the server that started it is gone (killed, say), rather
+    than linger as an orphan holding memory."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="report-worker-parent", daemon=True).start()
 
 
 def _sessionmaker(database_url: str) -> sessionmaker[Any]:
@@ -111,7 +126,10 @@ class ReportPool:
             # spawned, not forked: the server's process has threads (the store's writer,
             # the H∞ design worker's), which a fork would copy mid-work
             self._executor = concurrent.futures.ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=multiprocessing.get_context("spawn")
+                max_workers=self.workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_exit_with_parent,
+                initargs=(os.getpid(),),
             )
         return self._executor
 

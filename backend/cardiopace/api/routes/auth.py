@@ -122,11 +122,12 @@ def logout(request: Request, db: DbSession, settings: SettingsDep) -> Response:
     """Sign out the request's access token (``Authorization: Bearer``, else the cookie) and
     clear the cookie. Needs no valid token, so an expired session can log out too.
 
-    By the cookie it must come from this service's pages, like every other state change
-    by cookie (:func:`~cardiopace.api.deps.check_request_origin`): else another site could
-    sign the clinician out and close their live views.
+    Without a bearer header it must come from this service's pages, like every other state
+    change by cookie (:func:`~cardiopace.api.deps.check_request_origin`), even when no
+    cookie came with it: a SameSite=Strict cookie is not sent on another site's form post,
+    but this answer's cookie deletion would still be applied, signing the browser out.
     """
-    if request.headers.get("authorization") is None and request.cookies.get(COOKIE_NAME):
+    if request.headers.get("authorization") is None:
         refusal = check_request_origin(request, settings)
         if refusal is not None:
             raise HTTPException(status_code=status.HTTP_403_FORBIDDEN, detail=refusal)
