@@ -29,30 +29,24 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from cardiopace.devices.websocket import MAX_MESSAGES_PER_S, MAX_RECORDS
 from cardiopace.loadbench import (
+    REST_S,
     LoadBenchError,
     _create_clinician,
     _free_port,
+    _pct,
     _post,
     _start_server,
     _stop_server,
 )
 
-__all__ = ["FLOOD_GET_P99_BUDGET_MS", "REST_S", "run_flood"]
+__all__ = ["FLOOD_GET_P99_BUDGET_MS", "run_flood"]
 
-REST_S = 60.0
-"""The other session's rest phase; the flood starts when it ends, s."""
 FLOOD_GET_P99_BUDGET_MS = 250.0
 """The ``GET /api/sessions/{id}`` p99 the flood may leave, ms."""
 _READ_PERIOD_S = 0.1
 _CUE_EXPIRY_S = 15.0
-
-
-def _pct(values: list[float], q: float) -> float | None:
-    return float(np.percentile(np.asarray(values), q)) if values else None
 
 
 async def _flood(ws_url: str, stop: asyncio.Event, out: Counter[str]) -> None:

@@ -831,6 +831,11 @@ def _machine() -> dict[str, Any]:
     }
 
 
+def _write_json(path: str, key: str, value: Any) -> None:
+    doc = {"machine": _machine(), key: value}
+    Path(path).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+
+
 def _main_flood(p: argparse.ArgumentParser, seconds: float, json_path: str | None) -> int:
     from cardiopace.floodbench import FLOOD_GET_P99_BUDGET_MS, flood_table, run_flood
 
@@ -844,8 +849,7 @@ def _main_flood(p: argparse.ArgumentParser, seconds: float, json_path: str | Non
         return 1
     print(flood_table(report))  # noqa: T201
     if json_path:
-        doc = {"machine": _machine(), "flood": report}
-        Path(json_path).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+        _write_json(json_path, "flood", report)
     p99 = report["get_session_ms"][1]
     held = (
         report["server_errors"] == 0
@@ -925,8 +929,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
     print(_table(reports))  # noqa: T201
     if args.json:
-        doc = {"machine": _machine(), "runs": reports}
-        Path(args.json).write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+        _write_json(args.json, "runs", reports)
     bad = any(r["samples_lost"] or r["errors"] or set(r["states"]) != {"finished"} for r in reports)
     return 1 if bad else 0
 

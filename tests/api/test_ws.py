@@ -3,10 +3,11 @@ close code that says why a handshake is refused, and what malformed messages get
 
 from __future__ import annotations
 
+import contextlib
 import json
 import secrets
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
@@ -51,6 +52,25 @@ def _device(client: TestClient, account: Account) -> tuple[int, str]:
     )
     assert response.status_code == 201, response.text
     return response.json()["id"], response.json()["token"]
+
+
+@contextlib.contextmanager
+def _live_device_session(
+    client: TestClient, account: Account, subject_id: int
+) -> Iterator[tuple[int, str, Any]]:
+    """A started session fed by a new websocket device: ``(session id, device token, the
+    session manager)``; stopped, and its runner gone, on the way out."""
+    device_id, device_token = _device(client, account)
+    sid = _session(client, account, subject_id, device=None, device_id=device_id)["id"]
+    response = client.post(f"/api/sessions/{sid}/start", headers=account.headers)
+    assert response.status_code == 200, response.text
+    manager = client.app.state.manager  # type: ignore[attr-defined]
+    try:
+        yield sid, device_token, manager
+    finally:
+        response = client.post(f"/api/sessions/{sid}/stop", headers=account.headers)
+        assert response.status_code == 200, response.text
+        _wait_for(lambda: manager.get(sid) is None)
 
 
 def _token(settings: Settings, account: Account) -> str:
@@ -338,11 +358,6 @@ def test_ingest_a_resent_message_is_taken_once_and_raises_no_fault(
     """The phone resends a message whose answer was lost, with newer records added: the
     session receives each record once, and the resend is no device fault (it used to be
     dropped as out of order, with a ``device_fault`` alarm)."""
-    device_id, device_token = _device(client, clinician_a)
-    sid = _session(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
-    response = client.post(f"/api/sessions/{sid}/start", headers=clinician_a.headers)
-    assert response.status_code == 200, response.text
-    manager = client.app.state.manager  # type: ignore[attr-defined]
     # (no direct HR: a value stamped before the session's clock mapping is late by
     # itself, whatever the resend)
     acc = "[1.0, 0.1, -9.8, 0.4], [1.02, 0.2, -9.7, 0.3]"
@@ -351,36 +366,29 @@ def test_ingest_a_resent_message_is_taken_once_and_raises_no_fault(
         '{"type": "samples", "rr": [[1.0, 0.8], [1.8, 0.8], [2.6, 0.8]],'
         ' "acc": [' + acc + ", [1.04, 0.1, -9.8, 0.4]]}"
     )
-    try:
-        with client.websocket_connect(f"/ws/ingest?token={device_token}") as ws:
-            ws.send_text(first)
-            assert ws.receive_json() == {"type": "accepted", "accepted": 4, "duplicates": 0}
-            ws.send_text(resent)
+    with (
+        _live_device_session(client, clinician_a, subject_a) as (sid, device_token, manager),
+        client.websocket_connect(f"/ws/ingest?token={device_token}") as ws,
+    ):
+        ws.send_text(first)
+        assert ws.receive_json() == {"type": "accepted", "accepted": 4, "duplicates": 0}
+        ws.send_text(resent)
+        reply = ws.receive_json()
+        while reply["type"] == "stored":
             reply = ws.receive_json()
-            while reply["type"] == "stored":
-                reply = ws.receive_json()
-            assert reply == {"type": "accepted", "accepted": 2, "duplicates": 4}
-            runner = manager.get(sid)
-            assert runner is not None
-            _wait_for(lambda: runner.received["rr"] + runner.received["acc"] == 6)
-            assert (runner.received["rr"], runner.received["acc"]) == (3, 3)
-            assert runner.rejected == {} and runner.faults == 0
-    finally:
-        response = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)
-        assert response.status_code == 200, response.text
-        _wait_for(lambda: manager.get(sid) is None)
+        assert reply == {"type": "accepted", "accepted": 2, "duplicates": 4}
+        runner = manager.get(sid)
+        assert runner is not None
+        _wait_for(lambda: runner.received["rr"] + runner.received["acc"] == 6)
+        assert (runner.received["rr"], runner.received["acc"]) == (3, 3)
+        assert runner.rejected == {} and runner.faults == 0
 
 
 def test_ingest_into_a_live_session_refuses_malformed_messages(
     client: TestClient, clinician_a: Account, subject_a: int, db: Session
 ) -> None:
-    device_id, device_token = _device(client, clinician_a)
-    sid = _session(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
-    response = client.post(f"/api/sessions/{sid}/start", headers=clinician_a.headers)
-    assert response.status_code == 200, response.text
-    manager = client.app.state.manager  # type: ignore[attr-defined]
-    hr_before = len(_snapshot(db)["hr_samples"])
-    try:
+    with _live_device_session(client, clinician_a, subject_a) as (_sid, device_token, _manager):
+        hr_before = len(_snapshot(db)["hr_samples"])
         with client.websocket_connect(f"/ws/ingest?token={device_token}") as ws:
             bad: list[tuple[str, str]] = [
                 ("not JSON", "invalid-json"),
@@ -414,10 +422,6 @@ def test_ingest_into_a_live_session_refuses_malformed_messages(
                     assert ws.receive_json()["type"] == "error"
                     refused += 1
             assert (info.value.code, refused) == (1008, 20)
-    finally:
-        response = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)
-        assert response.status_code == 200, response.text
-        _wait_for(lambda: manager.get(sid) is None)
     # Stopped, so flushed: of all those messages only the good one's single HR value can
     # have been stored (the refused ones held thousands of records).
     assert len(_snapshot(db)["hr_samples"]) - hr_before <= 1
@@ -448,12 +452,7 @@ def test_ingest_answers_a_binary_frame_and_closes_with_1003(
 ) -> None:
     # a binary frame crashed the handler (KeyError: 'text'): the socket dropped with 1006
     # and no reply
-    device_id, device_token = _device(client, clinician_a)
-    sid = _session(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
-    response = client.post(f"/api/sessions/{sid}/start", headers=clinician_a.headers)
-    assert response.status_code == 200, response.text
-    manager = client.app.state.manager  # type: ignore[attr-defined]
-    try:
+    with _live_device_session(client, clinician_a, subject_a) as (sid, device_token, _manager):
         with client.websocket_connect(f"/ws/ingest?token={device_token}") as ws:
             ws.send_text('{"type": "samples", "hr": [[1.0, 72]]}')
             assert ws.receive_json() == {"type": "accepted", "accepted": 1, "duplicates": 0}
@@ -476,7 +475,3 @@ def test_ingest_answers_a_binary_frame_and_closes_with_1003(
                 ).scalar()
             )
         )
-    finally:
-        response = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)
-        assert response.status_code == 200, response.text
-        _wait_for(lambda: manager.get(sid) is None)

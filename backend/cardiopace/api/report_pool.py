@@ -27,12 +27,11 @@ from typing import TYPE_CHECKING, Any, Literal
 if TYPE_CHECKING:
     from sqlalchemy.orm import sessionmaker
 
-__all__ = ["FORMATS", "ReportBusy", "ReportFailed", "ReportPool"]
+__all__ = ["Format", "ReportBusy", "ReportFailed", "ReportPool"]
 
 _log = logging.getLogger(__name__)
 
 Format = Literal["html", "pdf", "csv", "tcx"]
-FORMATS: tuple[Format, ...] = ("html", "pdf", "csv", "tcx")
 """The report formats a worker builds."""
 
 _sessionmakers: dict[str, sessionmaker[Any]] = {}  # per worker process: one engine per URL

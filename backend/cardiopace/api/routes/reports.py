@@ -33,8 +33,10 @@ _READY = ("finished", "stopped", "interrupted")
 
 
 def _pool(request: Request) -> ReportPool:
+    # made at the first report, so that a start (or a restart after a crash) spawns no
+    # worker; the service's shut-down closes it
     pool: ReportPool | None = getattr(request.app.state, "report_pool", None)
-    if pool is None:  # an app without the service's start-up (tests of the routes alone)
+    if pool is None:
         settings = request.app.state.settings
         pool = ReportPool(
             settings.database_url, workers=settings.report_workers, queue=settings.report_queue

@@ -257,7 +257,8 @@ def _check_targets(subject: m.Subject, protocol: Any, ceiling: float, *, default
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> SessionCreated:
     """Create a session for one of the clinician's subjects (state ``created``)."""
-    _check_subject(owned_subject(db, me, body.subject_id))
+    subject = owned_subject(db, me, body.subject_id)
+    _check_subject(subject)
     lo, hi = exercise_spec(body.exercise).band
     band = None
     if body.band is not None:
@@ -300,15 +301,13 @@ def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> Sess
     if not isinstance(time_scale, int | float) or not 0 < float(time_scale) <= 1000:
         raise HTTPException(422, "time_scale must satisfy 0 < time_scale <= 1000")
     if body.hr_ceiling_bpm is not None:
-        subject = owned_subject(db, me, body.subject_id)
-        hmax = 220 - subject.age
+        hmax = hr_max(subject.age)
         if not 0.5 * hmax <= body.hr_ceiling_bpm <= 0.95 * hmax:
             raise HTTPException(
                 422,
                 f"hr_ceiling_bpm must lie within 50-95 % of HRmax ({0.5 * hmax:.0f} to "
                 f"{0.95 * hmax:.0f} bpm at age {subject.age}), got {body.hr_ceiling_bpm}",
             )
-    subject = owned_subject(db, me, body.subject_id)
     # the ceiling the session's supervisor will hold (its own rule, not a copy of it)
     ceiling = SafetyConfig((lo, hi), subject.age, body.hr_ceiling_bpm).ceiling_bpm
     _check_targets(subject, protocol, ceiling, default=body.hr_ceiling_bpm is None)
