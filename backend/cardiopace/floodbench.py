@@ -67,10 +67,7 @@ async def _flood(ws_url: str, stop: asyncio.Event, out: Counter[str]) -> None:
                     acc = [[round(t + i * 1e-5, 6), 0.3, 9.7, 0.4] for i in range(MAX_RECORDS)]
                     t += period
                     await ws.send(json.dumps({"type": "samples", "acc": acc}))
-                    while True:
-                        reply = json.loads(await ws.recv())
-                        if reply.get("type") != "stored":
-                            break
+                    reply = json.loads(await ws.recv())
                     kind = reply["type"]
                     out[kind if kind != "error" else f"error:{reply.get('code')}"] += 1
                     out["records accepted"] += int(reply.get("accepted", 0))

@@ -15,9 +15,10 @@
 // batch queued meanwhile (at most MAX_RECORDS records; at most MAX_SENDS_PER_S messages a
 // second: the server allows 5000 and 20, and 500 records a second after a burst of 20,000,
 // several times what the sensors here send). Waiting for each answer keeps the order without
-// sequence numbers: {"type": "accepted"} removes the message's batches; a "rate-limited" or
-// "busy" error puts them back at the head and pauses; another error drops them (their
-// records could never be accepted). When the socket drops, the message in flight goes back
+// sequence numbers. The server answers once the records are committed to its store:
+// {"type": "accepted"} removes the message's batches (the few it "refused", out of order,
+// count as dropped); a "rate-limited", "busy" or "not-stored" error puts them back at the
+// head and pauses; another error drops them (their records could never be accepted). When the socket drops, the message in flight goes back
 // to the head of the queue and the page reconnects with a growing delay; the queue keeps at
 // most MAX_BUFFER_S seconds of data, the oldest dropped first. A message in flight at a
 // drop may reach the server twice; the server skips the records it already has (its reply
@@ -421,11 +422,15 @@ function onReply(event) {
     const b = state.inFlight.shift();
     if (b !== undefined) {
       state.accepted += Number.isFinite(msg.accepted) ? msg.accepted : b.n;
+      if (Number.isFinite(msg.refused) && msg.refused > 0) {
+        state.rejected += msg.refused;
+        state.dropped += msg.refused;
+      }
     }
     pump();
   } else if (msg.type === "error") {
     const b = state.inFlight.shift();
-    if (msg.code === "rate-limited" || msg.code === "busy") {
+    if (msg.code === "rate-limited" || msg.code === "busy" || msg.code === "not-stored") {
       if (b !== undefined) {
         state.queue.unshift(b);
       }

@@ -371,17 +371,60 @@ def test_ingest_a_resent_message_is_taken_once_and_raises_no_fault(
         client.websocket_connect(f"/ws/ingest?token={device_token}") as ws,
     ):
         ws.send_text(first)
-        assert ws.receive_json() == {"type": "accepted", "accepted": 4, "duplicates": 0}
+        assert ws.receive_json() == {
+            "type": "accepted",
+            "accepted": 4,
+            "duplicates": 0,
+            "refused": 0,
+        }
         ws.send_text(resent)
-        reply = ws.receive_json()
-        while reply["type"] == "stored":
-            reply = ws.receive_json()
-        assert reply == {"type": "accepted", "accepted": 2, "duplicates": 4}
+        assert ws.receive_json() == {
+            "type": "accepted",
+            "accepted": 2,
+            "duplicates": 4,
+            "refused": 0,
+        }
         runner = manager.get(sid)
         assert runner is not None
         _wait_for(lambda: runner.received["rr"] + runner.received["acc"] == 6)
         assert (runner.received["rr"], runner.received["acc"]) == (3, 3)
         assert runner.rejected == {} and runner.faults == 0
+
+
+def test_ingest_answers_accepted_only_for_records_already_committed(
+    client: TestClient, clinician_a: Account, subject_a: int, db: Session
+) -> None:
+    """The answer comes after the commit: the records it counts as accepted are in the
+    database the moment it arrives (a server killed right after it loses none of them).
+    Records the session refuses (here R-R beats stamped before the stream's last one)
+    are counted as refused, not accepted, and are not stored."""
+    n_rr = 0
+
+    def stored(table: str) -> int:
+        db.expire_all()
+        return int(db.execute(sa.text(f"SELECT count(*) FROM {table}")).scalar_one())
+
+    with (
+        _live_device_session(client, clinician_a, subject_a) as (_sid, device_token, _manager),
+        client.websocket_connect(f"/ws/ingest?token={device_token}") as ws,
+    ):
+        rr_before, er_before = stored("rr_samples"), stored("er_samples")
+        for k in range(5):
+            beats = ", ".join(f"[{1.0 + 10 * k + 0.8 * i:.1f}, 0.8]" for i in range(10))
+            ws.send_text(f'{{"type": "samples", "rr": [{beats}], "cadence": [[{k}, 1.2]]}}')
+            reply = ws.receive_json()
+            assert reply == {"type": "accepted", "accepted": 11, "duplicates": 0, "refused": 0}
+            n_rr += 10
+            # the cadence record is stored as ER at once, not at the next pipeline step
+            assert (stored("rr_samples"), stored("er_samples")) == (
+                rr_before + n_rr,
+                er_before + k + 1,
+            )
+        # two beats behind the last one, one after it
+        ws.send_text('{"type": "samples", "rr": [[2.0, 0.8], [3.0, 0.8], [60.0, 0.8]]}')
+        reply = ws.receive_json()
+        assert reply == {"type": "accepted", "accepted": 1, "duplicates": 0, "refused": 2}
+        assert stored("rr_samples") == rr_before + n_rr + 1
 
 
 def test_ingest_into_a_live_session_refuses_malformed_messages(
@@ -413,7 +456,12 @@ def test_ingest_into_a_live_session_refuses_malformed_messages(
                 assert reply["message"], text[:60]
             # A good message after all those is still accepted.
             ws.send_text('{"type": "samples", "hr": [[1.0, 72]], "rr": [[1.0, 0.83]]}')
-            assert ws.receive_json() == {"type": "accepted", "accepted": 2, "duplicates": 0}
+            assert ws.receive_json() == {
+                "type": "accepted",
+                "accepted": 2,
+                "duplicates": 0,
+                "refused": 0,
+            }
             # Repeated abuse closes the socket: after the 20th refused message in a row.
             refused = 0
             with pytest.raises(WebSocketDisconnect) as info:
@@ -455,7 +503,12 @@ def test_ingest_answers_a_binary_frame_and_closes_with_1003(
     with _live_device_session(client, clinician_a, subject_a) as (sid, device_token, _manager):
         with client.websocket_connect(f"/ws/ingest?token={device_token}") as ws:
             ws.send_text('{"type": "samples", "hr": [[1.0, 72]]}')
-            assert ws.receive_json() == {"type": "accepted", "accepted": 1, "duplicates": 0}
+            assert ws.receive_json() == {
+                "type": "accepted",
+                "accepted": 1,
+                "duplicates": 0,
+                "refused": 0,
+            }
             ws.send_bytes(b'{"type": "samples", "hr": [[2.0, 72]]}')
             reply = ws.receive_json()
             assert (reply["type"], reply["code"]) == ("error", "binary")

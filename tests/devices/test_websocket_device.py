@@ -75,12 +75,16 @@ def test_a_message_becomes_records_delivered_in_order() -> None:
     )
 
     async def main() -> None:
-        assert dev.push_json(first) == IngestResult(accepted=6)  # queued before run starts
+        assert dev.push_json(first) == IngestResult(accepted=6, seq=1)  # before run starts
+        assert dev.delivered == 0
         task = asyncio.create_task(dev.run(sink))
         await asyncio.sleep(0)
-        assert dev.push_json(_msg(hr=[[2.0, 73.5]])) == IngestResult(accepted=1)
-        assert dev.push_json(_msg()) == IngestResult(accepted=0)  # nothing is fine
+        assert dev.delivered == 1
+        assert dev.push_json(_msg(hr=[[2.0, 73.5]])) == IngestResult(accepted=1, seq=2)
+        # nothing is fine; it waits on the batch before it
+        assert dev.push_json(_msg()) == IngestResult(accepted=0, seq=2)
         await asyncio.sleep(0)
+        assert dev.delivered == 2
         await dev.close()
         await asyncio.wait_for(task, 1.0)
 
@@ -100,6 +104,31 @@ def test_a_message_becomes_records_delivered_in_order() -> None:
     assert (dev.accepted, dev.rejected) == (3, 0)
 
 
+def test_the_records_a_sink_refuses_are_counted_for_their_own_batch() -> None:
+    """A sink that refuses some records of a batch (a session, for records out of order)
+    says how many; the device keeps that count for the batch's answer, once."""
+
+    class Refusing(Sink):
+        def on_samples(self, samples: Sequence[Sample]) -> int:
+            super().on_samples(samples)
+            return sum(1 for s in samples if isinstance(s, HrSample) and s.bpm == 0)
+
+    dev = WebSocketDevice(clock=Clock())
+    sink = Refusing()
+
+    async def main() -> tuple[int, int, int, int]:
+        a = dev.push_json(_msg(hr=[[1.0, 0], [2.0, 0], [3.0, 70]]))
+        b = dev.push_json(_msg(hr=[[4.0, 71]]))
+        c = dev.push_json(_msg(hr=[[5.0, 0]]))
+        task = asyncio.create_task(dev.run(sink))
+        await asyncio.sleep(0)
+        await dev.close()
+        await asyncio.wait_for(task, 1.0)
+        return dev.refused(a.seq), dev.refused(b.seq), dev.refused(c.seq), dev.refused(a.seq)
+
+    assert asyncio.run(main()) == (2, 0, 1, 0)
+
+
 def test_a_resent_message_is_not_delivered_twice() -> None:
     """The phone resends a message whose answer it lost, merged with newer records: the
     old records are skipped and counted (no second delivery, so no out-of-order fault in
@@ -116,10 +145,11 @@ def test_a_resent_message_is_not_delivered_twice() -> None:
     backwards = _msg(rr=[[2.0, 0.5]])
 
     async def main() -> None:
-        assert dev.push_json(first) == IngestResult(accepted=4)
-        assert dev.push_json(resent) == IngestResult(accepted=3, duplicates=4)
-        assert dev.push_json(resent) == IngestResult(accepted=0, duplicates=7)
-        assert dev.push_json(backwards) == IngestResult(accepted=1)
+        assert dev.push_json(first) == IngestResult(accepted=4, seq=1)
+        assert dev.push_json(resent) == IngestResult(accepted=3, duplicates=4, seq=2)
+        # all duplicates: answered once the batches before it are stored
+        assert dev.push_json(resent) == IngestResult(accepted=0, duplicates=7, seq=2)
+        assert dev.push_json(backwards) == IngestResult(accepted=1, seq=3)
         task = asyncio.create_task(dev.run(sink))
         await asyncio.sleep(0)
         await dev.close()

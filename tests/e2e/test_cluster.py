@@ -255,16 +255,11 @@ def test_a_phone_connected_to_the_other_process_feeds_the_session(
         for i in range(n):
             t = 1.0 + i
             ws.send(json.dumps({"type": "samples", "hr": [[t, 72 + i]], "rr": [[t, 0.83]]}))
-            reply = json.loads(ws.recv(timeout=10))
-            while reply["type"] == "stored":
-                reply = json.loads(ws.recv(timeout=10))
-            replies.append(reply)
+            replies.append(json.loads(ws.recv(timeout=10)))
         # the owner's checks answer through the relay: an invalid sample is refused
         ws.send(json.dumps({"type": "samples", "hr": [[20.0, 720]]}))
         bad = json.loads(ws.recv(timeout=10))
-        while bad["type"] == "stored":
-            bad = json.loads(ws.recv(timeout=10))
-    assert replies == [{"type": "accepted", "accepted": 2, "duplicates": 0}] * n
+    assert replies == [{"type": "accepted", "accepted": 2, "duplicates": 0, "refused": 0}] * n
     assert bad["type"] == "error" and bad["code"].startswith("invalid-sample"), bad
 
     engine = sa.create_engine(pg_url)

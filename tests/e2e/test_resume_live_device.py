@@ -1,16 +1,19 @@
 """After a ``kill -9`` and a resume, every record a live device was told was accepted is
 stored, on SQLite and on PostgreSQL.
 
-A resumed session's clock starts again from its last logged tick, before the last samples
-the killed run stored. The skip of samples up to those (meant for the simulator, which
-replays from the tick) also dropped a live websocket device's new records there: they were
-answered ``accepted``, never stored, and the control ticks acted on them.
+Two ways lost them. The answer came before the commit, so the records of the last half
+second before a kill had been answered ``accepted`` and were never stored. And a resumed
+session's clock starts again from its last logged tick, before the last samples the killed
+run stored: the skip of samples up to those (meant for the simulator, which replays from
+the tick) also dropped a live websocket device's new records there, and the control ticks
+acted on them.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -23,24 +26,33 @@ pytestmark = pytest.mark.slow
 RATE_HZ = 2.0  # HR records per second, as a chest belt's app would send them
 
 
-def _send_hr(server: Server, token: str, t0: float, seconds: float) -> tuple[int, float]:
-    """Send HR at RATE_HZ, stamped on the device's clock from ``t0``, in real time; the
-    number of records answered accepted, and the next stamp."""
+def _send_hr(
+    server: Server, token: str, t0: float, seconds: float, then: Callable[[], None] = lambda: None
+) -> tuple[int, float]:
+    """Send HR at RATE_HZ for ``seconds`` of wall time, stamped on a device clock that
+    reads ``t0`` at the start, as a belt's app would: each message carries the records
+    due since the one before (one, unless an answer took longer than a beat). Then call
+    ``then`` with the socket still open. The number of records answered accepted, and the
+    next stamp."""
     accepted = 0
     t = t0
     with connect(f"{server.ws_base}/ws/ingest?token={token}", open_timeout=20) as ws:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            ws.send(json.dumps({"type": "samples", "hr": [[round(t, 3), 70 + (t % 7)]]}))
-            while True:  # the answer, past any "stored" notice
+        start = time.monotonic()
+        while (elapsed := time.monotonic() - start) < seconds:
+            due = []
+            while t <= t0 + elapsed:
+                due.append([round(t, 3), 70 + (t % 7)])
+                t += 1.0 / RATE_HZ
+            if due:
+                ws.send(json.dumps({"type": "samples", "hr": due}))
                 reply = json.loads(ws.recv(timeout=20))
-                if reply["type"] != "stored":
-                    break
-            assert reply["type"] == "accepted", reply
-            assert reply["duplicates"] == 0, reply
-            accepted += int(reply["accepted"])
-            t += 1.0 / RATE_HZ
-            time.sleep(1.0 / RATE_HZ)
+                assert reply["type"] == "accepted", reply
+                assert (reply["duplicates"], reply["refused"]) == (0, 0), reply
+                accepted += int(reply["accepted"])
+            if t - t0 >= seconds:
+                break  # at once to ``then``, the last answer just in
+            time.sleep(max(0.0, t - t0 - (time.monotonic() - start)))
+        then()
     return accepted, t
 
 
@@ -81,16 +93,16 @@ def test_every_accepted_record_is_stored_after_a_kill_and_a_resume(
     token = device["token"]
     assert api.post(f"/api/sessions/{sid}/start")["state"] == "running"
 
-    # the first run: past its first tick (t = 10 s), then killed with samples stored past it
-    first, t = _send_hr(server, token, 0.0, 14.0)
-    assert _wait_stored(server, sid, first) == first
+    # the first run: past its first tick (t = 10 s), then killed the moment the last record
+    # is answered, with samples stored past the tick
+    first, t = _send_hr(server, token, 0.0, 14.0, then=server.kill9)
+    assert _hr_rows(server, sid) == first
     ticks = server.sql("SELECT max(t) FROM control_log WHERE session_id = :s", s=sid)
     last_tick = float(ticks[0][0])
     last_sample = float(
         server.sql("SELECT max(t) FROM hr_samples WHERE session_id = :s", s=sid)[0][0]
     )
     assert last_sample > last_tick + 2, (last_tick, last_sample)
-    server.kill9()
 
     server.start()
     assert api.post(f"/api/sessions/{sid}/resume")["state"] == "running"

@@ -375,7 +375,12 @@ def test_another_clinicians_device_cannot_feed_a_live_session(
         assert _rows(db)["hr_samples"] == hr_before
         with client.websocket_connect(f"/ws/ingest?token={a_world.device_token}") as ws:
             ws.send_text('{"type": "samples", "hr": [[1.0, 72]]}')
-            assert ws.receive_json() == {"type": "accepted", "accepted": 1, "duplicates": 0}
+            assert ws.receive_json() == {
+                "type": "accepted",
+                "accepted": 1,
+                "duplicates": 0,
+                "refused": 0,
+            }
             # (ingest answers a client's close by returning, without a close of its own)
     finally:
         response = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)

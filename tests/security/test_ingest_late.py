@@ -27,7 +27,12 @@ def test_hr_sent_late_after_a_gap_is_stored(
     runner = live["runner"]
     with client.websocket_connect(f"/ws/ingest?token={live['device_token']}") as ingest:
         ingest.send_text(_HR % "[100.0, 70]")
-        assert ingest.receive_json() == {"type": "accepted", "accepted": 1, "duplicates": 0}
+        assert ingest.receive_json() == {
+            "type": "accepted",
+            "accepted": 1,
+            "duplicates": 0,
+            "refused": 0,
+        }
         time.sleep(5.0)  # the seconds after it go out as missing meanwhile
         ingest.send_text(_HR % ", ".join(f"[{100.0 + k}, {70 + k}]" for k in (1, 2, 3)))
         assert ingest.receive_json()["accepted"] == 3

@@ -18,9 +18,10 @@ one of the allowed origins. A refused handshake is closed with a code that says 
 ``marker``, ``stored`` and ``state`` message as it happens. ``/ws/sessions/{id}/cues`` (subject
 screen, share token): the current cue, then each new one; the screen may send
 ``{"type": "stop"}`` (the subject's stop button). ``/ws/ingest`` (device token): JSON
-messages of samples, each answered with ``{"type": "accepted", "accepted": n,
-"duplicates": d}`` (``d`` records were already delivered: a resend) or an error;
-``{"type": "stored", ...}`` messages say what has been committed. With several
+messages of samples, each answered, once its records are committed, with
+``{"type": "accepted", "accepted": n, "duplicates": d, "refused": r}`` (``n`` records
+stored; ``d`` already delivered: a resend; ``r`` refused by the session, out of order or
+stamped ahead) or an error (``not-stored``: not committed in time, send it again). With several
 processes (Redis), a device may connect to any of them: a process that does not run its
 session relays each message to the one that does, and closes with 1013 (try again later)
 when that one cannot be reached.
@@ -496,7 +497,7 @@ async def _ingest(
     if runner is None or push is None:
         await _refuse(ws, 4404, "no live session uses this device")
         return
-    if await _until_revoked(ws, watch, _ingest_local(ws, manager, runner, push, watch)):
+    if await _until_revoked(ws, watch, _ingest_local(ws, manager, runner, watch)):
         from cardiopace.devices.base import DeviceFault
 
         # the data stop on purpose, but the clinician should know why they stopped
@@ -526,12 +527,9 @@ async def _until_revoked(ws: WebSocket, watch: TokenWatch, work: Coroutine[Any, 
 
 
 async def _ingest_local(
-    ws: WebSocket, manager: SessionManager, runner: Any, push: Any, watch: TokenWatch
+    ws: WebSocket, manager: SessionManager, runner: Any, watch: TokenWatch
 ) -> None:
     """Ingest into a session this process runs."""
-    from cardiopace.devices.websocket import IngestError
-
-    sub = manager.bus.subscribe(live_topic(runner.sid), maxsize=100)
     await ws.accept()
     errors = 0
     try:
@@ -539,27 +537,11 @@ async def _ingest_local(
             text = await _receive_text(ws)
             if watch.revoked:
                 return  # sent with a replaced token: not taken (the caller closes)
-            try:
-                result = push(text)
-            except IngestError as exc:
-                errors += 1
-                await _send(ws, {"type": "error", "code": exc.code, "message": str(exc)})
-                if errors >= _MAX_INGEST_ERRORS:
-                    await ws.close(code=1008, reason="too many invalid messages")
-                    return
-                continue
-            errors = 0
-            await _send(
-                ws,
-                {
-                    "type": "accepted",
-                    "accepted": int(result.accepted),
-                    "duplicates": int(result.duplicates),
-                },
-            )
-            stored = _latest_stored(sub)
-            if stored is not None:
-                await _send(ws, stored)
+            reply = await manager.ingest(runner, text)
+            errors = await _answer_ingest(ws, reply, errors)
+            if errors >= _MAX_INGEST_ERRORS:
+                await ws.close(code=1008, reason="too many invalid messages")
+                return
     except (WebSocketDisconnect, _BinaryFrame) as exc:
         # the phone may reconnect (a pocket, a tunnel): a technical alarm, not the end of
         # the device; the no-HR rule takes over if the data stay away
@@ -571,8 +553,6 @@ async def _ingest_local(
             why = "the device sent a binary frame: its websocket was closed"
         runner.on_fault(DeviceFault("disconnected", why))
         return
-    finally:
-        sub.close()
 
 
 _MAX_INGEST_ERRORS = 20  # refused messages in a row before an ingest socket is closed
@@ -589,7 +569,6 @@ async def _ingest_remote(
     from cardiopace.devices.websocket import MAX_MESSAGE_BYTES
     from cardiopace.runtime.manager import SessionError
 
-    sub = manager.bus.subscribe(live_topic(sid), maxsize=100)
     await ws.accept()
     errors = 0
     try:
@@ -612,41 +591,35 @@ async def _ingest_remote(
                     _log.warning("ingest for session %s: the owner is unreachable: %s", sid, exc)
                     await ws.close(code=1013, reason="the session's process is unreachable")
                     return
-            if "error" in reply:
-                errors += 1
-                await _send(
-                    ws, {"type": "error", "code": reply["error"], "message": reply.get("message")}
-                )
-                if errors >= _MAX_INGEST_ERRORS:
-                    await ws.close(code=1008, reason="too many invalid messages")
-                    return
-                continue
-            errors = 0
-            await _send(
-                ws,
-                {
-                    "type": "accepted",
-                    "accepted": int(reply.get("accepted", 0)),
-                    "duplicates": int(reply.get("duplicates", 0)),
-                },
-            )
-            stored = _latest_stored(sub)
-            if stored is not None:
-                await _send(ws, stored)
+            errors = await _answer_ingest(ws, reply, errors)
+            if errors >= _MAX_INGEST_ERRORS:
+                await ws.close(code=1008, reason="too many invalid messages")
+                return
     except (WebSocketDisconnect, _BinaryFrame) as exc:
         if isinstance(exc, _BinaryFrame):
             await _refuse_binary(ws)
         with contextlib.suppress(SessionError):
             await manager.forward_ingest(sid, device_id, None)
         return
-    finally:
-        sub.close()
 
 
-def _latest_stored(sub: Subscription) -> dict[str, Any] | None:
-    latest = None
-    while not sub.queue.empty():
-        msg = sub.queue.get_nowait()
-        if msg.get("type") == "stored":
-            latest = msg
-    return latest
+async def _answer_ingest(ws: WebSocket, reply: dict[str, Any], errors: int) -> int:
+    """Send a device its message's answer (:meth:`SessionManager.ingest`); the count of
+    refused messages in a row after it (``not-stored`` is the server's delay, not the
+    client's fault: it counts not)."""
+    from cardiopace.runtime.manager import NOT_STORED
+
+    if "error" in reply:
+        code = str(reply["error"])
+        await _send(ws, {"type": "error", "code": code, "message": reply.get("message")})
+        return errors if code == NOT_STORED else errors + 1
+    await _send(
+        ws,
+        {
+            "type": "accepted",
+            "accepted": int(reply.get("accepted", 0)),
+            "duplicates": int(reply.get("duplicates", 0)),
+            "refused": int(reply.get("refused", 0)),
+        },
+    )
+    return 0

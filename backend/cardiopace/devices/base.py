@@ -69,8 +69,10 @@ class DeviceFault:
 class SampleSink(Protocol):
     """Where a client delivers what it reads (the session runtime implements it)."""
 
-    def on_samples(self, samples: Sequence[Sample]) -> None:
-        """Receive a batch of records, in device-clock order per stream."""
+    def on_samples(self, samples: Sequence[Sample]) -> int | None:
+        """Receive a batch of records, in device-clock order per stream; the number of
+        them not taken (refused as out of order, say), or None if the sink does not
+        count."""
 
     def on_fault(self, fault: DeviceFault) -> None:
         """Receive a transport fault."""

@@ -6,6 +6,14 @@ records accepted) or, for an :class:`IngestError`, an error reply carrying its `
 :meth:`WebSocketDevice.run` hands the accepted batches to the session's sink, in the
 order they were pushed.
 
+Every batch pushed gets a number (:attr:`IngestResult.seq`), and :meth:`run` counts
+the batches it has handed over in :attr:`WebSocketDevice.delivered`. The session reads
+that count before each commit of its samples and, once the commit is done, marks every
+batch up to it stored: the endpoint answers a message only then
+(:meth:`cardiopace.runtime.manager.SessionManager.ingest`), so that an ``accepted``
+answer means committed, even if the server is killed right after it. The answer also
+counts the records the session refused (:meth:`WebSocketDevice.refused`).
+
 Message
 -------
 One JSON object (UTF-8 text, at most :data:`MAX_MESSAGE_BYTES`)::
@@ -44,7 +52,7 @@ Examples
 --------
 >>> dev = WebSocketDevice()
 >>> dev.push_json('{"type": "samples", "hr": [[1.0, 72]], "rr": [[1.0, 0.83]]}')
-IngestResult(accepted=2, duplicates=0)
+IngestResult(accepted=2, duplicates=0, seq=1)
 >>> try:
 ...     dev.push_json('{"type": "samples", "hr": [[1.0, 720]]}')
 ... except IngestError as exc:
@@ -105,6 +113,7 @@ MAX_RECORD_BURST = 4 * MAX_RECORDS
 after a gap (the phone page keeps at most 60 s, about 4,000 records), several times over."""
 MAX_PENDING = 256
 """Most accepted batches waiting for ``run``."""
+_REFUSED_KEPT = 1024  # batches whose refused count waits for its answer
 
 Clock = Callable[[], float]
 
@@ -140,10 +149,15 @@ class IngestResult:
         Records queued for the sink.
     duplicates : int
         Records skipped because this device already delivered them (a resend).
+    seq : int
+        The batch number that must be stored before the answer: this message's, or for a
+        message of duplicates only, the latest batch pushed (its records may be the ones
+        still on their way to the store). 0 when nothing was ever pushed.
     """
 
     accepted: int
     duplicates: int = 0
+    seq: int = 0
 
 
 class IngestError(ValueError):
@@ -219,13 +233,19 @@ class WebSocketDevice(DeviceClient):
         self._refilled = self._clock()
         self._record_tokens = float(MAX_RECORD_BURST)
         self._records_refilled = self._refilled
-        self._pending: collections.deque[list[Sample]] = collections.deque()
+        self._pending: collections.deque[tuple[int, list[Sample]]] = collections.deque()
         self._wake: asyncio.Event | None = None
         self._closed = False
         self._lost: str | None = None
         self.accepted = 0
         self.rejected = 0
         self.duplicates = 0
+        self.pushed = 0
+        """Batches queued by :meth:`push_json` so far."""
+        self.delivered = 0
+        """Batches :meth:`run` has handed to the sink so far (in order, so every batch
+        numbered up to this is in the sink's hands)."""
+        self._refused: dict[int, int] = {}  # batch number: records the sink did not take
         # per stream: the latest time delivered, and the records delivered lately by time
         self._last_t: dict[type, float] = {}
         self._recent: dict[type, dict[float, Sample]] = {}
@@ -270,12 +290,24 @@ class WebSocketDevice(DeviceClient):
             raise
         batch, duplicates = self._skip_delivered(batch)
         if batch:
-            self._pending.append(batch)
+            self.pushed += 1
+            self._pending.append((self.pushed, batch))
             if self._wake is not None:
                 self._wake.set()
         self.accepted += 1
         self.duplicates += duplicates
-        return IngestResult(accepted=len(batch), duplicates=duplicates)
+        return IngestResult(accepted=len(batch), duplicates=duplicates, seq=self.pushed)
+
+    def refused(self, seq: int) -> int:
+        """How many records of batch ``seq`` the sink did not take (out of order, say),
+        once :meth:`run` has delivered it; asked once per batch, by its answer.
+
+        Parameters
+        ----------
+        seq : int
+            :attr:`IngestResult.seq` of a message that carried records.
+        """
+        return self._refused.pop(seq, 0)
 
     def connection_lost(self, reason: str = "websocket closed") -> None:
         """The endpoint's connection dropped: ``run`` reports a fatal fault and returns.
@@ -307,7 +339,13 @@ class WebSocketDevice(DeviceClient):
         self._wake = asyncio.Event()
         while True:
             while self._pending:
-                sink.on_samples(self._pending.popleft())
+                seq, batch = self._pending.popleft()
+                refused = sink.on_samples(batch)
+                if refused:
+                    self._refused[seq] = refused
+                    while len(self._refused) > _REFUSED_KEPT:
+                        del self._refused[next(iter(self._refused))]
+                self.delivered = seq
             if self._lost is not None:
                 sink.on_fault(DeviceFault("port-lost", self._lost, fatal=True))
                 return

@@ -227,6 +227,7 @@ class Cluster:
         self._renew: Any = None
         self._release: Any = None
         self._serve_task: asyncio.Task[None] | None = None
+        self._commands: set[asyncio.Future[None]] = set()
         self._held: dict[int, Fence] = {}
         self._held_lock = threading.Lock()
         self._stop_renewing = threading.Event()
@@ -522,6 +523,25 @@ class Cluster:
             raise RemoteCallError(str(answer.get("code", "invalid")), str(answer.get("error")))
         return answer.get("result")
 
+    @staticmethod
+    async def _answer(
+        client: Any, handler: Handler, sid: int, op: str, request: dict[str, Any], reply_key: str
+    ) -> None:
+        answer: dict[str, Any]
+        try:
+            result = await handler(sid, op, dict(request.get("args") or {}))
+            answer = {"ok": True, "result": result}
+        except Exception as exc:
+            code = getattr(exc, "code", "invalid")
+            answer = {"ok": False, "code": code, "error": str(exc)}
+        try:
+            pipe = client.pipeline(transaction=False)
+            pipe.rpush(reply_key, json.dumps(answer, default=str))
+            pipe.expire(reply_key, 30)
+            await pipe.execute()
+        except Exception as exc:  # the caller times out and says so
+            _log.warning("cannot answer cluster command %s for session %s: %s", op, sid, exc)
+
     def serve(self, handler: Handler) -> None:
         """Answer the commands sent to this process with ``handler(sid, op, args)``."""
         self._serve_task = asyncio.ensure_future(self._serve(handler))
@@ -546,18 +566,16 @@ class Cluster:
                     except (ValueError, KeyError, TypeError):
                         _log.warning("ignoring a malformed cluster command")
                         continue
-                    answer: dict[str, Any]
-                    try:
-                        result = await handler(sid, op, dict(request.get("args") or {}))
-                        answer = {"ok": True, "result": result}
-                    except Exception as exc:
-                        code = getattr(exc, "code", "invalid")
-                        answer = {"ok": False, "code": code, "error": str(exc)}
-                    pipe = client.pipeline(transaction=False)
-                    pipe.rpush(reply_key, json.dumps(answer, default=str))
-                    pipe.expire(reply_key, 30)
-                    await pipe.execute()
+                    # each command in a task of its own: one that waits (a device message
+                    # answered once stored) holds up no other session's
+                    command = asyncio.ensure_future(
+                        self._answer(client, handler, sid, op, request, reply_key)
+                    )
+                    self._commands.add(command)
+                    command.add_done_callback(self._commands.discard)
             except asyncio.CancelledError:
+                for running in tuple(self._commands):
+                    running.cancel()
                 raise
             except Exception as exc:
                 _log.warning("cluster command server: %s; retrying in %.1f s", exc, backoff)

@@ -45,12 +45,18 @@ from cardiopace.science.controllers import Controller
 from cardiopace.science.identify import PersonalHrModel, PersonalVo2Model
 from cardiopace.store import models as m
 
-__all__ = ["LiveView", "SessionError", "SessionManager"]
+__all__ = ["INGEST_STORE_WAIT_S", "NOT_STORED", "LiveView", "SessionError", "SessionManager"]
 
 _log = logging.getLogger(__name__)
 
 #: How long a loop on / off waits for its store write before it answers, s (wall).
 _LOOP_STORE_WAIT_S = 5.0
+INGEST_STORE_WAIT_S = 8.0
+"""Longest wait, s of wall time, for a device message's records to be committed before
+its answer: past it the message is answered ``not-stored`` (under the phone page's 10-s
+reply timeout, so that the page hears it rather than giving the socket up)."""
+NOT_STORED = "not-stored"
+"""The ingest error code of a message whose records are not committed in time."""
 
 
 class SessionError(RuntimeError):
@@ -497,37 +503,67 @@ class SessionManager:
                 await self.cluster.put_views({session_id: _view_of(runner)})
             return runner.loop_is_on
         if op in ("ingest", "ingest_closed"):
-            return self._remote_ingest(runner, op, args)
+            return await self._remote_ingest(runner, op, args)
         raise SessionError("invalid", f"unknown command {op!r}")
 
     @staticmethod
-    def _remote_ingest(runner: SessionRunner, op: str, args: dict[str, Any]) -> Any:
+    async def ingest(runner: SessionRunner, text: str) -> dict[str, Any]:
+        """Take one device message into a session this process runs, and answer once its
+        records are committed.
+
+        Returns
+        -------
+        dict
+            ``{"accepted": n, "duplicates": d, "refused": r}`` (``n`` records stored,
+            ``d`` skipped as already delivered, ``r`` refused by the session: out of order
+            or stamped ahead, with a ``device_fault`` alarm); ``{"error": code,
+            "message": ...}`` for a message refused whole (nothing of it is taken); or
+            ``{"error": "not-stored", ...}`` when its records are not committed within
+            :data:`INGEST_STORE_WAIT_S` or the session ended first (the client sends
+            it again: its records are then duplicates, answered once they are stored).
+        """
+        from cardiopace.devices.websocket import IngestError, WebSocketDevice
+
+        device = runner.device
+        if not isinstance(device, WebSocketDevice):
+            raise SessionError("invalid", "the session's device does not take ingest")
+        try:
+            result = device.push_json(text)
+        except IngestError as exc:
+            return {"error": exc.code, "message": str(exc)}
+        if result.seq and not await runner.until_ingested(result.seq, INGEST_STORE_WAIT_S):
+            return {
+                "error": NOT_STORED,
+                "message": "the records are not stored yet: send them again",
+            }
+        refused = device.refused(result.seq) if result.accepted else 0
+        return {
+            "accepted": int(result.accepted) - refused,
+            "duplicates": int(result.duplicates),
+            "refused": refused,
+        }
+
+    @classmethod
+    async def _remote_ingest(cls, runner: SessionRunner, op: str, args: dict[str, Any]) -> Any:
         """A phone's message (or the close of its socket) that reached another member."""
         from cardiopace.devices.base import DeviceFault
-        from cardiopace.devices.websocket import IngestError
 
         # the forwarder authenticated the device token; the owner checks that this session
         # uses that device, so that no message can land in another session
         if runner.config.device_id is None or args.get("device_id") != runner.config.device_id:
             raise SessionError("invalid", "the session does not use this device")
-        push = getattr(runner.device, "push_json", None)
-        if push is None:
+        if getattr(runner.device, "push_json", None) is None:
             raise SessionError("invalid", "the session's device does not take ingest")
         if op == "ingest_closed":
             runner.on_fault(DeviceFault("disconnected", "the device's websocket closed"))
             return True
-        try:
-            result = push(str(args.get("text", "")))
-        except IngestError as exc:
-            return {"error": exc.code, "message": str(exc)}
-        return {"accepted": int(result.accepted), "duplicates": int(result.duplicates)}
+        return await cls.ingest(runner, str(args.get("text", "")))
 
     async def forward_ingest(
         self, session_id: int, device_id: int, text: str | None
     ) -> dict[str, Any]:
         """Hand a device message to the member that runs the session (``text`` None: the
-        device's socket closed). Returns ``{"accepted": n, "duplicates": d}`` or
-        ``{"error", "message"}``.
+        device's socket closed). Returns what :meth:`ingest` returns there.
 
         Raises
         ------

@@ -82,15 +82,20 @@ class PipelineOutput:
     implausible : list of (t, bpm)
         Beats whose instantaneous rate is outside the plausible range.
     er : list of (t, Hz)
-        New ER estimates (0 when not locked).
+        New ER estimates (0 when not locked): those of the accelerometer, then the
+        ergometer's cadence records.
     resp : list of (t, breaths/min)
         New valid respiratory-rate estimates.
+    cadence : int
+        How many of ``er``, at its end, are cadence records taken as they came (the
+        runtime stores those when they arrive).
     """
 
     hr: list[tuple[float, float]] = field(default_factory=list)
     implausible: list[tuple[float, float]] = field(default_factory=list)
     er: list[tuple[float, float]] = field(default_factory=list)
     resp: list[tuple[float, float]] = field(default_factory=list)
+    cadence: int = 0
 
 
 class SignalPipeline:
@@ -317,6 +322,7 @@ class SignalPipeline:
         out.er, self._er_pending = self._er_pending, []
         out.er += self._flush_acc()
         out.er += self._cadence
+        out.cadence = len(self._cadence)
         self._cadence = []
         out.resp, self._resp_pending = self._resp_pending, []
         out.resp += self._flush_resp()

@@ -407,6 +407,8 @@ class SessionRunner:
         self._implausible: list[tuple[float, float]] = []
         self._tasks: set[asyncio.Future[Any]] = set()
         self._flush_inflight: asyncio.Future[None] | None = None
+        self._ingested = 0  # the device's last batch all stored
+        self._ingested_changed = asyncio.Event()
         # set once the session's last data are stored (also after a cancellation)
         self.finished = asyncio.Event()
         # another server process took the session over (its lease was lost): end here
@@ -440,8 +442,9 @@ class SessionRunner:
 
     # -- the device sink ---------------------------------------------------------------
 
-    def on_samples(self, samples: Sequence[Sample]) -> None:
-        """Take a batch from the device (device clock), store and process it.
+    def on_samples(self, samples: Sequence[Sample]) -> int:
+        """Take a batch from the device (device clock), store and process it; the number
+        of its records not taken.
 
         Records the estimators drop (not after their stream's previous record, a repeated
         time stamp included, or a value they cannot take) are not stored as good values:
@@ -450,7 +453,7 @@ class SessionRunner:
         module docstring), with a ``device_fault`` alarm that says so.
         """
         if not samples:
-            return
+            return 0
         now = self.clock.now()
         if self._offset is None:
             self._offset = now - max(s.t for s in samples)
@@ -501,6 +504,8 @@ class SessionRunner:
                     buf.hr.append({"session_id": sid, "t": t, "bpm": s.bpm})
             elif isinstance(s, CadenceSample):
                 self.received["cadence"] += 1
+                if why is None:  # ER as it is (the pipeline takes it so too)
+                    buf.er.append({"session_id": sid, "t": t, "er_hz": s.hz})
             if why is not None:
                 self.rejected[why] = self.rejected.get(why, 0) + 1
         if self._recv_wall is None:
@@ -514,6 +519,7 @@ class SessionRunner:
                 else "with values the estimators cannot take"
             )
             self._fault(DeviceFault(why, f"{n} records {what}: not stored nor processed"))
+        return sum(dropped.values())
 
     def _clock_restarted(self, samples: Sequence[Sample], off: float) -> bool:
         """True if every record of the batch lies more than ``_CLOCK_RESTART_S`` behind
@@ -888,13 +894,17 @@ class SessionRunner:
             await asyncio.shield(self._flush_inflight)
 
     async def _flush(self) -> None:
+        # every batch the device has handed over so far is in the buffer now (on_samples
+        # buffers at once): once this commit is done, they are all stored
+        delivered = getattr(self.device, "delivered", None)
         rows = self._buf.take()
         until = self.config.stored_until
         if until:
             rows = {
                 k: [r for r in v if r["t"] > until[k]] if k in until else v for k, v in rows.items()
             }
-        if not any(rows.values()):
+        if not any(rows.values()):  # (nor any put back by a failed write)
+            self._publish_stored(delivered)
             return
 
         def job(db: Session) -> dict[str, int]:
@@ -914,9 +924,43 @@ class SessionRunner:
         self._store_caught_up()
         for k, n in counts.items():
             self.acknowledged[k] += n
+        self._publish_stored(delivered, always=True)
+
+    def _publish_stored(self, delivered: int | None, *, always: bool = False) -> None:
+        """Announce what is committed: the stored counts on the bus, and for a device that
+        numbers its batches (:class:`~cardiopace.devices.websocket.WebSocketDevice`) the
+        last batch whose records are all stored, to :meth:`until_ingested` (its endpoint
+        answers ``accepted`` only then)."""
+        if delivered is not None and delivered > self._ingested:
+            self._ingested = delivered
+            self._ingested_changed.set()
+            self._ingested_changed = asyncio.Event()
+        elif not always:
+            return
         self.bus.publish(
             live_topic(self.sid), {"type": "stored", "acknowledged": dict(self.acknowledged)}
         )
+
+    async def until_ingested(self, batch: int, timeout: float) -> bool:
+        """Wait until the device's batches up to ``batch`` are stored (True), or for
+        ``timeout`` s of wall time, or the end of the session (False).
+
+        Parameters
+        ----------
+        batch : int
+            A batch number of the device (:attr:`IngestResult.seq
+            <cardiopace.devices.websocket.IngestResult.seq>`).
+        timeout : float, s
+        """
+        deadline = time.monotonic() + timeout
+        while self._ingested < batch:
+            left = deadline - time.monotonic()
+            if left <= 0 or self.finished.is_set():
+                return False
+            changed = self._ingested_changed
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(changed.wait(), timeout=min(left, 0.5))
+        return True
 
     # -- watchdog: estimators, safety intake, live samples -----------------------------
 
@@ -941,7 +985,8 @@ class SessionRunner:
             for t, bpm in out.hr:
                 if math.isfinite(bpm):
                     self._buf.hr.append({"session_id": self.sid, "t": t, "bpm": bpm})
-        for t, hz in out.er:
+        # (cadence records were stored as they came, by on_samples)
+        for t, hz in out.er[: len(out.er) - out.cadence]:
             self._buf.er.append({"session_id": self.sid, "t": t, "er_hz": hz})
         self.safety, ev = sf.check(self.safety, max(now - self._slack_s, self.clock_start))
         self._safety_events(ev)
