@@ -239,7 +239,7 @@ def test_list_subject_sessions(
 
 _BAD_CREATE = [
     ({"age": "34"}, "age"),
-    ({"age": 34.0}, "age"),
+    ({"age": 34.5}, "age"),  # (34.0 is 34: JSON Schema's integer)
     ({"age": True}, "age"),
     ({"age": 9}, "greater than or equal to 10"),
     ({"age": 101}, "less than or equal to 100"),
@@ -256,7 +256,7 @@ _BAD_CREATE = [
     ({"resp_rest": 3.9}, "greater than or equal to 4"),
     ({"resp_rest": 41}, "less than or equal to 40"),
     ({"name": ""}, "at least 1 character"),
-    ({"name": "   "}, "at least 1 character"),
+    ({"name": "   "}, "must not be blank"),
     ({"name": "x" * 201}, "at most 200 characters"),
     ({"name": "x" * 100_000}, "at most 200 characters"),
     ({"name": ["x"]}, "name"),

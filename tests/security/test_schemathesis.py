@@ -49,7 +49,15 @@ from hypothesis import strategies as st
 from schemathesis.checks import not_a_server_error
 from schemathesis.generation import GenerationMode
 from schemathesis.python import asgi
-from schemathesis.specs.openapi.checks import response_schema_conformance
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    negative_data_rejection,
+    positive_data_acceptance,
+    response_headers_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+    unsupported_method,
+)
 from sqlalchemy.orm import Session, sessionmaker
 
 from cardiopace.api.accounts import create_clinician
@@ -62,7 +70,51 @@ pytestmark = pytest.mark.slow
 MAX_EXAMPLES = {"random-ids": 10, "real-ids": 10, "negative": 10}
 """Examples per operation and mode; 41 operations, so about 1000 requests in all."""
 PDF_PATH = "/api/sessions/{session_id}/report.pdf"
-CHECKS = [not_a_server_error, response_schema_conformance]
+BEYOND_SCHEMA = {
+    "config": "a device's parameters: at most 4 KiB as JSON and 8 levels deep, no control "
+    "character in any key or string at any depth",
+    "device": "a session's device spec: the same, and checked by its transport's own model",
+}
+"""The only fields whose rules a JSON Schema cannot state (a size in bytes of the value
+as JSON, a rule at every depth of free-form JSON); their descriptions say them."""
+
+
+def _refused_beyond_the_schema(response: Any) -> bool:
+    """Whether a 422 refuses only what the schema cannot state: the request as a whole
+    (``loc`` empty: a route's check against stored rows or between fields, such as a band
+    inside the exercise's band or targets under the subject's ceiling, or a file's
+    content), or a field of :data:`BEYOND_SCHEMA`."""
+    if response.status_code != 422:
+        return False
+    detail = json.loads(response.content)["detail"]
+    return all(
+        not item["loc"] or (item["loc"][0] == "body" and str(item["loc"][-1]) in BEYOND_SCHEMA)
+        for item in detail
+    )
+
+
+def accepts_schema_valid_data(ctx: Any, response: Any, case: Any) -> bool | None:
+    """Schemathesis's ``positive_data_acceptance``, but for a 422 that refuses only what
+    the schema cannot state (:func:`_refused_beyond_the_schema`)."""
+    if _refused_beyond_the_schema(response):
+        return None
+    return positive_data_acceptance(ctx, response, case)
+
+
+CHECKS = [
+    not_a_server_error,
+    status_code_conformance,
+    content_type_conformance,
+    response_headers_conformance,
+    response_schema_conformance,
+    accepts_schema_valid_data,
+    negative_data_rejection,
+    unsupported_method,
+]
+"""Every response check schemathesis has for one request: no 5xx; only documented status
+codes, content types, headers and bodies; schema-valid data accepted (a 2xx, or a 404 for
+a missing row, a 409 for a state conflict); schema-invalid data refused; an undeclared
+method answered 405 with ``Allow``."""
 
 
 @dataclasses.dataclass
@@ -176,6 +228,28 @@ def _run(operation: Any, mode: str, fuzz: Fuzz) -> None:
     check()
 
 
+def _run_coverage(schema: Any, operation: Any, fuzz: Fuzz) -> list[str]:
+    """Schemathesis's coverage phase for ``operation``: its deterministic cases (every
+    boundary and wrong type of each input, missing and extra properties, unspecified
+    methods, malformed content types), each validated by every check; the failures."""
+    failures = []
+    cases = schema.iter_coverage_cases(
+        operation,
+        generation_modes=[GenerationMode.POSITIVE, GenerationMode.NEGATIVE],
+        generation_config=schema.config.generation_for(operation=operation),
+    )
+    for case in cases:
+        response = case.call(session=fuzz.client, headers=fuzz.headers)
+        try:
+            case.validate_response(response, checks=CHECKS, headers=fuzz.headers)
+            if operation.path not in _MAY_401:
+                assert response.status_code != 401, f"the token was refused: {response.text}"
+        except (Exception, BaseExceptionGroup) as exc:
+            scenario = case.meta.phase.data.scenario if case.meta is not None else "?"
+            failures.append(f"{case.method} {case.formatted_path} ({scenario}): {exc}")
+    return failures
+
+
 def _operations(schema: Any) -> list[Any]:
     operations = []
     for result in schema.get_all_operations():
@@ -205,6 +279,7 @@ def test_no_server_error_and_every_response_conforms(fuzz: Fuzz) -> None:
 
     failures: list[str] = []
     for operation in operations:
+        failures += _run_coverage(schema, operation, fuzz)
         for mode in ("random-ids", "real-ids", "negative"):
             if mode == "real-ids" and not _uses_ids(operation):
                 continue

@@ -23,7 +23,8 @@ What the app does around the routes
   ``Referrer-Policy: no-referrer`` and ``X-Frame-Options: DENY``; ``/api/`` responses also
   ``Cache-Control: no-store`` (they hold health data and tokens).
 - **CORS** for ``settings.allowed_origins``, with credentials (the cookie).
-- The OpenAPI document at ``/openapi.json``. No Swagger UI page: FastAPI's loads its script
+- The OpenAPI document at ``/openapi.json``, with every status code the service answers
+  (:mod:`cardiopace.api.openapi`). No Swagger UI page: FastAPI's loads its script
   and styles from a CDN, which the pages' policy (nothing from another host) rules out.
 """
 
@@ -40,12 +41,15 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, Response
+from fastapi.routing import iter_route_contexts
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketState
 
 from cardiopace import __version__
+from cardiopace.api import openapi
 from cardiopace.api.routes import auth, devices, subjects
 from cardiopace.devices.factory import set_serial_network_allowed
 from cardiopace.settings import Settings, get_settings
@@ -263,6 +267,14 @@ async def _http_error(request: Request, exc: Exception) -> Response:
         return JSONResponse(
             status_code=400, content={"detail": f"request body is not usable JSON: {reason}"}
         )
+    if exc.status_code == 405:
+        # Starlette's Allow names the methods of the first route whose path matched, not
+        # of the resource: GET alone for a path that also takes POST and DELETE
+        return JSONResponse(
+            status_code=405,
+            content={"detail": "Method Not Allowed"},
+            headers={"Allow": ", ".join(_allowed_methods(request))},
+        )
     if exc.status_code == 422 and isinstance(exc.detail, str):
         # a route's own check (a band upside down, a file that does not parse): the same
         # shape as a schema validation error, as the OpenAPI schema documents every 422
@@ -272,6 +284,17 @@ async def _http_error(request: Request, exc: Exception) -> Response:
             headers=getattr(exc, "headers", None),
         )
     return await http_exception_handler(request, exc)
+
+
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app takes at the request's path (RFC 9110's
+    ``Allow``), sorted (no HEAD: the routes do not answer it)."""
+    path = request.scope.get("path", "")
+    methods: set[str] = set()
+    for ctx in iter_route_contexts(request.app.routes):
+        if ctx.methods and ctx.path and compile_path(ctx.path)[0].match(path):
+            methods |= set(ctx.methods)
+    return sorted(methods)
 
 
 # SQLSTATEs of PostgreSQL's "try again" failures: lock_not_available, serialization_failure,
@@ -366,6 +389,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
         openapi_url="/openapi.json",
     )
+    openapi.install(app)
     app.state.settings = settings
     # the device layer has no settings of its own: it is told which serial URLs it may open
     set_serial_network_allowed(settings.serial_allow_network)

@@ -2,8 +2,12 @@
 
 Inputs forbid unknown fields and bound every string and number, so that a malformed or
 oversized value is a 422 naming the field and its allowed range, never a database error.
-Numbers are strict (``"30"`` is not an age) and finite; strings are stripped of surrounding
-white space before their length is checked. Outputs are built from the ORM objects
+Numbers are strict (``"30"`` is not an age) and finite; an integer may come as a number
+without a fraction (``34.0``), as JSON Schema's ``integer`` allows. Names and e-mails are
+stripped of surrounding white space and must hold something else. Fields that may be left
+out but not nulled do not offer null in the schema. What the OpenAPI document says of an
+input is what the service accepts: the patterns in it state the control-character rules
+below. Outputs are built from the ORM objects
 (``from_attributes``) and never carry a hash of a password or token.
 
 Control characters: PostgreSQL refuses a NUL in text and SQLite's ``length()`` stops at one,
@@ -24,13 +28,13 @@ from typing import Annotated, Any, ClassVar, Literal, Self
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     StringConstraints,
     field_validator,
     model_validator,
 )
-
 from cardiopace.devices.base import DeviceKind
 from cardiopace.science.physiology import AGE_RANGE, HEIGHT_RANGE, HR_REST_RANGE, MASS_RANGE
 from cardiopace.store.models import Device
@@ -38,6 +42,10 @@ from cardiopace.store.models import Device
 __all__ = [
     "MAX_CONFIG_BYTES",
     "MAX_CONFIG_DEPTH",
+    "MAX_JSON_ID",
+    "NAME_PATTERN",
+    "NOTE_PATTERN",
+    "PRINTABLE_PATTERN",
     "ClinicianOut",
     "DeviceCreated",
     "DeviceIn",
@@ -49,15 +57,33 @@ __all__ = [
     "SubjectOut",
     "SubjectPatch",
     "TokenOut",
+    "Whole",
     "check_json_strings",
     "check_note",
     "check_printable",
+    "stripped",
 ]
 
 MAX_CONFIG_BYTES = 4096
 """Largest device ``config``, in bytes of its compact JSON (UTF-8)."""
 MAX_CONFIG_DEPTH = 8
 """Deepest nesting of lists and objects allowed in a device ``config``."""
+MAX_JSON_ID = 2**53 - 1
+"""Largest id a request may name: every integer up to it is exact as a JSON number in any
+client (a double), and in the schema's ``maximum``."""
+
+_C0_DEL = r"\x00-\x1f\x7f"
+# str.isspace() outside C0: what str.strip() removes besides control characters, spelled
+# out so that every regular-expression dialect reads the same set
+_SPACE = r"\x20\x85\xa0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000"
+PRINTABLE_PATTERN = f"^[^{_C0_DEL}]*$"
+"""JSON Schema ``pattern`` of :func:`check_printable`: no C0 control character nor DEL."""
+NAME_PATTERN = f"^[^{_C0_DEL}]*[^{_C0_DEL}{_SPACE}][^{_C0_DEL}]*$"
+"""``pattern`` of a name: printable, and not only white space (it is stripped)."""
+_NOTE_CONTROL = r"\x00-\x08\x0b\x0c\x0e-\x1f\x7f"
+NOTE_PATTERN = f"^[^{_NOTE_CONTROL}]*[^{_C0_DEL}{_SPACE}][^{_NOTE_CONTROL}]*$"
+"""``pattern`` of a note (:func:`check_note`): tab, line feed and carriage return allowed,
+and not only white space (it is stripped)."""
 
 
 def _is_control(c: str) -> bool:
@@ -134,22 +160,47 @@ def check_json_strings(value: Any, where: str) -> None:
             stack.extend((f"{path}[{i}]", sub) for i, sub in enumerate(item))
 
 
+def stripped(value: str) -> str:
+    """``value`` without surrounding white space, which must leave something."""
+    out = value.strip()
+    if not out:
+        raise ValueError("must not be blank")
+    return out
+
+
+def _whole(value: Any) -> Any:
+    """An integral float as the int it is (``34.0``: 34); anything else unchanged."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+Whole = BeforeValidator(_whole)
+"""Put in an ``Annotated[int, ...]`` to take ``34.0`` as 34 (JSON Schema's ``integer``)."""
+
+# the length is that of the text as sent, as the schema's maxLength says
 Name = Annotated[
     str,
-    StringConstraints(strip_whitespace=True, min_length=1, max_length=200),
+    StringConstraints(min_length=1, max_length=200),
     AfterValidator(check_printable),
+    AfterValidator(stripped),
+    Field(json_schema_extra={"pattern": NAME_PATTERN}),
 ]
 Email = Annotated[
     str,
-    StringConstraints(strip_whitespace=True, min_length=1, max_length=320),
+    StringConstraints(min_length=1, max_length=320),
     AfterValidator(check_printable),
+    AfterValidator(stripped),
+    Field(json_schema_extra={"pattern": NAME_PATTERN}),
 ]
 Password = Annotated[str, StringConstraints(min_length=1, max_length=1024)]
 Sex = Literal["male", "female"]
 # the ranges the physiology formulas accept (HRmax, Harris-Benedict, Uth), so that every
 # subject the API stores can have a session
 Age = Annotated[
-    int, Field(strict=True, ge=int(AGE_RANGE[0]), le=int(AGE_RANGE[1]), description="years")
+    int,
+    Field(strict=True, ge=int(AGE_RANGE[0]), le=int(AGE_RANGE[1]), description="years"),
+    Whole,
 ]
 MassKg = Annotated[
     float, Field(strict=True, ge=MASS_RANGE[0], le=MASS_RANGE[1], allow_inf_nan=False)
@@ -240,6 +291,12 @@ class SubjectPatch(_In):
     """
 
     _NULLABLE: ClassVar[frozenset[str]] = frozenset({"hr_rest", "resp_rest", "vo2max", "vo2rest"})
+
+    model_config = ConfigDict(
+        json_schema_extra=lambda schema, _: _offer_no_null(
+            schema, ("name", "age", "sex", "mass_kg", "height_cm")
+        )
+    )
 
     name: Name | None = None
     age: Age | None = None
@@ -348,6 +405,10 @@ class DeviceIn(_In):
 class DevicePatch(_In):
     """A partial update of a device; none of the given fields may be null."""
 
+    model_config = ConfigDict(
+        json_schema_extra=lambda schema, _: _offer_no_null(schema, ("kind", "name", "config"))
+    )
+
     kind: Annotated[DeviceKind, Field(strict=False)] | None = None
     name: Name | None = None
     config: dict[str, Any] | None = None
@@ -395,6 +456,19 @@ class DeviceCreated(DeviceOut):
     def with_token(cls, device: Device, token: str) -> DeviceCreated:
         """The view of ``device`` plus its new plain-text ``token``."""
         return cls(**DeviceOut.from_device(device).model_dump(), token=token)
+
+
+def _offer_no_null(schema: dict[str, Any], fields: tuple[str, ...]) -> None:
+    """Drop null from the JSON Schema of ``fields``: a patch may leave them out, not null
+    them (:func:`_refuse_nulls` refuses a null)."""
+    for name in fields:
+        prop = schema["properties"][name]
+        options = [o for o in prop.pop("anyOf", []) if o.get("type") != "null"]
+        if len(options) == 1:
+            prop.update(options[0])
+        elif options:
+            prop["anyOf"] = options
+        prop.pop("default", None)
 
 
 def _refuse_nulls(model: BaseModel, nullable: frozenset[str]) -> None:

@@ -18,7 +18,17 @@ from pydantic import (
     model_validator,
 )
 
-from cardiopace.api.schemas import check_json_strings, check_note, check_printable
+from cardiopace.api.schemas import (
+    MAX_JSON_ID,
+    NAME_PATTERN,
+    NOTE_PATTERN,
+    PRINTABLE_PATTERN,
+    Whole,
+    check_json_strings,
+    check_note,
+    check_printable,
+    stripped,
+)
 from cardiopace.sim.names import ControllerName
 
 __all__ = [
@@ -35,9 +45,12 @@ __all__ = [
 Exercise = Literal["walking", "cycling", "rowing"]
 PhaseName = Annotated[
     str,
-    StringConstraints(strip_whitespace=True, min_length=1, max_length=40),
+    StringConstraints(min_length=1, max_length=40),
     AfterValidator(check_printable),
+    AfterValidator(stripped),
+    Field(json_schema_extra={"pattern": NAME_PATTERN}),
 ]
+Id = Annotated[int, Field(strict=True, ge=1, le=MAX_JSON_ID), Whole]
 
 
 class _In(BaseModel):
@@ -83,15 +96,32 @@ class DeviceSpec(BaseModel):
 class SessionIn(_In):
     """A new session."""
 
-    subject_id: Annotated[int, Field(strict=True, ge=1, le=2**62)]
+    # a registered device or a spec, not both (null is leaving it out)
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "not": {
+                "required": ["device", "device_id"],
+                "properties": {
+                    "device": {"not": {"type": "null"}},
+                    "device_id": {"not": {"type": "null"}},
+                },
+            }
+        },
+    )
+
+    subject_id: Id
     exercise: Exercise
     protocol: Annotated[
-        str, StringConstraints(min_length=1, max_length=64), AfterValidator(check_printable)
+        str,
+        StringConstraints(min_length=1, max_length=64),
+        AfterValidator(check_printable),
+        Field(json_schema_extra={"pattern": PRINTABLE_PATTERN}),
     ] = "hr-thesis"
     phases: Annotated[list[PhaseIn], Field(min_length=2, max_length=50)] | None = None
     controller: ControllerName = "adaptive-hinf"
     device: DeviceSpec | None = None
-    device_id: Annotated[int, Field(strict=True, ge=1, le=2**62)] | None = None
+    device_id: Id | None = None
     hr_ceiling_bpm: (
         Annotated[float, Field(strict=True, ge=60, le=220, allow_inf_nan=False)] | None
     ) = None
@@ -210,8 +240,10 @@ class MarkerIn(_In):
 
     note: Annotated[
         str,
-        StringConstraints(strip_whitespace=True, min_length=1, max_length=2000),
+        StringConstraints(min_length=1, max_length=2000),
         AfterValidator(check_note),
+        AfterValidator(stripped),
+        Field(json_schema_extra={"pattern": NOTE_PATTERN}),
     ]
 
 

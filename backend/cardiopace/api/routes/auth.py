@@ -29,6 +29,7 @@ from cardiopace.api.deps import (
     revoke_access_token,
     unauthorized,
 )
+from cardiopace.api.openapi import error
 from cardiopace.api.ratelimit import get_login_limiter
 from cardiopace.api.revocation import access_token_topic, announce_revoked
 from cardiopace.api.schemas import ClinicianOut, LoginIn, TokenOut
@@ -41,17 +42,11 @@ router = APIRouter(prefix="/api/auth", tags=["auth"])
 _BAD_CREDENTIALS = "incorrect email or password"
 
 _LOGIN_RESPONSES: dict[int | str, dict[str, Any]] = {
-    401: {"description": "Incorrect email or password"},
-    429: {
-        "description": "Too many failed logins for this e-mail or from this address; the "
-        "password was not checked",
-        "headers": {
-            "Retry-After": {
-                "description": "Seconds until a login may be tried again",
-                "schema": {"type": "integer", "minimum": 1},
-            }
-        },
-    },
+    401: error("Incorrect email or password"),
+    429: error(
+        "Too many failed logins for this e-mail or from this address; the password was not checked",
+        retry_after=True,
+    ),
 }
 
 

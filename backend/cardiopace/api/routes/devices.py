@@ -39,9 +39,6 @@ __all__ = ["router"]
 
 router = APIRouter(prefix="/api/devices", tags=["devices"])
 
-_NOT_FOUND: dict[int | str, dict[str, Any]] = {
-    404: {"description": "No such device of this clinician"}
-}
 _SERIAL_KINDS = frozenset({DeviceKind.SERIAL_LINE.value, DeviceKind.SERIAL_CSAFE.value})
 
 
@@ -94,13 +91,13 @@ def create_device(body: DeviceIn, db: DbSession, me: CurrentClinician) -> Device
     return DeviceCreated.with_token(device, token)
 
 
-@router.get("/{device_id}", responses=_NOT_FOUND)
+@router.get("/{device_id}")
 def read_device(device_id: IdPath, db: DbSession, me: CurrentClinician) -> DeviceOut:
     """One device (without its token)."""
     return DeviceOut.from_device(owned_device(db, me, device_id))
 
 
-@router.patch("/{device_id}", responses=_NOT_FOUND)
+@router.patch("/{device_id}")
 def update_device(
     device_id: IdPath, body: DevicePatch, db: DbSession, me: CurrentClinician
 ) -> DeviceOut:
@@ -115,7 +112,7 @@ def update_device(
     return DeviceOut.from_device(device)
 
 
-@router.delete("/{device_id}", status_code=status.HTTP_204_NO_CONTENT, responses=_NOT_FOUND)
+@router.delete("/{device_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_device(
     device_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> Response:
@@ -130,7 +127,7 @@ def delete_device(
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.post("/{device_id}/token", responses=_NOT_FOUND)
+@router.post("/{device_id}/token")
 def rotate_device_token(
     device_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> DeviceCreated:

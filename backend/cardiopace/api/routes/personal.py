@@ -15,6 +15,7 @@ from cardiopace.api.deps import (
     owned_session,
     owned_subject,
 )
+from cardiopace.api.openapi import conflict
 from cardiopace.runtime.personal import IdentifyError, identify_session, model_out
 from cardiopace.store import models as m
 
@@ -23,7 +24,11 @@ __all__ = ["router"]
 router = APIRouter(prefix="/api", tags=["personal models"])
 
 
-@router.post("/sessions/{session_id}/identify", status_code=status.HTTP_201_CREATED)
+@router.post(
+    "/sessions/{session_id}/identify",
+    status_code=status.HTTP_201_CREATED,
+    responses=conflict("The session is live: a model is identified from a recorded one"),
+)
 def identify(session_id: IdPath, db: DbSession, me: CurrentClinician) -> list[dict[str, Any]]:
     """Fit the subject's personal models from this recorded session: the ARX HR model
     (orders by AIC) and, with measured VO2 attached, a Hammerstein VO2 model; stored with

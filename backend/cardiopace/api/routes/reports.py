@@ -16,6 +16,7 @@ from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from cardiopace.api.deps import CurrentClinician, DbSession, IdPath, audit, owned_session
+from cardiopace.api.openapi import conflict, error
 from cardiopace.api.report_pool import Format, ReportBusy, ReportFailed, ReportPool
 
 __all__ = ["REPORT_CSP", "router"]
@@ -84,12 +85,16 @@ def _disposition(session_id: int, ext: str, inline: bool) -> dict[str, str]:
     return {"Content-Disposition": f'{kind}; filename="cardiopace-session-{session_id}.{ext}"'}
 
 
-_BUSY: dict[int | str, dict[str, Any]] = {
-    503: {"description": "every report worker is busy (Retry-After), or no renderer"}
+_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **conflict("The session has not ended: a report is made once it has"),
+    503: error(
+        "Every report worker is busy (Retry-After), no PDF renderer, or the database is busy",
+        retry_after=True,
+    ),
 }
 
 
-@router.get("/{session_id}/report.html", response_class=Response, responses=_BUSY)
+@router.get("/{session_id}/report.html", response_class=Response, responses=_RESPONSES)
 async def get_report_html(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> Response:
@@ -99,7 +104,7 @@ async def get_report_html(
     return Response(html, media_type="text/html; charset=utf-8", headers=headers)
 
 
-@router.get("/{session_id}/report.pdf", response_class=Response, responses=_BUSY)
+@router.get("/{session_id}/report.pdf", response_class=Response, responses=_RESPONSES)
 async def get_report_pdf(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> Response:
@@ -110,7 +115,7 @@ async def get_report_pdf(
     )
 
 
-@router.get("/{session_id}/report.csv.zip", response_class=Response, responses=_BUSY)
+@router.get("/{session_id}/report.csv.zip", response_class=Response, responses=_RESPONSES)
 async def get_report_csv(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> Response:
@@ -121,7 +126,7 @@ async def get_report_csv(
     )
 
 
-@router.get("/{session_id}/report.tcx", response_class=Response, responses=_BUSY)
+@router.get("/{session_id}/report.tcx", response_class=Response, responses=_RESPONSES)
 async def get_report_tcx(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> Response:

@@ -26,6 +26,7 @@ from cardiopace.api.deps import (
     owned_session,
     owned_subject,
 )
+from cardiopace.api.openapi import conflict, error
 from cardiopace.api.publish import publish_from_route
 from cardiopace.api.revocation import announce_revoked, share_token_topic
 from cardiopace.api.security import new_share_token
@@ -254,7 +255,11 @@ def _check_targets(subject: m.Subject, protocol: Any, ceiling: float, *, default
             )
 
 
-@router.post("", status_code=status.HTTP_201_CREATED)
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    responses={404: error("No such subject, or registered device, of this clinician")},
+)
 def create_session(body: SessionIn, db: DbSession, me: CurrentClinician) -> SessionCreated:
     """Create a session for one of the clinician's subjects (state ``created``)."""
     subject = owned_subject(db, me, body.subject_id)
@@ -432,7 +437,7 @@ async def _action(
     return session_out(row, manager, db)
 
 
-@router.post("/{session_id}/start")
+@router.post("/{session_id}/start", responses=conflict("The session is not in the created state"))
 async def start_session(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> SessionOut:
@@ -441,7 +446,7 @@ async def start_session(
     return await _action(request, db, me, session_id, "start")
 
 
-@router.post("/{session_id}/resume")
+@router.post("/{session_id}/resume", responses=conflict("The session is not interrupted"))
 async def resume_session(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> SessionOut:
@@ -449,7 +454,7 @@ async def resume_session(
     return await _action(request, db, me, session_id, "resume")
 
 
-@router.post("/{session_id}/stop")
+@router.post("/{session_id}/stop", responses=conflict("The session has already ended"))
 async def stop_session(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> SessionOut:
@@ -458,7 +463,7 @@ async def stop_session(
     return await _action(request, db, me, session_id, "stop")
 
 
-@router.post("/{session_id}/loop-on")
+@router.post("/{session_id}/loop-on", responses=conflict("The session is not running"))
 async def loop_on(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> SessionOut:
@@ -466,7 +471,7 @@ async def loop_on(
     return await _action(request, db, me, session_id, "loop-on")
 
 
-@router.post("/{session_id}/loop-off")
+@router.post("/{session_id}/loop-off", responses=conflict("The session is not running"))
 async def loop_off(
     session_id: IdPath, request: Request, db: DbSession, me: CurrentClinician
 ) -> SessionOut:
@@ -543,7 +548,17 @@ def new_share_link(
     return {"share_token": token, "cue_url": url, "qr_svg": buf.getvalue().decode()}
 
 
-@router.post("/{session_id}/vo2-measurements")
+@router.post(
+    "/{session_id}/vo2-measurements",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "description": "The analyser's export: a COSMED K4b2/K5 style CSV, or "
+            "``t_s,vo2_ml_min_kg`` lines (UTF-8)",
+            "content": {"text/csv": {"schema": {"type": "string", "minLength": 1}}},
+        }
+    },
+)
 async def import_vo2(
     session_id: IdPath,
     request: Request,

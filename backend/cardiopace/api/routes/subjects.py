@@ -7,8 +7,6 @@ log records ids and the names of changed fields, not the values.
 
 from __future__ import annotations
 
-from typing import Any
-
 import sqlalchemy as sa
 from fastapi import APIRouter, HTTPException, Response, status
 
@@ -21,16 +19,13 @@ from cardiopace.api.deps import (
     audit,
     owned_subject,
 )
+from cardiopace.api.openapi import conflict
 from cardiopace.api.schemas import SessionSummary, SubjectIn, SubjectOut, SubjectPatch
 from cardiopace.store.models import ExerciseSession, Subject
 
 __all__ = ["router"]
 
 router = APIRouter(prefix="/api/subjects", tags=["subjects"])
-
-_NOT_FOUND: dict[int | str, dict[str, Any]] = {
-    404: {"description": "No such subject of this clinician"}
-}
 
 
 @router.get("")
@@ -61,7 +56,7 @@ def create_subject(body: SubjectIn, db: DbSession, me: CurrentClinician) -> Subj
     return SubjectOut.model_validate(subject)
 
 
-@router.get("/{subject_id}", responses=_NOT_FOUND)
+@router.get("/{subject_id}")
 def read_subject(subject_id: IdPath, db: DbSession, me: CurrentClinician) -> SubjectOut:
     """One subject."""
     subject = owned_subject(db, me, subject_id)
@@ -70,7 +65,7 @@ def read_subject(subject_id: IdPath, db: DbSession, me: CurrentClinician) -> Sub
     return SubjectOut.model_validate(subject)
 
 
-@router.patch("/{subject_id}", responses=_NOT_FOUND)
+@router.patch("/{subject_id}")
 def update_subject(
     subject_id: IdPath, body: SubjectPatch, db: DbSession, me: CurrentClinician
 ) -> SubjectOut:
@@ -87,7 +82,7 @@ def update_subject(
 @router.delete(
     "/{subject_id}",
     status_code=status.HTTP_204_NO_CONTENT,
-    responses={**_NOT_FOUND, 409: {"description": "The subject has recorded sessions"}},
+    responses=conflict("The subject has recorded sessions"),
 )
 def delete_subject(subject_id: IdPath, db: DbSession, me: CurrentClinician) -> Response:
     """Delete a subject without sessions (recorded sessions are never deleted with it)."""
@@ -109,7 +104,7 @@ def delete_subject(subject_id: IdPath, db: DbSession, me: CurrentClinician) -> R
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.get("/{subject_id}/sessions", responses=_NOT_FOUND)
+@router.get("/{subject_id}/sessions")
 def list_subject_sessions(
     subject_id: IdPath,
     db: DbSession,
