@@ -1,4 +1,4 @@
-"""Schemathesis against the service's own OpenAPI schema (issue #8, security campaign).
+"""Schemathesis against the service's own OpenAPI schema.
 
 The whole service (:func:`cardiopace.api.service.create_service_app`) runs in-process on a
 real SQLite file; schemathesis loads ``/openapi.json`` from it (``from_asgi``) and sends
@@ -7,8 +7,11 @@ runtime) it starts once. Every request carries the ``Authorization`` header of a
 clinician (A), who owns real objects (:func:`tests.security.conftest.make_world`): a
 subject, a device, a recorded session with its alarm, a created session.
 
-Every operation of the schema is run three ways, each with a fixed Hypothesis seed
-(``derandomize``) and a small ``max_examples`` so that the file stays within a minute:
+Every operation of the schema is run through schemathesis's coverage phase (its
+deterministic cases: each input's boundaries and wrong types, missing and unexpected
+properties, nulls, undeclared methods, malformed content types), then three ways with a
+fixed Hypothesis seed (``derandomize``) and a small ``max_examples``, so that the file
+stays within a minute:
 
 - positive data (valid by the schema) with generated path ids (mostly missing rows);
 - the same with the ids of A's real objects in the path (the session drawn from the
@@ -18,8 +21,12 @@ Every operation of the schema is run three ways, each with a fixed Hypothesis se
 
 Deletions run last, so that the other operations still find A's device.
 
-Checks: ``not_a_server_error`` (no 5xx) and ``response_schema_conformance`` (every
-documented response matches its schema). No operation is excluded. Sign-out ends the token
+Checks: every response check schemathesis has for one request (:data:`CHECKS`): no 5xx,
+no status code, content type, header or body outside the document, schema-valid data
+accepted and schema-invalid data refused, 405 with ``Allow``. A schema-valid request may
+be refused with 422 only for what no schema can state (:data:`BEYOND_SCHEMA`, and a route's
+check of the request as a whole, whose 422 has an empty ``loc``). No operation is
+excluded. Sign-out ends the token
 it is sent with, so it runs last of all, and every other operation must not meet a 401 (the
 run's token is valid until then; a 401 means the run lost its credentials and tests
 nothing). The PDF report is run once per mode with real ids (it needs the system chromium,
@@ -68,7 +75,8 @@ from tests.security.conftest import Account, World, audit_snapshot, bearer, make
 pytestmark = pytest.mark.slow
 
 MAX_EXAMPLES = {"random-ids": 10, "real-ids": 10, "negative": 10}
-"""Examples per operation and mode; 41 operations, so about 1000 requests in all."""
+"""Examples per operation and mode of generated data; 41 operations, so about 1000 requests,
+besides the coverage phase's cases (about 1,300, fixed by the schema)."""
 PDF_PATH = "/api/sessions/{session_id}/report.pdf"
 BEYOND_SCHEMA = {
     "config": "a device's parameters: at most 4 KiB as JSON and 8 levels deep, no control "
