@@ -37,7 +37,9 @@ function detailText(body, status) {
     return detail
       .map((d) => {
         const loc = Array.isArray(d.loc) ? d.loc.filter((p) => p !== "body").join(".") : "";
-        return loc ? `${loc}: ${d.msg}` : String(d.msg);
+        const msg = String(d.msg);
+        // the server's message names its field already ("age: Input should be …")
+        return loc && !msg.startsWith(`${loc}: `) ? `${loc}: ${msg}` : msg;
       })
       .join("; ");
   }

@@ -71,10 +71,18 @@ const CONNECTION = {
   idle: ["○", "Not started"],
   connecting: ["◐", "Connecting…"],
   open: ["●", "Connected · sending"],
+  paused: ["●", "Connected · paused"],
   reconnecting: ["◐", "Connection lost · reconnecting"],
   unreachable: ["✕", "Cannot reach a live session for this device · retrying"],
+  "no-session": ["○", "No live session uses this device yet · waiting for one"],
   ended: ["■", "The session has ended · waiting for the next one"],
+  replaced: ["✕", "This link is no longer valid: open the phone page link from the session again"],
 };
+
+// close codes of the server (api/ws.py): the token is not (or no longer) valid; no live
+// session uses this device
+const CLOSE_TOKEN = 4401;
+const CLOSE_NO_SESSION = 4404;
 
 const state = {
   running: false,
@@ -474,7 +482,7 @@ function connect() {
   const scheme = location.protocol === "https:" ? "wss" : "ws";
   const ws = new WebSocket(`${scheme}://${location.host}/ws/ingest?token=${encodeURIComponent(token())}`);
   state.ws = ws;
-  if (state.connection !== "unreachable" && state.connection !== "ended") {
+  if (!["unreachable", "ended", "no-session"].includes(state.connection)) {
     setConnection(state.opened ? "reconnecting" : "connecting");
   }
   let opened = false;
@@ -483,7 +491,7 @@ function connect() {
     state.opened = true;
     state.failures = 0;
     state.backoffMs = FIRST_BACKOFF_MS;
-    setConnection("open");
+    setConnection(state.running ? "open" : "paused");
     showMessage("");
     pump();
     render();
@@ -494,14 +502,28 @@ function connect() {
       onReply(event);
     }
   });
-  ws.addEventListener("close", () => {
+  ws.addEventListener("close", (event) => {
     if (state.ws !== ws) {
       return;
     }
     if (!opened) {
       state.failures += 1;
     }
+    if (event.code === CLOSE_TOKEN) {
+      // the device's token was replaced (a new phone link) or the device deleted: nothing
+      // this page holds can be sent any more
+      state.ws = null;
+      stop();
+      state.queue = [];
+      state.inFlight = [];
+      setConnection("replaced");
+      return;
+    }
+    const ended = state.connection === "ended";
     dropSocket(ws);
+    if (event.code === CLOSE_NO_SESSION) {
+      setConnection(ended ? "ended" : "no-session");
+    }
   });
 }
 
@@ -512,7 +534,7 @@ function dropSocket(ws) {
   }
   state.ws = null;
   state.queue = [...state.inFlight.splice(0), ...state.queue];
-  if (state.connection !== "ended") {
+  if (state.connection !== "ended" && state.connection !== "no-session") {
     const stuck = state.failures >= FAILURES_BEFORE_WARNING;
     setConnection(stuck ? "unreachable" : "reconnecting");
   }
@@ -587,6 +609,8 @@ async function start() {
   }
   if (state.ws === null && state.reconnectTimer === null) {
     connect();
+  } else if (state.connection === "paused") {
+    setConnection("open");
   }
   els.start.textContent = "Stop";
   els.root.dataset.running = "true";
@@ -600,6 +624,9 @@ function stop() {
   resampler.reset();
   els.start.textContent = "Start";
   els.root.dataset.running = "false";
+  if (state.connection === "open") {
+    setConnection("paused");
+  }
   // what is queued still goes out
   flush();
 }

@@ -15,14 +15,16 @@ import {
   showError,
 } from "./api.js";
 
+// the ranges are the inputs' min and max in subjects.html (checked there against the
+// server's: tests/api/test_subjects.py), read by limits()
 const FIELDS = {
   name: { id: "s-name", label: "Name" },
-  age: { id: "s-age", label: "Age", min: 5, max: 110, unit: "years", integer: true },
+  age: { id: "s-age", label: "Age", unit: "years", integer: true },
   sex: { id: "s-sex", label: "Sex" },
-  mass_kg: { id: "s-mass", label: "Mass", min: 20, max: 300, unit: "kg" },
-  height_cm: { id: "s-height", label: "Height", min: 100, max: 250, unit: "cm" },
-  vo2max: { id: "s-vo2max", label: "Measured VO2max", min: 10, max: 95, unit: "ml/min/kg", optional: true },
-  vo2rest: { id: "s-vo2rest", label: "Measured VO2rest", min: 1.5, max: 8, unit: "ml/min/kg", optional: true },
+  mass_kg: { id: "s-mass", label: "Mass", unit: "kg" },
+  height_cm: { id: "s-height", label: "Height", unit: "cm" },
+  vo2max: { id: "s-vo2max", label: "Measured VO2max", unit: "ml/min/kg", optional: true },
+  vo2rest: { id: "s-vo2rest", label: "Measured VO2rest", unit: "ml/min/kg", optional: true },
 };
 
 let subjects = [];
@@ -33,18 +35,25 @@ function input(name) {
   return document.getElementById(FIELDS[name].id);
 }
 
+/** A field's spec with its range, from its input's min and max. */
+function limits(name) {
+  const el = input(name);
+  return { ...FIELDS[name], min: Number(el.min), max: Number(el.max) };
+}
+
 /** The form's values, checked; throws an Error naming the field and its range. */
 function readForm() {
   for (const f of Object.keys(FIELDS)) input(f).removeAttribute("aria-invalid");
   const out = {};
-  const name = input("name").value.trim();
-  if (!name || name.length > 200) {
+  const raw = input("name").value;
+  const name = raw.trim();
+  if (!name || raw.length > 200) {
     input("name").setAttribute("aria-invalid", "true");
-    throw new Error("Name must be 1 to 200 characters.");
+    throw new Error(name ? "Name must be at most 200 characters." : "Name cannot be blank.");
   }
   out.name = name;
   for (const key of ["age", "mass_kg", "height_cm"]) {
-    const spec = FIELDS[key];
+    const spec = limits(key);
     const raw = input(key).value.trim();
     const v = Number(raw);
     const bad = !raw || !Number.isFinite(v) || v < spec.min || v > spec.max;
@@ -61,7 +70,7 @@ function readForm() {
   }
   // measured by a gas analyser: optional, empty = not measured (the formulas are used)
   for (const key of ["vo2max", "vo2rest"]) {
-    const spec = FIELDS[key];
+    const spec = limits(key);
     const raw = input(key).value.trim();
     if (!raw) {
       out[key] = null;

@@ -155,16 +155,27 @@ def _create_and_edit_subject(w: Watched, server: Server, api: Any) -> int:
     expect(page).to_have_url(server.base + "/subjects")
     expect(page.locator("#form-title")).to_have_text("New subject")
 
-    page.fill("#s-name", SUBJECT)
-    page.fill("#s-age", "200")
+    page.fill("#s-name", "   ")
+    page.fill("#s-age", "52")
     page.select_option("#s-sex", "female")
     page.fill("#s-mass", "64.5")
     page.fill("#s-height", "166")
     page.click("#save-subject")
-    expect(page.locator("#form-error")).to_contain_text("Age must be a whole number from 5 to 110")
-    assert api.get("/api/subjects") == []
-
+    expect(page.locator("#form-error")).to_have_text("Name cannot be blank.")
+    # the page's ranges are the server's (it had its own, 5-110 years, and sent 101 on)
+    page.fill("#s-name", SUBJECT)
+    page.fill("#s-age", "101")
+    page.click("#save-subject")
+    expect(page.locator("#form-error")).to_have_text(
+        "Age must be a whole number from 10 to 100 years, got 101."
+    )
     page.fill("#s-age", "52")
+    page.fill("#s-height", "231")
+    page.click("#save-subject")
+    expect(page.locator("#form-error")).to_have_text("Height must be from 100 to 230 cm, got 231.")
+    assert api.get("/api/subjects") == []
+    page.fill("#s-height", "166")
+
     page.click("#save-subject")
     row = page.locator("#subjects-body tr", has_text=SUBJECT)
     expect(row).to_have_count(1)

@@ -197,3 +197,49 @@ def test_heart_rate_measurement_parsing(server: Server, context: Any) -> None:
     with pytest.raises(Exception, match="at least 2 bytes"):
         page.evaluate(parse, [0x00])
     watched.check()
+
+
+def test_the_page_says_when_no_session_uses_the_device_and_when_its_link_is_dead(
+    server: Server, context: Any
+) -> None:
+    """The server closes the socket with 4404 when no live session uses the device and
+    with 4401 when its token was replaced. The page read neither: it said "Connection
+    lost · reconnecting" for ever, and went on buffering what it could never send."""
+    api = login(server)
+    subject = api.post(
+        "/api/subjects",
+        {"name": "Links", "age": 41, "sex": "male", "mass_kg": 80.0, "height_cm": 181.0},
+        expect=201,
+    )
+    device = api.post("/api/devices", {"kind": "websocket", "name": "phone"}, expect=201)
+    watched = watch(context, server, width=390, height=844)
+    page = watched.page
+    page.goto(f"{server.base}/sensor/{device['token']}")
+    page.get_by_role("button", name="Start").click()
+    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'no-session'", 10)
+    assert page.locator("#connection-text").inner_text() == (
+        "No live session uses this device yet · waiting for one"
+    )
+
+    # a session starts: the page finds it by itself (its retries back off to 8 s)
+    sid = api.post(
+        "/api/sessions",
+        {"subject_id": subject["id"], "exercise": "cycling", "device_id": device["id"]},
+        expect=201,
+    )["id"]
+    assert api.post(f"/api/sessions/{sid}/start")["state"] == "running"
+    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'open'", 20)
+    page.get_by_role("button", name="Stop").click()
+    assert page.locator("#connection-text").inner_text() == "Connected · paused"
+    page.get_by_role("button", name="Start").click()
+    assert page.locator("#connection-text").inner_text() == "Connected · sending"
+
+    # the clinician makes a new phone link: this one is dead, and the page says so
+    api.post(f"/api/devices/{device['id']}/token")
+    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'replaced'", 10)
+    assert page.locator("#connection-text").inner_text().startswith("This link is no longer valid")
+    assert page.get_by_role("button", name="Start").is_visible()
+    time.sleep(3)  # and it stays so: no reconnecting with the dead token
+    assert page.evaluate(_STATS)["connection"] == "replaced"
+    assert api.post(f"/api/sessions/{sid}/stop")["state"] == "stopped"
+    watched.check()
