@@ -148,6 +148,12 @@ export function fmt(x, digits = 0) {
 }
 
 /** A cadence in Hz with its per-minute value in the exercise's unit. */
+/** A heart rate as the report writes it: whole, or to 0.1 bpm when it is not. */
+export function bpmText(bpm) {
+  const tenths = Math.round(bpm * 10);
+  return tenths % 10 === 0 ? String(tenths / 10) : (tenths / 10).toFixed(1);
+}
+
 export function fmtEr(hz, exercise) {
   if (hz === null || hz === undefined || !Number.isFinite(hz)) return "–";
   const unit = (EXERCISES[exercise] || {}).unit || "/min";

@@ -1,7 +1,16 @@
 // New session: subject, exercise and its band, protocol (a preset or an edited phase
 // table), controller, device, HR ceiling; POST /api/sessions, then the live page.
 
-import { EXERCISES, api, el, fmtDuration, initHeader, requireClinician, showError } from "./api.js";
+import {
+  EXERCISES,
+  api,
+  bpmText,
+  el,
+  fmtDuration,
+  initHeader,
+  requireClinician,
+  showError,
+} from "./api.js";
 
 // The presets come from GET /api/protocols?exercise=… (the PRBS levels depend on the
 // exercise): [{name, mode, description, band, phases: [{name, duration_s, target_bpm,
@@ -498,7 +507,7 @@ function showSubject() {
   const hmax = 220 - s.age;
   $("subject-hint").textContent = `${s.age} years, ${s.sex}, ${s.mass_kg} kg, ${s.height_cm} cm; HRmax ≈ ${hmax} bpm.`;
   $("ceiling-hint").textContent =
-    `Empty: 85 % of HRmax = ${Math.round(0.85 * hmax)} bpm. ` +
+    `Empty: 85 % of HRmax = ${bpmText(0.85 * hmax)} bpm. ` +
     `Allowed: ${Math.ceil(0.5 * hmax)}–${Math.floor(0.95 * hmax)} bpm (50–95 % HRmax).`;
 }
 

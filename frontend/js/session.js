@@ -134,7 +134,7 @@ async function makePlots() {
       line("HR", "#b31b1b"),
       line("HR_T", "#1b1f24", { line: { color: "#1b1f24", width: 2, dash: "dash", shape: "vh" } }),
       line("10-s mean", "#8c959f", { mode: "markers", marker: { size: 4, color: "#8c959f" } }),
-      line(ceil ? `ceiling ${ceil.bpm.toFixed(0)}` : "ceiling", "#d1242f", {
+      line(ceil ? `ceiling ${bpmText(ceil.bpm)}` : "ceiling", "#d1242f", {
         x: ceil ? [0, totalMin] : [],
         y: ceil ? [ceil.bpm, ceil.bpm] : [],
         line: { color: "#d1242f", width: 1.5, dash: "dot" },

@@ -53,7 +53,7 @@ def test_every_operation_documents_the_errors_its_shape_can_give(
     for path, method, op in ops:
         codes = set(op["responses"])
         where = f"{method.upper()} {path}"
-        assert "503" in codes, where  # the database is busy: any route
+        assert {"503", "413"} <= codes, where  # a busy database, a body too large: any route
         assert "Retry-After" in op["responses"]["503"].get("headers", {}), where
         if op.get("security"):
             assert "401" in codes, where
@@ -62,7 +62,7 @@ def test_every_operation_documents_the_errors_its_shape_can_give(
             assert "404" in codes, where
         content = op.get("requestBody", {}).get("content", {})
         if "application/json" in content:
-            assert {"400", "413", "415"} <= codes, where
+            assert {"400", "415"} <= codes, where
         for code, entry in op["responses"].items():
             if code.startswith(("4", "5")) and code != "422":
                 schema = entry["content"]["application/json"]["schema"]
@@ -88,9 +88,22 @@ def test_a_routes_own_entry_is_kept_and_the_input_is_not_changed() -> None:
     # a CSV body: no JSON parse errors; no security: no 401 or 403
     assert sorted(post) == ["200", "404", "413", "503"]
     assert post["404"] == own
-    assert sorted(out["paths"]["/open"]["get"]["responses"]) == ["200", "503"]
+    assert sorted(out["paths"]["/open"]["get"]["responses"]) == ["200", "413", "503"]
     assert sorted(doc["paths"]["/a/{a_id}"]["post"]["responses"]) == ["200", "404"]
     assert "ErrorOut" in out["components"]["schemas"]
+
+
+def test_a_body_too_large_is_a_documented_413_on_any_operation(
+    client: TestClient, document: dict[str, Any], clinician_a: Account
+) -> None:
+    """The size limit is checked before routing, so a GET with a body over it is a 413
+    too; every operation documents it."""
+    body = b"x" * (1024 * 1024 + 1)
+    for method, path in (("GET", "/api/subjects"), ("POST", "/api/sessions/{session_id}/stop")):
+        url = _concrete(path)
+        response = client.request(method, url, content=body, headers=clinician_a.headers)
+        assert response.status_code == 413, (method, path, response.status_code)
+        assert "413" in document["paths"][path][method.lower()]["responses"], (method, path)
 
 
 def _concrete(path: str) -> str:

@@ -631,11 +631,12 @@ def test_bad_ids_and_paging_are_422(
         assert response.status_code == 422, (bad, response.text[:200])
     log = f"/api/sessions/{sid}/log"
     for query, message in [
-        ("limit=0", "1 <= limit <= 5000"),
-        ("limit=6000", "1 <= limit <= 5000"),
-        ("limit=-1", "1 <= limit <= 5000"),
-        ("offset=-1", "0 <= offset"),
-        ("offset=10000000000", "0 <= offset"),
+        # (bounds in the schema, so the 422 names the parameter)
+        ("limit=0", "limit: Input should be greater than or equal to 1"),
+        ("limit=6000", "limit: Input should be less than or equal to 5000"),
+        ("limit=-1", "limit: Input should be greater than or equal to 1"),
+        ("offset=-1", "offset: Input should be greater than or equal to 0"),
+        ("offset=10000000000", "offset: Input should be less than or equal to 1000000000"),
         ("limit=abc", "limit:"),
         ("offset=1.5", "offset:"),
         ("limit=" + "9" * 400, "limit"),

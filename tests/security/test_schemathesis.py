@@ -87,16 +87,31 @@ BEYOND_SCHEMA = {
 as JSON, a rule at every depth of free-form JSON); their descriptions say them."""
 
 
-def _refused_beyond_the_schema(response: Any) -> bool:
-    """Whether a 422 refuses only what the schema cannot state: the request as a whole
-    (``loc`` empty: a route's check against stored rows or between fields, such as a band
-    inside the exercise's band or targets under the subject's ceiling, or a file's
-    content), or a field of :data:`BEYOND_SCHEMA`."""
+CHECKED_AS_A_WHOLE = {
+    ("POST", "/api/sessions"): "the band inside the exercise's, the targets under the "
+    "subject's HR ceiling, the ceiling within 50-95 % of HRmax, a registered device's "
+    "stored parameters, a personal model the subject has",
+    ("POST", "/api/sessions/{session_id}/identify"): "data that support a model",
+    ("POST", "/api/sessions/{session_id}/vo2-measurements"): "the file's content",
+    ("POST", "/api/devices"): "a serial port the operator allows",
+    ("PATCH", "/api/devices/{device_id}"): "a serial port the operator allows",
+}
+"""The operations whose route checks the request as a whole, against stored rows or
+between its fields, beyond what any schema can state: a 422 with an empty ``loc``. On any
+other operation such a 422 for schema-valid data is a check the schema should carry."""
+
+
+def _refused_beyond_the_schema(response: Any, case: Any) -> bool:
+    """Whether a 422 refuses only what the schema cannot state: a field of
+    :data:`BEYOND_SCHEMA`, or the request as a whole (``loc`` empty) where the operation is
+    one of :data:`CHECKED_AS_A_WHOLE`."""
     if response.status_code != 422:
         return False
+    whole = (case.method.upper(), case.operation.path) in CHECKED_AS_A_WHOLE
     detail = json.loads(response.content)["detail"]
     return all(
-        not item["loc"] or (item["loc"][0] == "body" and str(item["loc"][-1]) in BEYOND_SCHEMA)
+        (whole and not item["loc"])
+        or (item["loc"][:1] == ["body"] and str(item["loc"][-1]) in BEYOND_SCHEMA)
         for item in detail
     )
 
@@ -104,7 +119,7 @@ def _refused_beyond_the_schema(response: Any) -> bool:
 def accepts_schema_valid_data(ctx: Any, response: Any, case: Any) -> bool | None:
     """Schemathesis's ``positive_data_acceptance``, but for a 422 that refuses only what
     the schema cannot state (:func:`_refused_beyond_the_schema`)."""
-    if _refused_beyond_the_schema(response):
+    if _refused_beyond_the_schema(response, case):
         return None
     return positive_data_acceptance(ctx, response, case)
 

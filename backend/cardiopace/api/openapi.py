@@ -9,9 +9,10 @@ of what the service answers comes from what every route shares, and
 - an operation that needs a clinician: 401 without a valid token; one that changes
   something (not GET) also 403, for a cookie sent from a page of another origin;
 - an operation with path ids: 404, for a row that is missing or another clinician's;
-- an operation with a request body: 400 for a body that is not JSON, 413 for one over
-  the size limit, 415 for one sent without a JSON ``Content-Type`` (a CSV upload: 413
-  only).
+- every operation: 413 for a request body over the size limit, which is checked before
+  routing (a GET with a body too);
+- an operation with a JSON request body: 400 for a body that is not JSON, 415 for one
+  sent without a JSON ``Content-Type``.
 
 What only some routes answer (a 409 for a session in the wrong state, a login's 429, a
 report pool's 503) the route declares itself, with the constants here. Every error body
@@ -25,7 +26,7 @@ Examples
 >>> ops = {"paths": {"/x/{x_id}": {"get": {"parameters": [{"in": "path", "name": "x_id"}],
 ...     "responses": {"200": {"description": "OK"}}, "security": [{"HTTPBearer": []}]}}}}
 >>> sorted(document_errors(ops)["paths"]["/x/{x_id}"]["get"]["responses"])
-['200', '401', '404', '503']
+['200', '401', '404', '413', '503']
 """
 
 from __future__ import annotations
@@ -83,7 +84,7 @@ _SHARED: tuple[tuple[str, str, str], ...] = (
     ("403", "secured-change", "Cookie-authenticated, from a page of another origin"),
     ("404", "path", "No such object for this clinician (another clinician's looks missing)"),
     ("400", "json-body", "The request body is not (usable) JSON"),
-    ("413", "body", "The request body is over the size limit (1 MiB)"),
+    ("413", "always", "The request body is over the size limit (1 MiB), whatever the method"),
     ("415", "json-body", "The request body was not sent as application/json"),
 )
 
@@ -99,8 +100,6 @@ def _applies(when: str, method: str, op: dict[str, Any]) -> bool:
         return secured and method != "get"
     if when == "path":
         return any(p.get("in") == "path" for p in op.get("parameters", []))
-    if when == "body":
-        return bool(content)
     if when == "json-body":
         return "application/json" in content
     raise ValueError(f"unknown condition {when!r}")

@@ -35,6 +35,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+
 from cardiopace.devices.base import DeviceKind
 from cardiopace.science.physiology import AGE_RANGE, HEIGHT_RANGE, HR_REST_RANGE, MASS_RANGE
 from cardiopace.store.models import Device

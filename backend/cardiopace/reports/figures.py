@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cardiopace.reports.metrics import bpm_text
 from cardiopace.reports.model import Report
 
 __all__ = [
@@ -222,7 +223,7 @@ def _hr(report: Report) -> Figure:
             marker={"size": 4, "color": "#8c959f"},
         ),
         _line(
-            f"ceiling {ceil:.0f}",
+            f"ceiling {bpm_text(ceil)}",
             "#d1242f",
             [0.0, end_min],
             [ceil, ceil],

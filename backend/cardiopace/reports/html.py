@@ -22,7 +22,13 @@ from html import escape
 from typing import Any
 
 from cardiopace.reports.figures import Figure, report_figures
-from cardiopace.reports.metrics import HR_TOL_BPM, NOMINAL_RATE_HZ, VO2_TOL_FRACTION, BlockMetrics
+from cardiopace.reports.metrics import (
+    HR_TOL_BPM,
+    NOMINAL_RATE_HZ,
+    VO2_TOL_FRACTION,
+    BlockMetrics,
+    bpm_text,
+)
 from cardiopace.reports.model import Report
 from cardiopace.runtime.clock import mmss
 
@@ -428,7 +434,7 @@ def report_html(report: Report) -> str:
     """
     r = report
     s = r.subject
-    ceiling = f"{r.hr_ceiling_bpm:.0f} bpm" + (
+    ceiling = f"{bpm_text(r.hr_ceiling_bpm)} bpm" + (
         " (default 85 % HRmax)" if r.ceiling_is_default else ""
     )
     subject = _kv(

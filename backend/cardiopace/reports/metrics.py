@@ -80,6 +80,19 @@ NOMINAL_RATE_HZ: dict[str, float] = {"hr": 1.0, "er": 5.0, "acc": 50.0, "resp": 
 """Nominal sample rates of the stored streams, Hz (R-R intervals follow the HR)."""
 
 
+def bpm_text(bpm: float) -> str:
+    """A heart rate as the pages write it: whole, or to 0.1 bpm when it is not (a ceiling
+    of 85 % of 210 is 178.5, neither 178 nor 179).
+
+    Examples
+    --------
+    >>> bpm_text(150.0), bpm_text(178.5), bpm_text(178.46)
+    ('150', '178.5', '178.5')
+    """
+    tenths = round(bpm * 10)
+    return f"{tenths // 10}" if tenths % 10 == 0 else f"{tenths / 10:.1f}"
+
+
 def _arr(x: ArrayLike, name: str) -> NDArray[np.float64]:
     a = np.asarray(x, dtype=np.float64)
     if a.ndim != 1:

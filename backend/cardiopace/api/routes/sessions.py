@@ -19,6 +19,7 @@ from cardiopace.api.deps import (
     CurrentClinician,
     DbSession,
     IdPath,
+    OffsetQuery,
     actor_name,
     audit,
     not_found,
@@ -88,6 +89,9 @@ _LOG_COLUMNS = (
     "vo2_target",
     "prbs_bit",
 )
+
+MAX_LOG_ROWS = 5000
+"""Most control-log rows one page of ``GET /api/sessions/{id}/log`` returns."""
 
 
 def _manager(request: Request) -> SessionManager:
@@ -384,14 +388,10 @@ def get_log(
     session_id: IdPath,
     db: DbSession,
     me: CurrentClinician,
-    offset: int = 0,
-    limit: int = 500,
+    offset: OffsetQuery = 0,
+    limit: Annotated[int, Query(ge=1, le=MAX_LOG_ROWS, description="rows to return at most")] = 500,
 ) -> ControlLogPage:
     """The 10-s control log, in tick order, paged (``limit`` at most 5000)."""
-    if not 0 <= offset <= 10**9:
-        raise HTTPException(422, "offset must satisfy 0 <= offset <= 1e9")
-    if not 1 <= limit <= 5000:
-        raise HTTPException(422, "limit must satisfy 1 <= limit <= 5000")
     owned_session(db, me, session_id)
     cols = [getattr(m.ControlLogEntry, c) for c in _LOG_COLUMNS]
     where = m.ControlLogEntry.session_id == session_id
