@@ -14,6 +14,7 @@ import {
   EXERCISES,
   STATE_TEXT,
   api,
+  bpmText,
   el,
   flash,
   fmt,

@@ -447,6 +447,11 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     # on the context, so that the new tab's first requests and messages are seen too
     context.on("request", lambda r: requests.append((_page_of(r), r.url)))
     context.on("console", lambda m: errors.append((m.page, m.text)) if m.type == "error" else None)
+    ceiling_trace = """() => [...document.querySelectorAll('.js-plotly-plot')]
+        .flatMap(p => p.data || []).map(t => t.name).find(n => n.startsWith('ceiling'))"""
+    # 85 % of HRmax (220 - 52) is 142.8 bpm: the page and the report say so alike (the
+    # page rounded it up, the report to even)
+    assert page.evaluate(ceiling_trace) == "ceiling 142.8"
     with context.expect_page() as opened:
         page.click("#report-html")
     report = opened.value
@@ -467,6 +472,8 @@ def test_clinician_session_through_the_pages(context: Any, srv: Server) -> None:
     [(stored_hr,)] = srv.sql("SELECT count(*) FROM hr_samples WHERE session_id = :sid", sid=sid)
     assert n_hr == stored_hr > 0
     expect(report.locator("body")).to_contain_text(SUBJECT)
+    assert report.evaluate(ceiling_trace) == "ceiling 142.8"
+    expect(report.locator("body")).to_contain_text("142.8 bpm (default 85 % HRmax)")
     # the new tab's navigation comes before its frame exists (no page: None)
     mine = [u for pg, u in requests if pg is report or pg is None]
     assert mine == [f"{srv.base}/api/sessions/{sid}/report.html"], mine  # the page, no more
