@@ -129,6 +129,35 @@ def test_the_records_a_sink_refuses_are_counted_for_their_own_batch() -> None:
     assert asyncio.run(main()) == (2, 0, 1, 0)
 
 
+def test_only_a_repeat_of_a_streams_end_is_a_duplicate() -> None:
+    """A repeat is of the records last delivered, in order. A record stamped far ahead
+    moved the device's memory of its stream past everything after it, so that later
+    resends went through as out-of-order records; and a device whose clock restarted had
+    its new records that matched old ones (same stamp, same value) dropped as
+    duplicates."""
+    dev = WebSocketDevice(clock=Clock())
+    sink = Sink()
+
+    async def main() -> list[IngestResult]:
+        out = [
+            dev.push_json(_msg(hr=[[506.0, 75], [506.0 + 1e7, 75]])),  # the session refuses one
+            dev.push_json(_msg(hr=[[507.0, 76], [508.0, 77]])),
+            dev.push_json(_msg(hr=[[507.0, 76], [508.0, 77]])),  # resent
+            dev.push_json(_msg(resp=[[float(t), 0.5] for t in range(30)])),
+            # the device's clock restarted: new records, some equal to old ones
+            dev.push_json(_msg(resp=[[float(t), 0.7 if t % 2 else 0.5] for t in range(10)])),
+            dev.push_json(_msg(resp=[[8.0, 0.5], [9.0, 0.7], [10.0, 0.5]])),  # resent + 1
+        ]
+        task = asyncio.create_task(dev.run(sink))
+        await asyncio.sleep(0)
+        await dev.close()
+        await asyncio.wait_for(task, 1.0)
+        return out
+
+    got = [(r.accepted, r.duplicates) for r in asyncio.run(main())]
+    assert got == [(2, 0), (2, 0), (0, 2), (30, 0), (10, 0), (1, 2)]
+
+
 def test_a_resent_message_is_not_delivered_twice() -> None:
     """The phone resends a message whose answer it lost, merged with newer records: the
     old records are skipped and counted (no second delivery, so no out-of-order fault in

@@ -31,8 +31,9 @@ is seconds on the sender's clock (>= 0); the units and ranges are those of
 m/s², cadence 0-5 Hz). Numbers must be JSON numbers (no strings, booleans, NaN or
 infinities). A message with any bad record is rejected whole: nothing of it is
 delivered, so a client can resend it corrected. Records this device already delivered,
-exactly as they were (a message resent after its answer was lost), are skipped and
-counted, not delivered twice; the reply carries their number as ``duplicates``.
+exactly as they were and in order, at the start of a message (a message resent after its
+answer was lost) are skipped and counted, not delivered twice; the reply carries their
+number as ``duplicates``.
 
 Limits
 ------
@@ -192,6 +193,29 @@ def _location(loc: tuple[int | str, ...]) -> str:
     return out or "message"
 
 
+def _repeated_end(records: list[Sample], tail: collections.deque[Sample] | None) -> int:
+    """The largest ``k`` such that the first ``k`` of ``records`` are the last ``k`` of
+    ``tail``, in order (0 when they do not start with its end).
+
+    Examples
+    --------
+    >>> tail = collections.deque([HrSample(1.0, 70), HrSample(2.0, 71)])
+    >>> _repeated_end([HrSample(2.0, 71), HrSample(3.0, 72)], tail)
+    1
+    >>> _repeated_end([HrSample(1.0, 70), HrSample(3.0, 72)], tail)
+    0
+    """
+    if not tail or not records:
+        return 0
+    end = tail[-1]
+    best = 0
+    last = list(tail)[-len(records) :]
+    for j, s in enumerate(records[: len(last)]):
+        if s == end and records[: j + 1] == last[len(last) - j - 1 :]:
+            best = j + 1
+    return best
+
+
 def _build(msg: IngestMessage) -> list[Sample]:
     """The records of a message, or an IngestError naming the first bad one."""
     streams: tuple[tuple[str, list[_Pair] | list[_Quad], Callable[..., Sample]], ...] = (
@@ -246,9 +270,8 @@ class WebSocketDevice(DeviceClient):
         """Batches :meth:`run` has handed to the sink so far (in order, so every batch
         numbered up to this is in the sink's hands)."""
         self._refused: dict[int, int] = {}  # batch number: records the sink did not take
-        # per stream: the latest time delivered, and the records delivered lately by time
-        self._last_t: dict[type, float] = {}
-        self._recent: dict[type, dict[float, Sample]] = {}
+        # per stream: its last MAX_RECORDS records delivered, in order
+        self._tail: dict[type, collections.deque[Sample]] = {}
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> WebSocketDevice:
@@ -363,33 +386,39 @@ class WebSocketDevice(DeviceClient):
     # -- internals -----------------------------------------------------------------------
 
     def _skip_delivered(self, batch: list[Sample]) -> tuple[list[Sample], int]:
-        """Drop the records this device already delivered, exactly as they were.
+        """Drop the records this device already delivered: per stream, the leading
+        records of the batch that repeat, in order, the last ones it delivered.
 
         A message in flight when its answer is lost (a dropped socket, a relay that timed
-        out) is sent again by the phone, often merged with newer records. Its old records
-        are the same data, not a fault of the device: they are skipped and counted, so
-        they neither reach the session twice nor raise its out-of-order alarm. A record
-        that goes back in time with other values is kept, and the session rejects it as
-        out of order (a device fault). The memory holds the last :data:`MAX_RECORDS`
-        records of each stream, one message's worth.
+        out) is sent again by the phone, often with newer records after its own. Its old
+        records are the same data, not a fault of the device: they are skipped and
+        counted, so they neither reach the session twice nor raise its out-of-order alarm.
+        Only a repeat of the stream's end is one: records that match older ones (a device
+        whose clock restarted, sending the same values at the same stamps again) are new,
+        and so are records after one the session refused (stamped far ahead, say). The
+        memory holds the last :data:`MAX_RECORDS` records of each stream, one message's
+        worth. A resend of records the session refused is skipped too: its first answer
+        said what became of them.
         """
+        streams: dict[type, list[Sample]] = {}
+        for s in batch:
+            streams.setdefault(type(s), []).append(s)
+        skip = {
+            kind: _repeated_end(records, self._tail.get(kind)) for kind, records in streams.items()
+        }
         kept: list[Sample] = []
         duplicates = 0
         for s in batch:
             kind = type(s)
-            last = self._last_t.get(kind)
-            recent = self._recent.setdefault(kind, {})
-            if last is not None and s.t <= last:
-                if recent.get(s.t) == s:
-                    duplicates += 1
-                    continue
-                kept.append(s)
+            if skip[kind] > 0:
+                skip[kind] -= 1
+                duplicates += 1
                 continue
             kept.append(s)
-            self._last_t[kind] = s.t
-            recent[s.t] = s
-            if len(recent) > MAX_RECORDS:
-                del recent[next(iter(recent))]  # the oldest (dicts keep insertion order)
+            tail = self._tail.get(kind)
+            if tail is None:
+                tail = self._tail[kind] = collections.deque(maxlen=MAX_RECORDS)
+            tail.append(s)
         return kept, duplicates
 
     def _take_token(self) -> bool:
