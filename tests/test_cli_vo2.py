@@ -1,4 +1,4 @@
-"""The command line of issue #6: ``simulate --protocol``, ``bench-vo2``, ``bench-personal``,
+"""The VO2 command line: ``simulate --protocol``, ``bench-vo2``, ``bench-personal``,
 ``identify --session``."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The load benchmark of the live service (issue #4): N simulated sessions in one server.
+"""The load benchmark of the live service : N simulated sessions in one server.
 
 This is a benchmark, not a test: :func:`run_load` starts the real service as a subprocess
 (``python -m cardiopace.cli serve`` on a free loopback port and a temporary data

@@ -1,4 +1,4 @@
-"""The clinician pages in a real browser (issue #5, pages 1-5).
+"""The clinician pages in a real browser: sign-in, overview, subjects, new session, session.
 
 One real server with two clinicians for the module. The first test walks a whole session
 through the pages: sign in (keyboard), create and edit a subject, create a simulated

@@ -1,4 +1,4 @@
-"""The VO2 and PRBS protocols in the browser (issue #6 on the pages of issue #5).
+"""The VO2 and PRBS protocols in the browser, on the clinician's and the subject's pages.
 
 One real server for the module. The first test creates a ``vo2-sbf`` cycling session on
 the new-session page (time_scale 60; rest 60 s, high 240 s at 20, low 240 s at

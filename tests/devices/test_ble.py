@@ -122,8 +122,8 @@ def test_bike_every_field() -> None:
 
 
 def test_bike_captured_traces() -> None:
-    # Captured notifications, as printed in Berg0162/simcline issue #7 (Zwift Hub) and
-    # issue #9 (JetBlack Volt); decoded here by hand from the FTMS layout. Their lengths
+    # Captured notifications, as printed in Berg0162/simcline's issues 7 (Zwift Hub) and
+    # 9 (JetBlack Volt); decoded here by hand from the FTMS layout. Their lengths
     # (20 and 11 bytes) confirm the 2-byte Resistance Level field.
     hub = bytes.fromhex("FE02FE0934088E007C004A01001400C700680000")
     d = parse_indoor_bike_data(hub)

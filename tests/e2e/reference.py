@@ -1,4 +1,4 @@
-"""The closed-loop reference of issue #3 for the end-to-end bounds.
+"""The closed-loop reference (the controller benchmark's loop) for the end-to-end bounds.
 
 The service runs the same virtual subject (thesis switch model, the human actuation model,
 the sensor-level pipeline) with the same controller, and the same rate limit that the safety

@@ -1,4 +1,4 @@
-"""Two real ``cardiopace serve`` processes on one PostgreSQL and one Redis (issue #8).
+"""Two real ``cardiopace serve`` processes on one PostgreSQL and one Redis.
 
 A session runs in exactly one process (its Redis lease); a clinician connected to the other
 process sees it live, and commands given there reach the owner. After a ``kill -9`` of the

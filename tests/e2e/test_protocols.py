@@ -1,4 +1,4 @@
-"""End to end, one test per protocol of issue #6: ``cardiopace serve`` as a subprocess, the
+"""End to end, one test per VO2 and PRBS protocol: ``cardiopace serve`` as a subprocess, the
 simulator at time_scale 60, the presets as the clinician picks them (25 wall seconds each).
 
 - ``prbs``: the thesis's 20 bits, ER_T at the bit's level, the bit on the cue screen;

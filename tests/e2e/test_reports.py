@@ -1,4 +1,4 @@
-"""End to end, the exports of issue #7 where a clinician gets them: ``cardiopace serve`` as a
+"""End to end, the exports where a clinician gets them: ``cardiopace serve`` as a
 subprocess runs a short simulated session (time_scale 60), then each format is downloaded
 from ``GET /api/sessions/{id}/report.html|.pdf|.csv.zip|.tcx`` and written by
 ``cardiopace report``; another clinician gets 404; every download is in the audit log.

@@ -4,8 +4,8 @@ The session test runs on SQLite and on PostgreSQL (``any_db_server``).
 
 The test logs in, creates a subject and a session, starts it, switches the loop on, reads
 ``/ws/sessions/{id}/live`` and ``/ws/sessions/{id}/cues`` until the session ends, and
-checks every phase ran, HR followed the profile (within the in-process reference of
-issue #3, see ``reference.py``), ER_T stayed in the band, every emitted raw sample is in
+checks every phase ran, HR followed the profile (within the in-process reference of the
+benchmark, see ``reference.py``), ER_T stayed in the band, every emitted raw sample is in
 the database, and the 10-s log has one row per tick.
 """
 

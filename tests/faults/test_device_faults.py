@@ -1,4 +1,4 @@
-"""The fault matrix of issue #8: each stream x each device fault, on live sessions.
+"""The fault matrix: each stream x each device fault, on live sessions.
 
 Every cell is a real session (the runtime, the store writer and SQLite, the bus, the PI
 controller, the simulated subject following the cues) whose R-R, accelerometer or belt
@@ -9,7 +9,7 @@ within the rate limit at every tick, missing HR cues MAINTAIN no faster than bef
 most the band's midpoint, the raw tables hold each stream in strictly increasing time
 (repeated and backward time stamps are rejected, counted and alarmed, not stored as good
 values), and nothing the estimators produce is NaN or out of range. Each fault then has
-the rule of issue #4 that must fire, with its alarm row and time.
+the safety rule that must fire, with its alarm row and time.
 
 Timing: the rules run on the session clock, 0.1 s of wall time is 1 session second here,
 and on a loaded 2-core machine the event loop may be late by more; every latency bound is

@@ -1,4 +1,4 @@
-"""Slow and vanishing websocket clients against a real ``cardiopace serve`` (issue #8).
+"""Slow and vanishing websocket clients against a real ``cardiopace serve``.
 
 Two simulated sessions run at time_scale 60. Session 1 has a clinician live view that
 completes the websocket handshake and then never reads (a raw socket with a 4-KiB receive

@@ -1,4 +1,4 @@
-"""The in-process bus's bounded subscriber queues (issue #8: a client that never reads must
+"""The in-process bus's bounded subscriber queues (a client that never reads must
 not grow the server's memory, and what it misses is dropped with a logged reason)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Fault injection on a live session (issue #4): each fault produces the cue and the alarm
+"""Fault injection on a live session: each fault produces the cue and the alarm
 of the safety rules, and the session keeps running to its end.
 
 The simulator's fault windows (:class:`cardiopace.devices.simulated.SimFault`) are on the

@@ -1,4 +1,4 @@
-"""Fenced leases (issue #8): a session's store writes stop once its process can no longer be
+"""Fenced leases: a session's store writes stop once its process can no longer be
 sure it holds the session's lease, and the lease outlives a blocked event loop.
 
 Against a real Redis; the store is a real SQLite file or PostgreSQL database. A

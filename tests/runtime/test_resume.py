@@ -3,10 +3,10 @@ is limited from its last cue, as if it had never stopped.
 
 Each test runs the real runtime on a real SQLite file (``tests/runtime/conftest.py``):
 one manager runs the session into its controlled phase and shuts down, which leaves it
-``interrupted``; a second manager on the same file resumes it. Until this was fixed the
-new runner's supervisor and controller started with no previous cue, so its first cue
-was free: on S1 cycling the resumed H∞ law jumped from 1.17 Hz to the band's top (1.4 Hz)
-in one tick, and the MPC from 1.19 Hz too. (The simulated device starts its virtual
+``interrupted``; a second manager on the same file resumes it. A runner whose supervisor
+and controller started with no previous cue would cue freely: on S1 cycling a resumed H∞
+law jumped from 1.17 Hz to the band's top (1.4 Hz) in one tick, and the MPC from 1.19 Hz
+too. (The simulated device starts its virtual
 subject from rest again on a resume: what a subject who rested during the outage would
 give.)
 """

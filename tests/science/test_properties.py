@@ -1,4 +1,4 @@
-"""Property tests of the science core (issue #8), beyond those in test_rls.py,
+"""Property tests of the science core, beyond those in test_rls.py,
 test_safety.py and test_exercise_rate.py: extreme magnitudes, no excitation, long runs,
 the forgetting variant; the safety supervisor fed every kind of HR reading and controller
 output at once; the ER estimator streamed in arbitrary chunks of rails, constants, spikes

@@ -1,4 +1,4 @@
-"""Fixtures of the security tests (issue #8): the API fixtures, and a world of real objects.
+"""Fixtures of the security tests: the API fixtures, and a world of real objects.
 
 The fixtures of ``tests/api/conftest.py`` (a real service app on a real SQLite file in
 ``tmp_path``, the TestClient with its lifespan, clinicians A and B, subject A) are imported

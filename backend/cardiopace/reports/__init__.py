@@ -1,10 +1,10 @@
-"""Session reports and exports (issue #7): the report model and its renderers.
+"""Session reports and exports: the report model and its renderers.
 
 - :func:`build_report` reads a session into a frozen :class:`Report`;
 - :func:`report_html` (self-contained HTML), :func:`report_pdf` (A4 PDF through chromium),
   :func:`report_tcx` (Training Center XML v2) render it;
 - :func:`session_csv_zip` exports the session's rows as CSV files in a zip;
-- :func:`bench_report_html` renders the controller benchmark (issue #3) as a page.
+- :func:`bench_report_html` renders the controller benchmark as a page.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
 - the control tick, every 10 session seconds (computed ``_DATA_LATENCY_S`` = 2 s after the
   period's end, once its last records are in, plus ``_WALL_SLACK_S`` = 0.1 s of wall time
   in session seconds on a sped-up clock): in the rest phase HR is logged and HR_rest
-  and RespR_rest are measured (mean of the rest's last 2 minutes); then the controller of
-  issue #3 runs in a worker thread with a wall-clock deadline (an H∞ redesign never blocks
+  and RespR_rest are measured (mean of the rest's last 2 minutes); then the session's
+  controller runs in a worker thread with a wall-clock deadline (an H∞ redesign never blocks
   the event loop; a late call leaves ER_T held and raises an alarm), the safety rules turn
   its ER_T into the cue, the cue goes to the device (the simulator's virtual subject
   follows it) and to the subject screen. The tick's control-log row is stored before
@@ -61,7 +61,7 @@ waiting has been stored, and never if some were lost), and ``hr_unavailable`` of
 safety rules whenever the tick's 10-s HR mean is missing (fewer than 5 valid seconds out
 of 10: also HR that comes and goes too briefly for the other HR rules to fire).
 
-VO2 (issue #6): once the rest phase has given HR_rest and RespR_rest, a streaming
+VO2: once the rest phase has given HR_rest and RespR_rest, a streaming
 Hammerstein estimator (:class:`~cardiopace.science.vo2.Vo2Estimator`, the exercise's thesis
 preset as printed, the model the thesis ran in real time, or the subject's personal model)
 turns each tick's HR, ER_est and RespR into VO2_est, logged beside the HR log in every
