@@ -235,7 +235,7 @@ def test_simulate_json_keys_and_band(tmp_path: Path, capsys: pytest.CaptureFixtu
         "series",
     }
     assert set(out) == keys
-    # rowing band (thesis-facts.md): 0.27-0.666 Hz
+    # rowing band (docs/thesis.md): 0.27-0.666 Hz
     assert 0.27 <= out["er_min_hz"] <= out["er_max_hz"] <= 0.666
     assert len(out["series"]["er_target"]) == 180
 

@@ -769,7 +769,8 @@ def _parser() -> argparse.ArgumentParser:
         "--references",
         action="store_true",
         help="add, on the clean variant, receding-horizon control that knows the plant, with "
-        "preview (oracle-rh) and without (oracle-rh-causal: thesis-facts' causal reference)",
+        "preview (oracle-rh) and without (oracle-rh-causal: the causal reference of "
+        "docs/thesis.md)",
     )
     s.add_argument(
         "--reference-horizon", type=int, default=30, help="their horizon in ticks (default 30)"

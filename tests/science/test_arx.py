@@ -126,7 +126,7 @@ def test_predict_is_exact_on_noise_free_data() -> None:
 
 
 def test_model_properties() -> None:
-    # expected: thesis-facts.md, mean model gain 53.5 bpm/Hz, poles 0.836 and 0.134
+    # expected: docs/thesis.md, mean model gain 53.5 bpm/Hz, poles 0.836 and 0.134
     assert MEAN.static_gain() == pytest.approx(53.52, abs=0.01)
     np.testing.assert_allclose(np.sort(MEAN.poles().real), [0.1339, 0.8359], atol=1e-4)
 

@@ -175,7 +175,7 @@ def test_inverse_tustin_round_trips_the_plant() -> None:
     g0 = _fr(_plant(MEAN_MODEL), w)
     g1 = _fr(back, w)
     np.testing.assert_allclose(g1, g0, rtol=1e-9)
-    # and the static gain of the mean model: thesis-facts "HR model", 53.5 bpm/Hz
+    # and the static gain of the mean model: docs/thesis.md, "HR model", 53.5 bpm/Hz
     assert control.dcgain(control.ss(ac, bc, cc, dc)) == pytest.approx(53.5, abs=0.05)
 
 
@@ -199,7 +199,7 @@ def test_weighted_closed_loop_norm_is_bounded_by_gamma(backoff: float) -> None:
 
 
 def test_gamma_optimal_variant_has_its_fast_pole_removed() -> None:
-    # expected: thesis-facts "Indirect adaptive mixed-sensitivity H∞ controller": the
+    # expected: docs/thesis.md, "Indirect adaptive mixed-sensitivity H∞ controller": the
     # γ-optimal solution has a very fast controller pole (seen near -8e5 rad/s); it is
     # residualised (modes faster than 100/Ts rad/s), keeping the loop stable.
     d0 = design_hinf(MEAN_MODEL, in_process=True, gamma_backoff=0.0)
@@ -238,10 +238,10 @@ def test_residualisation_keeps_dc_gain() -> None:
 
 
 def test_thesis_eq18_controller_compared(mean_design: HinfDesign) -> None:
-    # expected: thesis Eq. "Eq18" as printed. thesis-facts: its denominator at z = 1 is
+    # expected: thesis Eq. "Eq18" as printed. docs/thesis.md: its denominator at z = 1 is
     # -0.0002 (rounded coefficients); computed here: a real pole at z = 1.00068 (just
     # outside the unit circle: as printed the controller itself is unstable), yet the loop
-    # on the mean model (Eq. "Eq17", convention of thesis-facts) is stable.
+    # on the mean model (Eq. "Eq17", convention of docs/thesis.md) is stable.
     num, den = THESIS_EQ18
     assert np.polyval(den, 1.0) == pytest.approx(-0.0002, abs=1e-9)
     k_poles = np.roots(den)
@@ -415,7 +415,7 @@ def test_bad_weights_raise_invalid_input() -> None:
 
 
 def test_constant_weight_is_built_as_a_system() -> None:
-    # expected: thesis-facts library trap: scalar weights as plain floats raise TypeError
+    # expected: docs/thesis.md, "Library facts": scalar weights as plain floats raise TypeError
     # in control 0.10.2; a constant weight given as (c,)/(1,) is built as a system.
     w = HinfWeights(w3_num=(0.5,), w3_den=(1.0,))
     d = design_hinf(MEAN_MODEL, weights=w, in_process=True)

@@ -25,7 +25,7 @@ def test_e_rms_hand_value() -> None:
 
 
 def test_d_er_rms_is_rms_of_differences_over_n_minus_1() -> None:
-    # thesis-facts.md: sqrt(sum_{t>=2}(u[t]-u[t-1])^2/(N-1)); by hand for [1, 1.1, 1.0, 1.0]
+    # docs/thesis.md: sqrt(sum_{t>=2}(u[t]-u[t-1])^2/(N-1)); by hand for [1, 1.1, 1.0, 1.0]
     expected = math.sqrt((0.1**2 + 0.1**2 + 0.0) / 3)
     assert d_er_rms([1.0, 1.1, 1.0, 1.0]) == pytest.approx(expected)
 

@@ -1,6 +1,6 @@
 """Tests of cardiopace.science.physiology against hand calculations.
 
-thesis-facts.md: the thesis's VO2rest column cannot be reproduced with one constant, so
+docs/thesis.md: the thesis's VO2rest column cannot be reproduced with one constant, so
 the references here are hand calculations written out in the comments.
 """
 

@@ -1,6 +1,6 @@
 """Tests of cardiopace.science.prbs.
 
-References: the thesis's 20-bit code and levels as printed in ``thesis-facts.md``
+References: the thesis's 20-bit code and levels as printed in ``docs/thesis.md``
 ("Identification data": 48/60 pedals/min, 28/30 strokes/min), converted by hand (/60).
 """
 
@@ -15,7 +15,7 @@ from cardiopace.science.presets import exercise_spec
 
 
 def test_bits_are_the_thesis_code() -> None:
-    # expected: thesis-facts.md, "1 0 0 1 0 1 1 1 0 1 1 0 0 0 1 1 1 1 1 0"
+    # expected: docs/thesis.md, "1 0 0 1 0 1 1 1 0 1 1 0 0 0 1 1 1 1 1 0"
     assert " ".join(str(b) for b in PRBS_BITS) == "1 0 0 1 0 1 1 1 0 1 1 0 0 0 1 1 1 1 1 0"
 
 

@@ -30,7 +30,7 @@ def test_table_reproduces_statistical_properties() -> None:
 
 
 def test_mean_model_poles_and_gain() -> None:
-    # expected: thesis-facts.md, "poles 0.836 and 0.134, static gain 53.5 bpm/Hz"
+    # expected: docs/thesis.md, "poles 0.836 and 0.134, static gain 53.5 bpm/Hz"
     a1, a2, b1, b2 = MEAN_MODEL
     poles = np.sort(np.roots([1, a1, a2]).real)
     np.testing.assert_allclose(poles, [0.134, 0.836], atol=5e-4)
@@ -44,7 +44,7 @@ def test_every_subject_exercise_level_once() -> None:
 
 
 def test_bands() -> None:
-    # expected: thesis-facts.md "ER bandwidth"
+    # expected: docs/thesis.md, "ER bandwidth"
     assert exercise_spec("walking").band == (0.36, 1.4)
     assert exercise_spec("cycling").band == (0.36, 1.4)
     assert exercise_spec("rowing").band == (0.27, 0.666)

@@ -37,7 +37,7 @@ from cardiopace.science.safety import (
     supervise,
 )
 
-BAND = (0.36, 1.4)  # walking / cycling band, thesis-facts.md
+BAND = (0.36, 1.4)  # walking / cycling band, docs/thesis.md
 MID = 0.5 * (BAND[0] + BAND[1])
 AGE = 40.0  # HRmax 180 bpm, default ceiling 153 bpm
 

@@ -33,7 +33,7 @@ def test_rows_carry_the_case_references_and_stay_in_band() -> None:
     assert len(rows) == 4
     assert seen[-1] == (4, 4)
     for r in rows:
-        # thesis-facts.md's floor for S1 rowing
+        # the floor of docs/thesis.md for S1 rowing
         assert r.floor_bpm == BENCHMARK_FLOOR_BPM[("S1", "rowing")] == 2.382
         assert r.ratio_floor == pytest.approx(r.rmse_bpm / 2.382)
         assert 0.27 <= r.er_min_hz <= r.er_max_hz <= 0.666
@@ -83,7 +83,7 @@ def test_tail_stable_tells_growth_and_divergence_from_a_noisy_wander() -> None:
     t = np.arange(30) * 10.0
     rng = np.random.default_rng(7)
 
-    # the noisy variant's disturbance in both windows (thesis-facts: a 1-bpm sinusoid of
+    # the noisy variant's disturbance in both windows (docs/thesis.md: a 1-bpm sinusoid of
     # period 120 s plus Gaussian noise of SD 1 bpm), and in the last a slow wander of 3 bpm
     # on top, as cadence noise gives (cohort rowing #55 ended like this)
     def noise() -> np.ndarray:

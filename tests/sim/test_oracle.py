@@ -28,7 +28,7 @@ from cardiopace.sim.subjects import switch_model
 
 CASES = [(s, e) for s in ("S1", "S2") for e in ("walking", "cycling", "rowing")]
 
-# expected: thesis-facts.md, "The switch-model benchmark", noise-free floor table (bpm)
+# expected: docs/thesis.md, "The switch-model benchmark", noise-free floor table (bpm)
 THESIS_FLOOR = {
     ("S1", "walking"): 2.856,
     ("S1", "cycling"): 3.237,
@@ -96,7 +96,7 @@ def test_floor_is_below_the_thesis_floor_and_the_causal_controller(
     res = optimise_floor(subject, exercise, starts=[hinf_er], n_perturb=20, time_budget_s=30.0)
     assert res.er.shape == (180,)
     assert np.all((res.er >= band[0]) & (res.er <= band[1]))
-    # expected: within 2 % of thesis-facts.md's floor, or better
+    # expected: within 2 % of the floor of docs/thesis.md, or better
     assert res.rmse_bpm <= THESIS_FLOOR[(subject, exercise)] * 1.02
     # expected: no causal controller beats the floor (its sequence is one of the starts)
     assert res.rmse_bpm <= hinf_rmse + 1e-9

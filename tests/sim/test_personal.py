@@ -2,7 +2,7 @@
 
 References: each virtual subject's true ARX parameters (``ArxSubject.theta``) are the
 independent reference of the identified static gain; the thesis mean model's gain is
-53.5 bpm/Hz (``thesis-facts.md``).
+53.5 bpm/Hz (``docs/thesis.md``).
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ from cardiopace.sim.receding import KnownPlantRecedingController
 from cardiopace.sim.registry import make_plant
 from cardiopace.sim.subjects import switch_model
 
-# expected: thesis-facts.md, "The switch-model benchmark": the noise-free floor and the
+# expected: docs/thesis.md, "The switch-model benchmark": the noise-free floor and the
 # causal reference (receding horizon, 30 samples, plant known, future targets not), bpm
 THESIS_FLOOR = {("S1", "cycling"): 3.237, ("S2", "walking"): 2.707}
 THESIS_CAUSAL_REF = {("S2", "walking"): 3.215}
@@ -33,7 +33,7 @@ PROFILE_B = HrProfile(
 
 def test_with_the_plant_and_ten_ticks_of_preview_the_loop_reaches_the_floor() -> None:
     # A receding horizon that knows the switch model and 100 s of the profile: its
-    # closed-loop RMSE, scored by the loop, within 2 % of thesis-facts' floor (which our
+    # closed-loop RMSE, scored by the loop, within 2 % of the floor of docs/thesis.md (which our
     # oracle improves on by 1.2 % here). The loop and the floor search then agree on
     # which HR is scored against which target: were they a tick apart, a controller
     # optimising the floor's cost would score far worse in the loop.
@@ -172,7 +172,7 @@ def test_no_first_cue_brings_both_rowing_subjects_within_a_tenth_of_the_floor() 
             found = min(found, problem.rmse_of(cost))
         return found
 
-    # reference: thesis-facts' floor for S1 rowing (2.382 bpm); on S2 rowing our oracle
+    # reference: the floor of docs/thesis.md for S1 rowing (2.382 bpm); on S2 rowing our oracle
     # improves on the table's 4.127 bpm by 24 % (README), so its floor is the one to beat
     floor_s1, floor_s2 = best("S1", None), best("S2", None)
     assert floor_s1 == pytest.approx(2.382, rel=0.02)

@@ -12,7 +12,7 @@ from cardiopace.sim.subjects import MeasurementNoise, Plant, switch_model
 
 
 def test_switch_model_follows_the_table_rows() -> None:
-    # reference: the ARX recursion by hand with the row of thesis-facts.md's thresholds
+    # reference: the ARX recursion by hand with the row the thresholds of docs/thesis.md select
     p = switch_model("S1", "walking")
     assert isinstance(p, Plant)
     assert p.reset() == 70.0
@@ -85,7 +85,7 @@ def test_bad_arguments() -> None:
 
 
 def test_er_exactly_on_a_threshold_selects_the_lower_row() -> None:
-    # thesis-facts.md: row 2 if lo < ER <= hi; rowing hi = 0.42 Hz exactly must be row 2
+    # docs/thesis.md: row 2 if lo < ER <= hi; rowing hi = 0.42 Hz exactly must be row 2
     p = switch_model("S1", "rowing")
     q = switch_model("S1", "rowing")
     p.reset()
@@ -95,7 +95,7 @@ def test_er_exactly_on_a_threshold_selects_the_lower_row() -> None:
         assert p.step(0.42, 10.0) == q.step(0.42, 10.0)
 
 
-# The two rowing switch models, as thesis-facts.md prints them (a1, a2, b1, b2 of rows 1-3;
+# The two rowing switch models, as docs/thesis.md prints them (a1, a2, b1, b2 of rows 1-3;
 # row 1 if ER <= 0.33 Hz, row 2 if 0.33 < ER <= 0.42 Hz, row 3 above), typed here as the
 # independent reference of the two tests below. They check the plant facts behind the
 # README's "Why 3 % is hard": what makes issue #3's 3-% overshoot hard on rowing for a

@@ -1,9 +1,9 @@
 """The benchmark of issue #3 as a self-contained page (``cardiopace bench --html FILE``).
 
 For each variant (clean, noisy, human, ...) a table of the cases (subject × exercise) by
-controller with the RMSE (bpm) and its ratio to the thesis-facts floor; then, per case, a
-bar chart of the RMSE of each controller in each variant with the floor as a dashed line;
-and, when given, the cohort summary (median and 95th percentile RMSE per controller).
+controller with the RMSE (bpm) and its ratio to the floor of docs/thesis.md; then, per
+case, a bar chart of the RMSE of each controller in each variant with the floor as a dashed
+line; and, when given, the cohort summary (median and 95th percentile RMSE per controller).
 Rows are :class:`cardiopace.sim.bench.BenchRow` objects or their ``as_dict()`` form (the
 ``cases`` list of ``cardiopace bench --json``).
 """
@@ -88,7 +88,7 @@ def bench_report_html(
     parts.append(
         '<p class="sub">RMSE of HR against HR_T over the whole run, bpm; in brackets the ratio '
         "to the floor (the noise-free RMSE of the best-known open-loop ER sequence, with full "
-        "knowledge of plant and profile; thesis-facts). Lower is better; 1.00× is the floor."
+        "knowledge of plant and profile; docs/thesis.md). Lower is better; 1.00× is the floor."
         "</p></header>"
     )
     for v in variants:

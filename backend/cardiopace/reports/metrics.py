@@ -37,7 +37,7 @@ References
 ----------
 Thesis, section "Performance Measure" (e_rms, ΔER_T,rms, R) of chapter "Modelling and
 Control of Heart Rate During Rhythmic Exercises"; quality of fit and the ±5 % SBF band of
-chapter "Estimation and Control of Oxygen Consumption" (``thesis-facts.md`` corrections).
+chapter "Estimation and Control of Oxygen Consumption" (``docs/thesis.md`` corrections).
 """
 
 from __future__ import annotations

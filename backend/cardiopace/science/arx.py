@@ -1,6 +1,6 @@
 """ARX identification by least squares, order selection (AIC, MDL), simulation, fit measures.
 
-Model (the convention of ``thesis-facts.md`` and MATLAB's ``arx``)::
+Model (the convention of ``docs/thesis.md`` and MATLAB's ``arx``)::
 
     y[t] + a1 y[t-1] + ... + a_na y[t-na] = b1 u[t-nk] + ... + b_nb u[t-nk-nb+1] + e[t]
 

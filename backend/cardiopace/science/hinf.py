@@ -68,7 +68,7 @@ References
 ----------
 Thesis, section "Indirect Adaptive H∞ Controller" (Eq. "Eq16", the augmented plant) and
 section "Adaptive H∞ Control Design for Unknown Type of Exercise" (the weights, the mean
-model Eq. "Eq17" and the printed controller Eq. "Eq18"); ``thesis-facts.md``, section
+model Eq. "Eq17" and the printed controller Eq. "Eq18"); ``docs/thesis.md``, section
 "Indirect adaptive mixed-sensitivity H∞ controller". K. Glover and J. C. Doyle, "State-space
 formulae for all stabilizing controllers that satisfy an H∞-norm bound", Systems & Control
 Letters 11 (1988) 167-172 (SLICOT SB10AD). S. Skogestad and I. Postlethwaite,
@@ -608,7 +608,7 @@ def closed_loop_poles(
 ) -> NDArray[np.complex128]:
     """Poles of the unit negative-feedback loop of an ARX(2,2) model and a discrete law.
 
-    ``G(z) = (b1 z + b2) / (z^2 + a1 z + a2)`` (the convention of ``thesis-facts.md``) and
+    ``G(z) = (b1 z + b2) / (z^2 + a1 z + a2)`` (the convention of ``docs/thesis.md``) and
     ``K(z) = k_num(z) / k_den(z)``: the roots of ``den_G den_K + num_G num_K``.
 
     Parameters
@@ -834,7 +834,7 @@ def design_hinf(
     References
     ----------
     Thesis, sections "Indirect Adaptive H∞ Controller" and "Adaptive H∞ Control Design
-    for Unknown Type of Exercise" (Eqs. "Eq16"-"Eq18"); ``thesis-facts.md``.
+    for Unknown Type of Exercise" (Eqs. "Eq16"-"Eq18"); ``docs/thesis.md``.
 
     Examples
     --------

@@ -3,7 +3,7 @@
 References
 ----------
 Thesis, section "Performance Measure" (chapter "Modelling and Control of Heart Rate"),
-with the corrections of ``thesis-facts.md``: the correlation R has no square root in
+with the corrections of ``docs/thesis.md``: the correlation R has no square root in
 its numerator (a slip of Eq. "Eq21"). Quality of fit is the System Identification
 Toolbox's ``(1 - NRMSE) * 100 %`` used for the VO2 fits (chapter "Estimation and Control
 of Oxygen Consumption").
@@ -99,7 +99,7 @@ def er_correlation(er_target: ArrayLike, er_est: ArrayLike) -> float:
     References
     ----------
     Thesis, Eq. "Eq21", without the stray square root in the numerator
-    (``thesis-facts.md``).
+    (``docs/thesis.md``).
     """
     u, v = _pair(er_target, er_est, "er_target", "er_est", min_len=2)
     du, dv = u - u.mean(), v - v.mean()

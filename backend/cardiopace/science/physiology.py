@@ -3,7 +3,7 @@
 References
 ----------
 Thesis, chapter "Estimation and Control of Oxygen Consumption", section "Estimating Rest
-and Maximum VO2", with the corrections of ``thesis-facts.md``:
+and Maximum VO2", with the corrections of ``docs/thesis.md``:
 
 - HRmax = 220 - age (Fox et al. 1971).
 - VO2max = 15.33 * HRmax / HRrest, ml/min/kg (Uth et al., Eur J Appl Physiol 2004,

@@ -21,7 +21,7 @@ References
 ----------
 Thesis, chapter "Estimation and Control of Oxygen Consumption", section on the
 identification data ("pseudo random binary sequence (PRBS) signal at two different levels
-of intensity"), after Su et al. 2007; ``thesis-facts.md``, "VO2 estimation".
+of intensity"), after Su et al. 2007; ``docs/thesis.md``, "VO2 estimation".
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 PRBS_BITS: tuple[int, ...] = (1, 0, 0, 1, 0, 1, 1, 1, 0, 1, 1, 0, 0, 0, 1, 1, 1, 1, 1, 0)
-"""The thesis's 20-bit code (``thesis-facts.md``): 1 = high ER, 0 = low ER."""
+"""The thesis's 20-bit code (``docs/thesis.md``): 1 = high ER, 0 = low ER."""
 
 PRBS_LEVELS_HZ: dict[Exercise, tuple[float, float]] = {
     Exercise.CYCLING: (48.0 / 60.0, 60.0 / 60.0),

@@ -2,7 +2,7 @@
 
 Callers get copies (frozen dataclasses and tuples), never shared mutable state.
 
-Every number here is transcribed from ``shared/reference/thesis-facts.md`` (which corrects
+Every number here is transcribed from ``docs/thesis.md`` (which corrects
 the thesis's sign and order slips), checked row by row against the thesis's Table
 "2nd-order LTI model". The convention is ``A(q) y = B(q) u`` with y = ΔHR (bpm) and
 u = ER (Hz)::
@@ -188,7 +188,7 @@ BENCHMARK_FLOOR_BPM: dict[tuple[str, str], float] = {
     ("S2", "cycling"): 2.905,
     ("S2", "rowing"): 4.127,
 }
-"""``thesis-facts.md``, "The switch-model benchmark": the noise-free floor (best-known
+"""``docs/thesis.md``, "The switch-model benchmark": the noise-free floor (best-known
 open-loop ER sequence with full knowledge of plant and profile), bpm."""
 
 BENCHMARK_CAUSAL_REF_BPM: dict[tuple[str, str], float] = {
@@ -199,5 +199,5 @@ BENCHMARK_CAUSAL_REF_BPM: dict[tuple[str, str], float] = {
     ("S2", "cycling"): 4.155,
     ("S2", "rowing"): 4.665,
 }
-"""``thesis-facts.md``: receding-horizon control (30 samples) that knows the plant exactly
+"""``docs/thesis.md``: receding-horizon control (30 samples) that knows the plant exactly
 but not the future targets, bpm."""

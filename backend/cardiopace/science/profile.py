@@ -2,7 +2,7 @@
 
 The thesis's real-time protocol (section "Exercising Protocol"): 5 min rest to measure
 HR_rest, then warm-up 10 min at HR_T = 100 bpm, exercise 10 min at 115 bpm, cool-down
-10 min at 100 bpm. ``thesis-facts.md`` fixes the same profile for the benchmark.
+10 min at 100 bpm. ``docs/thesis.md`` fixes the same profile for the benchmark.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 The HR model's parameters θ = [a1, a2, b1, b2] are a random walk, θ[t] = θ[t-1] + w,
 E[w w^T] = R1, observed through y[t] = φ[t]^T θ[t] + v, E[v^2] = R2, with
-φ[t] = [-y[t-1], -y[t-2], u[t-1], u[t-2]] (the sign convention of ``thesis-facts.md``;
+φ[t] = [-y[t-1], -y[t-2], u[t-1], u[t-2]] (the sign convention of ``docs/thesis.md``;
 the thesis prints φ without the minus signs, and its P update with φ^T φ where the outer
 product φ φ^T is meant). One step::
 

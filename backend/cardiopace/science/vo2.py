@@ -20,7 +20,7 @@ References
 Thesis, chapter "Estimation and Control of Oxygen Consumption During Cycling and Rowing
 Exercises": sections "Estimating Rest and Maximum VO2", "Real-time Implementation of
 Estimation based Self Biofeedback Control of VO2" and Table "Steady state error and
-transient time" (``table11a``); ``thesis-facts.md``, "VO2 estimation".
+transient time" (``table11a``); ``docs/thesis.md``, "VO2 estimation".
 """
 
 from __future__ import annotations

@@ -1,14 +1,14 @@
 """The closed-loop benchmark: every thesis case x every controller x variants, and a cohort.
 
 Cases are the thesis's switch models (S1, S2 x walking, cycling, rowing) on the fixed
-scenario of ``thesis-facts.md``. Variants:
+scenario of ``docs/thesis.md``. Variants:
 
 - ``clean``: noise-free, the subject performs ER_T exactly (the thesis's assumption);
 - ``noisy``: the benchmark's HR measurement noise (RMSE still scored on the true HR);
 - ``human``: the human actuation model (lag, delay, cadence wander, estimator error);
 - ``sensors``: the human model and the whole sensor pipeline in the loop.
 
-Every row carries the thesis-facts floor and causal reference of its case, and the
+Every row carries the floor and causal reference of its case in docs/thesis.md, and the
 ratio to each. The ``oracle`` row is this project's own floor: the best open-loop
 sequence found by :func:`cardiopace.sim.oracle.optimise_floor` with full knowledge of the
 clean plant and profile, started also from every controller's clean sequence (so no
@@ -84,7 +84,7 @@ class BenchRow:
 
     @property
     def ratio_floor(self) -> float:
-        """RMSE over the thesis-facts floor."""
+        """RMSE over the floor of docs/thesis.md."""
         return self.rmse_bpm / self.floor_bpm
 
     def as_dict(self) -> dict[str, Any]:
@@ -177,14 +177,14 @@ def run_bench(
         Rate limit of every cue after the first (the safety supervisor's rule in the
         service, 0.1 Hz per tick by default there), for every controller and for the
         floor search (:func:`cardiopace.sim.oracle.optimise_floor`); None: the
-        thesis-facts scenario, without one.
+        scenario of docs/thesis.md, without one.
     references : bool
         Add, on the clean variant, the receding-horizon references that know the plant
         (:mod:`cardiopace.sim.receding`): ``oracle-rh`` with the profile's preview and
-        ``oracle-rh-causal`` without (thesis-facts' causal reference, recomputed). Their
+        ``oracle-rh-causal`` without (the causal reference of docs/thesis.md, recomputed). Their
         sequences are also starts of the floor search.
     reference_horizon : int
-        Their horizon in ticks (thesis-facts' causal reference uses 30).
+        Their horizon in ticks (the causal reference of docs/thesis.md uses 30).
     max_fall_hz : float, optional, Hz
         Largest fall of every cue after the first, where it differs from ``max_step_hz``
         (the service's HR protocols: 0.5 Hz). For the controllers only: the floor search

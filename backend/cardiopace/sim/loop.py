@@ -1,13 +1,13 @@
 """The closed-loop runner: a virtual subject, a controller, a profile.
 
-Timing (the benchmark's convention, ``thesis-facts.md``): a rest phase of ``rest_s`` at
+Timing (the benchmark's convention, ``docs/thesis.md``): a rest phase of ``rest_s`` at
 ER = 0 (HR_rest is the mean of its measured samples, as the service measures it); then at
 each tick ``k = 0 .. N-1`` (``t = k ts`` from the profile start) the controller sees the
 HR measured at ``t`` and the cadence estimated over the last period, returns ER_T, and the
 subject performs it for ``ts`` seconds. The HR at ``t`` is scored against HR_T(t), so the
 N scored samples start with the HR at the end of the rest (an error no controller can
 avoid) and the HR after the last cue is not scored. This is the convention of
-thesis-facts' floor table: the project's floor search reproduces four of its six values
+the floor table of docs/thesis.md: the project's floor search reproduces four of its six values
 within 3 % under it, where pairing the HR at ``t + ts`` with HR_T(t) gave floors 1 to
 2.1 bpm lower than the table's. RMSE is always scored on the plant's true HR.
 """

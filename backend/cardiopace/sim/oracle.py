@@ -1,6 +1,6 @@
 """The benchmark's floor: the best open-loop ER sequence for a known switch model and profile.
 
-The switch-model benchmark (``thesis-facts.md``, "The switch-model benchmark") scores a
+The switch-model benchmark (``docs/thesis.md``, "The switch-model benchmark") scores a
 controller by the RMSE between HR_T and the true HR over the 180 ticks of the 30-min
 profile. Its *floor* is the best open-loop ER sequence found with full knowledge of the
 plant and of the whole profile: no causal controller can be expected to beat it by more
@@ -62,8 +62,8 @@ is heuristic: the floor is an upper bound on the true optimum.
 
 References
 ----------
-``shared/reference/thesis-facts.md``, "The switch-model benchmark (this project's fixed
-scenario)" and "HR model"; thesis, section "Simulation Study" (the switch models).
+``docs/thesis.md``, "The switch-model benchmark (this project's fixed scenario)" and
+"HR model"; thesis, section "Simulation Study" (the switch models).
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def simulate_switch(
     Parameters
     ----------
     theta_rows : array_like, shape (3, 4)
-        ``[a1, a2, b1, b2]`` of the three rows (convention of ``thesis-facts.md``:
+        ``[a1, a2, b1, b2]`` of the three rows (convention of ``docs/thesis.md``:
         ``y[t] = -a1 y[t-1] - a2 y[t-2] + b1 u[t-1] + b2 u[t-2]``).
     lo, hi : float, Hz
         Row thresholds.
@@ -197,7 +197,7 @@ def simulate_switch(
 
     References
     ----------
-    ``thesis-facts.md``, "HR model" and "The switch-model benchmark".
+    ``docs/thesis.md``, "HR model" and "The switch-model benchmark".
     """
     rows = _check_rows(theta_rows)
     lo, hi = _check_thresholds(lo, hi)
@@ -967,7 +967,7 @@ def optimise_floor(
 
     References
     ----------
-    ``thesis-facts.md``, "The switch-model benchmark"; the method is in the module
+    ``docs/thesis.md``, "The switch-model benchmark"; the method is in the module
     docstring.
     """
     started = time.perf_counter()

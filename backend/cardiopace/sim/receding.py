@@ -1,6 +1,6 @@
 """Receding-horizon control that knows the switch model: the benchmark's references, recomputed.
 
-thesis-facts.md ("The switch-model benchmark") scores the controllers against two
+docs/thesis.md ("The switch-model benchmark") scores the controllers against two
 references. The *floor* (:mod:`cardiopace.sim.oracle`) knows the plant and the whole
 profile. The *causal reference* is "receding-horizon control (30-sample horizon) that
 knows the plant exactly but not the future targets". This module is that controller, in
@@ -56,7 +56,7 @@ class KnownPlantRecedingController:
     plant : SwitchModelPlant
         The plant it knows (its rows and thresholds; its state is not read).
     horizon : int
-        Ticks planned at each tick, >= 1 (thesis-facts' causal reference uses 30).
+        Ticks planned at each tick, >= 1 (the causal reference of docs/thesis.md uses 30).
     preview : bool
         Read the profile's upcoming targets (else HR_T now is held over the horizon).
     max_rounds : int

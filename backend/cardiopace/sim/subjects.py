@@ -3,12 +3,12 @@
 A plant takes the exercise rate the subject actually performs and returns the heart rate.
 The switch model of the thesis (section "Simulation Study") is an ARX(2,2,1) model of ΔHR
 whose parameters switch between the three intensity rows of Table "2nd-order LTI model"
-according to the most recently applied ER (``thesis-facts.md``): row 1 if ER <= lo,
+according to the most recently applied ER (``docs/thesis.md``): row 1 if ER <= lo,
 row 2 if lo < ER <= hi, row 3 if ER > hi. It runs at Ts = 10 s; ``step`` accepts any
 ``dt`` and advances the discrete model once per whole sample time, applying the mean ER
 over that sample (so a caller at 1 s resolution sees a zero-order-held HR).
 
-The benchmark's measurement options (``thesis-facts.md``, "The switch-model benchmark"):
+The benchmark's measurement options (``docs/thesis.md``, "The switch-model benchmark"):
 noise-free, or HR measured with a 1-bpm-amplitude sinusoid of period 120 s plus Gaussian
 noise of SD 1 bpm (fixed seed). ``step`` returns the *measured* HR; ``true_hr`` is always
 the noise-free one, on which RMSE is scored.
@@ -250,7 +250,7 @@ def switch_model(
     """The switch model of thesis subject ``S1`` or ``S2`` for an exercise.
 
     Parameters are the rows of the thesis's Table "2nd-order LTI model" (as corrected in
-    ``thesis-facts.md``), thresholds from the switch tables.
+    ``docs/thesis.md``), thresholds from the switch tables.
     """
     spec = exercise_spec(exercise)
     rows = np.array([thesis_model(subject, spec.exercise, lvl).theta for lvl in (1, 2, 3)])
