@@ -1,6 +1,6 @@
 """Tests of the safety supervisor (cardiopace.science.safety).
 
-References: issue #4, part 5 "The safety supervisor" (each rule below quotes it); the
+References: the rules of :mod:`cardiopace.science.safety` (each test below quotes one); the
 default ceiling of 85 % HRmax = 0.85 (220 - age) from the thesis's aerobic zone (35-85 %
 HRmax, chapter "Modelling and Control of Heart Rate During Rhythmic Exercises",
 Introduction); the guard rails of 50-95 % HRmax from the ACSM intensity classes. Times

@@ -190,7 +190,7 @@ def test_a_rate_limit_reaches_the_cohort_runs_too() -> None:
 
 @pytest.mark.slow
 def test_every_controller_is_stable_on_every_thesis_case_with_a_human() -> None:
-    # issue #3's human-variant target, as a closed-loop property: whatever the RMSE, no
+    # the human variant's target, as a closed-loop property: whatever the RMSE, no
     # controller may end a thesis case diverging or with a growing swing (tail_stable)
     rows = run_bench(variants=["human"], oracle=False)
     assert len(rows) == 6 * len(CONTROLLERS)

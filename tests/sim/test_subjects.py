@@ -98,7 +98,7 @@ def test_er_exactly_on_a_threshold_selects_the_lower_row() -> None:
 # The two rowing switch models, as docs/thesis.md prints them (a1, a2, b1, b2 of rows 1-3;
 # row 1 if ER <= 0.33 Hz, row 2 if 0.33 < ER <= 0.42 Hz, row 3 above), typed here as the
 # independent reference of the two tests below. They check the plant facts behind the
-# README's "Why 3 % is hard": what makes issue #3's 3-% overshoot hard on rowing for a
+# "Why 3 % is hard" (docs/measured.md): what makes a 3-% overshoot hard on rowing for a
 # controller that does not know the rows' switching.
 _ROWING_ROWS = {
     "S1": ((-1.2193, 0.4385, -0.4637, 14.7858), (-1.1367, 0.2768, 9.7000, 3.2166),

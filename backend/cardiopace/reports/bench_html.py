@@ -1,4 +1,4 @@
-"""The benchmark of issue #3 as a self-contained page (``cardiopace bench --html FILE``).
+"""The controller benchmark as a self-contained page (``cardiopace bench --html FILE``).
 
 For each variant (clean, noisy, human, ...) a table of the cases (subject × exercise) by
 controller with the RMSE (bpm) and its ratio to the floor of docs/thesis.md; then, per

@@ -71,7 +71,7 @@ __all__ = [
 ]
 
 HR_TOL_BPM = 5.0
-"""Target zone of an HR protocol, ± bpm (issue #7)."""
+"""Target zone of an HR protocol, ± bpm: the report's "time to target" and "time in zone"."""
 VO2_TOL_FRACTION = 0.05
 """Target zone of a VO2 protocol, ± fraction of the target (the SBF rule's dead band)."""
 AT_LIMIT_ATOL_HZ = 1e-3
@@ -143,7 +143,7 @@ def time_to_reach(
 
     References
     ----------
-    Issue #7, "time to reach each phase's target (±5 bpm)".
+    The report's "time to reach each phase's target (±5 bpm)".
     """
     tt, yy, rr = _arr(t, "t"), _arr(y, "y"), _arr(target, "target")
     if not tt.shape == yy.shape == rr.shape:

@@ -13,7 +13,7 @@ and the clinician's or the subject's actions through :func:`stop`, :func:`loop_o
 no I/O; alarms are raised and cleared as :class:`SafetyEvent` values for the runtime to
 store and publish.
 
-The rules (issue #4, part 5 "The safety supervisor", unless stated):
+The rules (each with its test in ``docs/safety.md``):
 
 1. **Band and rate limit.** ER_T never leaves the exercise band; it rises by at most
    ``max_step_hz`` per tick, and falls by at most ``max_fall_hz`` (by default
@@ -29,7 +29,7 @@ The rules (issue #4, part 5 "The safety supervisor", unless stated):
    so climbing the walking / cycling band (1.04 Hz) takes at least 11 ticks (110 s) and the
    rowing band (0.40 Hz) 4 ticks; a metronome change of 6 /min is one a person follows
    within a few beats. In HR protocols the service sets ``max_fall_hz`` to 0.5 Hz: a slower
-   cadence is the safe direction, and on issue #3's cohort a fall limited like a rise held
+   cadence is the safe direction, and on the benchmark's cohort a fall limited like a rise held
    the cadence up while HR overshot its target (README, "The service's rate limit, made
    one-sided"); but not to the band's width, so that one tick never cues the subject from
    the top nearly to a halt.
@@ -136,7 +136,7 @@ __all__ = [
 ]
 
 HR_VALID_RANGE: tuple[float, float] = (30.0, 230.0)
-"""Plausible HR, bpm (issue #4); values outside are treated as missing."""
+"""Plausible HR, bpm; values outside are treated as missing."""
 CEILING_FRACTION = 0.85
 """Default HR ceiling as a fraction of HRmax (top of the thesis's aerobic zone)."""
 CEILING_GUARD_RAILS: tuple[float, float] = (0.50, 0.95)
