@@ -84,7 +84,7 @@ SETUPS = ("sqlite", "cluster")
 """The set-ups :func:`run_load` measures: one process on SQLite, or two processes on
 PostgreSQL and Redis."""
 LATENCY_BUDGET_MS = 250.0
-"""The sample-to-websocket p99 latency the README's figure is quoted against, ms."""
+"""The sample-to-websocket p99 latency docs/measured.md's figure is quoted against, ms."""
 
 _EXERCISE_BPM = 110.0
 _HEALTH_PERIOD_S = 0.1

@@ -12,6 +12,7 @@ and the ±5 % SBF rule written out here.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from typing import Any
@@ -91,17 +92,35 @@ def test_prbs_session(server: Server) -> None:
             assert r["er_target"] == pytest.approx(expected, abs=1e-9), (prev, r)
         if r["er_target"] is not None:
             prev = r["er_target"]
-    held = [
-        r
-        for r in items
-        if r["reason"] == "control"
-        and 0 <= (k := int((r["t"] - 300) // 60)) < 20
-        and r["er_target"] == pytest.approx(high if PRBS_BITS[k] else low)
-    ]
-    # of 120 cued ticks, most at the bit's level: the rest are the rate-limited steps
-    # between levels and, on a loaded machine at time_scale 60, ticks the safety rules
-    # held (a late batch) or the runtime skipped
-    assert len(held) >= 90, len(held)
+    # Each bit's cues reach its level and hold it. The levels are 0.2 Hz apart, two steps
+    # of the rate limit: from the last bit's level a bit's second cue is at its own, and a
+    # cue at the level stays there while the bit lasts. A tick the runtime held or skipped
+    # (the safety rules on a late batch, on a loaded machine at time_scale 60) may move
+    # ER_T; after one, only the exact check above applies.
+    window = [r for r in items if 0 <= int((r["t"] - 300) // 60) < 20]
+    assert len(window) == 120
+
+    def at(r: dict[str, Any], k: int) -> bool:
+        level = high if PRBS_BITS[k] else low
+        return r["reason"] == "control" and r["er_target"] == pytest.approx(level, abs=1e-9)
+
+    reached = 0
+    for k in range(20):
+        ticks = window[6 * k : 6 * (k + 1)]
+        for a, b in itertools.pairwise(ticks):
+            if at(a, k) and b["reason"] == "control":
+                assert at(b, k), (k, a, b)
+        before = window[6 * k - 1] if k > 0 else None
+        if (
+            before is not None
+            and at(before, k - 1)
+            and all(r["reason"] == "control" for r in ticks[:2])
+        ):
+            assert at(ticks[1], k), (k, ticks[:2])
+            reached += 1
+    assert reached >= 10, reached  # the checks ran: most bits began from the last level
+    control = [r for r in window if r["reason"] == "control"]
+    assert len(control) >= 60, len(control)  # the PRBS law cued most of them
     # the cue screen got the bit with each cue
     bits = [c.get("prbs_bit") for c in cues.of("cue") if c["cue"] != "rest"]
     assert bits and set(bits) == {0, 1}

@@ -131,7 +131,7 @@ def test_each_table_model_designs_a_stable_tracking_loop(model: Any) -> None:
 
 def test_worst_case_over_table_models_reported() -> None:
     # expected: thesis Table "2nd-order LTI model" (the 18 models) and its specification
-    # (zero overshoot, settling <= 200 s). The README quotes worst overshoot 0.028 % and
+    # (zero overshoot, settling <= 200 s). docs/measured.md quotes worst overshoot 0.028 % and
     # worst settling 50 s; these bounds are a regression guard on those figures, whose
     # independent reference is the step response simulated by loop_checks (scipy lfilter
     # on the closed loop 1 + G K) and scored by metrics.overshoot_pct/settling_time.
@@ -145,8 +145,8 @@ def test_worst_case_over_table_models_reported() -> None:
         f"({worst_st[0].subject} {worst_st[0].exercise} {worst_st[0].level})"
     )
     assert all(c.stable for _, c in rows)
-    assert worst_os[1].overshoot_pct <= 0.05  # %; README: 0.028 %
-    assert worst_st[1].settling_s <= 50.0 + TS  # s, one sample of slack; README: 50 s
+    assert worst_os[1].overshoot_pct <= 0.05  # %; docs/measured.md: 0.028 %
+    assert worst_st[1].settling_s <= 50.0 + TS  # s, one sample of slack; docs/measured.md: 50 s
 
 
 # ------------------------------------------------------------------------------------
@@ -280,7 +280,7 @@ def test_thesis_eq18_controller_compared(mean_design: HinfDesign) -> None:
         f"weighted-CL norm with Eq18: full band {wn_th:.4g}, w >= 1e-3 rad/s {wn_th_band:.4g}"
     )
     assert np.isfinite(rel).all() and np.isfinite(rms)
-    # Regression guards on the figures the README quotes (and bench-core prints). Their
+    # Regression guards on the figures docs/measured.md quotes (and bench-core prints). Their
     # independent references: the thesis's printed Eq18 (THESIS_EQ18, as printed) and
     # python-control's frequency_response / step_response / feedback, computed above.
     ratio_at = np.interp([1e-3, 1e-2, 0.1], w_all, k_us / k_th)

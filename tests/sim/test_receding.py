@@ -138,7 +138,7 @@ class _FirstInputs:
 
 
 def test_no_first_cue_brings_both_rowing_subjects_within_a_tenth_of_the_floor() -> None:
-    # The README's "blocked" for the preview target (<= 1.10 x the floor on every clean
+    # The "blocked" of docs/measured.md for the preview target (<= 1.10 x the floor on every clean
     # case). (1) Before its first cue a controller is told the same on S1 and S2 rowing:
     # the band, the profile and a rest phase at ER = 0 whose HR is 70 bpm on both, noise
     # and all. Any controller then cues the same first ER on both. (2) On S1 rowing every
@@ -173,7 +173,7 @@ def test_no_first_cue_brings_both_rowing_subjects_within_a_tenth_of_the_floor() 
         return found
 
     # reference: the floor of docs/thesis.md for S1 rowing (2.382 bpm); on S2 rowing our oracle
-    # improves on the table's 4.127 bpm by 24 % (README), so its floor is the one to beat
+    # improves on the table's 4.127 bpm by 24 % (docs/measured.md), so its floor is the one to beat
     floor_s1, floor_s2 = best("S1", None), best("S2", None)
     assert floor_s1 == pytest.approx(2.382, rel=0.02)
     assert floor_s2 < 4.127 * 0.8
@@ -210,7 +210,7 @@ def test_bad_input_raises() -> None:
 
 
 def test_on_s1_walking_the_first_cue_alone_decides_more_than_a_tenth_of_the_floor() -> None:
-    # The claim behind the README's "not met" for the preview target (<= 1.10 x the
+    # The claim behind the "not met" of docs/measured.md for the preview target (<= 1.10 x the
     # floor): a controller that knows the plant exactly from its second cue on, but
     # starts at the band's top (as a learned linear model, whose gain is positive,
     # does), ends more than 10 % above the same controller free to plan its first cue.

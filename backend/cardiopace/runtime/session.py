@@ -360,7 +360,7 @@ class SessionRunner:
         # In HR protocols ER_T may fall by _MAX_FALL_HZ in one tick (30 steps, revolutions
         # or strokes per minute: about half the walking and cycling band, more than the
         # whole rowing band): a fall limited to _MAX_STEP_HZ held the cadence up while HR
-        # overshot (README, "The service's rate limit, made one-sided"). It is not the
+        # overshot (docs/measured.md, "The service's rate limit, made one-sided"). It is not the
         # band's width: from the top, one tick may not cue the subject nearly to a halt
         # (abrupt stopping is what a cool-down avoids). The VO2 and PRBS protocols keep
         # the symmetric limit: their cadence targets were not measured so (the SBF rule's

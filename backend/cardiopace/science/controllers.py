@@ -93,7 +93,7 @@ class ControlContext:
         Largest fall of ER_T per tick, where it differs from ``max_step_hz`` (None: the
         limit is ``max_step_hz`` both ways). The service's HR protocols set it to 0.5 Hz: a
         slower cadence is the safe direction, and a fall limited like a rise holds the
-        cadence up while HR overshoots (README, "The service's rate limit, made
+        cadence up while HR overshoots (docs/measured.md, "The service's rate limit, made
         one-sided").
     theta0 : tuple of 4 float
         Model to start from (the thesis mean model by default).

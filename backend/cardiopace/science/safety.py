@@ -30,7 +30,7 @@ The rules (each with its test in ``docs/safety.md``):
    rowing band (0.40 Hz) 4 ticks; a metronome change of 6 /min is one a person follows
    within a few beats. In HR protocols the service sets ``max_fall_hz`` to 0.5 Hz: a slower
    cadence is the safe direction, and on the benchmark's cohort a fall limited like a rise held
-   the cadence up while HR overshot its target (README, "The service's rate limit, made
+   the cadence up while HR overshot its target (docs/measured.md, "The service's rate limit, made
    one-sided"); but not to the band's width, so that one tick never cues the subject from
    the top nearly to a halt.
 2. **HR ceiling.** HR strictly above the ceiling on every plausible sample for
