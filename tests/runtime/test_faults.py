@@ -31,6 +31,10 @@ LONG = [
     {"name": "exercise", "duration_s": 360.0, "target_bpm": 105.0},
 ]
 SLACK_S = 5.0
+HR_FAULT_SCALE = 25.0
+"""The HR faults' time scale: half the others', so that a loaded machine's stall of the
+event loop (0.7 s of wall time was seen in CI, 37 session seconds at time_scale 50) moves
+their windows' ticks half as far."""
 
 
 def _sim(fault: str | None = None) -> dict[str, Any]:
@@ -62,16 +66,16 @@ def _common(run: Run, ticks: int = 36) -> None:
 def test_hr_faults_fall_back_to_maintain_and_alarm(
     tmp_path: Path, fault: str, alarm: str, settle_s: float
 ) -> None:
-    run = run_session(tmp_path, _sim(fault))
+    run = run_session(tmp_path, _sim(fault), time_scale=HR_FAULT_SCALE)
     _common(run)
-    # the fault's alarm: on a loaded machine a late batch at time_scale 50 (0.1 s of wall
-    # time is 5 session seconds) can raise a short no_hr before the fault too; that one
+    # the fault's alarm: on a loaded machine a late batch (0.2 s of wall time is 5 session
+    # seconds) can raise a short no_hr before the fault too; that one
     # is the rule working, and it is not the one this test times
     raised = [a for a in run.alarms if a["kind"] == alarm and a["t"] >= WINDOW[0]]
     assert raised, run.alarm_kinds()
     first = min(a["t"] for a in raised)
     # raised within the rule's time after the fault began, plus the 1.5-s HR latency and
-    # 5 session-seconds of scheduling slack (0.1 s of wall time at time_scale 50 on a busy
+    # 5 session-seconds of scheduling slack (0.2 s of wall time at HR_FAULT_SCALE on a busy
     # machine: the rule's own latency, 1 s, is in real time)
     assert WINDOW[0] <= first <= WINDOW[0] + settle_s + 1.5 + SLACK_S, first
     assert all(a["priority"] == "medium" for a in raised)

@@ -44,6 +44,10 @@ pytestmark = pytest.mark.slow
 LO, HI = exercise_spec("cycling").band
 STEP = 0.1
 SCALE = 50.0
+SPARSE_SCALE = 25.0
+"""The sparse-HR test's time scale: half the others', so that a loaded machine's stall of
+the event loop (0.7 s of wall time was seen in CI) moves its ticks half as far against
+the 5-s gaps it times."""
 TICK = 10.0  # s, the control tick
 SIM = {"kind": "simulated", "subject": "S1", "exercise": "cycling"}
 
@@ -195,7 +199,7 @@ class _SparseHr(DeviceClient):
     kind = DeviceKind.SIMULATED
 
     def __init__(self) -> None:
-        self.inner = SimulatedDevice("S1", "cycling", time_scale=SCALE, seed=3)
+        self.inner = SimulatedDevice("S1", "cycling", time_scale=SPARSE_SCALE, seed=3)
 
     @property
     def emitted(self) -> dict[str, int]:
@@ -230,12 +234,18 @@ def test_hr_too_sparse_for_the_mean_falls_back_to_maintain_and_alarms(tmp_path: 
     def devices(config: Mapping[str, Any]) -> DeviceClient:
         return _SparseHr()
 
-    run = run_session(tmp_path, {"kind": "sparse"}, controller="pi", device_factory=devices)
+    run = run_session(
+        tmp_path,
+        {"kind": "sparse"},
+        controller="pi",
+        device_factory=devices,
+        time_scale=SPARSE_SCALE,
+    )
     assert run.final == "finished"
     sparse = [r for r in run.log if 200.0 <= r["t"] <= 300.0 and r["cue"] is not None]
     no_mean = [r for r in sparse if r["hr"] is None]
     assert no_mean, [(r["t"], r["hr"]) for r in sparse]
-    # gaps of 3 s stay below the 5-s no-HR timeout (at time_scale 50 the HR's latency
+    # gaps of 3 s stay below the 5-s no-HR timeout (on a sped-up clock the HR's latency
     # may stretch one past it now and then: a no_hr alarm is the rule working); the
     # runtime's rule sees every tick whose mean is missing
     for r in no_mean:
