@@ -4,11 +4,26 @@
 // Every page is served with `script-src 'self'; style-src 'self'`, so nothing here writes
 // inline styles as markup; user data only ever reaches the page as text nodes.
 
+// The bands, with the safety rules' numbers, come from the service (GET /api/config, read
+// at sign-in by loadConfig): the pages keep no copy of them.
 export const EXERCISES = {
-  walking: { band: [0.36, 1.4], unit: "steps/min", label: "Walking" },
-  cycling: { band: [0.36, 1.4], unit: "pedals/min", label: "Cycling" },
-  rowing: { band: [0.27, 0.666], unit: "strokes/min", label: "Rowing" },
+  walking: { band: null, unit: "steps/min", label: "Walking" },
+  cycling: { band: null, unit: "pedals/min", label: "Cycling" },
+  rowing: { band: null, unit: "strokes/min", label: "Rowing" },
 };
+
+/** The service's rules (max_step_hz, cue_ttl_s, hr_ceiling_fraction, hr_ceiling_range). */
+export const CONFIG = {};
+
+/** Read the service's rules into CONFIG and the exercises' bands into EXERCISES. */
+export async function loadConfig() {
+  const config = await api("/api/config");
+  Object.assign(CONFIG, config);
+  for (const [name, rules] of Object.entries(config.exercises)) {
+    if (EXERCISES[name]) EXERCISES[name].band = rules.band_hz;
+  }
+  return CONFIG;
+}
 
 export const CONTROLLERS = {
   "adaptive-hinf": "Adaptive H∞",
@@ -169,7 +184,9 @@ export function fmtDate(iso) {
 
 /** The clinician signed in, or a redirect to the sign-in page. */
 export async function requireClinician() {
-  return api("/api/auth/me");
+  const me = await api("/api/auth/me");
+  await loadConfig();
+  return me;
 }
 
 /** Fill the page header (who is signed in) and wire its sign-out button. */

@@ -2,6 +2,7 @@
 // table), controller, device, HR ceiling; POST /api/sessions, then the live page.
 
 import {
+  CONFIG,
   EXERCISES,
   api,
   bpmText,
@@ -501,14 +502,19 @@ function showSubject() {
   const s = currentSubject();
   if (!s) {
     $("subject-hint").textContent = "";
-    $("ceiling-hint").textContent = "Default: 85 % of HRmax (220 − age).";
+    $("ceiling-hint").textContent = `Default: ${pct(CONFIG.hr_ceiling_fraction)} % of HRmax (220 − age).`;
     return;
   }
   const hmax = 220 - s.age;
+  const [lo, hi] = CONFIG.hr_ceiling_range;
   $("subject-hint").textContent = `${s.age} years, ${s.sex}, ${s.mass_kg} kg, ${s.height_cm} cm; HRmax ≈ ${hmax} bpm.`;
   $("ceiling-hint").textContent =
-    `Empty: 85 % of HRmax = ${bpmText(0.85 * hmax)} bpm. ` +
-    `Allowed: ${Math.ceil(0.5 * hmax)}–${Math.floor(0.95 * hmax)} bpm (50–95 % HRmax).`;
+    `Empty: ${pct(CONFIG.hr_ceiling_fraction)} % of HRmax = ${bpmText(CONFIG.hr_ceiling_fraction * hmax)} bpm. ` +
+    `Allowed: ${Math.ceil(lo * hmax)}–${Math.floor(hi * hmax)} bpm (${pct(lo)}–${pct(hi)} % HRmax).`;
+}
+
+function pct(fraction) {
+  return Math.round(100 * fraction);
 }
 
 function readCeiling() {
@@ -517,7 +523,8 @@ function readCeiling() {
   if (!node.value.trim()) return null;
   const s = currentSubject();
   const hmax = s ? 220 - s.age : 220;
-  return numberIn(node, "HR ceiling", Math.ceil(0.5 * hmax), Math.floor(0.95 * hmax), "bpm");
+  const [lo, hi] = CONFIG.hr_ceiling_range;
+  return numberIn(node, "HR ceiling", Math.ceil(lo * hmax), Math.floor(hi * hmax), "bpm");
 }
 
 // -- device --------------------------------------------------------------------------

@@ -9,6 +9,7 @@
 
 import {
   ApiError,
+  CONFIG,
   CONTROLLERS,
   CUE_TEXT,
   EXERCISES,
@@ -33,7 +34,6 @@ const STALE_MS = 3000;
 const FLUSH_MS = 250;
 const WINDOW_MIN = 10;
 const IN_RANGE_BPM = 5;
-const CUE_TTL_S = 15; // the safety rules' cue lifetime, session seconds
 const REFUSED = new Set([4401, 4403, 4404]);
 const PRIORITY_RANK = { high: 0, medium: 1, low: 2 };
 const ENDED = new Set(["finished", "stopped"]);
@@ -116,12 +116,13 @@ function line(name, color, extra = {}) {
 function ceilingInfo() {
   const s = view.session;
   const age = view.subject ? view.subject.age : null;
-  const dflt = age !== null ? 0.85 * (220 - age) : null;
+  const dflt = age !== null ? CONFIG.hr_ceiling_fraction * (220 - age) : null;
   // the session's own ceiling when the API reports it; otherwise the rules' default
   if (s && Object.prototype.hasOwnProperty.call(s, "hr_ceiling_bpm") && s.hr_ceiling_bpm !== null) {
     return { bpm: s.hr_ceiling_bpm, note: "" };
   }
-  return dflt === null ? null : { bpm: dflt, note: "· ceiling: default 85 % HRmax" };
+  const pct = Math.round(100 * CONFIG.hr_ceiling_fraction);
+  return dflt === null ? null : { bpm: dflt, note: `· ceiling: default ${pct} % HRmax` };
 }
 
 async function makePlots() {
@@ -680,7 +681,7 @@ function renderCue(stale) {
     word = view.state === "finished" ? "FINISHED" : "INTERRUPTED";
   } else if (!tick) {
     word = "WAITING FOR DATA";
-  } else if (stale || (view.sessionT !== null && view.sessionT - tick.t > CUE_TTL_S)) {
+  } else if (stale || (view.sessionT !== null && view.sessionT - tick.t > CONFIG.cue_ttl_s)) {
     word = "WAITING FOR DATA";
     note = "the last cue has expired";
   } else if (!tick.cue) {

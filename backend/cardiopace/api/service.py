@@ -21,6 +21,7 @@ from fastapi import FastAPI
 
 from cardiopace.api.app import create_app
 from cardiopace.api.pages import install_pages
+from cardiopace.api.routes import config as config_routes
 from cardiopace.api.routes import personal as personal_routes
 from cardiopace.api.routes import protocols as protocol_routes
 from cardiopace.api.routes import reports as report_routes
@@ -59,6 +60,7 @@ def create_service_app(
     app = create_app(settings)
     app.include_router(session_routes.router)
     app.include_router(protocol_routes.router)
+    app.include_router(config_routes.router)
     app.include_router(personal_routes.router)
     app.include_router(report_routes.router)
     app.include_router(ws_router)
