@@ -122,3 +122,17 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.xdist_group(list(_ORDER)[g]))
     # the servers first, then the runtime, interleaved by xdist across the workers
     items.sort(key=_group)
+
+
+# The ungrouped tests are CPU-bound and keep no clock (units, properties, schemathesis):
+# the worker that runs them gives way (nice +10, inherited by what it starts), so the two
+# groups' sessions on sped-up clocks get the cores first. A stall of 0.2 s of wall time is
+# 10 s of session time at time_scale 50, a whole control tick missed.
+_GAVE_WAY = False
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    global _GAVE_WAY
+    if not _GAVE_WAY and _group(item) == len(_ORDER) and os.environ.get("PYTEST_XDIST_WORKER"):
+        os.nice(10)
+        _GAVE_WAY = True
