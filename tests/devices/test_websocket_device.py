@@ -5,8 +5,11 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import Sequence
+from typing import Any
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from cardiopace.devices.base import DeviceFault, DeviceKind
 from cardiopace.devices.factory import DeviceConfigError
@@ -19,6 +22,7 @@ from cardiopace.devices.samples import (
     Sample,
 )
 from cardiopace.devices.websocket import (
+    _STREAMS,
     MAX_MESSAGE_BYTES,
     MAX_MESSAGES_PER_S,
     MAX_PENDING,
@@ -26,8 +30,10 @@ from cardiopace.devices.websocket import (
     MAX_RECORDS,
     MAX_RECORDS_PER_S,
     IngestError,
+    IngestMessage,
     IngestResult,
     WebSocketDevice,
+    _fewest_records,
 )
 
 
@@ -400,3 +406,50 @@ def test_a_real_sensor_s_rate_is_never_refused() -> None:
         clock.now += 0.5
         dev._pending.clear()  # the session's task takes the batches as they come
     assert dev.rejected == 0
+
+
+def test_a_message_over_the_record_budget_is_refused_before_it_is_parsed(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # a flood of 5,000-record messages from several sockets of one token: each refused
+    # message was parsed first (about 15 ms of the event loop each), and the service's
+    # reads slowed to seconds
+    clock = Clock()
+    dev = WebSocketDevice(clock=clock)
+    t = 0.0
+    for _ in range(MAX_RECORD_BURST // MAX_RECORDS):
+        dev.push_json(_acc(t, MAX_RECORDS))
+        t += MAX_RECORDS / 50.0
+    clock.now += 1.0
+    parsed = []
+    real = IngestMessage.model_validate_json
+
+    def counting(text: str) -> IngestMessage:
+        parsed.append(len(text))
+        return real(text)
+
+    monkeypatch.setattr(IngestMessage, "model_validate_json", counting)
+    assert _code(dev, _acc(t, MAX_RECORDS)) == "rate-limited"
+    assert parsed == []
+    # one second refilled 500 records: a message of that many is parsed and taken
+    assert dev.push_json(_acc(t, MAX_RECORDS_PER_S)).accepted == MAX_RECORDS_PER_S
+    assert len(parsed) == 1
+
+
+@given(
+    st.dictionaries(
+        st.sampled_from(["hr", "rr", "acc", "resp", "cadence"]),
+        st.integers(min_value=0, max_value=30),
+    )
+)
+def test_the_count_before_parsing_never_exceeds_the_records(sizes: dict[str, int]) -> None:
+    """The bound read before parsing (`_fewest_records`) is at most the true count, for
+    every mix of the message's lists, so no message the budget could take is refused."""
+    body: dict[str, Any] = {
+        k: [[float(i), 0.1, 9.8, 0.2] if k == "acc" else [float(i), 1.0] for i in range(n)]
+        for k, n in sizes.items()
+    }
+    text = _msg(**body)
+    n = IngestMessage.model_validate_json(text).n_records
+    assert _fewest_records(text) <= n == sum(sizes.values())
+    assert set(_STREAMS) == set(IngestMessage.model_fields) - {"type"}

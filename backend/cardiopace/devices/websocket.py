@@ -42,7 +42,8 @@ capacity refilled at that rate (a burst of 20 is accepted, then one message ever
 50 ms); a rejected message still costs its token, so a flood of bad messages is throttled
 too. At most :data:`MAX_RECORDS_PER_S` records per second, by a second bucket of
 :data:`MAX_RECORD_BURST` records: a message that would overdraw it is refused whole with
-``"rate-limited"`` and costs no records, so the client sends it again a little later. At
+``"rate-limited"`` and costs no records, so the client sends it again a little later
+(a message that surely would is refused before its JSON is parsed). At
 most :data:`MAX_PENDING` accepted batches wait for ``run``; beyond that messages
 are refused with ``"busy"`` until it catches up.
 
@@ -120,6 +121,9 @@ Clock = Callable[[], float]
 
 _Pair = tuple[float, float]
 _Quad = tuple[float, float, float, float]
+
+
+_STREAMS = ("hr", "rr", "acc", "resp", "cadence")  # the lists of a message
 
 
 class IngestMessage(pydantic.BaseModel):
@@ -214,6 +218,18 @@ def _repeated_end(records: list[Sample], tail: collections.deque[Sample] | None)
         if s == end and records[: j + 1] == last[len(last) - j - 1 :]:
             best = j + 1
     return best
+
+
+def _fewest_records(text: str) -> int:
+    """A lower bound on the records a message carries, read without parsing it.
+
+    A message's ``[`` open its lists (at most one per stream) and its records, so a message
+    with ``k`` of them carries at least ``k - len(_STREAMS)`` records. A message that the
+    record budget cannot take is refused on this count, before the JSON is parsed: parsing
+    5,000 records costs the event loop about 15 ms, and a flood of refused messages would
+    otherwise cost that each.
+    """
+    return max(0, text.count("[") - len(_STREAMS))
 
 
 def _build(msg: IngestMessage) -> list[Sample]:
@@ -431,13 +447,20 @@ class WebSocketDevice(DeviceClient):
         self._tokens -= 1.0
         return True
 
-    def _take_records(self, n: int) -> bool:
+    def _refill_records(self) -> None:
         now = self._clock()
         elapsed = max(0.0, now - self._records_refilled)
         self._records_refilled = now
         self._record_tokens = min(
             float(MAX_RECORD_BURST), self._record_tokens + elapsed * MAX_RECORDS_PER_S
         )
+
+    def _could_take_records(self, n: int) -> bool:
+        self._refill_records()
+        return self._record_tokens >= n
+
+    def _take_records(self, n: int) -> bool:
+        self._refill_records()
         if self._record_tokens < n:
             return False
         self._record_tokens -= n
@@ -461,6 +484,8 @@ class WebSocketDevice(DeviceClient):
             )
         if len(self._pending) >= MAX_PENDING:
             raise IngestError("busy", "too many batches waiting to be processed; retry shortly")
+        if not self._could_take_records(_fewest_records(text)):
+            raise self._records_refused()
         try:
             msg = IngestMessage.model_validate_json(text)
         except pydantic.ValidationError as exc:
@@ -476,9 +501,12 @@ class WebSocketDevice(DeviceClient):
                 "too-many-records", f"a message may carry at most {MAX_RECORDS} records, got {n}"
             )
         if not self._take_records(n):
-            raise IngestError(
-                "rate-limited",
-                f"more than {MAX_RECORDS_PER_S} records per second (bursts up to "
-                f"{MAX_RECORD_BURST}); send this message again shortly",
-            )
+            raise self._records_refused()
         return _build(msg)
+
+    def _records_refused(self) -> IngestError:
+        return IngestError(
+            "rate-limited",
+            f"more than {MAX_RECORDS_PER_S} records per second (bursts up to "
+            f"{MAX_RECORD_BURST}); send this message again shortly",
+        )
