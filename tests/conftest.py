@@ -18,7 +18,7 @@ from typing import NoReturn
 
 import pytest
 
-from cardiopace.localservers import (
+from cardiopace.bench.servers import (
     LocalServerError,
     PostgresServer,
     RedisServer,

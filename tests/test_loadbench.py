@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from cardiopace.loadbench import LATENCY_BUDGET_MS, main, run_load
+from cardiopace.bench.load import LATENCY_BUDGET_MS, main, run_load
 
 pytestmark = pytest.mark.slow
 

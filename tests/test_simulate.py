@@ -1,4 +1,4 @@
-"""Tests of ``cardiopace simulate`` (cardiopace.simulate)."""
+"""Tests of ``cardiopace simulate`` (cardiopace.bench.simulate)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from cardiopace.simulate import main
+from cardiopace.bench.simulate import main
 
 KEYS = {
     "rmse_high",
@@ -58,7 +58,7 @@ def test_subprocess(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "cardiopace.simulate",
+            "cardiopace.bench.simulate",
             "--protocol",
             "vo2-control",
             "--exercise",

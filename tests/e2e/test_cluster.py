@@ -19,7 +19,7 @@ import httpx2
 import pytest
 import redis as redis_lib
 
-from cardiopace.localservers import RedisServer
+from cardiopace.bench.servers import RedisServer
 from tests.e2e.conftest import Reader, Server, create_clinician, free_port, login
 
 pytestmark = pytest.mark.slow

@@ -11,9 +11,9 @@ from typing import Any
 
 import pytest
 
-from cardiopace.reports.bench_html import bench_report_html
+from cardiopace.bench.closed_loop import BenchRow, run_bench
+from cardiopace.bench.html import bench_report_html
 from cardiopace.science.errors import InvalidInputError
-from cardiopace.sim.bench import BenchRow, run_bench
 from tests.reports.conftest import ARTIFACTS
 
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from cardiopace.localservers import RedisServer
+from cardiopace.bench.servers import RedisServer
 from cardiopace.runtime.cluster import Cluster, RemoteCallError
 from cardiopace.runtime.redis_bus import RedisBus, decode, encode
 

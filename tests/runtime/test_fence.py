@@ -25,7 +25,7 @@ import redis as redis_lib
 import sqlalchemy as sa
 from sqlalchemy.orm import Session, sessionmaker
 
-from cardiopace.localservers import RedisServer
+from cardiopace.bench.servers import RedisServer
 from cardiopace.runtime.bus import Bus
 from cardiopace.runtime.cluster import Cluster, Fence
 from cardiopace.runtime.manager import SessionManager

@@ -15,7 +15,7 @@ import redis as redis_lib
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from cardiopace.localservers import RedisServer
+from cardiopace.bench.servers import RedisServer
 from tests.e2e.conftest import Server, login
 from tests.e2e.test_cluster import _owner_of
 from tests.e2e.test_cluster import pair as pair  # the two-process fixture

@@ -1,4 +1,4 @@
-"""Tests of the closed-loop benchmark harness (cardiopace.sim.bench)."""
+"""Tests of the closed-loop benchmark harness (cardiopace.bench.closed_loop)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from cardiopace.science.errors import InvalidInputError
-from cardiopace.science.presets import BENCHMARK_FLOOR_BPM
-from cardiopace.sim.bench import (
+from cardiopace.bench.closed_loop import (
     bench_cohorts,
     law_stable_on,
     run_bench,
@@ -17,6 +15,8 @@ from cardiopace.sim.bench import (
     summarise_cohort,
     tail_stable,
 )
+from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.presets import BENCHMARK_FLOOR_BPM
 from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.registry import CONTROLLERS
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from cardiopace.sim.bench import run_bench
+from cardiopace.bench.closed_loop import run_bench
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""Tests of cardiopace.sim.personal (the personal-model start benchmark).
+"""Tests of cardiopace.sim.personal and cardiopace.bench.personal (the personal-model start).
 
 References: each virtual subject's true ARX parameters (``ArxSubject.theta``) are the
 independent reference of the identified static gain; the thesis mean model's gain is
@@ -10,16 +10,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cardiopace.bench.personal import run_personal_bench, summarise_personal
 from cardiopace.science.controllers import ControlContext
 from cardiopace.science.prbs import prbs_signal
 from cardiopace.science.presets import MEAN_MODEL
 from cardiopace.sim.cohort import sample_cohort, static_gain
-from cardiopace.sim.personal import (
-    StartFromTheta,
-    identification_record,
-    run_personal_bench,
-    summarise_personal,
-)
+from cardiopace.sim.personal import StartFromTheta, identification_record
 
 
 def test_identification_record_layout() -> None:

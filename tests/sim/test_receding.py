@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
+from cardiopace.bench.closed_loop import run_bench
 from cardiopace.science.controllers import ControlContext
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import exercise_spec
 from cardiopace.science.profile import HrProfile, Segment
-from cardiopace.sim.bench import run_bench
 from cardiopace.sim.cohort import ArxSubject
 from cardiopace.sim.loop import run_closed_loop
 from cardiopace.sim.oracle import floor_problem, window_search

@@ -1,4 +1,4 @@
-"""Tests of the VO2 virtual subject and benchmark (cardiopace.sim.vo2).
+"""Tests of the VO2 virtual subject and benchmark (cardiopace.sim.vo2, cardiopace.bench.vo2).
 
 References: the subject's own definition (true VO2 = the preset on the true inputs, checked
 against HammersteinModel.simulate), and the comparison the issue asks for: model-based
@@ -12,16 +12,10 @@ import math
 import numpy as np
 import pytest
 
+from cardiopace.bench.vo2 import run_vo2_bench, summarise_vo2_bench
 from cardiopace.science.vo2 import vo2_from_fraction, vo2_inputs
 from cardiopace.science.vo2_presets import vo2_preset
-from cardiopace.sim.vo2 import (
-    Vo2Subject,
-    draw_vo2_subject,
-    run_vo2,
-    run_vo2_bench,
-    settle_time,
-    summarise_vo2_bench,
-)
+from cardiopace.sim.vo2 import Vo2Subject, draw_vo2_subject, run_vo2, settle_time
 
 
 def test_true_vo2_is_the_preset_on_true_inputs() -> None:

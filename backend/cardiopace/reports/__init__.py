@@ -3,13 +3,11 @@
 - :func:`build_report` reads a session into a frozen :class:`Report`;
 - :func:`report_html` (self-contained HTML), :func:`report_pdf` (A4 PDF through chromium),
   :func:`report_tcx` (Training Center XML v2) render it;
-- :func:`session_csv_zip` exports the session's rows as CSV files in a zip;
-- :func:`bench_report_html` renders the controller benchmark as a page.
+- :func:`session_csv_zip` exports the session's rows as CSV files in a zip.
 """
 
 from __future__ import annotations
 
-from cardiopace.reports.bench_html import bench_report_html
 from cardiopace.reports.csv_export import session_csv_zip
 from cardiopace.reports.html import report_html
 from cardiopace.reports.model import Report, ReportError, ReportNotFoundError, build_report
@@ -20,7 +18,6 @@ __all__ = [
     "Report",
     "ReportError",
     "ReportNotFoundError",
-    "bench_report_html",
     "build_report",
     "report_html",
     "report_pdf",

@@ -1,4 +1,4 @@
-"""The VO2 virtual subject, the two humans, the thesis's VO2 protocol and its benchmark.
+"""The VO2 virtual subject, the two humans and the thesis's VO2 protocol.
 
 Virtual subject (:class:`Vo2Subject`, a :class:`~cardiopace.sim.subjects.Plant`):
 
@@ -47,6 +47,7 @@ half of each phase (its last 5 min: later than every TS and T_HL of the table, 9
 TS, the time from the start of the high phase until VO2_est enters the ±5 % band of the
 target (the SBF rule's band) and stays in it for 60 s (6 ticks); T_HL the same after the
 high-to-low switch; the same RMSEs for the true VO2. A time never reached is ``inf``.
+The benchmark over seeded subjects is :mod:`cardiopace.bench.vo2`.
 
 References
 ----------
@@ -56,10 +57,8 @@ VO2", Table ``table11a``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,15 +95,12 @@ __all__ = [
     "PROTOCOLS",
     "REST_S",
     "SbfHuman",
-    "Vo2BenchRow",
     "Vo2Result",
     "Vo2Subject",
     "Vo2SubjectParams",
     "draw_vo2_subject",
     "run_vo2",
-    "run_vo2_bench",
     "settle_time",
-    "summarise_vo2_bench",
 ]
 
 PROTOCOLS: tuple[str, ...] = ("vo2-sbf", "vo2-control")
@@ -366,6 +362,102 @@ class Vo2Result:
         }
 
 
+def _rest_phase(
+    actuation: HumanActuation, subject: Vo2Subject, rest_s: float, ts: float, seed: int
+) -> tuple[float, Vo2Baseline]:
+    """Reset the subject, run the rest phase at ER = 0; the last HR and the measured baseline."""
+    params = subject.params
+    hr = actuation.reset(seed)
+    rest_hr, rest_resp = [], []
+    for _ in range(round(rest_s / ts)):
+        hr = actuation.step(0.0, ts)
+        rest_hr.append(hr)
+        rest_resp.append(subject.resp_meas)
+    baseline = vo2_baseline(
+        age=params.age,
+        sex=params.sex,
+        mass_kg=params.mass_kg,
+        height_cm=params.height_cm,
+        hr_rest=float(np.mean(rest_hr)),
+        resp_rest=float(np.mean(rest_resp)),
+    )
+    return hr, baseline
+
+
+@dataclass(slots=True)
+class _Loop:
+    """One VO2 run's parts: the subject, its human, the estimator and the controller."""
+
+    subject: Vo2Subject
+    actuation: HumanActuation
+    estimator: Vo2Estimator
+    controller: SbfController | Vo2ModelController
+    sbf_human: SbfHuman | None
+
+
+def _control_phase(
+    loop: _Loop, hr: float, profile: Vo2Profile, ts: float
+) -> tuple[NDArray[np.float64], dict[str, NDArray[np.float64]], list[str]]:
+    """Run the controlled phases tick by tick; the tick times, the series and the cues."""
+    actuation, subject, estimator, controller = (
+        loop.actuation,
+        loop.subject,
+        loop.estimator,
+        loop.controller,
+    )
+    n = round(profile.duration_s / ts)
+    t = np.arange(n, dtype=np.float64) * ts
+    cols = ("target", "est", "true", "er_t", "er_a", "er_e", "hr", "resp")
+    out = {c: np.full(n, np.nan) for c in cols}
+    cues: list[str] = []
+    er_est = actuation.er_est
+    vo2_est = estimator.update(hr=hr, er_hz=er_est, resp=subject.resp_meas)
+    cue: Cue | None = None
+    for k in range(n):
+        tk = float(t[k])
+        u = controller.update(vo2_est, er_est, tk, inputs=estimator.last_inputs)
+        if loop.sbf_human is not None:
+            cue = has_cue(u, er_est, cue) if k > 0 else Cue.MAINTAIN
+            hr = loop.sbf_human.step(cue, ts)
+        else:
+            cue = has_cue(u, er_est, cue)
+            hr = actuation.step(u, ts)
+        er_est = actuation.er_est
+        vo2_est = estimator.update(hr=hr, er_hz=er_est, resp=subject.resp_meas)
+        out["target"][k] = profile.target(tk)
+        out["est"][k] = vo2_est
+        out["true"][k] = subject.true_vo2
+        out["er_t"][k] = u
+        out["er_a"][k] = actuation.er_true
+        out["er_e"][k] = er_est
+        out["hr"][k] = hr
+        out["resp"][k] = subject.resp_meas
+        cues.append(cue.value)
+    return t, out, cues
+
+
+def _phase_metrics(
+    profile: Vo2Profile, t: NDArray[np.float64], out: dict[str, NDArray[np.float64]], ts: float
+) -> list[tuple[float, float, float]]:
+    """RMSE of VO2_est and of true VO2 in each scored phase's steady state, and its TS."""
+    starts = profile.starts()
+    phases = profile.phases
+    metrics: list[tuple[float, float, float]] = []
+    for i in range(min(2, len(phases))):
+        a, dur = starts[i], phases[i].duration_s
+        in_phase = (t >= a) & (t < a + dur)
+        steady = (t >= a + dur / 2.0) & (t < a + dur)
+        tgt = phases[i].vo2_target
+        rm = _rmse(out["est"][steady], out["target"][steady])
+        rt = _rmse(out["true"][steady], out["target"][steady])
+        # a sample at index k is observed at t + ts: time since the phase start
+        st = settle_time(t[in_phase] - a + ts, out["est"][in_phase], tgt)
+        metrics.append((rm, rt, st))
+    while len(metrics) < 2:
+        metrics.append((math.nan, math.nan, math.nan))
+    return metrics
+
+
 def run_vo2(
     protocol: str,
     exercise: str,
@@ -401,23 +493,11 @@ def run_vo2(
     band = exercise_spec(exercise).band
     subject = Vo2Subject(hr_subject, params, model, seed=seed, ts=ts)
     actuation = HumanActuation.for_exercise(subject, exercise, seed=seed)
-    hr = actuation.reset(seed)
-    rest_hr, rest_resp = [], []
-    for _ in range(round(rest_s / ts)):
-        hr = actuation.step(0.0, ts)
-        rest_hr.append(hr)
-        rest_resp.append(subject.resp_meas)
-    baseline = vo2_baseline(
-        age=params.age,
-        sex=params.sex,
-        mass_kg=params.mass_kg,
-        height_cm=params.height_cm,
-        hr_rest=float(np.mean(rest_hr)),
-        resp_rest=float(np.mean(rest_resp)),
-    )
+    hr, baseline = _rest_phase(actuation, subject, rest_s, ts, seed)
     estimator = Vo2Estimator(model, baseline)
     ctx = Vo2ControlContext(band, baseline, model, profile.target, ts, max_step_hz)
     controller: SbfController | Vo2ModelController
+    sbf_human = None
     if protocol == "vo2-sbf":
         controller = SbfController()
         sbf_human = SbfHuman(actuation, band, _SBF_STEP[exercise], _SELF_SELECTED[exercise])
@@ -425,51 +505,9 @@ def run_vo2(
     else:
         controller = Vo2ModelController()
     controller.reset(ctx)
-
-    n = round(profile.duration_s / ts)
-    t = np.arange(n, dtype=np.float64) * ts
-    cols = ("target", "est", "true", "er_t", "er_a", "er_e", "hr", "resp")
-    out = {c: np.full(n, np.nan) for c in cols}
-    cues: list[str] = []
-    er_est = actuation.er_est
-    vo2_est = estimator.update(hr=hr, er_hz=er_est, resp=subject.resp_meas)
-    cue: Cue | None = None
-    for k in range(n):
-        tk = float(t[k])
-        u = controller.update(vo2_est, er_est, tk, inputs=estimator.last_inputs)
-        if protocol == "vo2-sbf":
-            cue = has_cue(u, er_est, cue) if k > 0 else Cue.MAINTAIN
-            hr = sbf_human.step(cue, ts)
-        else:
-            cue = has_cue(u, er_est, cue)
-            hr = actuation.step(u, ts)
-        er_est = actuation.er_est
-        vo2_est = estimator.update(hr=hr, er_hz=er_est, resp=subject.resp_meas)
-        out["target"][k] = profile.target(tk)
-        out["est"][k] = vo2_est
-        out["true"][k] = subject.true_vo2
-        out["er_t"][k] = u
-        out["er_a"][k] = actuation.er_true
-        out["er_e"][k] = er_est
-        out["hr"][k] = hr
-        out["resp"][k] = subject.resp_meas
-        cues.append(cue.value)
-
-    starts = profile.starts()
-    phases = profile.phases
-    metrics: list[tuple[float, float, float]] = []
-    for i in range(min(2, len(phases))):
-        a, dur = starts[i], phases[i].duration_s
-        in_phase = (t >= a) & (t < a + dur)
-        steady = (t >= a + dur / 2.0) & (t < a + dur)
-        tgt = phases[i].vo2_target
-        rm = _rmse(out["est"][steady], out["target"][steady])
-        rt = _rmse(out["true"][steady], out["target"][steady])
-        # a sample at index k is observed at t + ts: time since the phase start
-        st = settle_time(t[in_phase] - a + ts, out["est"][in_phase], tgt)
-        metrics.append((rm, rt, st))
-    while len(metrics) < 2:
-        metrics.append((math.nan, math.nan, math.nan))
+    loop = _Loop(subject, actuation, estimator, controller, sbf_human)
+    t, out, cues = _control_phase(loop, hr, profile, ts)
+    metrics = _phase_metrics(profile, t, out, ts)
     return Vo2Result(
         protocol=protocol,
         exercise=exercise,
@@ -495,63 +533,3 @@ def run_vo2(
         er_max_hz=float(np.max(out["er_t"])),
         wall_s=time.perf_counter() - start,
     )
-
-
-@dataclass(frozen=True, slots=True)
-class Vo2BenchRow:
-    """One run of the VO2 benchmark (the metrics of :class:`Vo2Result`)."""
-
-    protocol: str
-    exercise: str
-    seed: int
-    rmse_high: float
-    rmse_low: float
-    rmse_true_high: float
-    rmse_true_low: float
-    ts_s: float
-    thl_s: float
-
-    @classmethod
-    def from_result(cls, r: Vo2Result) -> Vo2BenchRow:
-        """The benchmark's metrics of one run."""
-        return cls(*(getattr(r, f.name) for f in dataclasses.fields(cls)))
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready (NaN and inf as None)."""
-        return {
-            f.name: finite_or_none(v) if isinstance(v, float) else v
-            for f in dataclasses.fields(self)
-            for v in (getattr(self, f.name),)
-        }
-
-
-def run_vo2_bench(
-    seeds: Sequence[int] = (0, 1, 2, 3, 4),
-    exercises: Sequence[str] = ("cycling", "rowing"),
-) -> list[Vo2BenchRow]:
-    """Both protocols on the same seeded subjects of each exercise."""
-    rows: list[Vo2BenchRow] = []
-    for ex in exercises:
-        for proto in PROTOCOLS:
-            for s in seeds:
-                rows.append(Vo2BenchRow.from_result(run_vo2(proto, ex, s)))
-    return rows
-
-
-def summarise_vo2_bench(rows: Sequence[Vo2BenchRow]) -> list[dict[str, Any]]:
-    """Mean of each metric per (exercise, protocol); times never reached count as
-    missing in the mean and are counted in ``not_settled``."""
-    out: list[dict[str, Any]] = []
-    keys = sorted({(r.exercise, r.protocol) for r in rows})
-    for ex, proto in keys:
-        sel = [r for r in rows if r.exercise == ex and r.protocol == proto]
-        row: dict[str, Any] = {"exercise": ex, "protocol": proto, "n": len(sel)}
-        for name in ("rmse_high", "rmse_low", "rmse_true_high", "rmse_true_low", "ts_s", "thl_s"):
-            vals = np.array([getattr(r, name) for r in sel], dtype=np.float64)
-            fin = vals[np.isfinite(vals)]
-            row[name] = float(np.mean(fin)) if fin.size else None
-        row["not_settled"] = sum(
-            1 for r in sel if not (math.isfinite(r.ts_s) and math.isfinite(r.thl_s))
-        )
-        out.append(row)
-    return out

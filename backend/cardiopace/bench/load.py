@@ -626,7 +626,7 @@ def run_load(
     """Run ``n_sessions`` simulated sessions in one fresh server and measure it.
 
     With ``setup="cluster"``: two server processes on a throwaway PostgreSQL and a throwaway
-    Redis (:mod:`cardiopace.localservers`), sessions started alternately through each (so
+    Redis (:mod:`cardiopace.bench.servers`), sessions started alternately through each (so
     each runs half) and every session watched through the *other* process, so every
     measured sample crosses the Redis bus. CPU then counts both servers (``cpu_mean_pct``),
     and ``cpu_by_part_pct`` adds PostgreSQL and Redis.
@@ -721,7 +721,7 @@ def run_load(
             pids: list[int] = []
             names: list[str] = []
             if setup == "cluster":
-                from cardiopace.localservers import LocalServerError, postgres_server, redis_server
+                from cardiopace.bench.servers import LocalServerError, postgres_server, redis_server
 
                 try:
                     pg = stack.enter_context(postgres_server())
@@ -837,7 +837,7 @@ def _write_json(path: str, key: str, value: Any) -> None:
 
 
 def _main_flood(p: argparse.ArgumentParser, seconds: float, json_path: str | None) -> int:
-    from cardiopace.floodbench import FLOOD_GET_P99_BUDGET_MS, flood_table, run_flood
+    from cardiopace.bench.flood import FLOOD_GET_P99_BUDGET_MS, flood_table, run_flood
 
     print(f"bench-load: flood for {seconds:g} s ...", file=sys.stderr, flush=True)  # noqa: T201
     try:
@@ -901,7 +901,7 @@ def main(argv: list[str] | None = None) -> int:
         metavar="SECONDS",
         default=None,
         help="instead: one websocket device at the ingest limits for SECONDS (10-600) beside "
-        "one live session at real time (cardiopace.floodbench)",
+        "one live session at real time (cardiopace.bench.flood)",
     )
     p.add_argument("--json", metavar="FILE", help="write the reports as JSON to FILE")
     args = p.parse_args(argv)

@@ -4,7 +4,7 @@ For each variant (clean, noisy, human, ...) a table of the cases (subject × exe
 controller with the RMSE (bpm) and its ratio to the floor of docs/thesis.md; then, per
 case, a bar chart of the RMSE of each controller in each variant with the floor as a dashed
 line; and, when given, the cohort summary (median and 95th percentile RMSE per controller).
-Rows are :class:`cardiopace.sim.bench.BenchRow` objects or their ``as_dict()`` form (the
+Rows are :class:`cardiopace.bench.closed_loop.BenchRow` objects or their ``as_dict()`` form (the
 ``cases`` list of ``cardiopace bench --json``).
 """
 
@@ -59,7 +59,7 @@ def bench_report_html(
     rows : sequence of BenchRow or dict
         At least one.
     cohort_summary : sequence of dict, optional
-        :func:`cardiopace.sim.bench.summarise_cohort` output.
+        :func:`cardiopace.bench.closed_loop.summarise_cohort` output.
     title : str
     note : str
         Plain text under the title (e.g. the command line and seed).

@@ -29,8 +29,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from cardiopace.devices.websocket import MAX_MESSAGES_PER_S, MAX_RECORDS
-from cardiopace.loadbench import (
+from cardiopace.bench.load import (
     REST_S,
     LoadBenchError,
     _create_clinician,
@@ -40,6 +39,7 @@ from cardiopace.loadbench import (
     _start_server,
     _stop_server,
 )
+from cardiopace.devices.websocket import MAX_MESSAGES_PER_S, MAX_RECORDS
 
 __all__ = ["FLOOD_GET_P99_BUDGET_MS", "run_flood"]
 
