@@ -16,7 +16,8 @@ from typing import Any
 
 import pytest
 
-from cardiopace.bench.load import LATENCY_BUDGET_MS, main, run_load
+from cardiopace.bench.load import main, run_load
+from cardiopace.bench.load_report import LATENCY_BUDGET_MS
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""Tests of the benchmark's open-loop floor (cardiopace.sim.oracle)."""
+"""Tests of the benchmark's open-loop floor (cardiopace.sim.oracle and its search)."""
 
 from __future__ import annotations
 
@@ -13,17 +13,15 @@ from scipy.optimize import lsq_linear, minimize
 from cardiopace.science.controllers import ControlContext, FixedHinfController
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import exercise_spec
-from cardiopace.sim.loop import run_closed_loop
-from cardiopace.sim.oracle import (
+from cardiopace.sim.floor_problem import (
     FloorProblem,
-    OracleController,
-    coordinate_sweep,
     floor_problem,
-    mode_qp,
     mode_sequence,
-    optimise_floor,
     simulate_switch,
 )
+from cardiopace.sim.floor_search import coordinate_sweep, mode_qp
+from cardiopace.sim.loop import run_closed_loop
+from cardiopace.sim.oracle import OracleController, optimise_floor
 from cardiopace.sim.subjects import switch_model
 
 CASES = [(s, e) for s in ("S1", "S2") for e in ("walking", "cycling", "rowing")]

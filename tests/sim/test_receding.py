@@ -13,8 +13,9 @@ from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import exercise_spec
 from cardiopace.science.profile import HrProfile, Segment
 from cardiopace.sim.cohort import ArxSubject
+from cardiopace.sim.floor_problem import floor_problem
+from cardiopace.sim.floor_search import window_search
 from cardiopace.sim.loop import run_closed_loop
-from cardiopace.sim.oracle import floor_problem, window_search
 from cardiopace.sim.receding import KnownPlantRecedingController
 from cardiopace.sim.registry import make_plant
 from cardiopace.sim.subjects import switch_model

@@ -195,6 +195,33 @@ def run_bench(
         (``KnownPlantRecedingController(first_er=...)``; inside every case's band). Their
         rows are named ``oracle-rh-first-<ER>`` and ``oracle-rh-causal-first-<ER>``.
     """
+    _check_limits(max_step_hz, max_fall_hz, oracle=oracle, references=references)
+    if references and not (isinstance(reference_horizon, int) and reference_horizon >= 1):
+        raise InvalidInputError(f"reference_horizon must be an int >= 1, got {reference_horizon!r}")
+    names = list(controllers) if controllers is not None else list(CONTROLLERS)
+    _check_runs(variants, cases)
+    if reference_first_er is not None:
+        _check_first_er(reference_first_er, cases, references=references)
+    for n in names:
+        make_controller(n)  # validates the name
+    n_refs = 2 if references and "clean" in variants else 0
+    total = len(cases) * ((len(names) + int(oracle)) * len(variants) + int(oracle) + n_refs)
+    tick = _Ticker(total, progress)
+    rows: list[BenchRow] = []
+    for subject, exercise in cases:
+        case = _Case(subject, exercise, seed, max_step_hz, tick)
+        clean_sequences = _controller_rows(case, variants, names, max_fall_hz, rows)
+        if n_refs:
+            _reference_rows(case, reference_horizon, reference_first_er, rows, clean_sequences)
+        if oracle:
+            _oracle_rows(case, variants, clean_sequences, oracle_budget_s, rows)
+    return rows
+
+
+def _check_limits(
+    max_step_hz: float | None, max_fall_hz: float | None, *, oracle: bool, references: bool
+) -> None:
+    """Check the cue rate limits of :func:`run_bench`."""
     if max_step_hz is not None and not (math.isfinite(max_step_hz) and max_step_hz > 0):
         raise InvalidInputError(f"max_step_hz must be > 0 Hz, got {max_step_hz}")
     if max_fall_hz is not None:
@@ -207,9 +234,10 @@ def run_bench(
                 "max_fall_hz is for the controllers only: the floor search and the references "
                 "limit a fall like a rise (run without the oracle and the references)"
             )
-    if references and not (isinstance(reference_horizon, int) and reference_horizon >= 1):
-        raise InvalidInputError(f"reference_horizon must be an int >= 1, got {reference_horizon!r}")
-    names = list(controllers) if controllers is not None else list(CONTROLLERS)
+
+
+def _check_runs(variants: Sequence[str], cases: Sequence[tuple[str, str]]) -> None:
+    """Check the variants and cases of :func:`run_bench`."""
     for v in variants:
         if v not in VARIANTS:
             raise InvalidInputError(f"variant must be one of {', '.join(VARIANTS)}, got {v!r}")
@@ -217,90 +245,129 @@ def run_bench(
         if tuple(case) not in CASES:
             known = ", ".join(f"{a}:{b}" for a, b in CASES)
             raise InvalidInputError(f"case must be one of {known}, got {case!r}")
-    if reference_first_er is not None:
-        if not references:
-            raise InvalidInputError("reference_first_er needs references")
-        for case in cases:
-            lo, hi = exercise_spec(case[1]).band
-            if not (math.isfinite(reference_first_er) and lo <= reference_first_er <= hi):
-                raise InvalidInputError(
-                    f"reference_first_er must be inside the band [{lo:g}, {hi:g}] Hz of "
-                    f"{case[0]} {case[1]}, got {reference_first_er}"
-                )
-    for n in names:
-        make_controller(n)  # validates the name
-    n_refs = 2 if references and "clean" in variants else 0
-    total = len(cases) * ((len(names) + int(oracle)) * len(variants) + int(oracle) + n_refs)
-    done = 0
-    rows: list[BenchRow] = []
-    for subject, exercise in cases:
-        band = exercise_spec(exercise).band
-        clean_sequences: list[np.ndarray] = []
-        for variant in variants:
-            for name in names:
-                r = run_closed_loop(
-                    _variant_plant(subject, exercise, variant, seed),
-                    make_controller(name),
-                    band=band,
-                    seed=seed,
-                    max_step_hz=max_step_hz,
-                    max_fall_hz=max_fall_hz,
-                )
-                rows.append(_row(subject, exercise, variant, name, r))
-                if variant == "clean":
-                    clean_sequences.append(r.er_target)
-                done += 1
-                if progress:
-                    progress(done, total, f"{subject} {exercise} {variant} {name}")
-        if n_refs:
-            from cardiopace.sim.receding import KnownPlantRecedingController
 
-            for preview in (True, False):
-                ref = KnownPlantRecedingController(
-                    switch_model(subject, exercise),
-                    horizon=reference_horizon,
-                    preview=preview,
-                    first_er=reference_first_er,
-                )
-                r = run_closed_loop(
-                    _variant_plant(subject, exercise, "clean", seed),
-                    ref,
-                    band=band,
-                    seed=seed,
-                    max_step_hz=max_step_hz,
-                )
-                rows.append(_row(subject, exercise, "clean", ref.name, r))
-                clean_sequences.append(r.er_target)
-                done += 1
-                if progress:
-                    progress(done, total, f"{subject} {exercise} clean {ref.name}")
-        if oracle:
-            from cardiopace.sim.oracle import OracleController, optimise_floor
 
-            fl = optimise_floor(
-                subject,
-                exercise,
-                starts=clean_sequences,
-                seed=seed,
-                time_budget_s=oracle_budget_s,
-                max_step_hz=max_step_hz,
+def _check_first_er(
+    reference_first_er: float, cases: Sequence[tuple[str, str]], *, references: bool
+) -> None:
+    """Check the references' first ER: it needs the references and lies in every band."""
+    if not references:
+        raise InvalidInputError("reference_first_er needs references")
+    for case in cases:
+        lo, hi = exercise_spec(case[1]).band
+        if not (math.isfinite(reference_first_er) and lo <= reference_first_er <= hi):
+            raise InvalidInputError(
+                f"reference_first_er must be inside the band [{lo:g}, {hi:g}] Hz of "
+                f"{case[0]} {case[1]}, got {reference_first_er}"
             )
-            done += 1
-            if progress:
-                progress(done, total, f"{subject} {exercise} floor search")
-            for variant in variants:
-                r = run_closed_loop(
-                    _variant_plant(subject, exercise, variant, seed),
-                    OracleController(fl.er),
-                    band=band,
-                    seed=seed,
-                    max_step_hz=max_step_hz,
-                )
-                rows.append(_row(subject, exercise, variant, "oracle", r))
-                done += 1
-                if progress:
-                    progress(done, total, f"{subject} {exercise} {variant} oracle")
-    return rows
+
+
+class _Ticker:
+    """Counts the runs done and reports each to ``progress``."""
+
+    def __init__(self, total: int, progress: Progress | None) -> None:
+        self.total = total
+        self.done = 0
+        self.progress = progress
+
+    def __call__(self, label: str) -> None:
+        self.done += 1
+        if self.progress:
+            self.progress(self.done, self.total, label)
+
+
+@dataclass(frozen=True, slots=True)
+class _Case:
+    """One thesis case of a bench run and the settings every run of it shares."""
+
+    subject: str
+    exercise: str
+    seed: int
+    max_step_hz: float | None
+    tick: _Ticker
+
+    @property
+    def band(self) -> tuple[float, float]:
+        """The exercise's ER band, Hz."""
+        return exercise_spec(self.exercise).band
+
+    def run(self, variant: str, controller: Any, max_fall_hz: float | None = None) -> LoopResult:
+        """One closed-loop run of ``controller`` on the case's plant in ``variant``."""
+        return run_closed_loop(
+            _variant_plant(self.subject, self.exercise, variant, self.seed),
+            controller,
+            band=self.band,
+            seed=self.seed,
+            max_step_hz=self.max_step_hz,
+            max_fall_hz=max_fall_hz,
+        )
+
+
+def _controller_rows(
+    case: _Case,
+    variants: Sequence[str],
+    names: Sequence[str],
+    max_fall_hz: float | None,
+    rows: list[BenchRow],
+) -> list[NDArray[np.float64]]:
+    """Every controller in every variant; returns the clean runs' ER_T sequences."""
+    clean_sequences: list[NDArray[np.float64]] = []
+    for variant in variants:
+        for name in names:
+            r = case.run(variant, make_controller(name), max_fall_hz)
+            rows.append(_row(case.subject, case.exercise, variant, name, r))
+            if variant == "clean":
+                clean_sequences.append(r.er_target)
+            case.tick(f"{case.subject} {case.exercise} {variant} {name}")
+    return clean_sequences
+
+
+def _reference_rows(
+    case: _Case,
+    horizon: int,
+    first_er: float | None,
+    rows: list[BenchRow],
+    clean_sequences: list[NDArray[np.float64]],
+) -> None:
+    """The receding-horizon references on the clean variant, with and without preview."""
+    from cardiopace.sim.receding import KnownPlantRecedingController
+
+    for preview in (True, False):
+        ref = KnownPlantRecedingController(
+            switch_model(case.subject, case.exercise),
+            horizon=horizon,
+            preview=preview,
+            first_er=first_er,
+        )
+        r = case.run("clean", ref)
+        rows.append(_row(case.subject, case.exercise, "clean", ref.name, r))
+        clean_sequences.append(r.er_target)
+        case.tick(f"{case.subject} {case.exercise} clean {ref.name}")
+
+
+def _oracle_rows(
+    case: _Case,
+    variants: Sequence[str],
+    clean_sequences: Sequence[NDArray[np.float64]],
+    budget_s: float,
+    rows: list[BenchRow],
+) -> None:
+    """The floor search from the clean sequences, then its replay in every variant."""
+    from cardiopace.sim.oracle import OracleController, optimise_floor
+
+    fl = optimise_floor(
+        case.subject,
+        case.exercise,
+        starts=clean_sequences,
+        seed=case.seed,
+        time_budget_s=budget_s,
+        max_step_hz=case.max_step_hz,
+    )
+    case.tick(f"{case.subject} {case.exercise} floor search")
+    for variant in variants:
+        r = case.run(variant, OracleController(fl.er))
+        rows.append(_row(case.subject, case.exercise, variant, "oracle", r))
+        case.tick(f"{case.subject} {case.exercise} {variant} oracle")
 
 
 TAIL_TICKS = 30

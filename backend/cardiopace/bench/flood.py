@@ -29,15 +29,15 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from cardiopace.bench.load import (
+from cardiopace.bench.service import (
     REST_S,
     LoadBenchError,
-    _create_clinician,
-    _free_port,
-    _pct,
-    _post,
-    _start_server,
-    _stop_server,
+    create_clinician,
+    free_port,
+    pct,
+    post,
+    start_server,
+    stop_server,
 )
 from cardiopace.devices.websocket import MAX_MESSAGES_PER_S, MAX_RECORDS
 
@@ -106,46 +106,52 @@ async def _cues(ws_url: str, stop: asyncio.Event, gaps: list[float]) -> None:
                     last = now
 
 
+async def _two_sessions(
+    http: Any, headers: dict[str, str], flood_s: float
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Create and start the other and the flooded session; the other, the device, the flooded."""
+    subject = {"name": "Flood", "age": 40, "sex": "male", "mass_kg": 75.0, "height_cm": 178.0}
+    subject_id = (await post(http, "/api/subjects", subject, headers, 201))["id"]
+    phases = [
+        {"name": "rest", "duration_s": REST_S, "target_bpm": None},
+        {"name": "exercise", "duration_s": flood_s + 60.0, "target_bpm": 110.0},
+    ]
+    other = await post(
+        http,
+        "/api/sessions",
+        {
+            "subject_id": subject_id,
+            "exercise": "cycling",
+            "protocol": "constant",
+            "phases": phases,
+            "controller": "adaptive-hinf",
+            "device": {"kind": "simulated", "subject": "S1"},
+            "loop_on_at_start": True,
+        },
+        headers,
+        201,
+    )
+    device = await post(http, "/api/devices", {"name": "flood", "kind": "websocket"}, headers, 201)
+    flooded = await post(
+        http,
+        "/api/sessions",
+        {"subject_id": subject_id, "exercise": "cycling", "device_id": device["id"]},
+        headers,
+        201,
+    )
+    for sid in (other["id"], flooded["id"]):
+        await post(http, f"/api/sessions/{sid}/start", None, headers, 200)
+    return other, device, flooded
+
+
 async def _drive(base: str, email: str, password: str, flood_s: float) -> dict[str, Any]:
     import httpx2
 
     async with httpx2.AsyncClient(base_url=base, timeout=60.0) as http:
         login = {"email": email, "password": password}
-        token = (await _post(http, "/api/auth/login", login, {}, 200))["access_token"]
+        token = (await post(http, "/api/auth/login", login, {}, 200))["access_token"]
         headers = {"Authorization": f"Bearer {token}"}
-        subject = {"name": "Flood", "age": 40, "sex": "male", "mass_kg": 75.0, "height_cm": 178.0}
-        subject_id = (await _post(http, "/api/subjects", subject, headers, 201))["id"]
-        phases = [
-            {"name": "rest", "duration_s": REST_S, "target_bpm": None},
-            {"name": "exercise", "duration_s": flood_s + 60.0, "target_bpm": 110.0},
-        ]
-        other = await _post(
-            http,
-            "/api/sessions",
-            {
-                "subject_id": subject_id,
-                "exercise": "cycling",
-                "protocol": "constant",
-                "phases": phases,
-                "controller": "adaptive-hinf",
-                "device": {"kind": "simulated", "subject": "S1"},
-                "loop_on_at_start": True,
-            },
-            headers,
-            201,
-        )
-        device = await _post(
-            http, "/api/devices", {"name": "flood", "kind": "websocket"}, headers, 201
-        )
-        flooded = await _post(
-            http,
-            "/api/sessions",
-            {"subject_id": subject_id, "exercise": "cycling", "device_id": device["id"]},
-            headers,
-            201,
-        )
-        for sid in (other["id"], flooded["id"]):
-            await _post(http, f"/api/sessions/{sid}/start", None, headers, 200)
+        other, device, flooded = await _two_sessions(http, headers, flood_s)
         ws_base = base.replace("http://", "ws://", 1)
         stop = asyncio.Event()
         gaps: list[float] = []
@@ -176,7 +182,7 @@ async def _drive(base: str, email: str, password: str, flood_s: float) -> dict[s
             await http.get(f"/api/sessions/{other['id']}/log?limit=5000", headers=headers)
         ).json()
         for sid in (other["id"], flooded["id"]):
-            await _post(http, f"/api/sessions/{sid}/stop", None, headers, 200)
+            await post(http, f"/api/sessions/{sid}/stop", None, headers, 200)
     missed = sum(1 for r in log["items"] if r.get("reason") == "tick_missed")
     get_other = paths[0]
     return {
@@ -186,9 +192,9 @@ async def _drive(base: str, email: str, password: str, flood_s: float) -> dict[s
         "reads_before": {str(k): v for k, v in base_codes.items()},
         "reads": {str(k): v for k, v in codes.items()},
         "server_errors": sum(v for k, v in codes.items() if k >= 500),
-        "get_session_ms_before": [_pct(base_latency[get_other], q) for q in (50, 99)],
-        "get_session_ms": [_pct(latency[get_other], q) for q in (50, 99)],
-        "list_sessions_ms": [_pct(latency[paths[1]], q) for q in (50, 99)],
+        "get_session_ms_before": [pct(base_latency[get_other], q) for q in (50, 99)],
+        "get_session_ms": [pct(latency[get_other], q) for q in (50, 99)],
+        "list_sessions_ms": [pct(latency[paths[1]], q) for q in (50, 99)],
         "other_ticks_missed": missed,
         "other_longest_cue_gap_s": round(max(gaps), 2) if gaps else None,
         "cue_expired": bool(gaps) and max(gaps) > _CUE_EXPIRY_S,
@@ -212,8 +218,8 @@ def run_flood(flood_s: float = 60.0) -> dict[str, Any]:
     email, password = "flood@example.org", secrets.token_urlsafe(18)
     with tempfile.TemporaryDirectory(prefix="cardiopace-flood-") as tmp:
         data_dir = Path(tmp)
-        _create_clinician(data_dir, email, password)
-        server = _start_server(data_dir, _free_port())
+        create_clinician(data_dir, email, password)
+        server = start_server(data_dir, free_port())
         try:
             proc = psutil.Process(server.proc.pid)
             rss0 = proc.memory_info().rss
@@ -222,7 +228,7 @@ def run_flood(flood_s: float = 60.0) -> dict[str, Any]:
         except (OSError, psutil.Error) as exc:
             raise LoadBenchError(f"the flood could not run: {exc}") from exc
         finally:
-            _stop_server(server)
+            stop_server(server)
     return report
 
 

@@ -76,12 +76,7 @@ def bench_report_html(
     """
     if not rows:
         raise InvalidInputError("rows must hold at least one benchmark row, got none")
-    ds = [_as_dict(r) for r in rows]
-    cases = _ordered([_case(d) for d in ds])
-    variants = _ordered([str(d["variant"]) for d in ds])
-    ctrls = _ordered([str(d["controller"]) for d in ds])
-    by = {(_case(d), str(d["variant"]), str(d["controller"])): d for d in ds}
-    floor = {_case(d): _num(d["floor_bpm"]) for d in ds}
+    t = _Table([_as_dict(r) for r in rows])
     parts = [f"<header><h1>{escape(title)}</h1>"]
     if note:
         parts.append(f'<p class="sub">{escape(note)}</p>')
@@ -91,98 +86,119 @@ def bench_report_html(
         "knowledge of plant and profile; docs/thesis.md). Lower is better; 1.00× is the floor."
         "</p></header>"
     )
-    for v in variants:
-        head = "".join(f'<th class="n">{escape(c)}</th>' for c in ctrls)
-        body = []
-        for case in cases:
-            cells = []
-            for c in ctrls:
-                d = by.get((case, v, c))
-                if d is None:
-                    cells.append('<td class="n">—</td>')
-                    continue
-                rmse = _num(d["rmse_bpm"])
-                ratio = rmse / floor[case] if floor[case] else math.nan
-                cells.append(f'<td class="n">{fmt(rmse, 2)} ({fmt(ratio, 2)}×)</td>')
-            body.append(
-                f"<tr><td>{escape(case)}</td><td class='n'>{fmt(floor[case], 2)}</td>"
-                + "".join(cells)
-                + "</tr>"
-            )
-        parts.append(
-            f"<section><h2>Variant: {escape(v)}</h2><table><thead><tr><th>Case</th>"
-            f'<th class="n">Floor (bpm)</th>{head}</tr></thead><tbody>{"".join(body)}'
-            "</tbody></table></section>"
-        )
+    parts += [_variant_table(t, v) for v in t.variants]
     if cohort_summary:
-        crow = "".join(
-            f"<tr><td>{escape(str(c['controller']))}</td><td class='n'>{c.get('runs', '—')}</td>"
-            f"<td class='n'>{fmt(_num(c.get('rmse_median_bpm')), 2)}</td>"
-            f"<td class='n'>{fmt(_num(c.get('rmse_p95_bpm')), 2)}</td>"
-            f"<td class='n'>{fmt(_num(c.get('overshoot_median_pct')), 1)}</td>"
-            f"<td class='n'>{fmt(_num(c.get('overshoot_p95_pct')), 1)}</td>"
-            f"<td class='n'>{c.get('unstable', '—')}</td>"
-            f"<td class='n'>{c.get('out_of_band', '—')}</td>"
-            f"<td class='n'>{c.get('rejected_designs', '—')}</td></tr>"
-            for c in cohort_summary
-        )
-        parts.append(
-            "<section><h2>Cohort</h2><table><thead><tr><th>Controller</th>"
-            '<th class="n">Runs</th><th class="n">RMSE median (bpm)</th>'
-            '<th class="n">RMSE p95 (bpm)</th><th class="n">Overshoot median (%)</th>'
-            '<th class="n">Overshoot p95 (%)</th><th class="n">Unstable</th>'
-            '<th class="n">Out of band</th><th class="n">Rejected designs</th></tr></thead>'
-            f"<tbody>{crow}</tbody></table></section>"
-        )
-    figs = []
-    for i, case in enumerate(cases):
-        data: list[dict[str, Any]] = []
-        for j, v in enumerate(variants):
-            ys = []
-            for c in ctrls:
-                d = by.get((case, v, c))
-                r = _num(d["rmse_bpm"]) if d is not None else math.nan
-                ys.append(r if math.isfinite(r) else None)
-            data.append(
-                {
-                    "type": "bar",
-                    "name": v,
-                    "x": ctrls,
-                    "y": ys,
-                    "marker": {"color": _COLORS[j % len(_COLORS)]},
-                }
-            )
-        fl = floor[case]
-        layout = {
-            "width": FIGURE_WIDTH_PX,
-            "height": 260,
-            "barmode": "group",
-            "margin": {"l": 52, "r": 16, "t": 26, "b": 60},
-            "legend": {"orientation": "h", "x": 0, "y": 1, "yanchor": "bottom"},
-            "yaxis": {"title": {"text": "RMSE (bpm)"}, "rangemode": "tozero"},
-            "font": {"family": "system-ui, sans-serif", "size": 11},
-            "paper_bgcolor": "#ffffff",
-            "plot_bgcolor": "#ffffff",
-            "shapes": (
-                [
-                    {
-                        "type": "line",
-                        "xref": "paper",
-                        "x0": 0,
-                        "x1": 1,
-                        "y0": fl,
-                        "y1": fl,
-                        "line": {"color": "#d1242f", "dash": "dash", "width": 1.5},
-                    }
-                ]
-                if math.isfinite(fl)
-                else []
-            ),
-        }
-        figs.append(
-            Figure(
-                f"case{i}", f"{case}: RMSE by controller (dashed: floor {fl:.2f} bpm)", data, layout
-            )
-        )
+        parts.append(_cohort_table(cohort_summary))
+    figs = [_case_figure(t, i, case) for i, case in enumerate(t.cases)]
     parts.append('<section class="figures"><h2>Cases</h2><!--figures--></section>')
     return page_html(title, "".join(parts), figs)
+
+
+class _Table:
+    """The rows by (case, variant, controller), in the order they first appear."""
+
+    def __init__(self, ds: Sequence[dict[str, Any]]) -> None:
+        self.cases = _ordered([_case(d) for d in ds])
+        self.variants = _ordered([str(d["variant"]) for d in ds])
+        self.ctrls = _ordered([str(d["controller"]) for d in ds])
+        self.by = {(_case(d), str(d["variant"]), str(d["controller"])): d for d in ds}
+        self.floor = {_case(d): _num(d["floor_bpm"]) for d in ds}
+
+
+def _variant_table(t: _Table, v: str) -> str:
+    """One variant's table: RMSE and ratio to the floor, case by controller."""
+    head = "".join(f'<th class="n">{escape(c)}</th>' for c in t.ctrls)
+    body = []
+    for case in t.cases:
+        cells = []
+        for c in t.ctrls:
+            d = t.by.get((case, v, c))
+            if d is None:
+                cells.append('<td class="n">—</td>')
+                continue
+            rmse = _num(d["rmse_bpm"])
+            ratio = rmse / t.floor[case] if t.floor[case] else math.nan
+            cells.append(f'<td class="n">{fmt(rmse, 2)} ({fmt(ratio, 2)}×)</td>')
+        body.append(
+            f"<tr><td>{escape(case)}</td><td class='n'>{fmt(t.floor[case], 2)}</td>"
+            + "".join(cells)
+            + "</tr>"
+        )
+    return (
+        f"<section><h2>Variant: {escape(v)}</h2><table><thead><tr><th>Case</th>"
+        f'<th class="n">Floor (bpm)</th>{head}</tr></thead><tbody>{"".join(body)}'
+        "</tbody></table></section>"
+    )
+
+
+def _cohort_table(cohort_summary: Sequence[Mapping[str, Any]]) -> str:
+    """The cohort summary's table, one row per controller."""
+    crow = "".join(
+        f"<tr><td>{escape(str(c['controller']))}</td><td class='n'>{c.get('runs', '—')}</td>"
+        f"<td class='n'>{fmt(_num(c.get('rmse_median_bpm')), 2)}</td>"
+        f"<td class='n'>{fmt(_num(c.get('rmse_p95_bpm')), 2)}</td>"
+        f"<td class='n'>{fmt(_num(c.get('overshoot_median_pct')), 1)}</td>"
+        f"<td class='n'>{fmt(_num(c.get('overshoot_p95_pct')), 1)}</td>"
+        f"<td class='n'>{c.get('unstable', '—')}</td>"
+        f"<td class='n'>{c.get('out_of_band', '—')}</td>"
+        f"<td class='n'>{c.get('rejected_designs', '—')}</td></tr>"
+        for c in cohort_summary
+    )
+    return (
+        "<section><h2>Cohort</h2><table><thead><tr><th>Controller</th>"
+        '<th class="n">Runs</th><th class="n">RMSE median (bpm)</th>'
+        '<th class="n">RMSE p95 (bpm)</th><th class="n">Overshoot median (%)</th>'
+        '<th class="n">Overshoot p95 (%)</th><th class="n">Unstable</th>'
+        '<th class="n">Out of band</th><th class="n">Rejected designs</th></tr></thead>'
+        f"<tbody>{crow}</tbody></table></section>"
+    )
+
+
+def _case_figure(t: _Table, i: int, case: str) -> Figure:
+    """One case's bar chart: RMSE of each controller in each variant, the floor dashed."""
+    data: list[dict[str, Any]] = []
+    for j, v in enumerate(t.variants):
+        ys = []
+        for c in t.ctrls:
+            d = t.by.get((case, v, c))
+            r = _num(d["rmse_bpm"]) if d is not None else math.nan
+            ys.append(r if math.isfinite(r) else None)
+        data.append(
+            {
+                "type": "bar",
+                "name": v,
+                "x": t.ctrls,
+                "y": ys,
+                "marker": {"color": _COLORS[j % len(_COLORS)]},
+            }
+        )
+    fl = t.floor[case]
+    layout = {
+        "width": FIGURE_WIDTH_PX,
+        "height": 260,
+        "barmode": "group",
+        "margin": {"l": 52, "r": 16, "t": 26, "b": 60},
+        "legend": {"orientation": "h", "x": 0, "y": 1, "yanchor": "bottom"},
+        "yaxis": {"title": {"text": "RMSE (bpm)"}, "rangemode": "tozero"},
+        "font": {"family": "system-ui, sans-serif", "size": 11},
+        "paper_bgcolor": "#ffffff",
+        "plot_bgcolor": "#ffffff",
+        "shapes": (
+            [
+                {
+                    "type": "line",
+                    "xref": "paper",
+                    "x0": 0,
+                    "x1": 1,
+                    "y0": fl,
+                    "y1": fl,
+                    "line": {"color": "#d1242f", "dash": "dash", "width": 1.5},
+                }
+            ]
+            if math.isfinite(fl)
+            else []
+        ),
+    }
+    return Figure(
+        f"case{i}", f"{case}: RMSE by controller (dashed: floor {fl:.2f} bpm)", data, layout
+    )

@@ -229,6 +229,42 @@ def _add_noise(
     return acc
 
 
+def _check_rhythm(
+    cadence_hz: ArrayLike, fs: float, harmonics: Sequence[float], axis_gains: Sequence[float]
+) -> tuple[NDArray[np.float64], float, NDArray[np.float64], NDArray[np.float64]]:
+    """Checked cadence (Hz), ``fs`` (Hz), harmonic amplitudes and axis gains."""
+    f = as_1d_finite(cadence_hz, "cadence_hz", min_len=1)
+    fs = check_positive(fs, "fs", unit="Hz")
+    if np.any(f < 0) or np.any(f >= fs / 2):
+        raise InvalidInputError(f"cadence_hz must satisfy 0 <= cadence_hz < fs/2 = {fs / 2} Hz")
+    h = as_1d_finite(harmonics, "harmonics", min_len=1)
+    if np.any(h < 0) or not np.any(h > 0):
+        raise InvalidInputError("harmonics must be >= 0 with at least one > 0")
+    g = as_1d_finite(axis_gains, "axis_gains", min_len=3)
+    if g.size != 3 or np.any(g < 0) or not np.any(g > 0):
+        raise InvalidInputError("axis_gains must be 3 numbers >= 0, not all 0")
+    return f, fs, h, g
+
+
+def _body_motion(
+    f: NDArray[np.float64],
+    fs: float,
+    h: NDArray[np.float64],
+    g: NDArray[np.float64],
+    amp: float,
+    phases: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Rhythmic acceleration on the body axes, ``(n, 3)``, m/s² (before rotation)."""
+    # Exclusive cumulative sum: the phase at sample 0 is 0, and the phase advance over a
+    # sample uses that sample's cadence, so steps and ramps need no phase bookkeeping.
+    phase = 2.0 * np.pi * np.concatenate([[0.0], np.cumsum(f[:-1])]) / fs
+    k = np.arange(1, h.size + 1, dtype=np.float64)
+    # body[n, b] = g[b] * amp * sum_k h[k] sin(k phase[n] + phases[b, k])
+    arg = phase[:, None, None] * k[None, None, :] + phases[None, :, :]
+    body: NDArray[np.float64] = amp * g[None, :] * np.einsum("nbk,k->nb", np.sin(arg), h)
+    return body
+
+
 def synth_rhythmic_acc(
     cadence_hz: ArrayLike,
     fs: float,
@@ -282,16 +318,7 @@ def synth_rhythmic_acc(
     with equal seeds and equal arguments except ``rotation`` (both explicit) share the
     phases and the noise.
     """
-    f = as_1d_finite(cadence_hz, "cadence_hz", min_len=1)
-    fs = check_positive(fs, "fs", unit="Hz")
-    if np.any(f < 0) or np.any(f >= fs / 2):
-        raise InvalidInputError(f"cadence_hz must satisfy 0 <= cadence_hz < fs/2 = {fs / 2} Hz")
-    h = as_1d_finite(harmonics, "harmonics", min_len=1)
-    if np.any(h < 0) or not np.any(h > 0):
-        raise InvalidInputError("harmonics must be >= 0 with at least one > 0")
-    g = as_1d_finite(axis_gains, "axis_gains", min_len=3)
-    if g.size != 3 or np.any(g < 0) or not np.any(g > 0):
-        raise InvalidInputError("axis_gains must be 3 numbers >= 0, not all 0")
+    f, fs, h, g = _check_rhythm(cadence_hz, fs, harmonics, axis_gains)
     amp = check_positive(amplitude, "amplitude", unit="m/s^2")
     grav = check_range(gravity, "gravity", 0.0, float("inf"), unit="m/s^2")
     if snr_db is not None:
@@ -299,15 +326,7 @@ def synth_rhythmic_acc(
 
     phases = rng.uniform(0.0, 2.0 * np.pi, size=(3, h.size))
     rot = _rotation_arg(rotation, rng)
-
-    # Exclusive cumulative sum: the phase at sample 0 is 0, and the phase advance over a
-    # sample uses that sample's cadence, so steps and ramps need no phase bookkeeping.
-    phase = 2.0 * np.pi * np.concatenate([[0.0], np.cumsum(f[:-1])]) / fs
-    k = np.arange(1, h.size + 1, dtype=np.float64)
-    # body[n, b] = g[b] * amp * sum_k h[k] sin(k phase[n] + phases[b, k])
-    arg = phase[:, None, None] * k[None, None, :] + phases[None, :, :]
-    body = amp * g[None, :] * np.einsum("nbk,k->nb", np.sin(arg), h)
-    rhythmic = body @ rot.T
+    rhythmic = _body_motion(f, fs, h, g, amp, phases) @ rot.T
 
     acc = rhythmic + grav * rot[:, 2][None, :]
     if snr_db is not None:

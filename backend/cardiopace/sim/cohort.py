@@ -82,6 +82,7 @@ from cardiopace.science.presets import (
     MEAN_MODEL,
     TS,
     Exercise,
+    ExerciseSpec,
     exercise_spec,
     thesis_models_array,
 )
@@ -287,6 +288,29 @@ def accept(
     return ok
 
 
+def _accepted_draws(
+    n_subjects: int, rng: np.random.Generator, spec: ExerciseSpec, profile: HrProfile
+) -> tuple[list[NDArray[np.float64]], list[float]]:
+    """Draw batches until ``n_subjects`` are accepted; every accepted theta and HR_rest."""
+    thetas: list[NDArray[np.float64]] = []
+    rests: list[float] = []
+    drawn = 0
+    while len(thetas) < n_subjects:
+        if drawn >= _MAX_DRAWS_PER_SUBJECT * n_subjects:
+            raise CohortError(
+                f"only {len(thetas)} of {n_subjects} subjects accepted in {drawn} draws for "
+                f"{spec.exercise.value} (band {spec.band} Hz)"
+            )
+        th = draw_parameters(_BATCH, rng)
+        hr = _draw_hr_rest(_BATCH, rng)
+        drawn += _BATCH
+        ok = accept(th, hr, spec.band, profile)
+        for j in np.flatnonzero(ok):
+            thetas.append(th[j])
+            rests.append(float(hr[j]))
+    return thetas, rests
+
+
 def sample_cohort(
     n: int,
     *,
@@ -342,23 +366,7 @@ def sample_cohort(
     n_subjects, seed = int(n), int(seed)
     spec = exercise_spec(exercise)
     drift_p = DriftParams() if drift is True else (drift or None)
-    rng = np.random.default_rng(seed)
-    thetas: list[NDArray[np.float64]] = []
-    rests: list[float] = []
-    drawn = 0
-    while len(thetas) < n_subjects:
-        if drawn >= _MAX_DRAWS_PER_SUBJECT * n_subjects:
-            raise CohortError(
-                f"only {len(thetas)} of {n_subjects} subjects accepted in {drawn} draws for "
-                f"{spec.exercise.value} (band {spec.band} Hz)"
-            )
-        th = draw_parameters(_BATCH, rng)
-        hr = _draw_hr_rest(_BATCH, rng)
-        drawn += _BATCH
-        ok = accept(th, hr, spec.band, profile)
-        for j in np.flatnonzero(ok):
-            thetas.append(th[j])
-            rests.append(float(hr[j]))
+    thetas, rests = _accepted_draws(n_subjects, np.random.default_rng(seed), spec, profile)
     out: list[ArxSubject] = []
     for i in range(n_subjects):
         a1, a2, b1, b2 = (float(v) for v in thetas[i])

@@ -180,13 +180,7 @@ def run_closed_loop(
     n = round(profile.duration_s / ts)
     n_rest = round(rest_s / ts)
     start = time.perf_counter()
-
-    hr = plant.reset(seed)
-    rest = []
-    for _ in range(n_rest):
-        hr = plant.step(0.0, ts)
-        rest.append(hr)
-    hr_rest = float(np.mean(rest))
+    hr, hr_rest = _rest_phase(plant, seed, n_rest, ts)
     ctx = ControlContext(
         (lo, hi),
         hr_rest,
@@ -196,8 +190,45 @@ def run_closed_loop(
         max_fall_hz=max_fall_hz,
     )
     controller.reset(ctx)
-
     t = np.arange(n, dtype=np.float64) * ts
+    trace = _run_ticks(plant, controller, hr, t, (lo, hi), band, ts, dead_band)
+    wall = time.perf_counter() - start
+    return _loop_result(trace, t, profile, controller, hr_rest, wall)
+
+
+def _rest_phase(plant: Plant, seed: int | None, n_rest: int, ts: float) -> tuple[float, float]:
+    """Reset the plant and run ``n_rest`` ticks at ER = 0; the last HR and the mean HR."""
+    hr = plant.reset(seed)
+    rest = []
+    for _ in range(n_rest):
+        hr = plant.step(0.0, ts)
+        rest.append(hr)
+    return hr, float(np.mean(rest))
+
+
+@dataclass(slots=True)
+class _Trace:
+    """The series of one run, one row per tick."""
+
+    out: dict[str, NDArray[np.float64]]
+    thetas: NDArray[np.float64]
+    redesign: NDArray[np.bool_]
+    cues: list[str]
+
+
+def _run_ticks(
+    plant: Plant,
+    controller: Controller,
+    hr: float,
+    t: NDArray[np.float64],
+    limits: tuple[float, float],
+    band: tuple[float, float],
+    ts: float,
+    dead_band: float | None,
+) -> _Trace:
+    """Run the controlled ticks from the HR at the end of rest; the series of the run."""
+    lo, hi = limits
+    n = t.size
     out = {k: np.full(n, np.nan) for k in ("hr_true", "hr_meas", "er_t", "er_a", "er_e")}
     thetas = np.full((n, 4), np.nan)
     redesign = np.zeros(n, dtype=bool)
@@ -228,8 +259,19 @@ def run_closed_loop(
             n_events = accepted
         cue = has_cue(u, er_est, cue, **cue_kw)
         cues.append(cue.value)
-    wall = time.perf_counter() - start
+    return _Trace(out, thetas, redesign, cues)
 
+
+def _loop_result(
+    trace: _Trace,
+    t: NDArray[np.float64],
+    profile: HrProfile,
+    controller: Controller,
+    hr_rest: float,
+    wall: float,
+) -> LoopResult:
+    """The run's series and metrics."""
+    out = trace.out
     hr_target = np.array([profile.target(float(x)) for x in t])
     er_t = out["er_t"]
     return LoopResult(
@@ -240,9 +282,9 @@ def run_closed_loop(
         er_target=er_t,
         er_applied=out["er_a"],
         er_est=out["er_e"],
-        theta=thetas,
-        redesign=redesign,
-        cue=tuple(cues),
+        theta=trace.thetas,
+        redesign=trace.redesign,
+        cue=tuple(trace.cues),
         hr_rest=hr_rest,
         rmse_bpm=e_rms(hr_target, out["hr_true"]),
         overshoot_pct=profile_overshoot_pct(out["hr_true"], hr_target),

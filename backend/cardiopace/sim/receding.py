@@ -20,7 +20,7 @@ chooses ``u[k .. k+H-1]`` minimising the squared error of the HR at the end of e
 those periods against the horizon's targets, and applies ``u[k]`` (receding horizon).
 
 The cost is the floor's, and so is the search: the windowed local search of
-:func:`cardiopace.sim.oracle.window_search` (coordinate sweeps that may change the switch
+:func:`cardiopace.sim.floor_search.window_search` (coordinate sweeps that may change the switch
 model's row, alternated with the exact QP of a fixed row sequence). It starts from the
 last plan shifted by one tick and from a constant ER inside each row's interval, and keeps
 the best. Under a rate limit (``context.max_step_hz``) the plan keeps to it from the last
@@ -42,7 +42,8 @@ from numpy.typing import NDArray
 
 from cardiopace.science.controllers import ControlContext, clamp_to_band
 from cardiopace.science.errors import InvalidInputError
-from cardiopace.sim.oracle import FloorProblem, window_search
+from cardiopace.sim.floor_problem import FloorProblem
+from cardiopace.sim.floor_search import window_search
 from cardiopace.sim.subjects import SwitchModelPlant
 
 __all__ = ["KnownPlantRecedingController"]

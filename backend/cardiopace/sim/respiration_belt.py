@@ -233,6 +233,55 @@ def belt_waveform(
     >>> w.signal.shape, round(float(w.rate_bpm[0]), 1)
     ((1500,), 15.0)
     """
+    prm = _check_belt(
+        rate_bpm,
+        fs,
+        amplitude=amplitude,
+        inhale_fraction=inhale_fraction,
+        harmonic2=harmonic2,
+        amplitude_cv=amplitude_cv,
+        period_cv=period_cv,
+        snr_db=snr_db,
+        drift_ratio=drift_ratio,
+        drift_band_hz=drift_band_hz,
+        offset=offset,
+    )
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    return _synthesise(prm, gen)
+
+
+@dataclass(frozen=True, slots=True)
+class _BeltParams:
+    """The checked parameters of :func:`belt_waveform`."""
+
+    rate: NDArray[np.float64]
+    fs: float
+    amplitude: float
+    inhale: float
+    h2: float
+    amp_cv: float
+    per_cv: float
+    snr_db: float | None
+    drift_ratio: float
+    drift_band: tuple[float, float]
+    offset: float
+
+
+def _check_belt(
+    rate_bpm: ArrayLike,
+    fs: float,
+    *,
+    amplitude: float,
+    inhale_fraction: float,
+    harmonic2: float,
+    amplitude_cv: float,
+    period_cv: float,
+    snr_db: float | None,
+    drift_ratio: float,
+    drift_band_hz: tuple[float, float],
+    offset: float,
+) -> _BeltParams:
+    """Check :func:`belt_waveform`'s arguments; raise InvalidInputError on a bad one."""
     fs = check_positive(fs, "fs", unit="Hz")
     rate = as_1d_finite(rate_bpm, "rate_bpm", min_len=1)
     if np.any(rate < _RATE_MIN_BPM) or np.any(rate > _RATE_MAX_BPM):
@@ -261,10 +310,16 @@ def belt_waveform(
         )
     if not math.isfinite(float(offset)):
         raise InvalidInputError(f"offset must be finite, got {offset}")
-    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    return _BeltParams(
+        rate, fs, amplitude, inhale, h2, amp_cv, per_cv, snr_db, drift_ratio, (d_lo, d_hi), offset
+    )
 
+
+def _warped_phase(
+    rate: NDArray[np.float64], fs: float, per_cv: float, gen: np.random.Generator
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+    """Warped phase ``psi`` in cycles, its breath index ``k`` and the phase ``p`` in it."""
     n = rate.size
-    t = np.arange(n, dtype=np.float64) / fs
     # nominal phase in cycles: trapezoidal integral of the instantaneous rate
     f_hz = rate / 60.0
     phi = np.empty(n, dtype=np.float64)
@@ -283,27 +338,46 @@ def belt_waveform(
     # the warp's slope is 1 + (u[k+1] - u[k]) >= 0.4, so psi is increasing
     psi = psi - math.floor(float(psi.min()))  # breath indices start at 0
     k = np.floor(psi).astype(np.int64)
-    p = psi - k
+    return psi, k, psi - k
 
-    depth = np.clip(1.0 + amp_cv * gen.standard_normal(int(k.max()) + 1), 0.2, 2.0)
-    shape = _breath_shape(p, inhale, h2)
-    # scale so that a breath of mean depth spans `amplitude` peak to peak
-    grid = np.linspace(0.0, 1.0, 2001)
-    ref = _breath_shape(grid, inhale, h2)
-    breathing = amplitude * depth[k] * shape / float(ref.max() - ref.min())
 
-    breath_std = float(np.std(breathing))
+def _drift(
+    t: NDArray[np.float64], breath_std: float, prm: _BeltParams, gen: np.random.Generator
+) -> NDArray[np.float64]:
+    """Baseline drift: a few sinusoids in the drift band, scaled to ``drift_ratio``."""
+    d_lo, d_hi = prm.drift_band
     freqs = gen.uniform(d_lo, d_hi, _N_DRIFT_TONES)
     phases = gen.uniform(0.0, 2.0 * math.pi, _N_DRIFT_TONES)
     weights = gen.uniform(0.5, 1.0, _N_DRIFT_TONES)
     drift = (weights[None, :] * np.sin(2.0 * math.pi * t[:, None] * freqs + phases)).sum(axis=1)
     d_std = float(np.std(drift))
-    drift = drift * (drift_ratio * breath_std / d_std) if d_std > 0 else np.zeros(n)
+    out: NDArray[np.float64] = (
+        drift * (prm.drift_ratio * breath_std / d_std) if d_std > 0 else np.zeros(t.size)
+    )
+    return out
 
-    if snr_db is None:
+
+def _synthesise(prm: _BeltParams, gen: np.random.Generator) -> BeltWaveform:
+    """The waveform of checked parameters, drawing from ``gen`` (see the module docstring)."""
+    fs, rate = prm.fs, prm.rate
+    n = rate.size
+    t = np.arange(n, dtype=np.float64) / fs
+    psi, k, p = _warped_phase(rate, fs, prm.per_cv, gen)
+
+    depth = np.clip(1.0 + prm.amp_cv * gen.standard_normal(int(k.max()) + 1), 0.2, 2.0)
+    shape = _breath_shape(p, prm.inhale, prm.h2)
+    # scale so that a breath of mean depth spans `amplitude` peak to peak
+    grid = np.linspace(0.0, 1.0, 2001)
+    ref = _breath_shape(grid, prm.inhale, prm.h2)
+    breathing = prm.amplitude * depth[k] * shape / float(ref.max() - ref.min())
+
+    breath_std = float(np.std(breathing))
+    drift = _drift(t, breath_std, prm, gen)
+
+    if prm.snr_db is None:
         noise = np.zeros(n, dtype=np.float64)
     else:
-        noise_std = breath_std / math.sqrt(10.0 ** (snr_db / 10.0))
+        noise_std = breath_std / math.sqrt(10.0 ** (prm.snr_db / 10.0))
         noise = noise_std * gen.standard_normal(n)
 
     # breath onsets: where psi crosses an integer between two samples
@@ -311,7 +385,7 @@ def belt_waveform(
     frac = (k[up + 1] - psi[up]) / (psi[up + 1] - psi[up])
     onsets = (up + frac) / fs
 
-    signal = float(offset) + breathing + drift + noise
+    signal = float(prm.offset) + breathing + drift + noise
     return BeltWaveform(
         t=t,
         signal=signal,
