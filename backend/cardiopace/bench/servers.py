@@ -3,7 +3,9 @@
 ``make test`` runs the store, end-to-end, lease and fault tests against a real PostgreSQL and
 a real Redis as well as against SQLite and the in-process bus. Those servers are started here,
 each in a temporary directory of its own, on a free loopback port, and stopped (their
-directory removed) when the context exits. Nothing here is used by the service itself.
+directory removed) when the context exits. ``cardiopace bench-load --setup cluster``
+(:mod:`cardiopace.bench.load`) starts its own the same way. Nothing here is used by the
+service itself.
 
 - **PostgreSQL**: ``initdb`` (trust authentication on loopback only, ``fsync`` on, as in
   production, so a ``kill -9`` of *our* server loses nothing the database acknowledged) and
