@@ -71,6 +71,7 @@ def stored_counts(database_url: str, sids: Sequence[int]) -> dict[int, dict[str,
 def summarise(
     n: int, time_scale: float, session_s: float, protocol: str, run: dict[str, Any], stored: Any
 ) -> dict[str, Any]:
+    """The report of one run (its keys: :func:`cardiopace.bench.load.run_load`)."""
     watches: list[Watch] = run["watches"]
     samplers: list[ProcSampler] = run["samplers"]
     others: list[ProcSampler] = run.get("others", [])
@@ -155,6 +156,7 @@ def _fmt(x: float | None, spec: str = ".0f") -> str:
 
 
 def load_table(reports: Sequence[dict[str, Any]]) -> str:
+    """The reports as a table, with the largest N within the latency budget."""
     head = (
         f"{'setup':>8} {'N':>4} {'wall s':>7} {'health p50/p99 ms':>18} {'latency p50/p99 ms':>19} "
         f"{'CPU %':>6} {'RSS MB':>7} {'emitted':>9} {'stored':>9} {'lost':>5} {'ws drop':>7}"

@@ -54,12 +54,15 @@ class LoadBenchError(RuntimeError):
 
 @dataclass
 class Server:
+    """A running ``cardiopace serve`` subprocess: its process, URL, data directory, log."""
+
     proc: subprocess.Popen[bytes]
     base_url: str
     data_dir: Path
     log_path: Path
 
     def log_tail(self, n: int = 20) -> str:
+        """The last ``n`` lines of the server's log."""
         try:
             lines = self.log_path.read_text(encoding="utf-8", errors="replace").splitlines()
         except OSError:
@@ -77,6 +80,7 @@ def _env(extra: dict[str, str] | None = None) -> dict[str, str]:
 def create_clinician(
     data_dir: Path, email: str, password: str, extra_env: dict[str, str] | None = None
 ) -> None:
+    """Create a clinician with ``cardiopace create-clinician`` in ``data_dir``."""
     cmd = [sys.executable, "-m", "cardiopace.cli", "create-clinician"]
     # on standard input: a random password can start with "-", which argparse would take
     # for an option after --password (and argv is visible in the process list)
@@ -97,6 +101,7 @@ def create_clinician(
 
 
 def start_server(data_dir: Path, port: int, extra_env: dict[str, str] | None = None) -> Server:
+    """Start ``cardiopace serve`` on ``port`` of ``data_dir``; return once it answers."""
     import httpx2
 
     data_dir.mkdir(parents=True, exist_ok=True)
@@ -126,6 +131,7 @@ def start_server(data_dir: Path, port: int, extra_env: dict[str, str] | None = N
 
 
 def stop_server(server: Server) -> None:
+    """Stop the server (SIGTERM, then SIGKILL after the shutdown timeout)."""
     proc = server.proc
     if proc.poll() is None:
         proc.terminate()  # uvicorn shuts down gracefully on SIGTERM
@@ -219,6 +225,7 @@ class ProcSampler:
 
 
 async def post(http: Any, path: str, body: Any, headers: dict[str, str], want: int) -> Any:
+    """POST ``body`` to ``path``; its JSON, or LoadBenchError unless the status is ``want``."""
     r = await http.post(path, json=body, headers=headers)
     if r.status_code != want:
         raise LoadBenchError(f"POST {path} answered {r.status_code}: {r.text[:300]}")
@@ -226,4 +233,5 @@ async def post(http: Any, path: str, body: Any, headers: dict[str, str], want: i
 
 
 def pct(values: Sequence[float], q: float) -> float | None:
+    """The ``q``-th percentile of ``values``, or None if there are none."""
     return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if values else None
