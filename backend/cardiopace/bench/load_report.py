@@ -68,6 +68,38 @@ def stored_counts(database_url: str, sids: Sequence[int]) -> dict[int, dict[str,
     return out
 
 
+class _Tally:
+    """Per-stream counts, states, alarms, errors and losses over every session's watch."""
+
+    def __init__(self, watches: Sequence[Watch], stored: Any) -> None:
+        self.streams = {s: {"emitted": 0, "acknowledged": 0, "stored": 0} for s in STREAMS}
+        self.ws_rr_missing = 0
+        self.states: Counter[str] = Counter()
+        self.alarms: Counter[str] = Counter()
+        self.errors: list[str] = []
+        self.lost_by_session: dict[int, int] = {}
+        for w in watches:
+            self.alarms.update(w.alarms)
+            self.errors.extend(f"session {w.session_id}: {e}" for e in w.setup_errors)
+            if w.final is None:
+                self.errors.append(f"session {w.session_id}: {w.error}")
+                self.states["unknown"] += 1
+                continue
+            self.states[str(w.final.get("state"))] += 1
+            device = w.final.get("device") or {}
+            acked = w.final.get("acknowledged") or {}
+            received = w.final.get("received") or {}
+            lost = 0
+            for s in STREAMS:
+                self.streams[s]["emitted"] += int(device.get(s, 0))
+                self.streams[s]["acknowledged"] += int(acked.get(s, 0))
+                self.streams[s]["stored"] += stored[w.session_id][s]
+                lost += int(device.get(s, 0)) - stored[w.session_id][s]
+            if lost:
+                self.lost_by_session[w.session_id] = lost
+            self.ws_rr_missing += max(int(received.get("rr", 0)) - w.ws_rr, 0)
+
+
 def summarise(
     n: int, time_scale: float, session_s: float, protocol: str, run: dict[str, Any], stored: Any
 ) -> dict[str, Any]:
@@ -78,32 +110,9 @@ def summarise(
     names: list[str] = run.get("other_names", [f"other-{i}" for i in range(len(others))])
     lat = [x for w in watches for x in w.latencies_ms]
     health: list[float] = run["health"]
-    streams = {s: {"emitted": 0, "acknowledged": 0, "stored": 0} for s in STREAMS}
-    ws_rr_missing = 0
-    states: Counter[str] = Counter()
-    alarms: Counter[str] = Counter()
-    errors: list[str] = []
-    lost_by_session: dict[int, int] = {}
-    for w in watches:
-        alarms.update(w.alarms)
-        errors.extend(f"session {w.session_id}: {e}" for e in w.setup_errors)
-        if w.final is None:
-            errors.append(f"session {w.session_id}: {w.error}")
-            states["unknown"] += 1
-            continue
-        states[str(w.final.get("state"))] += 1
-        device = w.final.get("device") or {}
-        acked = w.final.get("acknowledged") or {}
-        received = w.final.get("received") or {}
-        lost = 0
-        for s in STREAMS:
-            streams[s]["emitted"] += int(device.get(s, 0))
-            streams[s]["acknowledged"] += int(acked.get(s, 0))
-            streams[s]["stored"] += stored[w.session_id][s]
-            lost += int(device.get(s, 0)) - stored[w.session_id][s]
-        if lost:
-            lost_by_session[w.session_id] = lost
-        ws_rr_missing += max(int(received.get("rr", 0)) - w.ws_rr, 0)
+    tally = _Tally(watches, stored)
+    streams, states, alarms, errors = tally.streams, tally.states, tally.alarms, tally.errors
+    ws_rr_missing, lost_by_session = tally.ws_rr_missing, tally.lost_by_session
     emitted = sum(v["emitted"] for v in streams.values())
     in_db = sum(v["stored"] for v in streams.values())
     cpu = sum(smp.cpu_mean_pct for smp in samplers)
