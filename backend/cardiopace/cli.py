@@ -24,8 +24,8 @@ from numpy.typing import NDArray
 
 from cardiopace import __version__
 from cardiopace.science._checks import finite_or_none
+from cardiopace.science.controller_names import CONTROLLER_NAMES
 from cardiopace.science.errors import InvalidInputError, ScienceError
-from cardiopace.sim.names import CONTROLLER_NAMES
 
 __all__ = ["main"]
 
@@ -276,7 +276,8 @@ def _parse_model(text: str) -> tuple[float, float, float, float]:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    from cardiopace.science.hinf import design_hinf, start_worker
+    from cardiopace.runtime.design_worker import WORKER_EXECUTOR, start_worker
+    from cardiopace.science.hinf import design_hinf
 
     theta = _parse_model(args.model)
     if not (args.ts > 0 and math.isfinite(args.ts)):
@@ -287,7 +288,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     start_worker()  # the deadline-bound worker process; its start-up is reported apart
     startup_ms = (time.perf_counter() - t_start) * 1000.0
     t0 = time.perf_counter()
-    d = design_hinf(theta, ts=args.ts, deadline_s=args.deadline)
+    d = design_hinf(theta, ts=args.ts, deadline_s=args.deadline, executor=WORKER_EXECUTOR)
     ms = (time.perf_counter() - t0) * 1000.0
     c = d.checks
     obj = {
@@ -370,12 +371,14 @@ def _cmd_bench_core(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from cardiopace.runtime.design_worker import WORKER_EXECUTOR
     from cardiopace.science.presets import exercise_spec
+    from cardiopace.science.registry import make_controller
     from cardiopace.sim.loop import run_closed_loop
-    from cardiopace.sim.registry import make_controller, make_plant
+    from cardiopace.sim.registry import make_plant
 
     band = exercise_spec(args.exercise).band
-    controller = make_controller(args.controller)
+    controller = make_controller(args.controller, executor=WORKER_EXECUTOR)
     plant = make_plant(
         args.subject,
         args.exercise,

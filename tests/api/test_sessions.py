@@ -765,7 +765,7 @@ def test_the_api_and_the_cli_offer_exactly_the_registry_controllers() -> None:
 
     from cardiopace.api.session_schemas import ControllerName
     from cardiopace.cli import _parser
-    from cardiopace.sim.registry import CONTROLLERS
+    from cardiopace.science.registry import CONTROLLERS
 
     assert set(get_args(ControllerName)) == set(CONTROLLERS)
     sub = next(a for a in _parser()._actions if a.dest == "command")
@@ -778,7 +778,7 @@ def test_a_session_can_use_every_registry_controller(
     client: TestClient, clinician_a: Account, subject_a: int
 ) -> None:
     from cardiopace.runtime.manager import _default_controller_factory
-    from cardiopace.sim.registry import CONTROLLERS
+    from cardiopace.science.registry import CONTROLLERS
 
     for name in CONTROLLERS:
         assert _create(client, clinician_a, subject_a, controller=name)["controller"] == name

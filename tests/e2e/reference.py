@@ -14,8 +14,9 @@ import numpy as np
 
 from cardiopace.runtime.session import _MAX_FALL_HZ
 from cardiopace.science.presets import exercise_spec
+from cardiopace.science.registry import make_controller
 from cardiopace.sim.loop import run_closed_loop
-from cardiopace.sim.registry import make_controller, make_plant
+from cardiopace.sim.registry import make_plant
 
 MARGIN_FACTOR = 1.25
 """The service may be 25 % worse than the in-process loop: it measures HR from batches of

@@ -14,10 +14,10 @@ from typing import Any
 
 import pytest
 
-from cardiopace.science import _hinf_worker
+from cardiopace.runtime import design_worker
 from cardiopace.science.controllers import AdaptiveHinfController, Controller
 from cardiopace.science.errors import DesignError
-from cardiopace.science.hinf import HinfWeights, _Request
+from cardiopace.science.hinf import HinfWeights, SynthesisRequest
 from cardiopace.science.presets import exercise_spec
 from tests.runtime.conftest import Run, run_session
 
@@ -130,12 +130,14 @@ class _FailingDesign:
         if self.calls == 1:
             from cardiopace.science.hinf import design_hinf
 
-            return design_hinf(theta, ts=ts, deadline_s=deadline)
+            return design_hinf(
+                theta, ts=ts, deadline_s=deadline, executor=design_worker.WORKER_EXECUTOR
+            )
         if self.mode == "raise":
             raise DesignError("injected: synthesis failed")
         # a synthesis that hangs in the real worker until its deadline kills it
-        req = _Request(theta=theta, ts=ts, weights=HinfWeights(), gamma_backoff=0.01, hang_s=60.0)
-        return _hinf_worker.design_via_worker(req, deadline)
+        req = SynthesisRequest(theta=theta, ts=ts, weights=HinfWeights(), gamma_backoff=0.01)
+        return design_worker.design_via_worker(req, deadline, hang_s=60.0)
 
 
 @pytest.mark.parametrize("mode", ["raise", "hang"])
@@ -144,9 +146,7 @@ def test_failed_redesign_keeps_last_good_controller(tmp_path: Path, mode: str) -
     # the design worker up before the session: with an injected design function the
     # controller's reset does not start it, and its start-up (python-control's import)
     # inside the first design's 0.5-s deadline would make this a test of that start-up
-    from cardiopace.science.hinf import start_worker
-
-    start_worker()
+    design_worker.start_worker()
 
     def factory(name: str) -> Controller:
         ctrl = AdaptiveHinfController(design_fn=_FailingDesign(mode), deadline_s=0.5)

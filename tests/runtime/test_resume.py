@@ -23,11 +23,12 @@ import pytest
 import sqlalchemy as sa
 
 from cardiopace.runtime.bus import Bus, live_topic
+from cardiopace.runtime.design_worker import WORKER_EXECUTOR
 from cardiopace.runtime.manager import _last_cue
 from cardiopace.science.controllers import Controller
 from cardiopace.science.presets import exercise_spec
+from cardiopace.science.registry import make_controller
 from cardiopace.science.vo2_control import Vo2ModelController
-from cardiopace.sim.registry import make_controller
 from cardiopace.store import models as m
 from tests.runtime.conftest import create_session, read_log, start_manager
 
@@ -78,7 +79,7 @@ def _interrupt_and_continue(
     out = Continued([], 0.0, [], [], [], [], [], None)
 
     def factory(name: str) -> Controller:
-        c = make_controller(name)
+        c = make_controller(name, executor=WORKER_EXECUTOR)
         update = c.update
 
         def recorded(hr: float, er: float, t: float) -> float:

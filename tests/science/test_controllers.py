@@ -25,7 +25,8 @@ from cardiopace.science.controllers import (
     simc_pi_gains,
 )
 from cardiopace.science.errors import DesignError, InvalidInputError
-from cardiopace.science.hinf import HinfDesign, design_hinf
+from cardiopace.science.hinf import design_hinf
+from cardiopace.science.hinf_loop import HinfDesign
 from cardiopace.science.presets import MEAN_MODEL
 
 BAND = (0.36, 1.4)
@@ -248,7 +249,7 @@ def test_missing_hr_never_speeds_up() -> None:
 
 
 def test_adaptive_rejects_failing_and_unstable_designs_and_goes_on() -> None:
-    good = design_hinf(MEAN_MODEL, in_process=True)
+    good = design_hinf(MEAN_MODEL)
     calls = {"n": 0}
 
     def flaky(theta: tuple[float, float, float, float], ts: float, dl: float) -> HinfDesign:
@@ -273,7 +274,7 @@ def test_adaptive_rejects_failing_and_unstable_designs_and_goes_on() -> None:
 def test_adaptive_rejects_a_design_that_fails_unforeseen_and_goes_on() -> None:
     # a design function that raises something else than a DesignError (a bug, a library
     # surprise) is a rejected design too: the tick still gets its cue, the law stays
-    good = design_hinf(MEAN_MODEL, in_process=True)
+    good = design_hinf(MEAN_MODEL)
     calls = {"n": 0}
 
     def buggy(theta: tuple[float, float, float, float], ts: float, dl: float) -> HinfDesign:
@@ -296,14 +297,14 @@ def test_adaptive_rejects_a_design_that_fails_unforeseen_and_goes_on() -> None:
 def test_adaptive_rejects_a_design_unstable_on_the_estimate() -> None:
     # a controller for a 10x larger gain is not what the estimate needs; here we hand it
     # a design made for a model whose loop with the current estimate is unstable
-    aggressive = design_hinf((-0.9698, 0.1119, 0.5, 0.0), in_process=True)
-    first = design_hinf(MEAN_MODEL, in_process=True)
+    aggressive = design_hinf((-0.9698, 0.1119, 0.5, 0.0))
+    first = design_hinf(MEAN_MODEL)
     seq = iter([first, aggressive, aggressive, aggressive])
     c = AdaptiveHinfController(design_fn=lambda th, ts, dl: next(seq))
     c.reset(_ctx(100.0))
     for k in range(16):
         c.update(80.0, 1.0, k * 10.0)
-    from cardiopace.science.hinf import is_stable_on
+    from cardiopace.science.hinf_loop import is_stable_on
 
     stable = is_stable_on(aggressive, c.theta)
     assert c.events, "a redesign was due at tick 3"
@@ -323,9 +324,9 @@ def _switch_run() -> tuple[list[float], list[float], float | None, int]:
     at its tick-3 redesign (made for a third of the mean model's gain), the other never
     redesigns. Returns both cue sequences and the new law's own proposal at the tick
     after the switch."""
-    mean = design_hinf(MEAN_MODEL, in_process=True)
+    mean = design_hinf(MEAN_MODEL)
     a1, a2, b1, b2 = MEAN_MODEL
-    hot = design_hinf((a1, a2, b1 / 3, b2 / 3), in_process=True)
+    hot = design_hinf((a1, a2, b1 / 3, b2 / 3))
     seq = iter([mean, hot])
     switching = AdaptiveHinfController(design_fn=lambda th, ts, dl: next(seq, hot))
     switching._try_redesign = _accept_any(switching)  # type: ignore[method-assign]
@@ -431,7 +432,7 @@ def test_a_pi_held_by_the_safety_rules_does_not_wind_up() -> None:
 
 
 def test_applied_replaces_every_law_memory_and_leaves_a_frozen_one() -> None:
-    mean = design_hinf(MEAN_MODEL, in_process=True)
+    mean = design_hinf(MEAN_MODEL)
     c = AdaptiveHinfController(design_fn=lambda th, ts, dl: mean)
     c._try_redesign = _accept_any(c)  # type: ignore[method-assign]
     c.reset(_ctx(100.0))

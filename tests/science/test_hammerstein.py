@@ -335,11 +335,11 @@ def test_the_stall_rule_stops_a_start_that_no_longer_improves() -> None:
 def test_the_time_budget_returns_the_best_iterate_so_far() -> None:
     rng = np.random.default_rng(4)
     exps = _experiments(rng, TRUE, 2, 200, 0.05)
-    fit = fit_hammerstein(exps, STRUCTURE, n_starts=3, time_budget_s=1e-6)
+    fit = fit_hammerstein(exps, STRUCTURE, n_starts=3, should_stop=lambda: True)
     assert not fit.success and "time budget" in fit.message
     assert fit.nfev <= 10  # stopped at its first iteration (a few trial steps)
     assert min(fit.fit_pct) >= min(fit.init_fit_pct) - 1e-9  # never worse than the start
-    with pytest.raises(InvalidInputError, match="time_budget_s"):
-        fit_hammerstein(exps, STRUCTURE, time_budget_s=0.0)
+    with pytest.raises(InvalidInputError, match="should_stop"):
+        fit_hammerstein(exps, STRUCTURE, should_stop=1.0)  # type: ignore[arg-type]
     with pytest.raises(InvalidInputError, match="stall_iters"):
         fit_hammerstein(exps, STRUCTURE, stall_iters=-1)

@@ -1,11 +1,8 @@
-"""Tests of the mixed-sensitivity H∞ design (cardiopace.science.hinf)."""
+"""Tests of the mixed-sensitivity H∞ design (cardiopace.science.hinf, hinf_loop)."""
 
 from __future__ import annotations
 
 import math
-import os
-import threading
-import time
 import warnings
 from typing import Any
 
@@ -13,15 +10,14 @@ import control
 import numpy as np
 import pytest
 
-from cardiopace.science import _hinf_worker, hinf
+from cardiopace.science import hinf
 from cardiopace.science.errors import DesignError, InvalidInputError
-from cardiopace.science.hinf import (
+from cardiopace.science.hinf import HinfWeights, design_hinf, design_model_problem
+from cardiopace.science.hinf_loop import (
+    POLE_RADIUS_LIMIT,
     THESIS_EQ18,
     HinfDesign,
-    HinfWeights,
     closed_loop_poles,
-    design_hinf,
-    design_model_problem,
     is_stable_on,
     loop_checks,
 )
@@ -32,13 +28,7 @@ NYQUIST = math.pi / TS  # rad/s
 
 @pytest.fixture(scope="module")
 def mean_design() -> HinfDesign:
-    return design_hinf(MEAN_MODEL, in_process=True)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _stop_worker_after_module() -> Any:
-    yield
-    hinf.shutdown_worker()
+    return design_hinf(MEAN_MODEL)
 
 
 def _tf(num: Any, den: Any) -> Any:
@@ -102,7 +92,7 @@ def test_mean_model_meets_thesis_specification(mean_design: HinfDesign) -> None:
     # near-integrator, pole -1.5e-6 rad/s, so e_ss is small but not exactly 0).
     c = mean_design.checks
     assert c.stable
-    assert c.max_pole_radius < hinf.POLE_RADIUS_LIMIT
+    assert c.max_pole_radius < POLE_RADIUS_LIMIT
     assert c.overshoot_pct <= 1.0
     assert c.settling_s <= 200.0
     assert abs(c.steady_state_error) < 1e-3
@@ -121,7 +111,7 @@ def test_each_table_model_designs_a_stable_tracking_loop(model: Any) -> None:
     # expected: thesis Table "2nd-order LTI model" (18 rows): each row designed for gives a
     # stable loop (pole radius < POLE_RADIUS_LIMIT), |e_ss| < 1e-3 of the step (W1's
     # near-integrator), and a finite 2 % settling time.
-    d = design_hinf(model.theta, in_process=True)
+    d = design_hinf(model.theta)
     c = d.checks
     assert c.stable
     assert abs(c.steady_state_error) < 1e-3
@@ -135,7 +125,7 @@ def test_worst_case_over_table_models_reported() -> None:
     # worst settling 50 s; these bounds are a regression guard on those figures, whose
     # independent reference is the step response simulated by loop_checks (scipy lfilter
     # on the closed loop 1 + G K) and scored by metrics.overshoot_pct/settling_time.
-    rows = [(m, design_hinf(m.theta, in_process=True).checks) for m in THESIS_MODELS]
+    rows = [(m, design_hinf(m.theta).checks) for m in THESIS_MODELS]
     worst_os = max(rows, key=lambda r: r[1].overshoot_pct)
     worst_st = max(rows, key=lambda r: r[1].settling_s)
     print(
@@ -185,7 +175,7 @@ def test_weighted_closed_loop_norm_is_bounded_by_gamma(backoff: float) -> None:
     # on the final discrete controller and the discrete model (weights Tustin-sampled),
     # by control.linfnorm and by a dense frequency sweep up to Nyquist; tol 1e-6 relative
     # (fast-mode residualisation changes the loop only next to Nyquist).
-    d = design_hinf(MEAN_MODEL, in_process=True, gamma_backoff=backoff)
+    d = design_hinf(MEAN_MODEL, gamma_backoff=backoff)
     blocks = _weighted_blocks(MEAN_MODEL, d.num, d.den)
     sweep = _sweep_norm(blocks, _freq_grid())
     with warnings.catch_warnings():
@@ -202,8 +192,8 @@ def test_gamma_optimal_variant_has_its_fast_pole_removed() -> None:
     # expected: docs/thesis.md, "Indirect adaptive mixed-sensitivity H∞ controller": the
     # γ-optimal solution has a very fast controller pole (seen near -8e5 rad/s); it is
     # residualised (modes faster than 100/Ts rad/s), keeping the loop stable.
-    d0 = design_hinf(MEAN_MODEL, in_process=True, gamma_backoff=0.0)
-    d1 = design_hinf(MEAN_MODEL, in_process=True)
+    d0 = design_hinf(MEAN_MODEL, gamma_backoff=0.0)
+    d1 = design_hinf(MEAN_MODEL)
     assert len(d0.removed_poles) == 1
     assert abs(d0.removed_poles[0]) > 1e5
     assert d0.removed_poles[0].real < 0
@@ -367,7 +357,7 @@ def test_loop_checks_on_unstable_loop_reports_inf() -> None:
 )
 def test_bad_model_raises_design_error(theta: tuple[float, ...]) -> None:
     with pytest.raises(DesignError) as info:
-        design_hinf(theta, in_process=True)
+        design_hinf(theta)
     # the pre-check says the same, without attempting a design
     assert design_model_problem(theta) == str(info.value)
 
@@ -377,12 +367,6 @@ def test_design_model_problem_passes_every_table_model() -> None:
     for m in THESIS_MODELS:
         assert design_model_problem((m.a1, m.a2, m.b1, m.b2)) is None, m
     assert "shape (4,)" in str(design_model_problem((1.0, 2.0)))
-
-
-def test_bad_model_raises_design_error_through_worker() -> None:
-    hinf.start_worker()  # the deadline covers start-up; this test is about the error
-    with pytest.raises(DesignError, match="static gain"):
-        design_hinf((-0.9698, 0.1119, 0.0, 0.0))
 
 
 @pytest.mark.parametrize(
@@ -418,7 +402,7 @@ def test_constant_weight_is_built_as_a_system() -> None:
     # expected: docs/thesis.md, "Library facts": scalar weights as plain floats raise TypeError
     # in control 0.10.2; a constant weight given as (c,)/(1,) is built as a system.
     w = HinfWeights(w3_num=(0.5,), w3_den=(1.0,))
-    d = design_hinf(MEAN_MODEL, weights=w, in_process=True)
+    d = design_hinf(MEAN_MODEL, weights=w)
     assert d.checks.stable
 
 
@@ -431,217 +415,6 @@ def test_loop_checks_bad_arguments() -> None:
         loop_checks(MEAN_MODEL, ([1.0, 2.0, 3.0], [1.0, 0.5]))
     with pytest.raises(InvalidInputError):
         loop_checks(MEAN_MODEL, THESIS_EQ18, ts=0.0)
-
-
-# ------------------------------------------------------------------------------------
-# Worker process and deadline
-# ------------------------------------------------------------------------------------
-
-
-def _pid_gone(pid: int) -> bool:
-    try:
-        os.waitpid(pid, os.WNOHANG)
-    except ChildProcessError:
-        pass  # already reaped: not our child any more
-    else:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
-
-
-def _worker() -> Any:
-    w = _hinf_worker._WORKER
-    assert w is not None
-    return w
-
-
-def test_worker_gives_the_in_process_design(mean_design: HinfDesign) -> None:
-    hinf.start_worker()
-    d = design_hinf(MEAN_MODEL)
-    np.testing.assert_allclose(d.num, mean_design.num, rtol=1e-12)
-    np.testing.assert_allclose(d.den, mean_design.den, rtol=1e-12)
-    assert d.checks == mean_design.checks
-    assert not d.A.flags.writeable
-
-
-def test_the_worker_warms_up_with_the_mean_model_before_it_is_ready(
-    mean_design: HinfDesign,
-) -> None:
-    # A fresh process's first synthesis pays a one-off set-up (about 0.5 s against 15 ms):
-    # the boot designs the warm-up problem first, so a session's first design on a worker
-    # that says it is ready is a fast one. The problem is the mean model with the default
-    # weights and back-off (the design that mean_design makes in process), and the ready
-    # message carries the warm-up's time: a boot that skipped it, or whose warm-up
-    # failed, reports None.
-    warm = hinf._warmup_request()
-    assert warm == hinf._Request(
-        theta=tuple(MEAN_MODEL), ts=TS, weights=HinfWeights(), gamma_backoff=0.01
-    )
-    np.testing.assert_allclose(hinf._design_core(warm).num, mean_design.num, rtol=1e-12)
-    hinf.shutdown_worker()
-    hinf.start_worker()
-    worker = _worker()
-    assert worker.ready
-    assert worker.warmup_ms is not None and worker.warmup_ms > 0.0
-    assert design_hinf(MEAN_MODEL).checks.stable
-
-
-def test_a_failed_warm_up_is_reported_and_the_worker_still_serves(monkeypatch: Any) -> None:
-    # An unstable model cannot be designed for: as the warm-up, it must not stop the
-    # worker from starting, and the ready message says that the warm-up did not happen.
-    bad = "_Request(theta=(0.0, 2.0, 1.0, 0.0), ts=10.0, weights=HinfWeights(), gamma_backoff=0.01)"
-    boot = _hinf_worker._BOOT.replace("_warmup_request()", bad).replace(
-        "import _Request, _design_core", "import HinfWeights, _Request, _design_core"
-    )
-    assert boot != _hinf_worker._BOOT and bad in boot
-    hinf.shutdown_worker()
-    monkeypatch.setattr(_hinf_worker, "_BOOT", boot)
-    try:
-        hinf.start_worker()
-        assert _worker().ready and _worker().warmup_ms is None
-        assert design_hinf(MEAN_MODEL).checks.stable
-    finally:
-        hinf.shutdown_worker()  # the next test's worker boots the real warm-up
-
-
-def test_cold_call_respects_deadline_and_leaves_worker_starting() -> None:
-    # The deadline bounds the whole call, worker start-up included (start-up takes ~1 s
-    # or more: importing python-control in a fresh process). The worker started in the
-    # background is kept, and the next call uses it.
-    hinf.shutdown_worker()
-    deadline = 0.05
-    t0 = time.perf_counter()
-    with pytest.raises(DesignError, match="still starting"):
-        design_hinf(MEAN_MODEL, deadline_s=deadline)
-    elapsed = time.perf_counter() - t0
-    assert elapsed < deadline + 0.5  # slack: Popen and a busy machine
-    worker = _worker()
-    assert not worker.ready and worker.proc.poll() is None  # still starting, not killed
-    pid = worker.proc.pid
-    hinf.start_worker()  # blocking warm-up: waits for that same worker
-    assert design_hinf(MEAN_MODEL).checks.stable
-    assert _worker().proc.pid == pid
-
-
-def test_worker_not_ready_within_startup_limit_is_killed(monkeypatch: Any) -> None:
-    hinf.shutdown_worker()
-    monkeypatch.setattr(_hinf_worker, "_STARTUP_TIMEOUT_S", 0.05)
-    with pytest.raises(DesignError, match="did not start within"):
-        hinf.start_worker()
-    assert _hinf_worker._WORKER is None
-    with pytest.raises(DesignError, match="still starting"):
-        design_hinf(MEAN_MODEL, deadline_s=0.01)
-    worker = _worker()
-    pid = worker.proc.pid
-    time.sleep(0.1)  # past the (patched) start-up limit: the next call kills it
-    with pytest.raises(DesignError, match="did not start within"):
-        design_hinf(MEAN_MODEL, deadline_s=10.0)
-    assert _pid_gone(pid)
-    monkeypatch.undo()
-    hinf.start_worker()
-    assert design_hinf(MEAN_MODEL).checks.stable
-
-
-def test_hanging_synthesis_times_out_and_leaves_nothing_running() -> None:
-    hinf.start_worker()
-    worker = _worker()
-    pid = worker.proc.pid
-    req = hinf._Request(
-        theta=tuple(MEAN_MODEL), ts=TS, weights=HinfWeights(), gamma_backoff=0.01, hang_s=60.0
-    )
-    deadline = 0.5
-    threads_before = threading.active_count()
-    t0 = time.perf_counter()
-    with pytest.raises(DesignError, match=r"timed out after 0\.5 s"):
-        _hinf_worker.design_via_worker(req, deadline)
-    elapsed = time.perf_counter() - t0
-    assert deadline <= elapsed < deadline + 3.0  # slack: terminate + reap on a busy machine
-    assert worker.proc.poll() is not None
-    assert _pid_gone(pid)
-    assert threading.active_count() == threads_before  # no watchdog thread left behind
-    # its replacement is already starting in the background, and the next design uses it
-    fresh = _worker()
-    assert fresh is not worker and fresh.proc.pid != pid and fresh.proc.poll() is None
-    hinf.start_worker()
-    assert design_hinf(MEAN_MODEL).checks.stable
-    assert _worker() is fresh
-
-
-def test_deadline_covers_waiting_for_a_busy_worker() -> None:
-    hinf.start_worker()
-    slow = hinf._Request(
-        theta=tuple(MEAN_MODEL), ts=TS, weights=HinfWeights(), gamma_backoff=0.01, hang_s=1.0
-    )
-    holder = threading.Thread(target=_hinf_worker.design_via_worker, args=(slow, 30.0))
-    holder.start()
-    time.sleep(0.2)  # let it take the worker
-    t0 = time.perf_counter()
-    with pytest.raises(DesignError, match="busy"):
-        design_hinf(MEAN_MODEL, deadline_s=0.1)
-    assert time.perf_counter() - t0 < 0.1 + 0.5
-    holder.join(30)
-    assert not holder.is_alive()
-    assert design_hinf(MEAN_MODEL).checks.stable  # the worker survived
-
-
-def test_killed_worker_is_replaced() -> None:
-    hinf.start_worker()
-    worker = _worker()
-    worker.proc.kill()
-    worker.proc.wait()
-    # a deadline long enough for the replacement's start-up, which it now includes
-    assert design_hinf(MEAN_MODEL, deadline_s=60.0).checks.stable
-    assert _worker() is not worker
-
-
-def test_shutdown_worker_reaps_and_is_idempotent() -> None:
-    hinf.start_worker()
-    pid = _worker().proc.pid
-    hinf.shutdown_worker()
-    hinf.shutdown_worker()
-    assert _hinf_worker._WORKER is None
-    assert _pid_gone(pid)
-
-
-def test_shutdown_worker_stops_a_starting_worker() -> None:
-    hinf.shutdown_worker()
-    with pytest.raises(DesignError, match="still starting"):
-        design_hinf(MEAN_MODEL, deadline_s=0.01)
-    pid = _worker().proc.pid
-    hinf.shutdown_worker()
-    assert _hinf_worker._WORKER is None
-    assert _pid_gone(pid)
-
-
-def test_concurrent_callers_share_the_worker() -> None:
-    results: list[HinfDesign] = []
-    errors: list[BaseException] = []
-
-    def run(theta: Any) -> None:
-        try:
-            results.append(design_hinf(theta))
-        except BaseException as exc:  # collected for the assertion below
-            errors.append(exc)
-
-    hinf.start_worker()
-    threads = [threading.Thread(target=run, args=(m.theta,)) for m in THESIS_MODELS[:4]]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(30)
-    assert not errors
-    assert len(results) == 4 and all(r.checks.stable for r in results)
-
-
-def test_benchmark_design_reports_times() -> None:
-    out = hinf.benchmark_design(5)
-    assert set(out) >= {"n", "startup_ms", "first_ms", "median_ms", "p95_ms"}
-    assert out["n"] == 5 and 0 < out["median_ms"] <= out["p95_ms"] <= out["max_ms"]
-    assert math.isfinite(out["first_ms"]) and out["first_ms"] > 0
-    print(f"\nbenchmark (5 calls, not asserted): {out}")
 
 
 def test_closed_loop_poles_by_hand_and_against_python_control() -> None:

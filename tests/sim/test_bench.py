@@ -9,6 +9,7 @@ import pytest
 
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import BENCHMARK_FLOOR_BPM
+from cardiopace.science.registry import CONTROLLERS
 from cardiopace.sim.bench import (
     bench_cohorts,
     law_stable_on,
@@ -18,7 +19,6 @@ from cardiopace.sim.bench import (
     tail_stable,
 )
 from cardiopace.sim.human import HumanActuation
-from cardiopace.sim.registry import CONTROLLERS
 
 
 def test_rows_carry_the_case_references_and_stay_in_band() -> None:
@@ -135,8 +135,8 @@ def test_cohort_rows_carry_the_final_law_verdict() -> None:
 def test_a_rate_limit_reaches_every_controller_and_bad_limits_are_refused() -> None:
     # reference: the closed-loop runner itself, given the same rate limit
     from cardiopace.science.presets import exercise_spec
+    from cardiopace.science.registry import make_controller
     from cardiopace.sim.loop import run_closed_loop
-    from cardiopace.sim.registry import make_controller
     from cardiopace.sim.subjects import switch_model
 
     case = ("S1", "cycling")
@@ -164,8 +164,8 @@ def test_a_rate_limit_reaches_the_cohort_runs_too() -> None:
     # output, but the cohort's runs ignored it. Reference: the closed-loop runner itself,
     # on the same subject, human and seed as the cohort's first rowing run.
     from cardiopace.science.presets import exercise_spec
+    from cardiopace.science.registry import make_controller
     from cardiopace.sim.loop import run_closed_loop
-    from cardiopace.sim.registry import make_controller
 
     limited = run_cohort(1, controllers=["pi"], seed=4, max_step_hz=0.05)
     free = run_cohort(1, controllers=["pi"], seed=4)

@@ -7,6 +7,7 @@ import pytest
 
 from cardiopace.science.controllers import AdaptiveHinfController, PiController
 from cardiopace.science.presets import exercise_spec
+from cardiopace.science.registry import make_controller
 from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.loop import (
     LoopResult,
@@ -14,7 +15,6 @@ from cardiopace.sim.loop import (
     run_closed_loop,
     segment_overshoots_pct,
 )
-from cardiopace.sim.registry import make_controller
 from cardiopace.sim.subjects import switch_model
 
 CASES = [(s, e) for s in ("S1", "S2") for e in ("walking", "cycling", "rowing")]

@@ -29,7 +29,7 @@ from cardiopace.api.schemas import (
     check_printable,
     stripped,
 )
-from cardiopace.sim.names import ControllerName
+from cardiopace.science.controller_names import ControllerName
 
 __all__ = [
     "AlarmOut",

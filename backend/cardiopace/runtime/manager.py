@@ -134,9 +134,10 @@ def _default_device_factory(config: Mapping[str, Any]) -> DeviceClient:
 
 
 def _default_controller_factory(name: str) -> Controller:
-    from cardiopace.sim.registry import make_controller
+    from cardiopace.runtime.design_worker import WORKER_EXECUTOR
+    from cardiopace.science.registry import make_controller
 
-    return make_controller(name)
+    return make_controller(name, executor=WORKER_EXECUTOR)
 
 
 class SessionManager:

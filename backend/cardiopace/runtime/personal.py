@@ -11,6 +11,7 @@ session created with ``initial_model`` ``auto`` or ``personal`` starts from them
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -168,8 +169,12 @@ def identify_session(db: Session, session: m.ExerciseSession) -> list[m.Personal
         run = _longest_finite_run(np.isfinite(u).all(axis=1) & np.isfinite(y))
         if run.stop - run.start >= _MIN_TICKS:
             try:
+                fit_end = time.monotonic() + FIT_BUDGET_S
                 vo2_model = identify_vo2(
-                    u[run], y[run], exercise=session.exercise, time_budget_s=FIT_BUDGET_S
+                    u[run],
+                    y[run],
+                    exercise=session.exercise,
+                    should_stop=lambda: time.monotonic() >= fit_end,
                 )
             except (InvalidInputError, ScienceError) as exc:
                 raise IdentifyError(f"VO2 model: {exc}") from exc

@@ -105,6 +105,7 @@ from cardiopace.devices.samples import (
 )
 from cardiopace.runtime.bus import Bus, cues_topic, live_topic, marker_message
 from cardiopace.runtime.clock import SessionClock, mmss
+from cardiopace.runtime.design_worker import start_worker
 from cardiopace.runtime.pipeline import OUT_OF_ORDER, SignalPipeline
 from cardiopace.runtime.protocols import Phase, Protocol
 from cardiopace.runtime.writer import Fenced, FenceLike, StoreWriter
@@ -112,7 +113,6 @@ from cardiopace.science import safety as sf
 from cardiopace.science.controllers import ControlContext, Controller
 from cardiopace.science.cues import Cue
 from cardiopace.science.hammerstein import HammersteinModel
-from cardiopace.science.hinf import start_worker
 from cardiopace.science.presets import MEAN_MODEL, TS, exercise_spec
 from cardiopace.science.vo2 import (
     Vo2Baseline,
@@ -206,7 +206,7 @@ class RunnerConfig:
     exercise : str
     protocol : Protocol
     controller : str
-        A name of :data:`cardiopace.sim.registry.CONTROLLERS`.
+        A name of :data:`cardiopace.science.registry.CONTROLLERS`.
     age : float, years
     hr_ceiling_bpm : float or None, bpm
     band : tuple of float or None, Hz

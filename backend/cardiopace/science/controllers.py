@@ -47,13 +47,8 @@ from numpy.typing import ArrayLike, NDArray
 from cardiopace.science._checks import as_1d_finite, check_band, check_positive
 from cardiopace.science.arx import ArxModel
 from cardiopace.science.errors import DesignError, InvalidInputError
-from cardiopace.science.hinf import (
-    HinfDesign,
-    design_hinf,
-    design_model_problem,
-    is_stable_on,
-    start_worker,
-)
+from cardiopace.science.hinf import DesignExecutor, design_hinf, design_model_problem
+from cardiopace.science.hinf_loop import HinfDesign, is_stable_on
 from cardiopace.science.presets import MEAN_MODEL, TS
 from cardiopace.science.rls import RlsConfig, RlsState, hr_regressor, rls_init, rls_update
 
@@ -529,7 +524,20 @@ def _law_from_design(d: HinfDesign) -> PolyLaw:
 
 
 class FixedHinfController(_LinearController):
-    """The mean-model mixed-sensitivity H∞ design, never redesigned."""
+    """The mean-model mixed-sensitivity H∞ design, never redesigned.
+
+    Parameters
+    ----------
+    design : HinfDesign, optional
+        The design to use (None: designed on the context's ``theta0`` at reset).
+    deadline_s : float, s
+        The design's deadline, handed to ``executor``.
+    reference : ReferenceFilter, optional
+        The two-degree-of-freedom form (see :class:`AdaptiveHinfController`).
+    executor : DesignExecutor, optional
+        Runs the design (:func:`~cardiopace.science.hinf.design_hinf`); started (blocking)
+        before it, so that no deadline pays a worker's start-up. None: in this process.
+    """
 
     name = "fixed-hinf"
 
@@ -539,17 +547,22 @@ class FixedHinfController(_LinearController):
         *,
         deadline_s: float = 5.0,
         reference: ReferenceFilter | None = None,
+        executor: DesignExecutor | None = None,
     ) -> None:
         super().__init__()
         self._design = design
         self._deadline = deadline_s
         self.reference = reference
+        self._executor = executor
 
     def reset(self, context: ControlContext) -> None:
         self._ctx = context
         if self._design is None or self._design.theta != tuple(context.theta0):
-            start_worker()  # warm the synthesis worker (blocking), so no design deadline pays it
-            self._design = design_hinf(context.theta0, ts=context.ts, deadline_s=self._deadline)
+            if self._executor is not None:
+                self._executor.start()
+            self._design = design_hinf(
+                context.theta0, ts=context.ts, deadline_s=self._deadline, executor=self._executor
+            )
         self._start(_law_from_design(self._design))
         if self.reference is not None:
             self.reference.reset()
@@ -587,12 +600,6 @@ class DesignEvent:
 DesignFn = Callable[[tuple[float, float, float, float], float, float], HinfDesign]
 
 
-def _default_design(
-    theta: tuple[float, float, float, float], ts: float, deadline: float
-) -> HinfDesign:
-    return design_hinf(theta, ts=ts, deadline_s=deadline)
-
-
 class AdaptiveHinfController(_LinearController):
     """The thesis's indirect adaptive mixed-sensitivity H∞ controller.
 
@@ -616,6 +623,11 @@ class AdaptiveHinfController(_LinearController):
     rls_config : RlsConfig, optional
     design_fn : callable, optional
         ``design_fn(theta, ts, deadline_s) -> HinfDesign``; tests inject failing ones.
+        None: :func:`~cardiopace.science.hinf.design_hinf` through ``executor``.
+    executor : DesignExecutor, optional
+        Runs the designs of the default ``design_fn`` under ``deadline_s``; started
+        (blocking) at reset, where a session's start-up belongs. None: in this process,
+        without a deadline.
     reference : ReferenceFilter, optional
         The two-degree-of-freedom form: the law sees the prefiltered HR_T (None: the
         thesis's one-degree-of-freedom form, ``e = HR_T - HR_meas``).
@@ -635,6 +647,7 @@ class AdaptiveHinfController(_LinearController):
         design_fn: DesignFn | None = None,
         reference: ReferenceFilter | None = None,
         name: str | None = None,
+        executor: DesignExecutor | None = None,
     ) -> None:
         super().__init__()
         self.reference = reference
@@ -645,7 +658,8 @@ class AdaptiveHinfController(_LinearController):
         self.first, self.every = first, every
         self.deadline_s = deadline_s
         self.rls_config = rls_config
-        self._design_fn: DesignFn = design_fn or _default_design
+        self._executor = executor if design_fn is None else None
+        self._design_fn: DesignFn = design_fn or self._design_through_executor
         self.rls: RlsState = rls_init()
         self.events: list[DesignEvent] = []
         self.design: HinfDesign | None = None
@@ -656,6 +670,12 @@ class AdaptiveHinfController(_LinearController):
         self._waiting = False
         self._due_tick = -1
         self._postponed: list[tuple[int, str]] = []
+
+    def _design_through_executor(
+        self, theta: tuple[float, float, float, float], ts: float, deadline: float
+    ) -> HinfDesign:
+        """The default design function: :func:`design_hinf` through the executor."""
+        return design_hinf(theta, ts=ts, deadline_s=deadline, executor=self._executor)
 
     @property
     def rejected_designs(self) -> int:
@@ -681,8 +701,8 @@ class AdaptiveHinfController(_LinearController):
         self._waiting = False
         self._due_tick = -1
         self._postponed = []
-        if self._design_fn is _default_design:
-            start_worker()  # a session start is where the worker's start-up belongs
+        if self._executor is not None:
+            self._executor.start()
         self.design = self._design_fn(context.theta0, context.ts, self.deadline_s)
         self._start(_law_from_design(self.design))
         if self.reference is not None:

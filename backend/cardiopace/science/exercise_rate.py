@@ -25,17 +25,8 @@ the samples were chunked does not matter.
 
 Throughput: :func:`estimate_er` handles one hour of 50 Hz 3-axis data in about 1.7 s
 (walking band) to 2.5 s (rowing band, longer lags) on one core, numpy-vectorised across
-hops. To time it::
-
-    import time
-    import numpy as np
-    from cardiopace.science.exercise_rate import estimate_er
-    from cardiopace.sim.accelerometer import cadence_constant, synth_rhythmic_acc
-    rec = synth_rhythmic_acc(cadence_constant(1.0, 3600, 50.0), 50.0,
-                             np.random.default_rng(0))
-    t0 = time.perf_counter()
-    estimate_er(rec.acc, 50.0, (0.36, 1.4))
-    elapsed = time.perf_counter() - t0
+hops; :func:`cardiopace.bench.core_timing.time_estimate_er` times it
+(``cardiopace bench-core``).
 
 References
 ----------

@@ -13,6 +13,22 @@ show). The sigmoid's regressor mean ``r`` is the mean of the input over all expe
 and is not fitted (as in the toolbox). The constant offsets of the nonlinearities are
 only identifiable through their sum, which the trust-region solver copes with.
 
+Notes
+-----
+Without an initial model, the linear blocks come from a least-squares ARX fit on the raw
+inputs (a common ``A`` of order ``nf_i`` as every ``F_i``, unstable roots reflected into
+the unit circle), the pwlinear breakpoints sit at the 5-95 % quantiles of the input on the
+identity line, and the sigmoid units are spread over the input range with small output
+weights on an identity linear term.
+
+The solver is :func:`scipy.optimize.least_squares` (``method="trf"``, ``x_scale="jac"``),
+stopped early through its ``callback`` by the stall rule and the caller's ``should_stop``.
+The output error's valley is long and flat: on a recorded 20-min session the cost was
+within 0.5 % of its 1,600-iteration value after 50 iterations, 30 s of CPU earlier. A
+parameter vector with an unstable ``F_i`` (a root of modulus >= 1) gets a large constant
+residual, so the trust region steps back; ``success`` is False and the message says so if
+the solution is nonetheless unstable.
+
 References
 ----------
 Thesis, section "System Identification for Δ%VO2" (chapter "Estimation and Control of
@@ -24,8 +40,7 @@ Prentice Hall 1999, section 10.2. MathWorks, System Identification Toolbox: ``id
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -35,13 +50,11 @@ from scipy.optimize import OptimizeResult, least_squares
 from scipy.signal import lfilter, lfiltic
 
 from cardiopace.science._checks import check_positive
+from cardiopace.science._hammerstein_layout import Experiment, Layout, initial_model
 from cardiopace.science.errors import IdentificationError, InvalidInputError
 from cardiopace.science.hammerstein import (
     _STABILITY_MARGIN,
     HammersteinModel,
-    LinearBlock,
-    Nonlinearity,
-    PiecewiseLinear,
     SigmoidNet,
     _apply_nl,
     _as_float_array,
@@ -151,9 +164,6 @@ class HammersteinFit:
     init_fit_pct: tuple[float, ...] = field(default=())
 
 
-Experiment = tuple[NDArray[np.float64], NDArray[np.float64]]
-
-
 def _check_experiments(
     experiments: Sequence[tuple[ArrayLike, ArrayLike]], nu: int
 ) -> list[Experiment]:
@@ -208,205 +218,12 @@ def _check_experiments(
     return out
 
 
-# ---- parameter vector <-> model --------------------------------------------------------
-
-
-def _nl_size(kind: str, r: int) -> int:
-    return 2 + 3 * r if kind == "sigmoid" else 2 * r
-
-
-def _pack_nl(f: Nonlinearity) -> list[float]:
-    if isinstance(f, SigmoidNet):
-        return [f.linear, f.offset, *f.dilation, *f.translation, *f.output]
-    dx = np.diff(np.asarray(f.x))
-    return [f.x[0], *np.log(dx).tolist(), *f.y]
-
-
-def _unpack_nl(kind: str, r: int, p: NDArray[np.float64], mean: float) -> Nonlinearity:
-    if kind == "sigmoid":
-        return SigmoidNet(
-            mean,
-            float(p[0]),
-            tuple(p[2 : 2 + r].tolist()),
-            tuple(p[2 + r : 2 + 2 * r].tolist()),
-            tuple(p[2 + 2 * r : 2 + 3 * r].tolist()),
-            float(p[1]),
-        )
-    x = float(p[0]) + np.concatenate([[0.0], np.cumsum(np.exp(np.clip(p[1:r], -50, 50)))])
-    return PiecewiseLinear(tuple(x.tolist()), tuple(p[r : 2 * r].tolist()))
-
-
-def _scale_nl(f: Nonlinearity, g: float) -> Nonlinearity:
-    """``g * f``."""
-    if isinstance(f, SigmoidNet):
-        return SigmoidNet(
-            f.mean,
-            f.linear * g,
-            f.dilation,
-            f.translation,
-            tuple(a * g for a in f.output),
-            f.offset * g,
-        )
-    return PiecewiseLinear(f.x, tuple(v * g for v in f.y))
-
-
-def _normalise(f: Nonlinearity, blk: LinearBlock, nk: int) -> tuple[Nonlinearity, LinearBlock]:
-    """Move the gain of ``B`` into ``f`` so that ``b[nk] == 1``."""
-    g = blk.b[nk] if nk < len(blk.b) else 0.0
-    if g == 0.0 or not math.isfinite(g):
-        return f, blk
-    return _scale_nl(f, g), LinearBlock(tuple(v / g for v in blk.b), blk.f)
-
-
-class _Layout:
-    """Where each input's parameters sit in the vector."""
-
-    def __init__(self, s: HammersteinStructure, means: NDArray[np.float64]):
-        self.s = s
-        self.means = means
-        self.slices: list[tuple[slice, slice, slice]] = []
-        k = 0
-        for i in range(s.nu):
-            m = _nl_size(s.kinds[i], s.units[i])
-            nl = slice(k, k + m)
-            k += m
-            bs = slice(k, k + s.nb[i] - 1)
-            k += s.nb[i] - 1
-            fs = slice(k, k + s.nf[i])
-            k += s.nf[i]
-            self.slices.append((nl, bs, fs))
-        self.size = k
-
-    def pack(self, model: HammersteinModel) -> NDArray[np.float64]:
-        p = np.zeros(self.size)
-        for i, (nl, bs, fs) in enumerate(self.slices):
-            f, blk = _normalise(model.nonlinearities[i], model.blocks[i], self.s.nk[i])
-            p[nl] = _pack_nl(f)
-            b = np.zeros(self.s.nk[i] + self.s.nb[i])
-            b[: min(b.size, len(blk.b))] = blk.b[: b.size]
-            p[bs] = b[self.s.nk[i] + 1 :]
-            ff = np.zeros(self.s.nf[i] + 1)
-            ff[: min(ff.size, len(blk.f))] = blk.f[: ff.size]
-            p[fs] = ff[1:]
-        return p
-
-    def nls(self, p: NDArray[np.float64]) -> list[Nonlinearity]:
-        return [
-            _unpack_nl(self.s.kinds[i], self.s.units[i], p[nl], float(self.means[i]))
-            for i, (nl, _, _) in enumerate(self.slices)
-        ]
-
-    def polys(
-        self, p: NDArray[np.float64]
-    ) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
-        out = []
-        for i, (_, bs, fs) in enumerate(self.slices):
-            b = np.concatenate([np.zeros(self.s.nk[i]), [1.0], p[bs]])
-            f = np.concatenate([[1.0], p[fs]])
-            out.append((b, f))
-        return out
-
-    def model(self, p: NDArray[np.float64], names: tuple[str, ...], ts: float) -> HammersteinModel:
-        blocks = tuple(LinearBlock(tuple(b.tolist()), tuple(f.tolist())) for b, f in self.polys(p))
-        return HammersteinModel(tuple(self.nls(p)), blocks, names, ts)
-
-
-# ---- initial model ---------------------------------------------------------------------
-
-
-def _stabilise(f: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Reflect roots outside the unit circle to ``1/conj(z)`` (shrunk a little)."""
-    if f.size <= 1:
-        return f
-    r = np.roots(f)
-    big = np.abs(r) >= 0.99
-    if not np.any(big):
-        return f
-    r[big] = 0.98 / np.conj(r[big])
-    return np.real(np.poly(r)).astype(np.float64)
-
-
-def _arx_init(
-    exps: list[Experiment], s: HammersteinStructure, na: int
-) -> tuple[NDArray[np.float64], list[NDArray[np.float64]]]:
-    """Least squares ``A(q) y = sum_i B_i(q) u_i`` on the raw inputs, rows per experiment.
-
-    (:func:`cardiopace.science.arx.fit_arx` takes one input only, hence this small fit.)
-    """
-    start = max([na, *[s.nk[i] + s.nb[i] - 1 for i in range(s.nu)]])
-    rows, targets = [], []
-    for u, y in exps:
-        t = np.arange(start, y.size)
-        if t.size == 0:
-            continue
-        cols = [-y[t - k] for k in range(1, na + 1)]
-        for i in range(s.nu):
-            cols += [u[t - s.nk[i] - j, i] for j in range(s.nb[i])]
-        rows.append(np.column_stack(cols))
-        targets.append(y[start:])
-    if not rows:
-        raise IdentificationError("the experiments are too short for the requested orders")
-    phi = np.vstack(rows)
-    theta = np.linalg.lstsq(phi, np.concatenate(targets), rcond=None)[0]
-    a = _stabilise(np.concatenate([[1.0], theta[:na]]))
-    bs: list[NDArray[np.float64]] = []
-    k = na
-    for i in range(s.nu):
-        bs.append(np.asarray(theta[k : k + s.nb[i]], dtype=np.float64))
-        k += s.nb[i]
-    return a, bs
-
-
-def _initial_model(
-    exps: list[Experiment],
-    s: HammersteinStructure,
-    means: NDArray[np.float64],
-    names: tuple[str, ...],
-    ts: float,
-) -> HammersteinModel:
-    u_all = np.vstack([u for u, _ in exps])
-    nls: list[Nonlinearity] = []
-    for i in range(s.nu):
-        lo, hi = float(np.min(u_all[:, i])), float(np.max(u_all[:, i]))
-        span = hi - lo if hi > lo else 1.0
-        r = s.units[i]
-        if s.kinds[i] == "pwlinear":
-            q = np.quantile(u_all[:, i], np.linspace(0.05, 0.95, r))
-            q = np.maximum.accumulate(q + np.arange(r) * 1e-6 * span)  # strictly increasing
-            nls.append(PiecewiseLinear(tuple(q.tolist()), tuple(q.tolist())))
-        else:
-            centres = lo + (np.arange(r) + 0.5) / r * span
-            dil = np.full(r, 4.0 * r / span)
-            nls.append(
-                SigmoidNet(
-                    float(means[i]),
-                    1.0,
-                    tuple(dil.tolist()),
-                    tuple((-(centres - means[i]) * dil).tolist()),
-                    tuple(np.full(r, 0.05 * span).tolist()),
-                    float(means[i]),
-                )
-            )
-    blocks: list[LinearBlock] = []
-    cache: dict[int, tuple[NDArray[np.float64], list[NDArray[np.float64]]]] = {}
-    for i in range(s.nu):
-        na = s.nf[i]
-        if na not in cache:
-            cache[na] = _arx_init(exps, s, na)
-        a, bs = cache[na]
-        b = np.concatenate([np.zeros(s.nk[i]), bs[i]])
-        if b[s.nk[i]] == 0.0 or not np.any(b):
-            b[s.nk[i]] = 1e-6
-        blocks.append(LinearBlock(tuple(b.tolist()), tuple(a.tolist())))
-    return HammersteinModel(tuple(nls), tuple(blocks), names, ts)
-
-
 # ---- residuals and the fit -------------------------------------------------------------
 
 
 def _residuals(
     p: NDArray[np.float64],
-    layout: _Layout,
+    layout: Layout,
     exps: list[Experiment],
     steady: bool,
     penalty: float,
@@ -465,52 +282,40 @@ def fit_hammerstein(
     seed: int = 0,
     stall_rtol: float = 1e-3,
     stall_iters: int = 25,
-    time_budget_s: float | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> HammersteinFit:
     """Identify a Hammerstein model by minimising the simulation error (output error).
 
     Parameters
     ----------
     experiments : sequence of (u, y)
-        One pair per experiment (bout): ``u`` of shape ``(N, nu)`` in the inputs' units,
-        ``y`` of shape ``(N,)``. The simulation restarts for each experiment; the
-        residuals of all experiments are concatenated.
+        One pair per experiment (bout): ``u`` of shape ``(N, nu)``, ``y`` of shape
+        ``(N,)``. The simulation restarts for each; the residuals are concatenated.
     structure : HammersteinStructure
         Nonlinearity kinds and units, linear orders ``nb``, ``nf``, ``nk`` per input.
     init : HammersteinModel, optional
-        Initial model with this structure (e.g. the thesis preset, or ARX blocks from
-        Table "Estimated ARX model"); its ``B_i`` are renormalised to a first free
-        coefficient of 1. When omitted: the linear blocks come from a least-squares ARX
-        fit on the raw inputs (common ``A`` of order ``nf_i`` as every ``F_i``, unstable
-        roots reflected into the unit circle), the pwlinear breakpoints sit at the
-        5-95 % quantiles of the input on the identity line, and the sigmoid units are
-        spread over the input range with small output weights on an identity linear term.
+        Initial model with this structure (e.g. the thesis preset); its ``B_i`` are
+        renormalised to a first free coefficient of 1. Omitted: see the module's notes.
     input_names : sequence of str, optional
         Default ``("u0", "u1", ...)``, or the names of ``init``.
     ts : float, s
         Sample time recorded in the model.
     max_nfev : int
-        Residual evaluations allowed per start (the Jacobian is by finite differences).
+        Residual evaluations allowed per start (finite-difference Jacobian).
     initial : {"steady", "zero"}
-        How each experiment's simulation starts: in the steady state of its first input
-        sample (the subject has been resting at it), or from the zero state (MATLAB's
-        default for ``idnlhw``).
-    n_starts : int
+        Each experiment's simulation starts in the steady state of its first input
+        sample (the subject rested at it) or from the zero state (``idnlhw``'s default).
+    n_starts, seed : int
         Starts in all: the first from the initial model, the others from it with the
-        nonlinearity parameters perturbed by a seeded generator; the best cost wins.
-    seed : int
-        Seed of those perturbations (the fit is deterministic).
+        nonlinearity parameters perturbed by a generator seeded with ``seed``; the best
+        cost wins (the fit is deterministic).
     stall_rtol, stall_iters : float, int
         A start stops, as converged, once its cost has fallen by less than ``stall_rtol``
-        (relative) over the last ``stall_iters`` iterations; ``stall_iters=0`` turns this
-        off (then only the solver's own tolerances and ``max_nfev`` stop it). The output
-        error's valley is long and flat: on a recorded 20-min session the cost was within
-        0.5 % of its 1,600-iteration value after 50 iterations, 30 s of CPU earlier.
-    time_budget_s : float, optional, s
-        Wall time allowed to all starts together; when it runs out the best iterate so far
-        is returned with ``success`` False and the message saying so. For callers that
-        answer a request; it makes the result depend on the machine's speed, so the
-        default is no budget.
+        (relative) over the last ``stall_iters`` iterations (0: off).
+    should_stop : callable, optional
+        ``should_stop() -> bool``, asked before each start and at each iteration: True
+        returns the best iterate so far with ``success`` False (e.g. the caller's clock
+        against a time budget; the result then depends on the machine's speed).
 
     Returns
     -------
@@ -523,14 +328,6 @@ def fit_hammerstein(
     IdentificationError
         The data are too short for the orders.
 
-    Notes
-    -----
-    The solver is :func:`scipy.optimize.least_squares` (``method="trf"``,
-    ``x_scale="jac"``), stopped early through its ``callback`` by the stall rule and the
-    time budget. A parameter vector with an unstable ``F_i`` (a root of modulus
-    >= 1) gets a large constant residual, so the trust region steps back; ``success`` is
-    False and the message says so if the solution is nonetheless unstable.
-
     References
     ----------
     Thesis, sections "Hammerstein System" (Eq. "Eq6") and "Initialisation and Estimation of
@@ -541,6 +338,27 @@ def fit_hammerstein(
         raise InvalidInputError(f"structure must be a HammersteinStructure, got {type(s).__name__}")
     exps = _check_experiments(experiments, s.nu)
     check_positive(ts, "ts", unit="s")
+    _check_options(max_nfev, initial, n_starts, stall_rtol, stall_iters, should_stop)
+    names = _input_names(input_names, init, s.nu)
+    model0, means = _start_model(exps, s, init, names, ts)
+    problem = _Problem(exps, Layout(s, means), initial == "steady", names, ts)
+    init_pct = _fit_pct(problem.model(problem.layout.pack(model0)), exps, problem.steady)
+    rules = _StopRules(stall_rtol, stall_iters, should_stop)
+    best, best_stop = _run_starts(
+        problem, problem.layout.pack(model0), n_starts, seed, max_nfev, rules
+    )
+    return _fit_result(problem, best, best_stop, init_pct)
+
+
+def _check_options(
+    max_nfev: object,
+    initial: object,
+    n_starts: object,
+    stall_rtol: object,
+    stall_iters: object,
+    should_stop: object,
+) -> None:
+    """Raise InvalidInputError on a bad option of :func:`fit_hammerstein`."""
     if isinstance(max_nfev, bool) or not isinstance(max_nfev, int) or max_nfev < 1:
         raise InvalidInputError(f"max_nfev must be a positive integer, got {max_nfev!r}")
     if initial not in ("steady", "zero"):
@@ -551,67 +369,123 @@ def fit_hammerstein(
         raise InvalidInputError(f"stall_rtol must be in [0, 1), got {stall_rtol!r}")
     if isinstance(stall_iters, bool) or not isinstance(stall_iters, int) or stall_iters < 0:
         raise InvalidInputError(f"stall_iters must be a non-negative integer, got {stall_iters!r}")
-    if time_budget_s is not None:
-        check_positive(time_budget_s, "time_budget_s", unit="s")
-    steady = initial == "steady"
+    if should_stop is not None and not callable(should_stop):
+        raise InvalidInputError(f"should_stop must be callable or None, got {should_stop!r}")
 
+
+def _input_names(
+    input_names: Sequence[str] | None, init: HammersteinModel | None, nu: int
+) -> tuple[str, ...]:
+    """The inputs' names: given, ``init``'s, or ``u0, u1, ...``."""
     if input_names is not None:
         names = tuple(input_names)
     elif init is not None:
         names = init.input_names
     else:
-        names = tuple(f"u{i}" for i in range(s.nu))
-    if len(names) != s.nu:
+        names = tuple(f"u{i}" for i in range(nu))
+    if len(names) != nu:
         raise InvalidInputError(
-            f"input_names must have one name per input ({s.nu}), got {len(names)}"
+            f"input_names must have one name per input ({nu}), got {len(names)}"
         )
+    return names
 
+
+def _start_model(
+    exps: list[Experiment],
+    s: HammersteinStructure,
+    init: HammersteinModel | None,
+    names: tuple[str, ...],
+    ts: float,
+) -> tuple[HammersteinModel, NDArray[np.float64]]:
+    """The initial model (``init``, or from an ARX fit) and the sigmoids' regressor means."""
     if init is not None:
         _check_init(init, s)
         means = np.array(
             [f.mean if isinstance(f, SigmoidNet) else 0.0 for f in init.nonlinearities]
         )
-        model0 = HammersteinModel(init.nonlinearities, init.blocks, names, ts)
-    else:
-        means = np.mean(np.vstack([u for u, _ in exps]), axis=0)
-        model0 = _initial_model(exps, s, means, names, ts)
+        return HammersteinModel(init.nonlinearities, init.blocks, names, ts), means
+    means = np.mean(np.vstack([u for u, _ in exps]), axis=0)
+    return initial_model(exps, s, means, names, ts), means
 
-    layout = _Layout(s, means)
-    p0 = layout.pack(model0)
-    y_all = np.concatenate([y for _, y in exps])
-    penalty = 10.0 * (float(np.max(np.abs(y_all))) + 1.0)
-    init_pct = _fit_pct(layout.model(p0, names, ts), exps, steady)
 
+@dataclass
+class _Problem:
+    """One output-error problem: the experiments, the parameter layout, the residual's
+    penalty for an unstable parameter vector."""
+
+    exps: list[Experiment]
+    layout: Layout
+    steady: bool
+    names: tuple[str, ...]
+    ts: float
+    penalty: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        y_all = np.concatenate([y for _, y in self.exps])
+        self.penalty = 10.0 * (float(np.max(np.abs(y_all))) + 1.0)
+
+    def args(self) -> tuple[Layout, list[Experiment], bool, float]:
+        """The extra arguments of :func:`_residuals`."""
+        return (self.layout, self.exps, self.steady, self.penalty)
+
+    def model(self, p: NDArray[np.float64]) -> HammersteinModel:
+        """The model of the parameter vector ``p``."""
+        return self.layout.model(p, self.names, self.ts)
+
+
+@dataclass(frozen=True)
+class _StopRules:
+    """When a start stops early: the stall rule and the caller's ``should_stop``."""
+
+    rtol: float
+    iters: int
+    should_stop: Callable[[], bool] | None
+
+
+def _run_starts(
+    problem: _Problem,
+    p0: NDArray[np.float64],
+    n_starts: int,
+    seed: int,
+    max_nfev: int,
+    rules: _StopRules,
+) -> tuple[OptimizeResult, str]:
+    """Run the starts; the best result and why it stopped early ("" if it did not)."""
     rng = np.random.default_rng(seed)
-    deadline = None if time_budget_s is None else time.monotonic() + float(time_budget_s)
     best = None
     best_stop = ""
     for k in range(n_starts):
-        if k and deadline is not None and time.monotonic() >= deadline:
+        if k and rules.should_stop is not None and rules.should_stop():
             break
         p_start = p0.copy()
         if k:
-            for nl, _, _ in layout.slices:
+            for nl, _, _ in problem.layout.slices:
                 scale = 0.3 * (np.abs(p_start[nl]) + 0.1)
                 p_start[nl] += rng.normal(0.0, 1.0, p_start[nl].size) * scale
-            if np.all(_residuals(p_start, layout, exps, steady, penalty) == penalty):
+            if np.all(_residuals(p_start, *problem.args()) == problem.penalty):
                 continue
-        stopper = _Stopper(stall_rtol, stall_iters, deadline)
+        stopper = _Stopper(rules)
         res = least_squares(
             _residuals,
             p_start,
             method="trf",
             x_scale="jac",
             max_nfev=max_nfev,
-            args=(layout, exps, steady, penalty),
+            args=problem.args(),
             callback=stopper,
         )
         if best is None or res.cost < best.cost:
             best, best_stop = res, stopper.why
     if best is None:  # pragma: no cover - the first start always runs
         raise IdentificationError("no start could be evaluated")
+    return best, best_stop
 
-    model = layout.model(best.x, names, ts)
+
+def _fit_result(
+    problem: _Problem, best: OptimizeResult, best_stop: str, init_pct: tuple[float, ...]
+) -> HammersteinFit:
+    """The fit of the best start, its stability and its message."""
+    model = problem.model(best.x)
     stable = model.is_stable()
     converged = bool(best.success) or best_stop == "stalled"
     message = str(best.message) if not best_stop else _STOP_MESSAGES[best_stop]
@@ -620,7 +494,7 @@ def fit_hammerstein(
         message += f"; unstable F: largest pole radius per input {radii}"
     return HammersteinFit(
         model=model,
-        fit_pct=_fit_pct(model, exps, steady),
+        fit_pct=_fit_pct(model, problem.exps, problem.steady),
         cost=float(best.cost),
         nfev=int(best.nfev),
         success=converged and stable,
@@ -631,30 +505,29 @@ def fit_hammerstein(
 
 _STOP_MESSAGES = {
     "stalled": "converged: the cost stopped falling (stall rule)",
-    "time": "stopped: the time budget ran out before convergence",
+    "caller": "stopped: the caller's should_stop (e.g. a time budget) ended it before convergence",
 }
 
 
 class _Stopper:
-    """``least_squares``' callback: raises ``StopIteration`` on a stall or at the deadline,
-    and records which in :attr:`why`."""
+    """``least_squares``' callback: raises ``StopIteration`` on a stall or when the caller's
+    ``should_stop`` says so, and records which in :attr:`why`."""
 
-    def __init__(self, rtol: float, iters: int, deadline: float | None):
-        self.rtol = rtol
-        self.iters = iters
-        self.deadline = deadline
+    def __init__(self, rules: _StopRules):
+        self.rules = rules
         self.costs: list[float] = []
         self.why = ""
 
     def __call__(self, intermediate_result: OptimizeResult) -> None:
         cost = float(intermediate_result.cost)
         self.costs.append(cost)
-        if self.deadline is not None and time.monotonic() >= self.deadline:
-            self.why = "time"
+        rules = self.rules
+        if rules.should_stop is not None and rules.should_stop():
+            self.why = "caller"
             raise StopIteration
-        if self.iters and len(self.costs) > self.iters:
-            before = self.costs[-1 - self.iters]
-            if before - cost <= self.rtol * before:
+        if rules.iters and len(self.costs) > rules.iters:
+            before = self.costs[-1 - rules.iters]
+            if before - cost <= rules.rtol * before:
                 self.why = "stalled"
                 raise StopIteration
 

@@ -47,7 +47,7 @@ the Hammerstein Model".
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -554,7 +554,7 @@ def identify_vo2(
     exercise: str,
     ts: float = TS,
     max_nfev: int = 2000,
-    time_budget_s: float | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> PersonalVo2Model:
     """Fit a subject's Δ%VO2 Hammerstein model, started from the exercise's thesis preset.
 
@@ -571,9 +571,10 @@ def identify_vo2(
     ts : float, s
     max_nfev : int
         Residual evaluations allowed to the solver.
-    time_budget_s : float, optional, s
-        Wall time allowed to the fit (see :func:`fit_hammerstein`); ``success`` is False
-        when it runs out first.
+    should_stop : callable, optional
+        ``should_stop() -> bool``: True ends the fit early with the best iterate so far
+        (e.g. the caller's time budget; see :func:`fit_hammerstein`); ``success`` is then
+        False.
 
     Returns
     -------
@@ -632,7 +633,7 @@ def identify_vo2(
             input_names=VO2_INPUTS,
             ts=step,
             max_nfev=max_nfev,
-            time_budget_s=time_budget_s,
+            should_stop=should_stop,
         )
     except IdentificationError as exc:
         raise PersonalModelError(f"the Hammerstein model could not be fitted: {exc}") from exc

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cardiopace.runtime.design_worker import WORKER_EXECUTOR
 from cardiopace.science._checks import finite_or_none
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import (
@@ -34,10 +35,11 @@ from cardiopace.science.presets import (
     BENCHMARK_FLOOR_BPM,
     exercise_spec,
 )
+from cardiopace.science.registry import CONTROLLERS, make_controller
 from cardiopace.sim.cohort import ArxSubject, sample_cohort
 from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.loop import LoopResult, run_closed_loop, segment_overshoots_pct
-from cardiopace.sim.registry import CONTROLLERS, make_controller, make_plant
+from cardiopace.sim.registry import make_plant
 from cardiopace.sim.subjects import switch_model
 
 __all__ = [
@@ -162,7 +164,7 @@ def run_bench(
     Parameters
     ----------
     controllers : sequence of str, optional
-        Names from :data:`cardiopace.sim.registry.CONTROLLERS` (default: all).
+        Names from :data:`cardiopace.science.registry.CONTROLLERS` (default: all).
     variants : sequence of str
         From :data:`VARIANTS`.
     cases : sequence of (subject, exercise)
@@ -240,7 +242,7 @@ def run_bench(
             for name in names:
                 r = run_closed_loop(
                     _variant_plant(subject, exercise, variant, seed),
-                    make_controller(name),
+                    make_controller(name, executor=WORKER_EXECUTOR),
                     band=band,
                     seed=seed,
                     max_step_hz=max_step_hz,
@@ -359,7 +361,7 @@ def law_stable_on(
     theta : sequence of 4 float
         ``(a1, a2, b1, b2)``.
     """
-    from cardiopace.science.hinf import closed_loop_poles
+    from cardiopace.science.hinf_loop import closed_loop_poles
 
     n = np.asarray(num, dtype=np.float64)
     d = np.asarray(den, dtype=np.float64)
@@ -425,7 +427,7 @@ def run_cohort(
         for i, subj in enumerate(subjects):
             for name in names:
                 plant = HumanActuation.for_exercise(subj, exercise, seed=seed + i)
-                controller = make_controller(name)
+                controller = make_controller(name, executor=WORKER_EXECUTOR)
                 r = run_closed_loop(
                     plant,
                     controller,

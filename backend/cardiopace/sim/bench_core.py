@@ -16,16 +16,13 @@ import control
 import numpy as np
 from numpy.typing import NDArray
 
+from cardiopace.bench.core_timing import benchmark_design
+from cardiopace.runtime.design_worker import WORKER_EXECUTOR, start_worker
 from cardiopace.science._checks import finite_or_none
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.exercise_rate import estimate_er
-from cardiopace.science.hinf import (
-    THESIS_EQ18,
-    benchmark_design,
-    design_hinf,
-    loop_checks,
-    start_worker,
-)
+from cardiopace.science.hinf import design_hinf
+from cardiopace.science.hinf_loop import THESIS_EQ18, loop_checks
 from cardiopace.science.presets import MEAN_MODEL, TS, exercise_spec
 from cardiopace.sim.accelerometer import cadence_constant, cadence_steps, synth_rhythmic_acc
 
@@ -125,7 +122,7 @@ def compare_with_thesis_controller() -> dict[str, float]:
     unit-step responses over one hour.
     """
     start_worker()  # a cold worker would make the deadline-bound design fail fast
-    ours = design_hinf(MEAN_MODEL)
+    ours = design_hinf(MEAN_MODEL, executor=WORKER_EXECUTOR)
     num_t, den_t = THESIS_EQ18
     k_us = control.tf(list(ours.num), list(ours.den), TS)
     k_th = control.tf(list(num_t), list(den_t), TS)

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cardiopace.runtime.design_worker import WORKER_EXECUTOR
 from cardiopace.science.controllers import AdaptiveHinfController, ControlContext
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.identify import PersonalHrModel, PersonalModelError, identify_hr
@@ -163,8 +164,8 @@ def run_personal_bench(
         theta0 = model.theta if model is not None else MEAN_MODEL
         runs: dict[str, dict[str, Any]] = {}
         for label, ctrl in (
-            ("mean", AdaptiveHinfController()),
-            ("personal", StartFromTheta(theta0)),
+            ("mean", AdaptiveHinfController(executor=WORKER_EXECUTOR)),
+            ("personal", StartFromTheta(theta0, executor=WORKER_EXECUTOR)),
         ):
             plant = HumanActuation.for_exercise(subj, ex, seed=seed + i)
             r = run_closed_loop(plant, ctrl, band=spec.band, seed=seed + i)

@@ -1,4 +1,6 @@
-"""Names for controllers and virtual subjects, shared by the CLI and the benchmark.
+"""Virtual subjects by name, shared by the CLI and the benchmark.
+
+The controllers are built by name in :mod:`cardiopace.science.registry`.
 
 A researcher who brings their own model passes ``--plant module:factory``: the factory is
 imported and called with no arguments, and must return an object following
@@ -11,58 +13,12 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 
-from cardiopace.science.controllers import (
-    REFERENCE_TAU_S,
-    AdaptiveHinfController,
-    Controller,
-    FixedHinfController,
-    PiController,
-    ReferenceFilter,
-)
 from cardiopace.science.errors import InvalidInputError
-from cardiopace.science.mpc import MpcController
 from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.sensors import SensorLevelPlant
 from cardiopace.sim.subjects import Plant, switch_model
 
-__all__ = [
-    "CONTROLLERS",
-    "load_plant_factory",
-    "make_controller",
-    "make_plant",
-]
-
-#: Ticks of preview of the H∞ preview form: one, the loop's input delay (HR answers the
-#: cadence of the period before, ``u[t-1]`` in the ARX regressor), so that the prefiltered
-#: target starts to move when a cue can first act on the step.
-HINF_LEAD_TICKS = 1
-
-CONTROLLERS: dict[str, Callable[[], Controller]] = {
-    "adaptive-hinf": AdaptiveHinfController,
-    "adaptive-hinf-2dof": lambda: AdaptiveHinfController(
-        reference=ReferenceFilter(REFERENCE_TAU_S), name="adaptive-hinf-2dof"
-    ),
-    "adaptive-hinf-preview": lambda: AdaptiveHinfController(
-        reference=ReferenceFilter(REFERENCE_TAU_S, HINF_LEAD_TICKS), name="adaptive-hinf-preview"
-    ),
-    "fixed-hinf": FixedHinfController,
-    "pi": PiController,
-    "mpc": MpcController,
-    "mpc-causal": lambda: MpcController(preview=False),
-}
-"""Controllers by name (the oracle is the benchmark's, not here). Causal: ``adaptive-hinf``
-(the thesis's form), ``adaptive-hinf-2dof`` (the same law behind a reference prefilter that
-reads HR_T up to now), ``fixed-hinf``, ``pi``, ``mpc-causal``. With preview of the protocol:
-``adaptive-hinf-preview`` (the prefilter fed one tick ahead) and ``mpc``."""
-
-
-def make_controller(name: str) -> Controller:
-    """A new controller by name (see :data:`CONTROLLERS`)."""
-    try:
-        return CONTROLLERS[name]()
-    except KeyError:
-        names = ", ".join(CONTROLLERS)
-        raise InvalidInputError(f"controller must be one of {names}, got {name!r}") from None
+__all__ = ["load_plant_factory", "make_plant"]
 
 
 def load_plant_factory(spec: str) -> Callable[[], Plant]:

@@ -1,11 +1,9 @@
-"""The deadline-bound synthesis worker of :mod:`cardiopace.science.hinf` (private).
+"""The deadline-bound H∞ synthesis worker: the executor the service injects into the core.
 
-This is the science core's one piece of process management, and it lives in the core
-because the core's contract needs it: ``design_hinf(deadline_s=...)`` promises a
-wall-clock bound on a synthesis, and SLICOT (``SB10AD``) cannot be interrupted inside a
-thread (``mixsyn`` has been seen to run for minutes on a bad problem). Only a process can
-be killed. Everything else in the core stays pure; :mod:`~cardiopace.science.hinf` keeps
-the numerics and re-exports :func:`start_worker` and :func:`shutdown_worker`.
+``design_hinf(executor=WORKER_EXECUTOR)`` (:mod:`cardiopace.science.hinf`) runs the pure
+synthesis (:func:`~cardiopace.science.hinf.synthesize`) here, under a wall-clock bound.
+SLICOT (``SB10AD``) cannot be interrupted inside a thread (``mixsyn`` has been seen to run
+for minutes on a bad problem); only a process can be killed.
 
 How it works
 ------------
@@ -35,10 +33,8 @@ the parent's ``__main__`` in the child, which breaks any caller script without a
   when its pipe closes (its parent died). The worker belongs to the process that started
   it; a forked child starts its own.
 
-Imports: the parent side needs nothing from ``hinf`` at import time (``hinf`` imports this
-module); the child's boot code imports ``hinf._design_core``, ``hinf._Request`` and
-``hinf._warmup_request`` and hands them to :func:`_worker_main`, and the reply type is
-imported lazily.
+The child's boot code imports :func:`~cardiopace.science.hinf.synthesize` and
+:func:`~cardiopace.science.hinf.warmup_request` and hands them to :func:`_worker_main`.
 """
 
 from __future__ import annotations
@@ -57,14 +53,18 @@ import time
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from cardiopace.science.errors import DesignError, ScienceError
+from cardiopace.science.hinf import HinfDesign, SynthesisRequest
 
-if TYPE_CHECKING:
-    from cardiopace.science.hinf import HinfDesign, _Request
-
-__all__ = ["design_via_worker", "shutdown_worker", "start_worker"]
+__all__ = [
+    "WORKER_EXECUTOR",
+    "WorkerExecutor",
+    "design_via_worker",
+    "shutdown_worker",
+    "start_worker",
+]
 
 _STARTUP_TIMEOUT_S: float = 120.0
 """Longest a worker may take to become ready; after that it is killed and reaped."""
@@ -77,9 +77,9 @@ _JOIN_TIMEOUT_S: float = 2.0
 _BOOT = (
     "import signal, sys\n"
     "signal.alarm(int(sys.argv[2]))\n"
-    "from cardiopace.science._hinf_worker import _worker_main\n"
-    "from cardiopace.science.hinf import _Request, _design_core, _warmup_request\n"
-    "_worker_main(int(sys.argv[1]), _design_core, _Request, _warmup_request())\n"
+    "from cardiopace.runtime.design_worker import _worker_main\n"
+    "from cardiopace.science.hinf import SynthesisRequest, synthesize, warmup_request\n"
+    "_worker_main(int(sys.argv[1]), synthesize, SynthesisRequest, warmup_request())\n"
 )
 _BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 _SRC_ROOT = str(Path(__file__).resolve().parents[2])  # the directory holding cardiopace/
@@ -89,12 +89,13 @@ def _worker_main(
     fd: int,
     design: Callable[[Any], object],
     request_type: type,
-    warmup: _Request | None = None,
+    warmup: SynthesisRequest | None = None,
 ) -> None:
     """Entry point of the worker process: serve requests until EOF or ``None``.
 
-    ``design`` is ``hinf._design_core`` and ``request_type`` is ``hinf._Request``.
-    ``warmup`` (``hinf._warmup_request()``), if given, is designed once before the worker
+    ``design`` is ``hinf.synthesize`` and ``request_type`` is ``hinf.SynthesisRequest``;
+    a request arrives as ``(request, hang_s)``. ``warmup`` (``hinf.warmup_request()``), if
+    given, is designed once before the worker
     says it is ready, still under the start-up limit, and its result is thrown away. The
     ready message carries its wall time, ms (``("ready", pid, warmup_ms)``), or None
     when there was none or it failed (the failure is printed to the worker's stderr; the
@@ -116,13 +117,13 @@ def _worker_main(
     conn.send(("ready", os.getpid(), warmup_ms))
     while True:
         try:
-            req = conn.recv()
+            msg = conn.recv()
         except (EOFError, OSError):
             break
-        if not isinstance(req, request_type):
+        if not (isinstance(msg, tuple) and len(msg) == 2 and isinstance(msg[0], request_type)):
             break
-        hang_s = float(getattr(req, "hang_s", 0.0))
-        if hang_s > 0.0:  # test hook (_Request.hang_s): simulate a hung synthesis
+        req, hang_s = msg
+        if hang_s > 0.0:  # test hook (design_via_worker's hang_s): a hung synthesis
             time.sleep(hang_s)
         reply: tuple[str, object]
         try:
@@ -206,12 +207,12 @@ class _Worker:
             )
         return False
 
-    def request(self, req: _Request, timeout_s: float, deadline_s: float) -> HinfDesign:
+    def request(
+        self, req: SynthesisRequest, timeout_s: float, deadline_s: float, hang_s: float
+    ) -> HinfDesign:
         """Run one synthesis on a ready worker, killing it if it takes over ``timeout_s``."""
-        from cardiopace.science.hinf import HinfDesign
-
         try:
-            self.conn.send(req)
+            self.conn.send((req, hang_s))
             ready = self.conn.poll(timeout_s)
         except (EOFError, OSError) as exc:
             self.close(graceful=False)
@@ -278,11 +279,14 @@ def _drop_if_dead(worker: _Worker) -> None:
         _WORKER = None
 
 
-def design_via_worker(req: _Request, deadline_s: float) -> HinfDesign:
-    """Run ``hinf._design_core(req)`` in the worker; the whole call takes <= ``deadline_s``.
+def design_via_worker(
+    req: SynthesisRequest, deadline_s: float, *, hang_s: float = 0.0
+) -> HinfDesign:
+    """Run ``hinf.synthesize(req)`` in the worker; the whole call takes <= ``deadline_s``.
 
     The deadline covers waiting for another caller's design, the worker's start-up and
-    the synthesis. Raises DesignError on a timeout at any of these stages.
+    the synthesis. Raises DesignError on a timeout at any of these stages. ``hang_s`` is
+    a test hook: the worker sleeps that long before the synthesis, as a hung SLICOT call.
     """
     global _WORKER
     t_end = time.monotonic() + deadline_s
@@ -305,7 +309,7 @@ def design_via_worker(req: _Request, deadline_s: float) -> HinfDesign:
                     f"H-infinity synthesis not started: the deadline of {deadline_s:g} s "
                     f"passed while waiting for the worker"
                 )
-            return worker.request(req, remaining, deadline_s)
+            return worker.request(req, remaining, deadline_s, hang_s)
         finally:
             was_ready = worker.ready
             _drop_if_dead(worker)
@@ -357,3 +361,19 @@ def shutdown_worker() -> None:
 
 
 atexit.register(shutdown_worker)
+
+
+class WorkerExecutor:
+    """The :class:`~cardiopace.science.hinf.DesignExecutor` of the warm worker process."""
+
+    def start(self) -> None:
+        """Start the worker and wait until it is ready (:func:`start_worker`)."""
+        start_worker()
+
+    def __call__(self, request: SynthesisRequest, deadline_s: float) -> HinfDesign:
+        """Design ``request`` in the worker within ``deadline_s`` (:func:`design_via_worker`)."""
+        return design_via_worker(request, deadline_s)
+
+
+WORKER_EXECUTOR = WorkerExecutor()
+"""The executor that sessions, the benchmarks and the CLI inject into the H∞ designs."""

@@ -1,6 +1,6 @@
 """The HR controllers' names, in one place, with nothing heavy to import.
 
-:data:`cardiopace.sim.registry.CONTROLLERS` builds them; the API's schema and the CLI's
+:data:`cardiopace.science.registry.CONTROLLERS` builds them; the API's schema and the CLI's
 choices take the names from here (a test checks the registry has exactly these).
 """
 

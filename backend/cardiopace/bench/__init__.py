@@ -1,0 +1,1 @@
+"""Benchmarks of the science core, the closed loop and the service."""
