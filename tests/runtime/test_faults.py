@@ -15,9 +15,10 @@ from typing import Any
 import pytest
 
 from cardiopace.runtime import design_worker
-from cardiopace.science.controllers import AdaptiveHinfController, Controller
+from cardiopace.science.controllers import Controller
 from cardiopace.science.errors import DesignError
 from cardiopace.science.hinf import HinfWeights, SynthesisRequest
+from cardiopace.science.hinf_control import AdaptiveHinfController
 from cardiopace.science.presets import exercise_spec
 from tests.runtime.conftest import Run, run_session
 

@@ -15,9 +15,7 @@ import pytest
 from scipy.signal import lfilter
 
 from cardiopace.science.controllers import (
-    AdaptiveHinfController,
     ControlContext,
-    FixedHinfController,
     PiController,
     PolyLaw,
     ReferenceFilter,
@@ -26,6 +24,7 @@ from cardiopace.science.controllers import (
 )
 from cardiopace.science.errors import DesignError, InvalidInputError
 from cardiopace.science.hinf import design_hinf
+from cardiopace.science.hinf_control import AdaptiveHinfController, FixedHinfController
 from cardiopace.science.hinf_loop import HinfDesign
 from cardiopace.science.presets import MEAN_MODEL
 
@@ -379,7 +378,7 @@ def test_the_cue_does_not_swing_after_a_switch() -> None:
 def _accept_any(c: AdaptiveHinfController) -> Callable[[float, float], None]:
     """The redesign without the stability check on the estimate (the test's design is
     made for another model on purpose)."""
-    from cardiopace.science.controllers import DesignEvent, _law_from_design
+    from cardiopace.science.hinf_control import DesignEvent, _law_from_design
 
     def redesign(hr_meas: float, t: float) -> None:
         d = c._design_fn(c.theta, c.context.ts, c.deadline_s)

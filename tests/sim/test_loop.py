@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cardiopace.science.controllers import AdaptiveHinfController, PiController
+from cardiopace.science.controllers import PiController
+from cardiopace.science.hinf_control import AdaptiveHinfController
 from cardiopace.science.presets import exercise_spec
 from cardiopace.science.registry import make_controller
 from cardiopace.sim.human import HumanActuation

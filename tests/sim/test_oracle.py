@@ -10,8 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import lsq_linear, minimize
 
-from cardiopace.science.controllers import ControlContext, FixedHinfController
+from cardiopace.science.controllers import ControlContext
 from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.hinf_control import FixedHinfController
 from cardiopace.science.presets import exercise_spec
 from cardiopace.sim.loop import run_closed_loop
 from cardiopace.sim.oracle import (

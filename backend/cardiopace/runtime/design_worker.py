@@ -56,7 +56,8 @@ from pathlib import Path
 from typing import Any
 
 from cardiopace.science.errors import DesignError, ScienceError
-from cardiopace.science.hinf import HinfDesign, SynthesisRequest
+from cardiopace.science.hinf import SynthesisRequest
+from cardiopace.science.hinf_loop import HinfDesign
 
 __all__ = [
     "WORKER_EXECUTOR",

@@ -47,6 +47,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cardiopace.science._checks import as_2d_finite, check_band, check_positive, check_range
+from cardiopace.science._er_fusion import ErFusion
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.filters import CausalMedianFilter, SosFilter, butter_lowpass_sos
 from cardiopace.science.presets import Exercise, exercise_spec
@@ -68,7 +69,7 @@ _PRIME_SAMPLES = 5  # the low-pass starts at the mean of this many first samples
 _SPAN_PERIODS = 1.5  # default span N(d) + d at least this many slowest periods 1/lo
 
 _SPAN_MIN_FRACTION = 0.3  # N(d) >= this fraction of the lag
-_SPAN_MIN_S = 5.8  # default span at least this (s): see Notes, "AMDF"
+_SPAN_MIN_S = 5.8  # default span at least this (s): docs/decisions/0006-er-estimator.md, "AMDF"
 _START_MIN_FRACTION = 0.2  # during start-up a lag is usable once N(d) >= this * d
 _LAG_MARGIN = 0.03  # search 3 % beyond the band
 _YIN_ABS = 0.1  # dip tolerance: within g * (1 + _YIN_REL) + _YIN_ABS of the deepest
@@ -77,15 +78,9 @@ _HALF_RATIO = 2.0  # T/2 guard: the dip near 2c at least this many times deeper
 _HALF_ABS = 0.05  # ... and this much deeper (normalised units)
 _SUBMULT_TOL = 0.08  # a candidate dip's lag within ±8 % of D/k, D the deepest dip's lag
 _PERIOD_MEDIAN_LEN = 3  # causal median over the current and 2 previous estimates
-_MIN_CLARITY = 0.1  # channels below this clarity are not measurements
-_MEAS_FLOOR = 0.002  # relative measurement SD at clarity 1
-_MEAS_SCALE = 0.025  # relative measurement SD scale: SD ~ scale (1 - q) / q
 _RANDOM_WALK = 0.045  # relative random-walk SD of ER per sqrt(second)
-_GATE = 0.3  # measurements within ±30 % of the state update it
-_CLUSTER_TOL = 0.1  # channels within ±10 % vote together
 _REINIT_S = 0.6  # consensus away from the state this long: re-initialise
 _ACTIVITY_ON = 0.3  # lock needs the dip to explain the signal in both window halves
-_LOCK_RUN = 2  # after start-up, lock conditions needed on this many consecutive hops
 _NOISE_RATIO = math.sqrt(math.pi / 2.0)  # white noise: mean |a - b| = sqrt(2/pi) * sd(a - b)
 _ROUNDING_LEVEL = 1e-9  # AMDF scale below this fraction of |x|: a constant channel
 
@@ -149,200 +144,30 @@ class ErEstimator:
 
     Notes
     -----
-    **Pre-filter.** Butterworth order 8 (thesis) in second-order sections, started in the
-    steady state of the mean of the first 5 samples (so neither gravity nor the first
-    sample's noise rings through the filter). The thesis gives no cut-off; ``3 · hi``
-    keeps the fundamental and the 2nd and 3rd harmonics of the fastest in-band cadence
-    (a sharper AMDF dip, so better sub-sample precision) and removes about
-    ``1 − 3 hi / (fs / 2)`` of white-noise power (83 % for walking at 50 Hz, 92 % for
-    rowing). A lower cut-off rounds the waveform and lengthens the filter's delay (0.4 s
-    at 2 Hz already); a higher one lets noise in. Then a causal median of 5 samples
-    (thesis), against spikes.
+    Each axis is low-passed (Butterworth 8 in second-order sections, started in the steady
+    state of its first samples; cut-off ``3 · hi``) and median-filtered (5 samples). Every
+    hop, the AMDF ``e(d)`` of the three axes and of the 1-norm vector is updated over a
+    window of ``N(d) = max(span − d, 0.3 d)`` samples per lag, weighted by a triangle
+    that falls from the newest difference to zero at the window's start, from running
+    per-hop sums (so each output costs one hop of new differences). The period of each
+    channel is the deepest interior dip of ``e(d)`` normalised by its mean, or a dip near
+    a submultiple of it within a tolerance (YIN's sub-harmonic rule), or twice it when
+    the dip there is much deeper (the T/2 guard), refined by a parabola; no estimate is
+    made before the whole lag range is usable. Each channel's period estimates pass a
+    causal median of three. The clarity of a dip is ``q = 1 − ê(T)`` with ``ê`` the
+    cumulative-mean-normalised AMDF.
 
-    **AMDF.** Lags ``d = 1 .. d_max`` samples, the period searched in
-    ``[fs / (1.03 hi), 1.03 fs / lo]`` (3 % beyond the band so that a cadence at the band
-    edge still gives an interior minimum; the result is clipped to the band). At lag ``d``
-    the sum runs over the last ``N(d) = max(span − d, 0.3 d)`` samples, so every lag
-    looks back over about the same ``span``: a cadence change has left the whole AMDF
-    after ``span`` seconds (a fixed N would make the long lags look back ``N + d``), and
-    the window still holds a third of a period or more. The thesis's ``N = 10`` samples
-    (0.2 s) is less than a period at 50 Hz.
+    A rhythm is declared when the vector channel's clarity (on a uniform window) reaches
+    ``on_threshold`` on two consecutive hops with the dip periodic across both halves of
+    its window, and ends after ``off_hops`` hops below ``off_threshold``; otherwise
+    ``er_hz`` is 0. The channels with ``q >= 0.1`` are fused by a Kalman filter on ER
+    (a random walk of ``0.045 ER`` per square-root second), each a measurement ``1/T`` of
+    relative standard deviation ``sqrt(0.002² + (0.025 (1 − q) / q)²)``; measurements far
+    from the state vote as clusters, and a cluster with the vector channel in it that
+    outweighs the state for 0.6 s re-initialises it. The first estimate needs about
+    ``1.24 / lo`` s of data; a cadence change is followed within about ``span``.
 
-    *Triangular taper.* The mean over the window is weighted, the weight falling
-    linearly from the newest difference to zero at the window's start (``N(d)`` ago).
-    After a cadence step the AMDF at the new period is dominated by the differences whose
-    both samples follow the step, and those are the newest: with uniform weights they had
-    to fill about 80 % of the window before the estimate came within 3 %, so a step down
-    to the bottom of the rowing band (period 3.7 s, window 1.9 s) took 5.0-5.6 s; with
-    the taper the newest half of the window carries 3/4 of the weight. The price is
-    noise: the taper averages ``(Σw)² / Σw² = 3/4`` as many differences as a uniform
-    window of the same length, which the longer default span below more than repays.
-    During start-up (fewer valid differences than the window) the weights are the same,
-    over the valid differences only, so the first estimates, with no old cadence to
-    flush, average the data nearly uniformly (a triangle over the valid data alone put
-    the weight on a few hops and made the first rowing estimates 3 % off at 10 dB).
-
-    *Span.* The default span is ``max(1.5 / lo, 5.8 s)``; for the preset bands 5.8 s
-    (it was ``1.5 / lo``: 4.2 s for walking and cycling, 5.6 s for rowing). The 5.8 s is
-    bounded on both sides. Below: at 4.2 s the window at the slowest walking period
-    (2.8 s) held half a period, and at 0 dB SNR the estimate at 0.36 Hz made late
-    excursions beyond 5 % (a third of the walking and cycling starts at the band bottom
-    never locked at 5 %); with ``span >= 2 d_max = 2 · 1.03 / 0.36 = 5.7 s`` every lag of
-    the walking band averages at least a whole period of differences, so ``e(d)`` does
-    not depend on where in the cycle the window starts, and those excursions are gone.
-    Above: the 5-s lock requirement at the slowest preset period, rowing's 3.7 s; a step
-    down to it needs the new cadence to dominate the window at ``d ≈ 3.7 s``, and on
-    20 seeds of the ``er_accuracy`` 20 % steps at 10 dB (240 rowing steps, 20 of them down
-    to the band bottom) the steps that missed 5 s, all near the bottom, were one (5.18 s)
-    with 5.8 s, two (5.18 s) with 6.0 s and three (up to 5.38 s) with 6.2 s. 5.8 s is
-    thus the lower end of what meets both bounds; a longer span is quieter at 0 dB but
-    slower after a step, a shorter one would break the walking bound. The bounds leave
-    little room: a band whose slowest period is much longer than 3.7 s cannot be
-    followed within 5 s after a step down to it by this method.
-
-    The sums are kept as running per-hop partial sums of ``|x(i) − x(i − d)|`` and of the
-    same times the hop index (for the linear weights), so each output costs one hop of new
-    differences; ``N(d)`` is ``k`` whole hops plus the fraction ``N(d)/hop − k`` of the hop
-    before them (weighted in with its share of the triangle), so the window shrinks
-    smoothly with the lag. Rounding ``N(d)`` to whole hops made it jump by a hop every 10
-    lags: the AMDF then has a step there (one more or one fewer hop of noise averaged
-    in), and at 0 dB those steps were picked as spurious local minima at fixed lags (for
-    walking at 0.36 Hz, a third of the period estimates more than 5 % off sat on them).
-    During start-up (less than ``N(d)`` valid differences) the window is every whole hop
-    of valid differences at that lag, with the weights above: a window of exactly the
-    valid differences, continuous in ``d``, was tried and not kept, since its first
-    estimates at the slowest cadences lean on the low-pass's start-up transient and came
-    one hop later at the bottom of the rowing band. The hop-index-weighted sums grow as
-    the square of the hop count, so the relative rounding of a window's weighted sum is
-    about ``1e-16 (hops so far / hops in the window)²``: 1e-10 after an hour, 1e-7 after a
-    day, far below the dips' structure (for recordings of many days, reset the estimator
-    now and then). The four channels are the three axes and the vector with the 1-norm,
-    whose AMDF is the sum of the three axis AMDFs.
-
-    **Dip choice (YIN, de Cheveigné 2002).** Among the interior local minima of the AMDF
-    in the search range, normalised by its mean over lags ``1 .. d_max`` (one scale for
-    all lags, so that dips at T, 2T and T/2 compare fairly), the deepest, of value ``g``
-    at lag ``D``, is chosen unless a dip near a submultiple ``D/k`` (``k >= 2``, within
-    ±8 % of it) is within ``g (1 + 1.0) + 0.1``: then the deepest dip near the smallest
-    such ``D/k`` is. The AMDF dips equally at T, 2T, 3T, so the deepest dip would be a
-    multiple (a sub-harmonic error) about half the time; the tolerance grows with ``g``
-    because the dips' noise does (at 0 dB dips of the same depth differ by ±25 %). Only
-    submultiples qualify: YIN's "smallest lag within the tolerance" also took noise
-    wiggles a few per cent short of ``D`` (at 0 dB the dip is broad and ragged), which
-    biased the period short. The ±8 % is the tolerance of the T/2 guard below: ``D``
-    itself is uncertain by a few per cent at 0 dB, and ``D/k`` by as much relatively,
-    while the next wrong ratio (``D/k`` vs ``D/(k ± 1)``) is at least 25 % away in the
-    searched range (k <= 4). Against the opposite error (T/2 chosen when the
-    2nd harmonic is strong): if a local minimum within ±8 % of twice the chosen lag is at
-    least twice as deep (and 0.05 deeper), it is taken instead; at the true period the
-    dips at T and 2T are about equal, at T/2 the fundamental leaves a residue. The
-    minimum is refined by a parabola through the three AMDF samples around it (YIN step
-    5). No estimate is made before the whole lag range is usable (``N(d) >= 0.2 d`` at
-    ``d_max``): a shorter range would let a spurious dip stand in for a long period.
-
-    **Clarity.** ``q = 1 − ê(T)`` with ``ê`` the cumulative-mean-normalised AMDF
-    ``ê(d) = e(d) / ((1/d) Σ_{j≤d} e(j))`` (YIN step 3): white noise gives ``ê ≈ 1`` and
-    slow drift (posture, gravity) a rising ``e`` with ``ê >= 1``, so neither looks
-    periodic, while a periodic signal gives ``ê(T) ≪ 1``.
-
-    **Causal median.** The thesis's "causal median filter with L = 2": a median of two
-    values is their mean and cannot remove a spike, so L is read as the number of *past*
-    estimates: the median of the current and the two previous period estimates of each
-    channel (a single-hop octave spike is removed; one hop of delay). Until a channel has
-    three estimates in a row, its current estimate passes through.
-
-    **Rhythm detector.** The movement is declared rhythmic when the vector channel's
-    clarity reaches ``on_threshold`` (0.4), and stays so until it has been below
-    ``off_threshold`` (0.25) for ``off_hops`` hops; otherwise ``er_hz`` is 0.0. The
-    vector channel pools the three axes: with short windows at long lags a single noisy
-    axis can show a chance dip of clarity 0.7 at rest, the vector channel stays below
-    0.25 (and reaches about 0.5 at 0 dB SNR with the movement on one axis). The
-    detector's clarity is read at the vector channel's chosen lag on the *uniformly*
-    weighted window (same span, no taper): detecting a rhythm is a test of periodicity
-    against noise, where averaging the most differences matters and a cadence step does
-    not, and the taper's 3/4 as many differences let chance dips of low-passed white
-    noise at long lags reach 0.42 at rest in the rowing band (0.31-0.37 uniform, as
-    before the taper). The clarities reported and used by the fusion are the tapered
-    ones.
-
-    *Isolated transients.* At rest, random jerks (0.5-s bumps of 1-3 m/s² on random axes,
-    Poisson in time) make chance dips: two similar bumps ``T`` apart cancel at lag ``T``,
-    and at long lags, where the window ``N(d)`` is shorter than the lag, a window that
-    misses a bump which the windows of shorter lags contain has a noise-only ``e(d)``,
-    deep against the cumulative mean. Over gravity plus 0.05 m/s² noise (no drift, no
-    rotation) that locked the rowing band for 5-15 % of the outputs at 30-200 jerks per
-    10 min, walking and cycling 0-2 %. A new lock (not the hysteresis while locked)
-    therefore also needs the dip to be periodicity *across the window*: the window of
-    the chosen lag is split into its older and newer half, and in each half the
-    vector AMDF at the lag must be small against the signal the differences compare,
-    ``r = sqrt(π/2) e / Σ_axes sqrt(2 min(v_new, v_old)) <= 0.7`` (``1 − r >= 0.3``),
-    ``v_new`` an axis's variance over the half and ``v_old`` over the same stretch one
-    lag earlier (whole hops). White noise gives ``r ≈ 1`` (for independent Gaussian
-    samples ``E|a − b| = sqrt(2/π) sd(a − b)``); a quiet half, or one holding one bump
-    of a pair, gives ``r >= 1``; a rhythm gives ``r`` well below 1 in both halves. The
-    minimum of the two variances makes a bump on one side only not count as signal.
-    This alone left 0-1.8 % of these outputs locked (rowing 0.1-1.8 %, walking and
-    cycling 0-1.1 %), in episodes of 1-2.5 s, mostly of two same-axis bumps whose
-    filtered waveforms, tails included, cancel over both halves for one hop. So after
-    start-up a lock also needs both conditions (clarity ``>= on_threshold`` and the
-    split-window check) on 2 consecutive hops (0.4 s at the default hop): a rhythm that
-    is there stays there, the chance cancellations mostly last one hop; with both, the
-    jerks of ``test_random_jerks_at_rest_are_not_a_rhythm`` lock at most 0.99 % of the
-    outputs (rowing at 120 and 200 per 10 min; 5.7-15.7 % before), 0-0.6 % elsewhere. The check is
-    skipped during start-up (the window is then the few valid hops, and at the slowest
-    rowing cadence half of it is a fraction of a period, whose variance is small: it
-    cut the 0-dB starts within 5 s from 98.3 % to 95 %); with thirds instead of halves,
-    or the check also applied while locked, or the threshold at 0.6, ``er_accuracy`` at
-    0 dB got worse (steps within 5 s 97.2 %, 88.9 %, 95.8 % against 98.6 %), so none of
-    those was kept. With the check and the 2 hops as they are, ``er_accuracy`` at 10 and
-    0 dB is unchanged (the same outputs on its seeds: the starts lock during start-up,
-    and the steps are followed while locked).
-
-    **Kalman fusion.** State: ER in Hz, a random walk with standard deviation
-    ``0.045 ER`` per square-root second (2 % per 0.2-s hop). Each channel with clarity
-    ``q >= 0.1`` is a measurement ``z = 1/T`` (not clipped to the band: clipping each
-    measurement before averaging them would censor the errors on one side only and bias
-    the fused ER inward at the band edges; only the output is clipped) with standard
-    deviation
-    ``z · sqrt(0.002² + (0.025 (1 − q) / q)²)``: 0.3 % at q = 0.95, 0.8 % at q = 0.75,
-    2 % at q = 0.55, 7 % at q = 0.25 (matched to the observed errors on synthetic data),
-    unbounded as q → 0, so an axis without movement does not move the estimate and the
-    result does not depend on which axis carries the movement. Measurements within ±30 %
-    of the state update it in turn. The others vote as clusters (±10 %) weighted by their
-    inverse relative variance; if a cluster away from the state outweighs the
-    measurements near it for 0.6 s, the state was wrong (an octave error at lock, or a
-    change of cadence beyond 30 %) and is re-initialised at that cluster's weighted mean.
-
-    *The vector channel anchors the state.* The state is initialised (at lock, and on
-    re-initialisation) at the weighted mean of the measurements within ±10 % of the
-    vector channel's, and a re-initialisation needs the vector channel in the cluster
-    that outweighs the state (when the vector channel has a measurement). Its AMDF is
-    the sum of the three axis AMDFs, so its noise is averaged over three axes while its
-    dip is as deep: at 0 dB 0-2 % of its period estimates are more than 5 % off, against
-    5-30 % for the axes at a similar mean clarity (0.6-0.7 against 0.5-0.7). A single
-    axis, by contrast, can show a deeper dip at 2T than at T by chance (the window at 2T
-    is the shorter one), and the clarity of a dip at a long lag is inflated by the
-    cumulative-mean normalisation (0.9 at 2T against 0.7 at T, weight ten times
-    larger): such an axis alone used to
-    outweigh the other three channels and lock or re-initialise the state at half the
-    cadence (the octave errors at 0 dB). The rhythm detector already relies on the
-    vector channel, so a lock always has a vector measurement to anchor on.
-
-    **Lock time.** The first estimate needs the whole lag range: about
-    ``1.24 / lo`` seconds of data (3.4 s for walking and cycling, 4.6 s for rowing; the
-    first output then comes at 4.78 s for rowing). After a cadence change the estimate
-    follows within about ``span`` (the AMDF then sees only the new cadence) and, with the
-    taper, typically in about half of it. Measured with
-    ``cardiopace.sim.bench_core.er_accuracy`` (20 % steps up and down, back to each band
-    edge, 15 s per level) on its seeds and on 16 fresh ones: at 10 dB every start and
-    every step but one (5.18 s, a step down to the rowing bottom) within 3 % in 5 s
-    (median 3.2 s after a step); at 0 dB with a 5 % tolerance, 96-98 % of the starts and
-    98.6-99.7 % of the steps within 5 s. The starts that do not lock are almost all rowing at
-    0.27 Hz (5 s is 1.35 periods, the window at the period 0.57 of a period): a late
-    isolated excursion beyond 5 %. Before the taper and the 5.8-s span: 100 % / 99.3 % at
-    10 dB (steps down to the rowing bottom 5.2-5.6 s) and 92 % / 98 % at 0 dB. On a ramp
-    the estimate lags the truth by about 2.5 s for walking and 3 s for rowing: a ramp of
-    r % per second is read about r · 2.5 % low.
+    The choices and the measurements behind each are in ``docs/decisions/0006-er-estimator.md``.
 
     Examples
     --------
@@ -412,7 +237,7 @@ class ErEstimator:
         n_d = np.maximum(span_s * fs - self._lags, _SPAN_MIN_FRACTION * self._lags)
         # Window of each lag, in hops; first hop whose differences are all valid at it.
         # N(d) in hops, >= 1: k_full whole hops plus a fraction of the next older hop, so
-        # the window shrinks smoothly with the lag (see Notes, "AMDF").
+        # the window shrinks smoothly with the lag (docs/decisions/0006-er-estimator.md, "AMDF").
         w_hops = np.maximum(1.0, n_d / h)
         k_full = np.floor(w_hops + 1e-9)
         self._k_full = k_full.astype(np.int64)
@@ -465,12 +290,9 @@ class ErEstimator:
         self._xsum = np.zeros((1, 3))
         self._x2sum = np.zeros((1, 3))
         self._period_hist = np.full((_PERIOD_MEDIAN_LEN - 1, 4), np.nan)
-        self._locked = False
-        self._below = 0
-        self._run = 0
-        self._rejects = 0
-        self._f = 0.0
-        self._p = 0.0
+        self._fusion = ErFusion(
+            self.band, self._on, self._off, self._off_hops, self._rw, self._reinit_hops
+        )
 
     def push(self, samples: ArrayLike) -> list[ErEstimate]:
         """Feed the next samples; return the estimates of every hop completed.
@@ -506,6 +328,51 @@ class ErEstimator:
     # -- all complete hops of one push, vectorised ------------------------------------------
 
     def _process_hops(self, x: NDArray[np.float64], n_new: int) -> list[ErEstimate]:
+        """The estimates of the ``n_new`` whole hops of filtered samples ``x``."""
+        h = self._hop
+        j, csum, msum, row_base = self._advance_sums(x, n_new)
+        e, ehat, ehat_u, ready, full, beg_hop = self._amdfs(n_new, j, csum, msum, row_base)
+        # A channel whose differences are at rounding level (a constant axis: gravity
+        # only) has no dips worth the name; its AMDF must exceed 1e-9 of its magnitude.
+        level = np.abs(x).reshape(n_new, h, 3).max(axis=1)
+        level = np.concatenate([level, level.sum(axis=1, keepdims=True)], axis=1)
+        raw_period, clarity, score, c3 = self._pick(e, ehat, ehat_u, ready, level)
+        rows = np.arange(n_new)
+        act = self._activity(x, n_new, j, beg_hop[rows, c3], c3, csum, row_base)
+        # During start-up the window is too short to split (the check is skipped).
+        startup = ~full[rows, c3]
+        act = np.where(startup, 1.0, act)
+        lockable = act >= _ACTIVITY_ON
+        periods_s = self._period_median(raw_period) / self.fs
+        out: list[ErEstimate] = []
+        for k in range(n_new):
+            er, sd, locked = self._fusion.update(
+                periods_s[k],
+                clarity[k],
+                float(score[k]),
+                lockable=bool(lockable[k]),
+                startup=bool(startup[k]),
+            )
+            out.append(
+                ErEstimate(
+                    t=float((j[k] + 1) * h - 1) / self.fs,
+                    er_hz=er,
+                    locked=locked,
+                    periods_s=_tuple4(periods_s[k]),
+                    clarity=_tuple4(clarity[k]),
+                    er_sd_hz=sd,
+                )
+            )
+        return out
+
+    def _advance_sums(
+        self, x: NDArray[np.float64], n_new: int
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], int]:
+        """Add the hops' ``|x(i) − x(i − d)|`` to the running sums.
+
+        Returns the hops' absolute indices ``j``, the running sums (plain and times the
+        hop index) with the new rows, and the absolute hop count of their row 0.
+        """
         h, dmax = self._hop, self._d_max
         if self._tail is None:
             self._tail = np.repeat(x[:1], dmax, axis=0)
@@ -527,8 +394,32 @@ class ErEstimator:
         row_base = self._n_hops + 1 - self._csum.shape[0]
         self._csum = csum[-(self._k_max + 1) :]
         self._msum = msum[-(self._k_max + 1) :]
-
         self._n_hops += n_new
+        return j, csum, msum, row_base
+
+    def _amdfs(
+        self,
+        n_new: int,
+        j: NDArray[np.int64],
+        csum: NDArray[np.float64],
+        msum: NDArray[np.float64],
+        row_base: int,
+    ) -> tuple[
+        NDArray[np.float64],
+        NDArray[np.float64],
+        NDArray[np.float64],
+        NDArray[np.bool_],
+        NDArray[np.bool_],
+        NDArray[np.int64],
+    ]:
+        """The windowed AMDFs of each hop: ``(e, ehat, ehat_u, ready, full, beg_hop)``.
+
+        ``e`` (hop, channel, lag) is the tapered AMDF and ``ehat`` its cumulative-mean
+        normalisation, ``ehat_u`` the vector channel's on the uniform window; ``ready``
+        says the whole lag range is usable, ``full`` that a lag's window is complete,
+        ``beg_hop`` where it begins.
+        """
+        h, dmax = self._hop, self._d_max
         # Whole hops of valid differences at each lag (from hop ceil(d / hop) on): the
         # window is all of them during start-up, then k_full hops plus w_frac of the hop
         # before them, weighted by a triangle (below).
@@ -545,10 +436,11 @@ class ErEstimator:
         c_old = np.take_along_axis(csum, old_rows.repeat(3, axis=1), axis=0)
         ready = n_valid[:, -1] >= self._k_start  # the whole lag range is usable
         with np.errstate(invalid="ignore", divide="ignore"):
-            # Triangular weights (Notes, "AMDF"): hop a hops back from the newest gets
-            # K - a - 1/2 (the integral of K - age over the hop), the partial hop w_frac^2 / 2,
-            # in total K^2 / 2. The sum of (K - 1/2 - j + m) s_m over hops m uses the running
-            # sums of s_m and m s_m. During start-up the same weights, over the valid hops.
+            # Triangular weights (docs/decisions/0006-er-estimator.md, "AMDF"): hop a hops
+            # back from the newest gets K - a - 1/2 (the integral of K - age over the hop),
+            # the partial hop w_frac^2 / 2, in total K^2 / 2. The sum of (K - 1/2 - j + m)
+            # s_m over hops m uses the running sums of s_m and m s_m. During start-up the
+            # same weights, over the valid hops.
             kk = (self._k_full + self._w_frac)[None, :]
             m_end = np.take_along_axis(msum, np.broadcast_to(end_rows, (n_new, 3, dmax)), axis=0)
             m_beg = np.take_along_axis(msum, beg_rows.repeat(3, axis=1), axis=0)
@@ -561,43 +453,12 @@ class ErEstimator:
             e = np.concatenate([e3, e3.sum(axis=1, keepdims=True)], axis=1)  # (n, 4, L)
             ehat = e * self._lags / np.cumsum(e, axis=2)
             # The rhythm detector reads the vector channel's clarity on the same window with
-            # uniform weights (Notes, "Rhythm detector"): 4/3 as many differences averaged.
+            # uniform weights (docs/decisions/0006-er-estimator.md, "Rhythm detector"): 4/3
+            # as many differences averaged.
             u3 = (c_end - c_beg + frac * (c_beg - c_old)) / np.maximum(length_u, 1.0)[:, None, :]
             eu = u3.sum(axis=1)  # (n, L)
             ehat_u = eu * self._lags / np.cumsum(eu, axis=1)
-        # A channel whose differences are at rounding level (a constant axis: gravity
-        # only) has no dips worth the name; its AMDF must exceed 1e-9 of its magnitude.
-        level = np.abs(x).reshape(n_new, h, 3).max(axis=1)
-        level = np.concatenate([level, level.sum(axis=1, keepdims=True)], axis=1)
-        raw_period, clarity, score, c3 = self._pick(e, ehat, ehat_u, ready, level)
-        rows = np.arange(n_new)
-        act = self._activity(x, n_new, j, beg_hop[rows, c3], c3, csum, row_base)
-        # During start-up the window is too short to split (the check is skipped).
-        startup = ~full[rows, c3]
-        act = np.where(startup, 1.0, act)
-        lockable = act >= _ACTIVITY_ON
-        periods = self._period_median(raw_period)
-        periods_s = periods / self.fs
-        out: list[ErEstimate] = []
-        for k in range(n_new):
-            er, sd, locked = self._fuse(
-                periods_s[k],
-                clarity[k],
-                float(score[k]),
-                lockable=bool(lockable[k]),
-                startup=bool(startup[k]),
-            )
-            out.append(
-                ErEstimate(
-                    t=float((j[k] + 1) * h - 1) / self.fs,
-                    er_hz=er,
-                    locked=locked,
-                    periods_s=_tuple4(periods_s[k]),
-                    clarity=_tuple4(clarity[k]),
-                    er_sd_hz=sd,
-                )
-            )
-        return out
+        return e, ehat, ehat_u, ready, full, beg_hop
 
     def _activity(
         self,
@@ -618,7 +479,7 @@ class ErEstimator:
         axis's variance over the half and ``v_old`` over the same hops ``round(d / hop)``
         hops earlier (the samples the differences reach back to). Returns ``1 − max r``
         over the halves: about 0 for noise (``r ≈ 1``), near 1 for a periodic signal well
-        above the noise (see Notes, "Rhythm detector").
+        above the noise (docs/decisions/0006-er-estimator.md, "Rhythm detector").
         """
         h = self._hop
         xr = (x - self._ref).reshape(n_new, h, 3)
@@ -731,114 +592,6 @@ class ErEstimator:
         full = np.isfinite(w).all(axis=2)
         med = np.sort(w, axis=2)[:, :, _PERIOD_MEDIAN_LEN // 2]
         return np.where(full, med, raw)
-
-    def _fuse(
-        self,
-        periods_s: NDArray[np.float64],
-        clarity: NDArray[np.float64],
-        rhythm: float,
-        *,
-        lockable: bool,
-        startup: bool,
-    ) -> tuple[float, float, bool]:
-        """Rhythm detector with hysteresis and the Kalman fusion: (er, sd, locked).
-
-        ``rhythm`` is the vector channel's clarity on the uniformly weighted AMDF;
-        ``lockable`` is False when the split-window check fails (no new lock then).
-        """
-        lo, hi = self.band
-        ok = np.isfinite(periods_s) & (clarity >= _MIN_CLARITY)
-        z = 1.0 / periods_s[ok]  # not clipped to the band: see Notes, "Kalman fusion"
-        q = clarity[ok]
-        rel_var = _MEAS_FLOOR**2 + (_MEAS_SCALE * (1.0 - q) / np.maximum(q, 1e-6)) ** 2
-        w = 1.0 / rel_var
-        r = z**2 * rel_var
-        # Rhythm is judged on the vector channel: it pools the three axes, so a chance dip
-        # of one noisy axis does not count as movement.
-        score = rhythm if np.isfinite(periods_s[3]) else 0.0
-
-        run = self._run
-        self._run = run + 1 if score >= self._on and lockable else 0
-        if self._locked:
-            if score < self._off:
-                self._below += 1
-                if self._below >= self._off_hops:
-                    self._locked = False
-            else:
-                self._below = 0
-        elif score >= self._on and lockable and (startup or run >= _LOCK_RUN - 1):
-            self._locked = True
-            self._below = 0
-            self._init_state(z, w, r, np.ones(z.size, dtype=bool), anchor=bool(ok[3]))
-        if not self._locked:
-            return 0.0, 0.0, False
-
-        self._p += (self._rw * self._f) ** 2
-        if z.size:
-            mine = np.abs(z / self._f - 1.0) <= _GATE
-            support = float(np.sum(w[mine]))
-            others = ~mine
-            other_support = 0.0
-            vector_agrees = True
-            if others.any():
-                cluster = _best_cluster(z, w, others)
-                other_support = float(np.sum(w[cluster]))
-                # The vector channel, when measured, is z's last entry; see Notes.
-                vector_agrees = not ok[3] or bool(cluster[-1])
-            if other_support > support and vector_agrees:
-                # The channels' consensus disagrees with the state: an octave error of the
-                # state, or a change of cadence beyond the gate. Re-initialise if it persists.
-                self._rejects += 1
-                if self._rejects >= self._reinit_hops:
-                    self._init_state(z, w, r, others, anchor=bool(ok[3]))
-                    mine[:] = False
-            else:
-                self._rejects = 0
-            for zj, rj in zip(z[mine].tolist(), r[mine].tolist(), strict=True):
-                gain = self._p / (self._p + rj)
-                self._f += gain * (zj - self._f)
-                self._p *= 1.0 - gain
-        return float(min(hi, max(lo, self._f))), math.sqrt(self._p), True
-
-    def _init_state(
-        self,
-        z: NDArray[np.float64],
-        w: NDArray[np.float64],
-        r: NDArray[np.float64],
-        allowed: NDArray[np.bool_],
-        *,
-        anchor: bool,
-    ) -> None:
-        """State at the weighted mean of a cluster of measurements among ``allowed``.
-
-        With ``anchor`` (the vector channel is measured: z's last entry, and allowed),
-        the cluster is the allowed measurements within ±10 % of the vector channel's;
-        otherwise the best-supported cluster (:func:`_best_cluster`).
-        """
-        self._rejects = 0
-        if not allowed.any():
-            return
-        if anchor and allowed[-1]:
-            members = (np.abs(z / z[-1] - 1.0) <= _CLUSTER_TOL) & allowed
-        else:
-            members = _best_cluster(z, w, allowed)
-        self._f = float(np.sum(w[members] * z[members]) / np.sum(w[members]))
-        self._p = float(1.0 / np.sum(1.0 / r[members]))
-
-
-def _best_cluster(
-    z: NDArray[np.float64], w: NDArray[np.float64], allowed: NDArray[np.bool_]
-) -> NDArray[np.bool_]:
-    """Members of the best-supported cluster of channel frequencies among ``allowed``.
-
-    Each allowed measurement ``z[j]`` gathers the weights ``w[k]`` of the allowed
-    measurements within ±10 % of it; the members around the best-supported one are
-    returned as a mask. A channel with an octave error (factor 2 or ½) is outvoted by the
-    others unless it carries more of the clarity than they do together.
-    """
-    near = (np.abs(z[None, :] / z[:, None] - 1.0) <= _CLUSTER_TOL) & allowed[None, :]
-    support = np.where(allowed, near.astype(np.float64) @ w, -1.0)
-    return np.asarray(near[int(np.argmax(support))], dtype=bool)
 
 
 def _tuple4(a: NDArray[np.float64]) -> tuple[float, float, float, float]:

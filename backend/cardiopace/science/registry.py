@@ -12,14 +12,13 @@ from collections.abc import Callable
 
 from cardiopace.science.controllers import (
     REFERENCE_TAU_S,
-    AdaptiveHinfController,
     Controller,
-    FixedHinfController,
     PiController,
     ReferenceFilter,
 )
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.hinf import DesignExecutor
+from cardiopace.science.hinf_control import AdaptiveHinfController, FixedHinfController
 from cardiopace.science.mpc import MpcController
 
 __all__ = ["CONTROLLERS", "HINF_LEAD_TICKS", "make_controller"]

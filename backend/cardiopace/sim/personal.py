@@ -42,8 +42,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cardiopace.runtime.design_worker import WORKER_EXECUTOR
-from cardiopace.science.controllers import AdaptiveHinfController, ControlContext
+from cardiopace.science.controllers import ControlContext
 from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.hinf_control import AdaptiveHinfController
 from cardiopace.science.identify import PersonalHrModel, PersonalModelError, identify_hr
 from cardiopace.science.metrics import e_rms
 from cardiopace.science.prbs import prbs_signal
