@@ -284,26 +284,57 @@ def parse_breath_by_breath(text: str, *, mass_kg: float | None = None) -> Breath
     lines = text.lstrip("\ufeff").splitlines()
     if not any(line.strip() for line in lines):
         raise GasImportError("the file is empty")
+    header = _find_header(lines)
+    times, vo2, unit = _breath_rows(lines, header)
+    split_rows = _key_value_rows(lines, header)
+    mass, arr = _per_kg(np.asarray(vo2, dtype=np.float64), unit, mass_kg, split_rows, header)
+    return BreathSeries(
+        t_s=np.asarray(times, dtype=np.float64),
+        vo2_ml_min_kg=arr,
+        mass_kg=mass,
+        vo2_unit=unit,
+        header_line=header.index + 1,
+        delimiter=_DELIM_NAMES[header.delimiter],
+        subject=_subject_pairs(split_rows),
+    )
 
-    found: tuple[int, str, int, int, str] | None = None
+
+@dataclass(frozen=True, slots=True)
+class _Header:
+    """The column-name row: its 0-based line, the delimiter, the columns and VO2's unit."""
+
+    index: int
+    delimiter: str
+    t_col: int
+    v_col: int
+    unit: str
+
+    @property
+    def decimal_comma(self) -> bool:
+        """Semicolon-delimited files write decimals with a comma."""
+        return self.delimiter == ";"
+
+
+def _find_header(lines: list[str]) -> _Header:
+    """The first row in :data:`HEADER_SEARCH_LINES` that names a time and a VO2 column."""
     for idx, line in enumerate(lines[:HEADER_SEARCH_LINES]):
         for d in _DELIMITERS:
             if d not in line:
                 continue
             cols = _find_columns(_split(line, d))
             if cols is not None:
-                found = (idx, d, *cols)
-                break
-        if found is not None:
-            break
-    if found is None:
-        raise GasImportError(
-            f"no column header with t and VO2 found in the first {HEADER_SEARCH_LINES} lines"
-        )
-    h_idx, delim, t_col, v_col, unit = found
-    dec_comma = delim == ";"
-    need = max(t_col, v_col) + 1
+                return _Header(idx, d, *cols)
+    raise GasImportError(
+        f"no column header with t and VO2 found in the first {HEADER_SEARCH_LINES} lines"
+    )
 
+
+def _breath_rows(lines: list[str], header: _Header) -> tuple[list[float], list[float], str]:
+    """The breaths' times (s) and VO2 (the column's unit), and that unit (a units row
+    under the header may override it)."""
+    h_idx, delim, t_col, v_col = header.index, header.delimiter, header.t_col, header.v_col
+    dec_comma, unit = header.decimal_comma, header.unit
+    need = max(t_col, v_col) + 1
     times: list[float] = []
     vo2: list[float] = []
     prev_line = 0
@@ -329,20 +360,7 @@ def parse_breath_by_breath(text: str, *, mass_kg: float | None = None) -> Breath
                 f"line {lineno}: has {len(cells)} fields, the header (line {h_idx + 1}) "
                 f"needs {need}"
             )
-        if not t_cell:
-            raise GasImportError(f"line {lineno}: time is empty")
-        if not v_cell:
-            raise GasImportError(f"line {lineno}: VO2 is empty")
-        t = _time_s(t_cell, dec_comma)
-        if t is None:
-            raise GasImportError(
-                f"line {lineno}: time {t_cell!r} is not a time (hh:mm:ss, mm:ss or seconds)"
-            )
-        v = _number(v_cell, dec_comma)
-        if v is None:
-            raise GasImportError(f"line {lineno}: VO2 {v_cell!r} is not a number")
-        if v < 0:
-            raise GasImportError(f"line {lineno}: VO2 {v_cell} is negative")
+        t, v = _breath(lineno, t_cell, v_cell, dec_comma)
         if times and t < times[-1]:
             raise GasImportError(
                 f"line {lineno}: time goes backwards ({t_cell} = {t:g} s after "
@@ -356,40 +374,65 @@ def parse_breath_by_breath(text: str, *, mass_kg: float | None = None) -> Breath
             f"too few rows: {len(times)} breath rows after the header (line {h_idx + 1}), "
             f"need at least {MIN_BREATHS}"
         )
+    return times, vo2, unit
 
-    # Key/value rows: before the header (block layout) or in columns 0-1 beside the table.
+
+def _breath(lineno: int, t_cell: str, v_cell: str, dec_comma: bool) -> tuple[float, float]:
+    """One breath's time (s) and VO2, or GasImportError naming the line."""
+    if not t_cell:
+        raise GasImportError(f"line {lineno}: time is empty")
+    if not v_cell:
+        raise GasImportError(f"line {lineno}: VO2 is empty")
+    t = _time_s(t_cell, dec_comma)
+    if t is None:
+        raise GasImportError(
+            f"line {lineno}: time {t_cell!r} is not a time (hh:mm:ss, mm:ss or seconds)"
+        )
+    v = _number(v_cell, dec_comma)
+    if v is None:
+        raise GasImportError(f"line {lineno}: VO2 {v_cell!r} is not a number")
+    if v < 0:
+        raise GasImportError(f"line {lineno}: VO2 {v_cell} is negative")
+    return t, v
+
+
+def _key_value_rows(lines: list[str], header: _Header) -> list[tuple[int, list[str]]]:
+    """Key/value rows: before the header (block layout) or in columns 0-1 beside the table."""
+    h_idx, delim = header.index, header.delimiter
     split_rows = [(i + 1, _split(lines[i], delim)) for i in range(len(lines[:h_idx]))]
-    if min(t_col, v_col) >= 2:
+    if min(header.t_col, header.v_col) >= 2:
         split_rows += [
             (i + 1, _split(lines[i], delim)[:2])
             for i in range(h_idx, min(len(lines), h_idx + HEADER_SEARCH_LINES))
         ]
+    return split_rows
+
+
+def _per_kg(
+    arr: NDArray[np.float64],
+    unit: str,
+    mass_kg: float | None,
+    split_rows: list[tuple[int, list[str]]],
+    header: _Header,
+) -> tuple[float | None, NDArray[np.float64]]:
+    """The mass used (given, or the file's) and VO2 in ml/min/kg."""
     absolute = unit != "ml/min/kg"
     mass: float | None = float(mass_kg) if mass_kg is not None else None
     if mass is None:
         try:
-            mass, _ = _mass_from_lines(split_rows, dec_comma)
+            mass, _ = _mass_from_lines(split_rows, header.decimal_comma)
         except GasImportError:
             if absolute:
                 raise
             mass = None  # a bad Weight line does not matter when VO2 is already per kg
-    arr = np.asarray(vo2, dtype=np.float64)
     if absolute:
         if mass is None:
             raise GasImportError(
-                f"VO2 is in {unit} (line {h_idx + 1}, column {v_col + 1}) and the subject's "
-                "mass is unknown: pass mass_kg or add a 'Weight' line to the file"
+                f"VO2 is in {unit} (line {header.index + 1}, column {header.v_col + 1}) and "
+                "the subject's mass is unknown: pass mass_kg or add a 'Weight' line to the file"
             )
         arr = arr * (1000.0 if unit == "l/min" else 1.0) / mass
-    return BreathSeries(
-        t_s=np.asarray(times, dtype=np.float64),
-        vo2_ml_min_kg=arr,
-        mass_kg=mass,
-        vo2_unit=unit,
-        header_line=h_idx + 1,
-        delimiter=_DELIM_NAMES[delim],
-        subject=_subject_pairs(split_rows),
-    )
+    return mass, arr
 
 
 def average_to_grid(

@@ -337,26 +337,9 @@ def identify_hr(
     Thesis, section "Linear Time Invariant Model" (chapter "Modelling and Control of Heart
     Rate"): LS ARX fits, AIC over orders, order 2 fixed for control.
     """
-    e = _as_1d(er, "er")
-    h = _as_1d(hr, "hr")
-    if e.size != h.size:
-        raise InvalidInputError(f"er and hr must have the same length, got {e.size} and {h.size}")
-    rest = check_positive(hr_rest, "hr_rest", unit="bpm")
-    step = check_positive(ts, "ts", unit="s")
-    if isinstance(max_order, bool) or not isinstance(max_order, int) or not 2 <= max_order <= 6:
-        raise InvalidInputError(f"max_order must be an integer in [2, 6], got {max_order!r}")
-    if er_timing not in ("period_ending", "period_starting"):
-        raise InvalidInputError(
-            f"er_timing must be 'period_ending' or 'period_starting', got {er_timing!r}"
-        )
-    if np.any(e[np.isfinite(e)] < 0):
-        raise InvalidInputError("er must be >= 0 Hz where present")
-    if np.any(h[np.isfinite(h)] <= 0):
-        raise InvalidInputError("hr must be > 0 bpm where present")
-
+    e, h, rest, step = _check_hr_record(er, hr, hr_rest, ts, max_order, er_timing)
     u = np.append(e[1:], np.nan) if er_timing == "period_ending" else e
-    y = h - rest
-    bouts = split_bouts(y, u)
+    bouts = split_bouts(h - rest, u)
     if not bouts:
         raise PersonalModelError(
             f"no run of at least {_MIN_BOUT} samples with both ER and HR present"
@@ -368,18 +351,7 @@ def identify_hr(
     except IdentificationError as exc:
         raise PersonalModelError(f"ARX(2,2) could not be fitted: {exc}") from exc
     _check_22(fit22)
-
-    grid_fits: list[ArxFit] = []
-    pairs: list[tuple[int, int]] = []
-    for top in range(max_order, 1, -1):  # a high order may be rank deficient: shrink the grid
-        pairs = [(na, nb) for na in range(1, top + 1) for nb in range(1, top + 1)]
-        try:
-            grid_fits = fit_orders(ys, us, pairs, 1, ts=step)
-            break
-        except IdentificationError:
-            continue
-    if not grid_fits:
-        pairs, grid_fits = [(2, 2)], [fit22]
+    pairs, grid_fits = _order_grid(ys, us, max_order, step, fit22)
     best = min(range(len(grid_fits)), key=lambda i: grid_fits[i].aic)
     bf = grid_fits[best]
     a1, a2 = fit22.model.a
@@ -401,6 +373,46 @@ def identify_hr(
         n_bouts=len(bouts),
         ts=step,
     )
+
+
+def _check_hr_record(
+    er: ArrayLike, hr: ArrayLike, hr_rest: float, ts: float, max_order: object, er_timing: object
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+    """``(er, hr, hr_rest, ts)`` checked, or InvalidInputError (see :func:`identify_hr`)."""
+    e = _as_1d(er, "er")
+    h = _as_1d(hr, "hr")
+    if e.size != h.size:
+        raise InvalidInputError(f"er and hr must have the same length, got {e.size} and {h.size}")
+    rest = check_positive(hr_rest, "hr_rest", unit="bpm")
+    step = check_positive(ts, "ts", unit="s")
+    if isinstance(max_order, bool) or not isinstance(max_order, int) or not 2 <= max_order <= 6:
+        raise InvalidInputError(f"max_order must be an integer in [2, 6], got {max_order!r}")
+    if er_timing not in ("period_ending", "period_starting"):
+        raise InvalidInputError(
+            f"er_timing must be 'period_ending' or 'period_starting', got {er_timing!r}"
+        )
+    if np.any(e[np.isfinite(e)] < 0):
+        raise InvalidInputError("er must be >= 0 Hz where present")
+    if np.any(h[np.isfinite(h)] <= 0):
+        raise InvalidInputError("hr must be > 0 bpm where present")
+    return e, h, rest, step
+
+
+def _order_grid(
+    ys: list[NDArray[np.float64]],
+    us: list[NDArray[np.float64]],
+    max_order: int,
+    step: float,
+    fit22: ArxFit,
+) -> tuple[list[tuple[int, int]], list[ArxFit]]:
+    """The AIC grid's orders and fits, shrunk while a high order is rank deficient."""
+    for top in range(max_order, 1, -1):
+        pairs = [(na, nb) for na in range(1, top + 1) for nb in range(1, top + 1)]
+        try:
+            return pairs, fit_orders(ys, us, pairs, 1, ts=step)
+        except IdentificationError:
+            continue
+    return [(2, 2)], [fit22]
 
 
 # --- VO2 -------------------------------------------------------------------------------
@@ -593,37 +605,10 @@ def identify_vo2(
     "Estimated coefficient f(u)" and "Estimated G(z)" (the preset).
     """
     preset = vo2_preset(exercise)
-    try:
-        u = np.asarray(inputs, dtype=np.float64)
-        y = np.asarray(d_pct_vo2, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError("inputs and d_pct_vo2 must be numeric arrays") from exc
-    if u.ndim != 2 or u.shape[1] != len(VO2_INPUTS):
-        raise InvalidInputError(
-            f"inputs must have shape (N, {len(VO2_INPUTS)}) with columns {VO2_INPUTS}, "
-            f"got {u.shape}"
-        )
-    if y.ndim != 1 or y.size != u.shape[0]:
-        raise InvalidInputError(
-            f"d_pct_vo2 must be 1-D with one value per row of inputs ({u.shape[0]}), "
-            f"got shape {y.shape}"
-        )
-    if np.any(np.isinf(u)) or np.any(np.isinf(y)):
-        raise InvalidInputError("inputs and d_pct_vo2 must be finite or NaN (missing)")
+    u, y = _check_vo2_record(inputs, d_pct_vo2)
     step = check_positive(ts, "ts", unit="s")
     structure = _structure_of(preset)
-    min_len = (
-        max(
-            max(nk + nb, nf)
-            for nk, nb, nf in zip(structure.nk, structure.nb, structure.nf, strict=True)
-        )
-        + 2
-    )
-    bouts = split_bouts(u, y, min_len=min_len)
-    if not bouts:
-        raise PersonalModelError(
-            f"no run of at least {min_len} samples with every input and Δ%VO2 present"
-        )
+    bouts = _vo2_bouts(u, y, structure)
     experiments: Sequence[tuple[ArrayLike, ArrayLike]] = [(b[0], b[1]) for b in bouts]
     try:
         fit = fit_hammerstein(
@@ -651,6 +636,50 @@ def identify_vo2(
         n_samples=sum(int(b[1].size) for b in bouts),
         n_bouts=len(bouts),
     )
+
+
+def _vo2_bouts(
+    u: NDArray[np.float64], y: NDArray[np.float64], structure: HammersteinStructure
+) -> list[tuple[NDArray[np.float64], ...]]:
+    """The runs with every input and Δ%VO2 present, long enough for the orders."""
+    min_len = (
+        max(
+            max(nk + nb, nf)
+            for nk, nb, nf in zip(structure.nk, structure.nb, structure.nf, strict=True)
+        )
+        + 2
+    )
+    bouts = split_bouts(u, y, min_len=min_len)
+    if not bouts:
+        raise PersonalModelError(
+            f"no run of at least {min_len} samples with every input and Δ%VO2 present"
+        )
+    return bouts
+
+
+def _check_vo2_record(
+    inputs: ArrayLike, d_pct_vo2: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(inputs, d_pct_vo2)`` as float arrays, or InvalidInputError (see
+    :func:`identify_vo2`)."""
+    try:
+        u = np.asarray(inputs, dtype=np.float64)
+        y = np.asarray(d_pct_vo2, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError("inputs and d_pct_vo2 must be numeric arrays") from exc
+    if u.ndim != 2 or u.shape[1] != len(VO2_INPUTS):
+        raise InvalidInputError(
+            f"inputs must have shape (N, {len(VO2_INPUTS)}) with columns {VO2_INPUTS}, "
+            f"got {u.shape}"
+        )
+    if y.ndim != 1 or y.size != u.shape[0]:
+        raise InvalidInputError(
+            f"d_pct_vo2 must be 1-D with one value per row of inputs ({u.shape[0]}), "
+            f"got shape {y.shape}"
+        )
+    if np.any(np.isinf(u)) or np.any(np.isinf(y)):
+        raise InvalidInputError("inputs and d_pct_vo2 must be finite or NaN (missing)")
+    return u, y
 
 
 def _safe_fit(y: NDArray[np.float64], yh: NDArray[np.float64]) -> float:
