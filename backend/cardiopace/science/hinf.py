@@ -47,9 +47,10 @@ Design pipeline (:func:`design_hinf`)
    removes the -1e6 rad/s pole.
 7. Controller back to discrete time by Tustin (``control.sample_system(K, ts,
    'tustin')``), as state space ``(A, B, C, D)`` and as ``num/den`` in z.
-8. Loop checks on the design model (:func:`loop_checks`); a loop that is not stable with
-   margin (:data:`POLE_RADIUS_LIMIT`) or has non-finite numbers raises
-   :class:`~cardiopace.science.errors.DesignError`.
+8. Loop checks on the design model (:func:`~cardiopace.science.hinf_loop.loop_checks`);
+   a loop that is not stable with margin
+   (:data:`~cardiopace.science.hinf_loop.POLE_RADIUS_LIMIT`) or has non-finite numbers
+   raises :class:`~cardiopace.science.errors.DesignError`.
 
 Executor
 --------
