@@ -1,7 +1,7 @@
 """Shared test configuration: the throwaway PostgreSQL and Redis servers.
 
 ``make test`` runs the store, end-to-end and scale-out tests against a real PostgreSQL and a
-real Redis (started once per test run by :mod:`cardiopace.localservers`) as well as against
+real Redis (started once per test run by :mod:`cardiopace.bench.servers`) as well as against
 SQLite and the in-process bus. Where the server binaries are missing the tests that need them
 skip, saying what to install; ``CARDIOPACE_REQUIRE_SERVERS=1`` (set by ``.ci/run``) turns that
 skip into a failure, so CI can never pass by skipping them.

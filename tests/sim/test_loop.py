@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cardiopace.science.controllers import AdaptiveHinfController, PiController
+from cardiopace.science.controllers import PiController
+from cardiopace.science.hinf_control import AdaptiveHinfController
 from cardiopace.science.presets import exercise_spec
+from cardiopace.science.registry import make_controller
 from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.loop import (
     LoopResult,
@@ -14,7 +16,6 @@ from cardiopace.sim.loop import (
     run_closed_loop,
     segment_overshoots_pct,
 )
-from cardiopace.sim.registry import make_controller
 from cardiopace.sim.subjects import switch_model
 
 CASES = [(s, e) for s in ("S1", "S2") for e in ("walking", "cycling", "rowing")]

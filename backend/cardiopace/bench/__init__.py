@@ -1,7 +1,7 @@
 """The benchmarks, one module each, and their tooling.
 
 - :mod:`~cardiopace.bench.core`: ER-estimator accuracy and throughput, H∞ design time
-  (``cardiopace bench-core``);
+  (``cardiopace bench-core``), with the timing helpers of :mod:`~cardiopace.bench.core_timing`;
 - :mod:`~cardiopace.bench.closed_loop`: every thesis case x controller x variant, the
   oracle and the cohort (``cardiopace bench``); :mod:`~cardiopace.bench.html` renders it
   as a page (``--html``);

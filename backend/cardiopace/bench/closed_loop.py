@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cardiopace.runtime.design_worker import WORKER_EXECUTOR
 from cardiopace.science._checks import finite_or_none
 from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.presets import (
@@ -34,10 +35,11 @@ from cardiopace.science.presets import (
     BENCHMARK_FLOOR_BPM,
     exercise_spec,
 )
+from cardiopace.science.registry import CONTROLLERS, make_controller
 from cardiopace.sim.cohort import ArxSubject, sample_cohort
 from cardiopace.sim.human import HumanActuation
 from cardiopace.sim.loop import LoopResult, run_closed_loop, segment_overshoots_pct
-from cardiopace.sim.registry import CONTROLLERS, make_controller, make_plant
+from cardiopace.sim.registry import make_plant
 from cardiopace.sim.subjects import switch_model
 
 __all__ = [
@@ -162,7 +164,7 @@ def run_bench(
     Parameters
     ----------
     controllers : sequence of str, optional
-        Names from :data:`cardiopace.sim.registry.CONTROLLERS` (default: all).
+        Names from :data:`cardiopace.science.registry.CONTROLLERS` (default: all).
     variants : sequence of str
         From :data:`VARIANTS`.
     cases : sequence of (subject, exercise)
@@ -314,7 +316,7 @@ def _controller_rows(
     clean_sequences: list[NDArray[np.float64]] = []
     for variant in variants:
         for name in names:
-            r = case.run(variant, make_controller(name), max_fall_hz)
+            r = case.run(variant, make_controller(name, executor=WORKER_EXECUTOR), max_fall_hz)
             rows.append(_row(case.subject, case.exercise, variant, name, r))
             if variant == "clean":
                 clean_sequences.append(r.er_target)
@@ -426,7 +428,7 @@ def law_stable_on(
     theta : sequence of 4 float
         ``(a1, a2, b1, b2)``.
     """
-    from cardiopace.science.hinf import closed_loop_poles
+    from cardiopace.science.hinf_loop import closed_loop_poles
 
     n = np.asarray(num, dtype=np.float64)
     d = np.asarray(den, dtype=np.float64)
@@ -492,7 +494,7 @@ def run_cohort(
         for i, subj in enumerate(subjects):
             for name in names:
                 plant = HumanActuation.for_exercise(subj, exercise, seed=seed + i)
-                controller = make_controller(name)
+                controller = make_controller(name, executor=WORKER_EXECUTOR)
                 r = run_closed_loop(
                     plant,
                     controller,

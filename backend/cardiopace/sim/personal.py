@@ -27,8 +27,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cardiopace.science.controllers import AdaptiveHinfController, ControlContext
+from cardiopace.science.controllers import ControlContext
 from cardiopace.science.errors import InvalidInputError
+from cardiopace.science.hinf_control import AdaptiveHinfController
 from cardiopace.science.prbs import prbs_signal
 from cardiopace.science.presets import TS
 from cardiopace.science.profile import THESIS_REST_S
