@@ -92,8 +92,8 @@ def identify_session_command(session_id: int, data_dir: str | None) -> list[dict
     ValueError
         No such session, or the session cannot give a model (the message says why).
     """
-    from cardiopace.api.deps import audit
     from cardiopace.runtime.personal import IdentifyError, identify_session, model_out
+    from cardiopace.services.audit import audit
     from cardiopace.store import models as m
     from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
 
@@ -134,7 +134,6 @@ def report_command(session_id: int, fmt: str, data_dir: str | None) -> bytes:
         No such session, a live one, or a report that cannot be made (the message says
         why).
     """
-    from cardiopace.api.deps import audit
     from cardiopace.reports import (
         ReportError,
         build_report,
@@ -143,6 +142,7 @@ def report_command(session_id: int, fmt: str, data_dir: str | None) -> bytes:
         report_tcx,
         session_csv_zip,
     )
+    from cardiopace.services.audit import audit
     from cardiopace.store import models as m
     from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
 

@@ -17,20 +17,19 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 from cardiopace.api.accounts import AccountError, authenticate, create_clinician
-from cardiopace.api.deps import (
-    COOKIE_NAME,
-    audit,
-    check_ws_origin,
-    clinician_from_token,
-    device_from_token,
-    session_from_share_token,
-    ws_token,
-)
+from cardiopace.api.auth import COOKIE_NAME, ws_token
+from cardiopace.api.csrf import check_ws_origin
 from cardiopace.api.security import (
     create_access_token,
     hash_password,
     new_device_token,
     new_share_token,
+)
+from cardiopace.services.audit import audit
+from cardiopace.services.auth import (
+    clinician_from_token,
+    device_from_token,
+    session_from_share_token,
 )
 from cardiopace.settings import Settings
 from cardiopace.store.models import Clinician, Device, ExerciseSession, Subject

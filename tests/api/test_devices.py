@@ -11,10 +11,10 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 from cardiopace.api.app import MAX_BODY_BYTES
-from cardiopace.api.deps import device_from_token
 from cardiopace.api.schemas import MAX_CONFIG_BYTES
 from cardiopace.api.security import DEVICE_TOKEN_PREFIX, hash_token
 from cardiopace.devices.base import DeviceKind
+from cardiopace.services.auth import device_from_token
 from cardiopace.store.models import Device, ExerciseSession
 from tests.api.conftest import SUBJECT_BODY, Account, audit_rows
 

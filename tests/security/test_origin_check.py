@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
-from cardiopace.api.deps import COOKIE_NAME
+from cardiopace.api.auth import COOKIE_NAME
 from cardiopace.api.security import create_access_token
 from cardiopace.settings import Settings
 from tests.security.conftest import SUBJECT_BODY, Account

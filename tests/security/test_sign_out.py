@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocketDisconnect
 
-from cardiopace.api.deps import COOKIE_NAME
+from cardiopace.api.auth import COOKIE_NAME
 from cardiopace.store.models import RevokedToken
 from tests.security.conftest import SUBJECT_BODY, Account, audit_snapshot, hang_up, refused
 

@@ -13,7 +13,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from cardiopace.api.deps import COOKIE_NAME
+from cardiopace.api.auth import COOKIE_NAME
 from cardiopace.api.security import ACCESS_TOKEN_TTL, create_access_token
 from cardiopace.settings import Settings
 from tests.security.conftest import Account, World, audit_snapshot, hang_up, make_world, refused

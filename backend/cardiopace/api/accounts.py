@@ -12,13 +12,13 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from cardiopace.api.deps import audit
 from cardiopace.api.security import (
     dummy_password_hash,
     hash_password,
     needs_rehash,
     verify_password,
 )
+from cardiopace.services.audit import audit
 from cardiopace.store.models import Clinician
 
 __all__ = [

@@ -18,7 +18,8 @@ What the app does around the routes
 - **Errors.** Malformed JSON (or JSON the parser refuses: a 5000-digit number, nesting
   thousands deep) is a 400, a body without a JSON ``Content-Type`` a 415, a body that fails
   its schema a 422 naming each field and why; none echoes the input back (it may hold a
-  password).
+  password). A service's domain error is answered with its status code
+  (:mod:`cardiopace.api.errors`).
 - **Headers.** Every response carries ``X-Content-Type-Options: nosniff``,
   ``Referrer-Policy: no-referrer`` and ``X-Frame-Options: DENY``; ``/api/`` responses also
   ``Cache-Control: no-store`` (they hold health data and tokens).
@@ -49,7 +50,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketState
 
 from cardiopace import __version__
-from cardiopace.api import openapi
+from cardiopace.api import errors, openapi
 from cardiopace.api.routes import auth, devices, subjects
 from cardiopace.devices.factory import set_serial_network_allowed
 from cardiopace.settings import Settings, get_settings
@@ -397,6 +398,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.shutdown_hooks = []
     for router in ROUTERS:
         app.include_router(router)
+    errors.install(app)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(sa.exc.OperationalError, _database_error)  # type: ignore[arg-type]

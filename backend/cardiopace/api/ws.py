@@ -43,25 +43,25 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketState
 
-from cardiopace.api.deps import (
-    audit,
-    check_ws_origin,
-    clinician_from_token,
-    device_from_token,
-    session_from_share_token,
-    token_revoked,
-    ws_token,
-)
+from cardiopace.api.auth import ws_token
+from cardiopace.api.csrf import check_ws_origin
 from cardiopace.api.revocation import (
     TokenWatch,
     access_token_topic,
     device_token_topic,
     share_token_topic,
 )
-from cardiopace.api.routes.sessions import _LOG_COLUMNS
 from cardiopace.api.security import TokenError, access_token_expiry, hash_token
 from cardiopace.runtime.bus import Subscription, cues_topic, live_topic, marker_message
 from cardiopace.runtime.manager import SessionManager
+from cardiopace.services.audit import audit
+from cardiopace.services.auth import (
+    clinician_from_token,
+    device_from_token,
+    session_from_share_token,
+    token_revoked,
+)
+from cardiopace.services.sessions import LOG_COLUMNS
 from cardiopace.settings import Settings
 from cardiopace.store import models as m
 
@@ -246,9 +246,9 @@ async def live(ws: WebSocket, session_id: int) -> None:
                 return clinician.id, None
             audit(db, clinician, "session.live", "session", session_id)
             db.commit()
-            cols = [getattr(m.ControlLogEntry, c) for c in _LOG_COLUMNS]
+            cols = [getattr(m.ControlLogEntry, c) for c in LOG_COLUMNS]
             log = [
-                dict(zip(_LOG_COLUMNS, r, strict=True))
+                dict(zip(LOG_COLUMNS, r, strict=True))
                 for r in db.execute(
                     sa.select(*cols)
                     .where(m.ControlLogEntry.session_id == session_id)

@@ -154,7 +154,7 @@ class Clinician(Base):
 
 class RevokedToken(Base):
     """An access token signed out before it expired, by its hash: refused until it would
-    have expired, then forgotten (:func:`cardiopace.api.deps.revoke_access_token`)."""
+    have expired, then forgotten (:func:`cardiopace.services.auth.revoke_access_token`)."""
 
     __tablename__ = "revoked_tokens"
     __table_args__ = (sa.Index("ix_revoked_tokens_expires_at", "expires_at"),)

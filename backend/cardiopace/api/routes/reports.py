@@ -12,12 +12,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request, Response
-from fastapi.concurrency import run_in_threadpool
+from fastapi import APIRouter, Request, Response
 
-from cardiopace.api.deps import CurrentClinician, DbSession, IdPath, audit, owned_session
+from cardiopace.api.deps import CurrentClinician, DbSession, IdPath
 from cardiopace.api.openapi import conflict, error
 from cardiopace.api.report_pool import Format, ReportBusy, ReportFailed, ReportPool
+from cardiopace.services.errors import Conflict, Unavailable
+from cardiopace.services.reports import download_report
 
 __all__ = ["REPORT_CSP", "router"]
 
@@ -29,8 +30,6 @@ REPORT_CSP = (
     "frame-ancestors 'none'"
 )
 """The HTML report's policy: its inline scripts and styles run, nothing is fetched."""
-
-_READY = ("finished", "stopped", "interrupted")
 
 
 def _pool(request: Request) -> ReportPool:
@@ -46,38 +45,23 @@ def _pool(request: Request) -> ReportPool:
     return pool
 
 
-def _authorise(db: DbSession, me: CurrentClinician, session_id: int) -> None:
-    row = owned_session(db, me, session_id)
-    if row.state not in _READY:
-        raise HTTPException(
-            409, f"session {session_id} is {row.state}: a report is made once it has ended"
-        )
-
-
-def _audit(db: DbSession, me: CurrentClinician, session_id: int, fmt: str) -> None:
-    audit(db, me, "session.report", "session", session_id, {"format": fmt})
-    db.commit()
-
-
 async def _build(
     request: Request, db: DbSession, me: CurrentClinician, session_id: int, fmt: Format
 ) -> bytes:
-    """Authorise (the owner, an ended session), build in a worker, then audit the download.
+    """The report, built in the pool's worker process once the service has authorised it
+    (the owner, an ended session); the pool's refusals as domain errors."""
 
-    The store is read and written on the threadpool, and the report is built in another
-    process (:mod:`cardiopace.api.report_pool`): nothing of it runs on the event loop.
-    """
-    await run_in_threadpool(_authorise, db, me, session_id)
-    try:
-        data = await _pool(request).build(session_id, fmt)
-    except ReportBusy as exc:
-        raise HTTPException(503, str(exc), headers={"Retry-After": "5"}) from exc
-    except ReportFailed as exc:
-        if fmt == "pdf":
-            raise HTTPException(503, f"cannot render the PDF here: {exc}") from exc
-        raise HTTPException(409, str(exc)) from exc
-    await run_in_threadpool(_audit, db, me, session_id, fmt)
-    return data
+    async def build(sid: int) -> bytes:
+        try:
+            return await _pool(request).build(sid, fmt)
+        except ReportBusy as exc:
+            raise Unavailable(str(exc), retry_after=5) from exc
+        except ReportFailed as exc:
+            if fmt == "pdf":
+                raise Unavailable(f"cannot render the PDF here: {exc}") from exc
+            raise Conflict(str(exc)) from exc
+
+    return await download_report(db, me, session_id, fmt, build)
 
 
 def _disposition(session_id: int, ext: str, inline: bool) -> dict[str, str]:
