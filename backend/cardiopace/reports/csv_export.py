@@ -194,6 +194,60 @@ def _readme(session: m.ExerciseSession, counts: dict[str, int]) -> str:
     return "\n".join(lines)
 
 
+def _tables(db: Session, session_id: int) -> list[tuple[str, list[str], Any]]:
+    """Each CSV file of the zip, in the zip's order: its name, header and query (the
+    measured VO2 only when some was attached)."""
+    cl = [c for c, _ in COLUMNS["control_log.csv"]]
+    tables: list[tuple[str, list[str], Any]] = [
+        (
+            "control_log.csv",
+            cl,
+            sa.select(*[getattr(m.ControlLogEntry, c) for c in cl])
+            .where(m.ControlLogEntry.session_id == session_id)
+            .order_by(m.ControlLogEntry.tick),
+        )
+    ]
+    for name, model in _STREAMS.items():
+        names = [c for c, _ in COLUMNS[name]]
+        query = (
+            sa.select(*[getattr(model, c) for c in names])
+            .where(model.session_id == session_id)  # type: ignore[attr-defined]
+            .order_by(model.t, model.id)  # type: ignore[attr-defined]
+        )
+        tables.append((name, names, query))
+    has_vo2 = db.scalar(sa.select(sa.func.count()).where(m.Vo2Measurement.session_id == session_id))
+    if has_vo2:
+        tables.append(
+            (
+                "vo2_measured.csv",
+                ["t", "vo2"],
+                sa.select(m.Vo2Measurement.t, m.Vo2Measurement.vo2)
+                .where(m.Vo2Measurement.session_id == session_id)
+                .order_by(m.Vo2Measurement.t, m.Vo2Measurement.id),
+            )
+        )
+    alarm_names = [c for c, _ in COLUMNS["alarms.csv"]]
+    tables.append(
+        (
+            "alarms.csv",
+            alarm_names,
+            sa.select(*[getattr(m.Alarm, c) for c in alarm_names])
+            .where(m.Alarm.session_id == session_id)
+            .order_by(m.Alarm.t, m.Alarm.id),
+        )
+    )
+    tables.append(
+        (
+            "markers.csv",
+            ["t", "note", "author"],
+            sa.select(m.Marker.t, m.Marker.note, m.Marker.author)
+            .where(m.Marker.session_id == session_id)
+            .order_by(m.Marker.t, m.Marker.id),
+        )
+    )
+    return tables
+
+
 def session_csv_zip(db: Session, session_id: int) -> bytes:
     """The session's data as a zip of CSV files (see the module docstring).
 
@@ -219,70 +273,7 @@ def session_csv_zip(db: Session, session_id: int) -> bytes:
     buf = io.BytesIO()
     counts: dict[str, int] = {}
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        cl = [c for c, _ in COLUMNS["control_log.csv"]]
-        cols = [getattr(m.ControlLogEntry, c) for c in cl]
-        counts["control_log.csv"] = _write(
-            zf,
-            "control_log.csv",
-            cl,
-            _rows(
-                db,
-                sa.select(*cols)
-                .where(m.ControlLogEntry.session_id == session_id)
-                .order_by(m.ControlLogEntry.tick),
-            ),
-        )
-        for name, model in _STREAMS.items():
-            names = [c for c, _ in COLUMNS[name]]
-            mcols = [getattr(model, c) for c in names]
-            counts[name] = _write(
-                zf,
-                name,
-                names,
-                _rows(
-                    db,
-                    sa.select(*mcols)
-                    .where(model.session_id == session_id)  # type: ignore[attr-defined]
-                    .order_by(model.t, model.id),  # type: ignore[attr-defined]
-                ),
-            )
-        has_vo2 = db.scalar(
-            sa.select(sa.func.count()).where(m.Vo2Measurement.session_id == session_id)
-        )
-        if has_vo2:
-            counts["vo2_measured.csv"] = _write(
-                zf,
-                "vo2_measured.csv",
-                ["t", "vo2"],
-                _rows(
-                    db,
-                    sa.select(m.Vo2Measurement.t, m.Vo2Measurement.vo2)
-                    .where(m.Vo2Measurement.session_id == session_id)
-                    .order_by(m.Vo2Measurement.t, m.Vo2Measurement.id),
-                ),
-            )
-        alarm_cols = [getattr(m.Alarm, c) for c, _ in COLUMNS["alarms.csv"]]
-        counts["alarms.csv"] = _write(
-            zf,
-            "alarms.csv",
-            [c for c, _ in COLUMNS["alarms.csv"]],
-            _rows(
-                db,
-                sa.select(*alarm_cols)
-                .where(m.Alarm.session_id == session_id)
-                .order_by(m.Alarm.t, m.Alarm.id),
-            ),
-        )
-        counts["markers.csv"] = _write(
-            zf,
-            "markers.csv",
-            ["t", "note", "author"],
-            _rows(
-                db,
-                sa.select(m.Marker.t, m.Marker.note, m.Marker.author)
-                .where(m.Marker.session_id == session_id)
-                .order_by(m.Marker.t, m.Marker.id),
-            ),
-        )
+        for name, header, query in _tables(db, session_id):
+            counts[name] = _write(zf, name, header, _rows(db, query))
         zf.writestr("README.txt", _readme(row, counts))
     return buf.getvalue()

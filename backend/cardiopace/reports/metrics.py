@@ -387,6 +387,56 @@ def _finite(*xs: NDArray[np.float64]) -> NDArray[np.bool_]:
     return ok
 
 
+def _rows(
+    t: ArrayLike, y: ArrayLike, target: ArrayLike, er_target: ArrayLike, er_est: ArrayLike
+) -> tuple[NDArray[np.float64], ...]:
+    """The block's columns as float arrays, each of the length of ``t``."""
+    tt = _arr(t, "t")
+    yy, rr = _arr(y, "y"), _arr(target, "target")
+    u, v = _arr(er_target, "er_target"), _arr(er_est, "er_est")
+    for name, a in (("y", yy), ("target", rr), ("er_target", u), ("er_est", v)):
+        if a.shape != tt.shape:
+            raise InvalidInputError(f"{name} must have the length of t ({tt.size}), got {a.size}")
+    return tt, yy, rr, u, v
+
+
+def _block_overshoot(
+    yy: NDArray[np.float64],
+    phase_target: float | None,
+    y0: float,
+    tol_abs: float,
+    tol_rel: float,
+) -> float:
+    """The phase's overshoot, %: NaN without a target, a start, or a step out of the zone."""
+    if phase_target is None or not math.isfinite(y0):
+        return math.nan
+    step_tol = tol_abs + tol_rel * abs(phase_target)
+    yv = yy[np.isfinite(yy)]
+    if abs(phase_target - y0) > step_tol and yv.size:
+        return overshoot_pct(yv, phase_target, y0)
+    return math.nan
+
+
+def _er_stats(
+    u: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], float, float]:
+    """ER_T's logged values, its RMS change per tick and its correlation with ER_est."""
+    uu = u[np.isfinite(u)]
+    d_er = d_er_rms(uu) if uu.size >= 2 else math.nan
+    pair = _finite(u, v)
+    r_er = er_correlation(u[pair], v[pair]) if pair.sum() >= 2 else math.nan
+    return uu, d_er, r_er
+
+
+def _block_vo2_fit(
+    vo2_est: ArrayLike | None, vo2_measured: ArrayLike | None
+) -> tuple[float, float, int]:
+    """:func:`vo2_fit` of the block's rows; NaN, NaN, 0 without both series."""
+    if vo2_est is None or vo2_measured is None:
+        return math.nan, math.nan, 0
+    return vo2_fit(_arr(vo2_measured, "vo2_measured"), _arr(vo2_est, "vo2_est"))
+
+
 def block_metrics(
     label: str,
     t: ArrayLike,
@@ -435,30 +485,15 @@ def block_metrics(
     -------
     BlockMetrics
     """
-    tt = _arr(t, "t")
-    yy, rr = _arr(y, "y"), _arr(target, "target")
-    u, v = _arr(er_target, "er_target"), _arr(er_est, "er_est")
-    for name, a in (("y", yy), ("target", rr), ("er_target", u), ("er_est", v)):
-        if a.shape != tt.shape:
-            raise InvalidInputError(f"{name} must have the length of t ({tt.size}), got {a.size}")
+    tt, yy, rr, u, v = _rows(t, y, target, er_target, er_est)
     tol = tol_abs + tol_rel * np.abs(rr)
     both = _finite(yy, rr)
     e = e_rms(rr[both], yy[both]) if both.any() else math.nan
-    uu = u[np.isfinite(u)]
-    d_er = d_er_rms(uu) if uu.size >= 2 else math.nan
-    pair = _finite(u, v)
-    r_er = er_correlation(u[pair], v[pair]) if pair.sum() >= 2 else math.nan
-    over = math.nan
-    if phase_target is not None and math.isfinite(y0):
-        step_tol = tol_abs + tol_rel * abs(phase_target)
-        yv = yy[np.isfinite(yy)]
-        if abs(phase_target - y0) > step_tol and yv.size:
-            over = overshoot_pct(yv, phase_target, y0)
+    uu, d_er, r_er = _er_stats(u, v)
+    over = _block_overshoot(yy, phase_target, y0, tol_abs, tol_rel)
     reach = time_to_reach(tt, yy, rr, t0, tol) if both.any() else math.nan
     zone_s, zone_frac = time_in_zone(yy, rr, tol, ts)
-    vr, vf, vn = math.nan, math.nan, 0
-    if vo2_est is not None and vo2_measured is not None:
-        vr, vf, vn = vo2_fit(_arr(vo2_measured, "vo2_measured"), _arr(vo2_est, "vo2_est"))
+    vr, vf, vn = _block_vo2_fit(vo2_est, vo2_measured)
     return BlockMetrics(
         label=label,
         t0=float(t0),

@@ -531,6 +531,63 @@ def _with(b: rm.BlockMetrics, **kw: Any) -> rm.BlockMetrics:
     return dataclasses.replace(b, **kw)
 
 
+def _alarms(db: Session, session_id: int) -> tuple[AlarmItem, ...]:
+    """The session's alarms in time order."""
+    return tuple(
+        AlarmItem(a.t, a.priority, a.kind, a.message, a.cleared_t, a.acknowledged_by is not None)
+        for a in db.scalars(
+            sa.select(m.Alarm).where(m.Alarm.session_id == session_id).order_by(m.Alarm.t)
+        )
+    )
+
+
+def _stopped_by(db: Session, row: m.ExerciseSession, alarms: tuple[AlarmItem, ...]) -> str | None:
+    """Who stopped a stopped session (the audit log's actor, else the stop alarm's
+    message); None for a session in any other state."""
+    if row.state != "stopped":
+        return None
+    stopped_by = db.scalar(
+        sa.select(m.AuditLogEntry.who)
+        .where(
+            m.AuditLogEntry.action == "session.stopped",
+            m.AuditLogEntry.object_id == str(row.id),
+        )
+        .order_by(m.AuditLogEntry.id.desc())
+        .limit(1)
+    )
+    if stopped_by is None:
+        # rows without the object id: the alarm's message names who stopped it
+        stop = [a for a in alarms if a.kind == "stopped"]
+        stopped_by = stop[0].message if stop else None
+    return stopped_by
+
+
+def _cue_counts(db: Session, session_id: int) -> tuple[int, int]:
+    """How many logged cues (a stop cue aside) were delivered, and how many were logged."""
+    log = m.ControlLogEntry
+    delivered, logged = db.execute(
+        sa.select(
+            sa.func.count().filter(log.delivered.is_(True)),
+            sa.func.count(),
+        ).where(log.session_id == session_id, log.cue.is_not(None), log.cue != "stop")
+    ).one()
+    return int(delivered or 0), int(logged or 0)
+
+
+def _subject(subj: m.Subject) -> dict[str, Any]:
+    """The subject's facts the report shows."""
+    return {
+        "id": subj.id,
+        "name": subj.name,
+        "age": subj.age,
+        "sex": subj.sex,
+        "mass_kg": subj.mass_kg,
+        "height_cm": subj.height_cm,
+        "vo2max": subj.vo2max,
+        "vo2rest": subj.vo2rest,
+    }
+
+
 def build_report(db: Session, session_id: int) -> Report:
     """Read session ``session_id`` from the store into a :class:`Report`.
 
@@ -563,54 +620,20 @@ def build_report(db: Session, session_id: int) -> Report:
     band = (float(band_p[0]), float(band_p[1])) if band_p else spec.band
     counts, end_t = _counts_and_end(db, session_id)
     series = _series(db, session_id)
-    alarms = tuple(
-        AlarmItem(a.t, a.priority, a.kind, a.message, a.cleared_t, a.acknowledged_by is not None)
-        for a in db.scalars(
-            sa.select(m.Alarm).where(m.Alarm.session_id == session_id).order_by(m.Alarm.t)
-        )
-    )
+    alarms = _alarms(db, session_id)
     markers = tuple(
         MarkerItem(k.t, k.note, k.author) for k in db.scalars(m.Marker.timeline(session_id))
     )
-    stopped_by = None
-    if row.state == "stopped":
-        stopped_by = db.scalar(
-            sa.select(m.AuditLogEntry.who)
-            .where(
-                m.AuditLogEntry.action == "session.stopped",
-                m.AuditLogEntry.object_id == str(session_id),
-            )
-            .order_by(m.AuditLogEntry.id.desc())
-            .limit(1)
-        )
-        if stopped_by is None:
-            # older rows may lack the object id: fall back on the alarm's message
-            stop = [a for a in alarms if a.kind == "stopped"]
-            stopped_by = stop[0].message if stop else None
+    stopped_by = _stopped_by(db, row, alarms)
     actions = _actions(db, session_id)
-    log = m.ControlLogEntry
-    delivered, logged = db.execute(
-        sa.select(
-            sa.func.count().filter(log.delivered.is_(True)),
-            sa.func.count(),
-        ).where(log.session_id == session_id, log.cue.is_not(None), log.cue != "stop")
-    ).one()
+    delivered, logged = _cue_counts(db, session_id)
     phases = _phase_items(protocol, end_t, mode)
     rejected = sum(1 for a in alarms if a.kind == "design_rejected")
     ceiling = params.get("hr_ceiling_bpm")
     default_ceiling = CEILING_FRACTION * (220.0 - float(subj.age))
     return Report(
         session_id=row.id,
-        subject={
-            "id": subj.id,
-            "name": subj.name,
-            "age": subj.age,
-            "sex": subj.sex,
-            "mass_kg": subj.mass_kg,
-            "height_cm": subj.height_cm,
-            "vo2max": subj.vo2max,
-            "vo2rest": subj.vo2rest,
-        },
+        subject=_subject(subj),
         exercise=row.exercise,
         unit=spec.unit,
         band=band,
@@ -635,8 +658,8 @@ def build_report(db: Session, session_id: int) -> Report:
         alarms=alarms,
         markers=markers,
         actions=actions,
-        cues_delivered=int(delivered or 0),
-        cues_logged=int(logged or 0),
+        cues_delivered=delivered,
+        cues_logged=logged,
         series=series,
         metrics=_metrics(series, phases, mode, band, counts, end_t, rejected),
     )
