@@ -1,5 +1,5 @@
-"""Tests of /api/auth, of the authentication dependencies (api/deps.py) on every route, of
-the WebSocket helpers, and of api/accounts.py."""
+"""Tests of /api/auth, of the authentication dependencies (api/deps.py, api/auth.py) on
+every route, of the WebSocket helpers, and of api/accounts.py."""
 
 from __future__ import annotations
 

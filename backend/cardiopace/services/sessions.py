@@ -42,8 +42,10 @@ __all__ = [
     "ack_alarm",
     "act",
     "add_marker",
+    "alarms_of",
     "import_vo2",
     "list_sessions",
+    "markers_of",
     "read_log",
     "read_session",
     "read_vo2",
@@ -135,6 +137,18 @@ def read_session(db: Session, me: m.Clinician, session_id: int) -> m.ExerciseSes
     audit(db, me, "session.read", "session", session_id)
     db.commit()
     return row
+
+
+def alarms_of(db: Session, session_id: int) -> Sequence[m.Alarm]:
+    """The session's alarms, in the order they were raised."""
+    return db.scalars(
+        sa.select(m.Alarm).where(m.Alarm.session_id == session_id).order_by(m.Alarm.id)
+    ).all()
+
+
+def markers_of(db: Session, session_id: int) -> Sequence[m.Marker]:
+    """The notes on the session's timeline, in time order."""
+    return db.scalars(m.Marker.timeline(session_id)).all()
 
 
 def _finite(row: Sequence[Any]) -> dict[str, Any]:

@@ -14,7 +14,6 @@ import io
 from typing import Annotated, Any
 
 import segno
-import sqlalchemy as sa
 from fastapi import APIRouter, Query, Request, status
 
 from cardiopace.api.deps import CurrentClinician, DbSession, IdPath, OffsetQuery
@@ -77,15 +76,10 @@ def session_out(
     band = params.get("band") or exercise_spec(row.exercise).band
     view = manager.live_view(row.id)
     live = view.snapshot if view is not None else None
-    alarms = [
-        _alarm_out(a).model_dump()
-        for a in db.scalars(
-            sa.select(m.Alarm).where(m.Alarm.session_id == row.id).order_by(m.Alarm.id)
-        )
-    ]
+    alarms = [_alarm_out(a).model_dump() for a in service.alarms_of(db, row.id)]
     notes = [
         MarkerOut(id=k.id, t=k.t, note=k.note, author=k.author)
-        for k in (db.scalars(m.Marker.timeline(row.id)) if markers else ())
+        for k in (service.markers_of(db, row.id) if markers else ())
     ]
     return SessionOut(
         id=row.id,
