@@ -13,7 +13,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
-import cardiopace.api.routes.auth as auth_routes
+import cardiopace.services.auth as auth_service
 from cardiopace.api.accounts import create_clinician
 from cardiopace.api.ratelimit import LoginRateLimiter, Refusal, SharedLoginRateLimiter
 from tests.api.conftest import audit_rows
@@ -227,15 +227,15 @@ def clock(app: FastAPI) -> Clock:
 
 @pytest.fixture
 def checks(monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """The e-mails whose password the login route checked."""
+    """The e-mails whose password the login checked."""
     seen: list[str] = []
-    real = auth_routes.authenticate
+    real = auth_service.authenticate
 
     def counting(db: Session, email: str, password: str) -> Any:
         seen.append(email)
         return real(db, email, password)
 
-    monkeypatch.setattr(auth_routes, "authenticate", counting)
+    monkeypatch.setattr(auth_service, "authenticate", counting)
     return seen
 
 
