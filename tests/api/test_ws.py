@@ -528,3 +528,35 @@ def test_ingest_answers_a_binary_frame_and_closes_with_1003(
                 ).scalar()
             )
         )
+
+
+def test_live_with_an_id_beyond_the_store_is_missing_not_a_server_error(
+    client: TestClient, setup: dict[str, Any]
+) -> None:
+    # an id of 2^63 overflowed SQLite's INTEGER inside the handshake: an HTTP 500
+    for sid in (2**53, 2**63, 2**64 + 1):
+        code, _ = _refused(client, f"/ws/sessions/{sid}/live?token={setup['a']}")
+        assert code == 4404, sid
+
+
+def test_ingest_closes_with_4404_once_its_session_has_ended(
+    client: TestClient, clinician_a: Account, subject_a: int
+) -> None:
+    """An ingest socket whose session was stopped answered every further message
+    ``closed`` and stayed open until 20 of them; it now answers the first and closes."""
+    device_id, device_token = _device(client, clinician_a)
+    sid = _session(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
+    assert client.post(f"/api/sessions/{sid}/start", headers=clinician_a.headers).status_code == 200
+    manager = client.app.state.manager  # type: ignore[attr-defined]
+    with client.websocket_connect(f"/ws/ingest?token={device_token}") as ws:
+        ws.send_text('{"type": "samples", "rr": [[1.0, 0.8]]}')
+        assert ws.receive_json()["type"] == "accepted"
+        stop = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)
+        assert stop.status_code == 200, stop.text
+        _wait_for(lambda: manager.get(sid) is None)
+        ws.send_text('{"type": "samples", "rr": [[2.0, 0.8]]}')
+        reply = ws.receive_json()
+        assert (reply["type"], reply["code"]) == ("error", "closed"), reply
+        with pytest.raises(WebSocketDisconnect) as closed:
+            ws.receive_text()
+        assert closed.value.code == 4404

@@ -9,7 +9,8 @@ one of the allowed origins. A refused handshake is closed with a code that says 
   deleted: :mod:`cardiopace.api.revocation`), after which nothing it sends is acted on;
 - 4403: the ``Origin`` is not allowed;
 - 4404: no such session for this clinician (another clinician's session looks missing),
-  or no live session for this device;
+  or no live session for this device; on an open ingest socket, once its session has
+  ended (the message that found it ended is answered ``closed`` first);
 - 1009: a message too large; 1008: a message that breaks the rules (bad JSON, schema,
   rate): ingest replies with an error message first and closes only after repeated abuse.
 
@@ -51,6 +52,7 @@ from cardiopace.api.revocation import (
     device_token_topic,
     share_token_topic,
 )
+from cardiopace.api.schemas import MAX_JSON_ID
 from cardiopace.api.security import TokenError, access_token_expiry, hash_token
 from cardiopace.runtime.bus import Subscription, cues_topic, live_topic, marker_message
 from cardiopace.runtime.manager import SessionManager
@@ -241,7 +243,8 @@ async def live(ws: WebSocket, session_id: int) -> None:
             clinician = clinician_from_token(db, settings, token)
             if clinician is None or token is None:
                 return None, None
-            row = db.get(m.ExerciseSession, session_id)
+            # an id no session can have (beyond what JSON and the store hold) is missing
+            row = db.get(m.ExerciseSession, session_id) if 1 <= session_id <= MAX_JSON_ID else None
             if row is None or row.owner_id != clinician.id:
                 return clinician.id, None
             audit(db, clinician, "session.live", "session", session_id)
@@ -539,6 +542,10 @@ async def _ingest_local(
                 return  # sent with a replaced token: not taken (the caller closes)
             reply = await manager.ingest(runner, text)
             errors = await _answer_ingest(ws, reply, errors)
+            if reply.get("error") == "closed":
+                # the session has ended: nothing more is taken, and the phone hears so
+                await ws.close(code=4404, reason="the session has ended")
+                return
             if errors >= _MAX_INGEST_ERRORS:
                 await ws.close(code=1008, reason="too many invalid messages")
                 return
@@ -592,6 +599,9 @@ async def _ingest_remote(
                     await ws.close(code=1013, reason="the session's process is unreachable")
                     return
             errors = await _answer_ingest(ws, reply, errors)
+            if reply.get("error") == "closed":
+                await ws.close(code=4404, reason="the session has ended")
+                return
             if errors >= _MAX_INGEST_ERRORS:
                 await ws.close(code=1008, reason="too many invalid messages")
                 return
