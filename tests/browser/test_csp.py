@@ -4,18 +4,26 @@ The page's own module is left out (a signed-out browser would be sent to sign in
 is checked is plotly.js's load under the policy. The reference is chromium itself: with the
 policy's style hashes taken out, chromium refuses plotly.js's style sheet and names the hash
 it would have allowed, which must be one the service sends; with the service's own policy,
-nothing is refused.
+nothing is refused. plotly.js's global rules come from a vendored style sheet that the
+session page links with plotly.js's switch, and chromium, with no policy, shows they are
+the rules the served bundle would add itself.
 """
 
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import Any
 
 from tests.browser.conftest import watch
 from tests.e2e.conftest import Server
 
 _HASHES = re.compile(r" 'sha256-[A-Za-z0-9+/=]+'")
+_FRONTEND = Path(__file__).resolve().parents[2] / "frontend"
+_VENDOR_LINK = re.compile(
+    r'<link rel="stylesheet" href="/static/(css/vendor/plotly\.js-([0-9.]+)\.css)"'
+    r' id="plotly\.js-style-global" class="no-inline-styles">'
+)
 
 
 def _violations(page: Any) -> list[dict[str, Any]]:
@@ -73,3 +81,32 @@ def test_chromium_asks_for_exactly_the_hash_the_service_sends(server: Server, co
     }
     assert asked, w.console_errors
     assert {f"'{h}'" for h in asked} == {s.strip() for s in _HASHES.findall(csp)}
+
+
+def test_the_vendored_style_sheet_holds_the_served_plotly_js_rules(
+    server: Server, context: Any
+) -> None:
+    link = _VENDOR_LINK.search((_FRONTEND / "session.html").read_text(encoding="utf-8"))
+    assert link, "session.html should link plotly.js's rules with plotly.js's switch"
+    w = watch(context, server)
+    # a page of this origin with no policy and no switch: plotly.js adds its rules itself
+    w.page.route(
+        f"{server.base}/plotly-rules",
+        lambda r: r.fulfill(
+            body='<!doctype html><script src="/static/vendor/plotly.min.js"></script>'
+            f'<link rel="stylesheet" href="/static/{link.group(1)}" id="vendored">',
+            content_type="text/html",
+        ),
+    )
+    w.page.goto(f"{server.base}/plotly-rules")
+    w.page.wait_for_function("() => typeof Plotly === 'object'")
+    assert w.page.evaluate("() => Plotly.version") == link.group(2)
+    added, vendored = w.page.evaluate(
+        "() => [document.getElementById('plotly.js-style-global'),"
+        " document.getElementById('vendored')].map((e) =>"
+        " Array.from(e.sheet.cssRules, (r) => r.cssText))"
+    )
+    assert added, "plotly.js should add its global rules on a page with no switch"
+    # plotly.js inserts each rule at the start of its sheet
+    assert vendored == added[::-1]
+    w.check()
