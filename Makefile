@@ -26,9 +26,16 @@ $(STAMP): $(LOCK) pyproject.toml
 run: $(STAMP)
 	$(BIN)/cardiopace serve --demo
 
+# ESLint for the pages' scripts, at the versions of frontend/package-lock.json: `npm ci`
+# (re)installs them when frontend/node_modules is missing or older than the lock.
 lint: $(STAMP)
 	$(BIN)/ruff check backend tests alembic
 	$(BIN)/ruff format --check backend tests alembic
+	@[ frontend/node_modules/.installed -nt frontend/package-lock.json ] \
+	  && [ frontend/node_modules/.installed -nt frontend/package.json ] \
+	  || { npm ci --prefix frontend --no-audit --no-fund --loglevel=error >/dev/null \
+	       && touch frontend/node_modules/.installed; }
+	cd frontend && node_modules/.bin/eslint --max-warnings 0 js
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
