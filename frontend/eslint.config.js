@@ -1,6 +1,5 @@
-// ESLint for the pages' scripts: plain ES modules run by the browser as they are, with
-// ESLint's recommended rules. plotly.js is loaded by a classic <script> before the session
-// page's modules and is the global Plotly.
+// ESLint for the pages' scripts: plain ES modules that the browser runs as they are, with
+// ESLint's recommended rules and the browser's globals.
 import js from "@eslint/js";
 import globals from "globals";
 
@@ -11,7 +10,7 @@ export default [
     languageOptions: {
       ecmaVersion: "latest",
       sourceType: "module",
-      globals: { ...globals.browser, Plotly: "readonly" },
+      globals: globals.browser,
     },
     linterOptions: { reportUnusedDisableDirectives: "error" },
   },

@@ -12,6 +12,8 @@ import {
   requireClinician,
   showError,
 } from "./api.js";
+import { addFault, readDevice, renderDevices, showDeviceSource } from "./new-session/device.js";
+import { $, fail, numberIn } from "./new-session/fields.js";
 
 // The presets come from GET /api/protocols?exercise=… (the PRBS levels depend on the
 // exercise): [{name, mode, description, band, phases: [{name, duration_s, target_bpm,
@@ -21,7 +23,6 @@ const DURATION = [10, 7200];
 const TARGET = [40, 220];
 const VO2_TARGET = [3, 80];
 const MAX_PHASES = 50;
-const FAULT_KINDS = ["hr-stop", "hr-flat", "hr-jump", "acc-stop", "resp-stop"];
 
 let subjects = [];
 let devices = [];
@@ -52,28 +53,9 @@ const INITIAL_MODEL_HINT = {
   thesis: "The thesis's mean models, whatever this subject has recorded.",
 };
 
-const $ = (id) => document.getElementById(id);
-
 function exercise() {
   const checked = document.querySelector('input[name="exercise"]:checked');
   return checked ? checked.value : "cycling";
-}
-
-function fail(node, message) {
-  if (node) {
-    node.setAttribute("aria-invalid", "true");
-    node.focus();
-  }
-  throw new Error(message);
-}
-
-function numberIn(node, label, lo, hi, unit) {
-  const raw = node.value.trim();
-  const v = Number(raw);
-  if (!raw || !Number.isFinite(v) || v < lo || v > hi) {
-    fail(node, `${label} must be from ${lo} to ${hi} ${unit}${raw ? `, got ${raw}` : ""}.`);
-  }
-  return v;
 }
 
 // -- exercise band -------------------------------------------------------------------
@@ -527,109 +509,6 @@ function readCeiling() {
   return numberIn(node, "HR ceiling", Math.ceil(lo * hmax), Math.floor(hi * hmax), "bpm");
 }
 
-// -- device --------------------------------------------------------------------------
-
-function deviceSource() {
-  return document.querySelector('input[name="device-source"]:checked').value;
-}
-
-function showDeviceSource() {
-  const sim = deviceSource() === "simulated";
-  $("sim-options").hidden = !sim;
-  $("registered-options").hidden = sim;
-}
-
-function addFault(kind = "hr-stop", start = 600, duration = 60) {
-  const n = $("faults-body").children.length + 1;
-  const select = el(
-    "select",
-    { "aria-label": `Fault ${n} kind`, "data-field": "kind" },
-    ...FAULT_KINDS.map((k) => el("option", { value: k, selected: k === kind }, k)),
-  );
-  const row = el(
-    "tr",
-    {},
-    el("td", {}, select),
-    el(
-      "td",
-      {},
-      el("input", {
-        type: "number",
-        min: 0,
-        step: 1,
-        value: String(start),
-        "aria-label": `Fault ${n} start (s)`,
-        "data-field": "start_s",
-      }),
-    ),
-    el(
-      "td",
-      {},
-      el("input", {
-        type: "number",
-        min: 1,
-        step: 1,
-        value: String(duration),
-        "aria-label": `Fault ${n} duration (s)`,
-        "data-field": "duration_s",
-      }),
-    ),
-    el(
-      "td",
-      {},
-      el(
-        "button",
-        {
-          type: "button",
-          class: "btn small secondary",
-          "aria-label": `Remove fault ${n}`,
-          onclick: () => row.remove(),
-        },
-        "Remove",
-      ),
-    ),
-  );
-  $("faults-body").append(row);
-  select.focus();
-}
-
-function readDevice() {
-  if (deviceSource() === "registered") {
-    const id = Number($("device").value);
-    if (!id) fail($("device"), "Choose a registered device, or the simulated subject.");
-    return { device_id: id };
-  }
-  const ts = $("time-scale");
-  ts.removeAttribute("aria-invalid");
-  const raw = ts.value.trim();
-  const scale = Number(raw);
-  if (!raw || !Number.isFinite(scale) || scale <= 0 || scale > 1000) {
-    fail(ts, `Time scale must be above 0 and at most 1000${raw ? `, got ${raw}` : ""}.`);
-  }
-  const faults = [...$("faults-body").children].map((row, i) => {
-    const get = (f) => row.querySelector(`[data-field="${f}"]`);
-    const start = numberIn(get("start_s"), `Fault ${i + 1} start`, 0, 1e6, "s");
-    const duration = numberIn(get("duration_s"), `Fault ${i + 1} duration`, 1, 1e6, "s");
-    return { kind: get("kind").value, start_s: start, duration_s: duration };
-  });
-  return {
-    device: { kind: "simulated", subject: $("sim-subject").value, time_scale: scale, faults },
-  };
-}
-
-function renderDevices() {
-  const select = $("device");
-  select.replaceChildren(
-    el("option", { value: "" }, devices.length ? "choose…" : "no registered device"),
-    ...devices.map((d) =>
-      el("option", { value: d.id }, `${d.name} (${d.kind === "websocket" ? "phone page" : d.kind})`),
-    ),
-  );
-  $("device-hint").textContent = devices.length
-    ? "Serial, BLE and phone-page devices registered under /api/devices."
-    : "Register devices through /api/devices; until then use the simulated subject.";
-}
-
 // -- submit --------------------------------------------------------------------------
 
 async function submit(event) {
@@ -683,7 +562,7 @@ async function main() {
   );
   if (!wanted && subjects.length === 1) $("subject").value = String(subjects[0].id);
   $("no-subjects").hidden = subjects.length > 0;
-  renderDevices();
+  renderDevices(devices);
   showSubject();
   showBand(true);
   showInitialModel();
