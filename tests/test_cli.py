@@ -390,7 +390,7 @@ def test_bench_references_with_a_fixed_first_er(
 
 def _can_sign_in(data_dir: Path, email: str, password: str) -> bool:
     from cardiopace.api.accounts import authenticate
-    from cardiopace.serve import make_settings
+    from cardiopace.cli.serve import make_settings
     from cardiopace.store.db import make_engine, make_sessionmaker
 
     engine = make_engine(make_settings(data_dir=str(data_dir)).database_url)

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from cardiopace.science.presets import exercise_spec
-from cardiopace.serve import DEMO_EMAIL
+from cardiopace.cli.serve import DEMO_EMAIL
 from tests.e2e.conftest import Reader, Server, free_port, login
 from tests.e2e.reference import bound
 

@@ -1,4 +1,4 @@
-"""Tokens in URLs never reach the server's log (api/redaction.py, serve.py).
+"""Tokens in URLs never reach the server's log (api/redaction.py, cli/serve.py).
 
 The cue screen, the phone page and the WebSockets carry their token in the URL (``?token=``,
 ``/cue/{token}``, ``/sensor/{token}``), and uvicorn logs every request's path and query

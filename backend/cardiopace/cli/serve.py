@@ -1,4 +1,5 @@
-"""``cardiopace serve`` and ``cardiopace create-clinician``: the service's own commands.
+"""``cardiopace serve``, ``create-clinician`` and ``report``: the service's own commands, and
+the work of ``identify --session`` on the service's database.
 
 ``serve`` migrates the database to head, starts the session runtime and listens with
 uvicorn, whose access and error logs go through
@@ -6,32 +7,37 @@ uvicorn, whose access and error logs go through
 ``--demo`` makes sure a demo clinician exists (its password is generated and printed once,
 when it is created), adds a demo subject, and creates and starts a session on the simulator
 with the loop on, so a new user sees a live session at once.
+
+The service's packages are imported in the functions that use them: the other commands do
+not wait for them.
 """
 
 from __future__ import annotations
 
-import logging
+import argparse
 import secrets
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import sqlalchemy as sa
-from fastapi import FastAPI
+from cardiopace.cli.common import CliError
 
-from cardiopace.settings import Settings
+if TYPE_CHECKING:
+    from fastapi import FastAPI
+
+    from cardiopace.settings import Settings
 
 __all__ = [
     "DEMO_EMAIL",
     "LOCK_NAME",
+    "PARSERS",
     "DataDirBusy",
     "create_clinician_command",
     "lock_data_dir",
     "make_settings",
     "serve",
 ]
-
-_log = logging.getLogger(__name__)
 
 DEMO_EMAIL = "demo@cardiopace.local"
 """The demo clinician's e-mail."""
@@ -41,6 +47,8 @@ def make_settings(
     *, data_dir: str | None = None, host: str | None = None, port: int | None = None
 ) -> Settings:
     """Settings from the environment, overridden by the command's options."""
+    from cardiopace.settings import Settings
+
     kw: dict[str, Any] = {}
     if data_dir is not None:
         kw["data_dir"] = Path(data_dir)
@@ -180,6 +188,9 @@ def report_command(session_id: int, fmt: str, data_dir: str | None) -> bytes:
 
 
 def _demo_setup(app: FastAPI) -> dict[str, Any]:
+    """The demo clinician (created once), the demo subject and a new live session."""
+    import sqlalchemy as sa
+
     from cardiopace.api.accounts import create_clinician
     from cardiopace.api.security import new_share_token
     from cardiopace.store import models as m
@@ -242,9 +253,9 @@ def lock_data_dir(settings: Settings) -> Any:
     :data:`LOCK_NAME`, kept while the returned file stays open (the process's life).
 
     Without a cluster (no ``redis_url``) one process owns the sessions of a database. A
-    second ``serve`` on the same data directory used to mark the first one's running
-    sessions interrupted at its start-up, and a resume through it ran a session twice.
-    Now it stops before it touches the database. With ``redis_url`` several processes
+    second ``serve`` on the same data directory would mark the first one's running
+    sessions interrupted at its start-up, and a resume through it would run a session
+    twice: it stops before it touches the database. With ``redis_url`` several processes
     share the database by design (fenced leases): no lock is taken, and None is returned.
 
     Raises
@@ -343,5 +354,122 @@ def serve(
     return 0
 
 
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(serve())
+# ---------------------------------------------------------------- commands
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    """Write a recorded session's report to ``--out``."""
+    try:
+        data = report_command(args.session_id, args.format, args.data_dir)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    try:
+        Path(args.out).write_bytes(data)
+    except OSError as exc:
+        raise CliError(f"--out {args.out}: cannot write ({exc})") from exc
+    print(
+        f"session {args.session_id}: {args.format} report written to {args.out} ({len(data)} bytes)"
+    )
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    """Run the service until interrupted."""
+    from pydantic import ValidationError
+
+    try:
+        return serve(host=args.host, port=args.port, data_dir=args.data_dir, demo=args.demo)
+    except DataDirBusy as exc:
+        raise CliError(str(exc)) from exc
+    except ValidationError as exc:  # a setting out of range (--port 99999, an env variable)
+        raise CliError(_settings_errors(exc)) from exc
+
+
+def _settings_errors(exc: Any) -> str:
+    """A pydantic settings error in one line: ``port: Input should be ... ; ...``."""
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(x) for x in err.get("loc", ())) or "settings"
+        parts.append(f"{where}: {err.get('msg', 'invalid')}")
+    return "; ".join(parts) or str(exc)
+
+
+def _read_password(args: argparse.Namespace) -> str:
+    """The new account's password: ``--password``, the first line of standard input
+    (``--password-stdin``), or, at a terminal, typed twice without echo."""
+    if args.password is not None and args.password_stdin:
+        raise CliError("give --password or --password-stdin, not both")
+    if args.password is not None:
+        return str(args.password)
+    if args.password_stdin:
+        line = sys.stdin.readline()
+        if not line:
+            raise CliError("--password-stdin: standard input is empty")
+        return line.rstrip("\r\n")
+    if not sys.stdin.isatty():
+        raise CliError("give --password, or --password-stdin to read it from standard input")
+    import getpass
+
+    first = getpass.getpass("password: ")
+    if getpass.getpass("again: ") != first:
+        raise CliError("the two passwords differ")
+    return first
+
+
+def _cmd_create_clinician(args: argparse.Namespace) -> int:
+    """Create a clinician account."""
+    password = _read_password(args)
+    try:
+        return create_clinician_command(args.email, password, args.data_dir)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+
+
+def _add_serve(sub: Any) -> None:
+    """Add ``serve`` to the subcommands ``sub``."""
+    s = sub.add_parser("serve", help="run the service (API, WebSockets, session runtime)")
+    s.add_argument("--host", default=None, help="interface (default CARDIOPACE_HOST or 127.0.0.1)")
+    s.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    s.add_argument("--data-dir", default=None, help="database and secret key (default ./data)")
+    s.add_argument(
+        "--demo",
+        action="store_true",
+        help="create a demo clinician, subject and a live simulated session",
+    )
+    s.set_defaults(func=_cmd_serve)
+
+
+def _add_create_clinician(sub: Any) -> None:
+    """Add ``create-clinician`` to the subcommands ``sub``."""
+    s = sub.add_parser("create-clinician", help="create a clinician account")
+    s.add_argument("--email", required=True)
+    s.add_argument(
+        "--password",
+        help="the password (visible to other users of the machine in the process list; one "
+        "that starts with '-' is given as --password=-...)",
+    )
+    s.add_argument(
+        "--password-stdin",
+        action="store_true",
+        help="read the password from the first line of standard input",
+    )
+    s.add_argument("--data-dir", default=None, help="the service's data directory")
+    s.set_defaults(func=_cmd_create_clinician)
+
+
+def _add_report(sub: Any) -> None:
+    """Add ``report`` to the subcommands ``sub``."""
+    s = sub.add_parser("report", help="export a recorded session: html, pdf, csv (zip) or tcx")
+    s.add_argument("session_id", type=int, metavar="SESSION_ID")
+    s.add_argument("--format", required=True, choices=["html", "pdf", "csv", "tcx"])
+    s.add_argument("--out", required=True, metavar="FILE", help="the file to write")
+    s.add_argument("--data-dir", default=None, help="the service's data directory")
+    s.set_defaults(func=_cmd_report)
+
+
+PARSERS: dict[str, Callable[[Any], None]] = {
+    "serve": _add_serve,
+    "create-clinician": _add_create_clinician,
+    "report": _add_report,
+}
+"""What adds each subcommand of this group to the ``cardiopace`` parser, by name."""
