@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import copy
 import json
-import time
 from typing import Any
 
 import pytest
@@ -19,6 +18,7 @@ from cardiopace.api.app import MAX_BODY_BYTES
 from cardiopace.api.security import SHARE_TOKEN_PREFIX, hash_token
 from cardiopace.store.models import Alarm, ExerciseSession, Marker
 from tests.api.conftest import SUBJECT_BODY, Account, audit_rows
+from tests.support.waiting import wait_until
 
 SIM_DEVICE: dict[str, Any] = {"kind": "simulated", "subject": "S1", "time_scale": 60}
 """A simulated device on the thesis subject S1, at 60 times real time."""
@@ -89,13 +89,6 @@ def _device_token(client: TestClient, account: Account) -> tuple[int, str]:
     )
     assert response.status_code == 201, response.text
     return response.json()["id"], response.json()["token"]
-
-
-def _wait_for(predicate: Any, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.02)
 
 
 # --- create and read -------------------------------------------------------------------------
@@ -721,7 +714,7 @@ def test_start_then_stop(
         total: int = client.get(f"{url}/log", headers=headers).json()["total"]
         return total
 
-    _wait_for(lambda: logged() >= 4)
+    wait_until(lambda: logged() >= 4, 10.0, "4 ticks in the log")
     live = client.get(url, headers=headers).json()
     assert live["state"] == "running" and live["live"] is not None
 

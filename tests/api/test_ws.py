@@ -6,8 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import secrets
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -23,6 +22,7 @@ from cardiopace.runtime.bus import live_topic
 from cardiopace.settings import Settings
 from cardiopace.store.models import Marker
 from tests.api.conftest import Account, audit_rows
+from tests.support.waiting import wait_until
 
 EVIL_ORIGIN = "https://evil.example"
 
@@ -70,7 +70,9 @@ def _live_device_session(
     finally:
         response = client.post(f"/api/sessions/{sid}/stop", headers=account.headers)
         assert response.status_code == 200, response.text
-        _wait_for(lambda: manager.get(sid) is None)
+        wait_until(
+            lambda: manager.get(sid) is None, 10.0, "the stopped session to leave the manager"
+        )
 
 
 def _token(settings: Settings, account: Account) -> str:
@@ -97,13 +99,6 @@ def _hang_up(ws: Any) -> None:
     ws.close(1000)
     while ws.receive()["type"] != "websocket.close":
         pass
-
-
-def _wait_for(predicate: Callable[[], bool], timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.02)
 
 
 def _snapshot(db: Session) -> dict[str, list[tuple[Any, ...]]]:
@@ -386,7 +381,11 @@ def test_ingest_a_resent_message_is_taken_once_and_raises_no_fault(
         }
         runner = manager.get(sid)
         assert runner is not None
-        _wait_for(lambda: runner.received["rr"] + runner.received["acc"] == 6)
+        wait_until(
+            lambda: runner.received["rr"] + runner.received["acc"] == 6,
+            10.0,
+            "the 6 R-R and ACC records at the runner",
+        )
         assert (runner.received["rr"], runner.received["acc"]) == (3, 3)
         assert runner.rejected == {} and runner.faults == 0
 
@@ -517,7 +516,7 @@ def test_ingest_answers_a_binary_frame_and_closes_with_1003(
                 ws.receive_text()
             assert info.value.code == 1003
         # the device is gone for the session: a technical alarm says so
-        _wait_for(
+        wait_until(
             lambda: bool(
                 db.execute(
                     sa.text(
@@ -526,5 +525,7 @@ def test_ingest_answers_a_binary_frame_and_closes_with_1003(
                     ),
                     {"s": sid},
                 ).scalar()
-            )
+            ),
+            10.0,
+            "the device_fault alarm",
         )

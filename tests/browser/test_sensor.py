@@ -18,6 +18,7 @@ import pytest
 
 from tests.browser.conftest import watch
 from tests.e2e.conftest import Reader, Server, login
+from tests.support.waiting import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -80,8 +81,9 @@ def _start_session(server: Server) -> tuple[Any, int, str]:
     return api, int(created["id"]), str(device["token"])
 
 
-def _wait(page: Any, predicate: str, timeout_s: float) -> None:
-    page.wait_for_function(predicate, timeout=timeout_s * 1000)
+def _connection(page: Any) -> str:
+    """The sensor page's connection state (``open``, ``reconnecting``, ``ended``, ...)."""
+    return str(page.evaluate(_STATS)["connection"])
 
 
 def test_phone_page_streams_a_cadence_the_session_estimates(server: Server, context: Any) -> None:
@@ -95,20 +97,20 @@ def test_phone_page_streams_a_cadence_the_session_estimates(server: Server, cont
     page.goto(f"{server.base}/sensor/{token}")
     assert page.locator("#connection-text").inner_text() == "Not started"
     page.get_by_role("button", name="Start").press("Enter")  # keyboard, as a tap
-    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'open'", 10)
+    wait_until(lambda: _connection(page) == "open", 10, "the page's socket to open")
     assert page.locator("#connection-text").inner_text() == "Connected · sending"
     page.evaluate(_DISPATCH, CADENCE_HZ)
     t0 = time.monotonic()
 
     time.sleep(DROP_AT_S)
     page.evaluate(f"() => window.cardiopaceSensor.simulateDrop({DROP_S * 1000})")
-    _wait(page, "() => window.cardiopaceSensor.stats().connection !== 'open'", 2)
+    wait_until(lambda: _connection(page) != "open", 2, "the dropped socket to close")
     time.sleep(DROP_S / 2)
     during = page.evaluate(_STATS)
     assert during["connection"] == "reconnecting"
     assert during["queued"] + during["pending"] > 0  # buffered while the socket is away
     assert "reconnecting" in page.locator("#connection-text").inner_text()
-    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'open'", 10)
+    wait_until(lambda: _connection(page) == "open", 10, "the page's socket to open")
 
     rate = int(page.locator("#acc-rate").inner_text())
     assert 40 <= rate <= 60, rate  # the 50-Hz grid, whatever the event rate
@@ -117,11 +119,13 @@ def test_phone_page_streams_a_cadence_the_session_estimates(server: Server, cont
 
     time.sleep(max(0.0, STREAM_S - (time.monotonic() - t0)))
     page.evaluate("() => clearInterval(window.__motion)")
-    _wait(
-        page,
-        "() => { const s = window.cardiopaceSensor.stats();"
-        " return s.queued + s.inFlight + s.pending === 0; }",
+    wait_until(
+        lambda: page.evaluate(
+            "() => { const s = window.cardiopaceSensor.stats();"
+            " return s.queued + s.inFlight + s.pending === 0; }"
+        ),
         10,
+        "every record sent and answered",
     )
     stats = page.evaluate(_STATS)
     assert stats["dropped"] == 0 and stats["rejected"] == 0, stats
@@ -162,7 +166,7 @@ def test_phone_page_streams_a_cadence_the_session_estimates(server: Server, cont
     # the session ends while the phone streams: the page says so and waits for the next
     page.evaluate(_DISPATCH, CADENCE_HZ)
     assert api.post(f"/api/sessions/{sid}/stop")
-    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'ended'", 10)
+    wait_until(lambda: _connection(page) == "ended", 10, "the page to show the ended session")
     page.evaluate("() => clearInterval(window.__motion)")
     assert page.locator("#connection-text").inner_text().startswith("The session has ended")
     watched.check()
@@ -216,7 +220,7 @@ def test_the_page_says_when_no_session_uses_the_device_and_when_its_link_is_dead
     page = watched.page
     page.goto(f"{server.base}/sensor/{device['token']}")
     page.get_by_role("button", name="Start").click()
-    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'no-session'", 10)
+    wait_until(lambda: _connection(page) == "no-session", 10, "the page to say no session runs")
     assert page.locator("#connection-text").inner_text() == (
         "No live session uses this device yet · waiting for one"
     )
@@ -228,7 +232,7 @@ def test_the_page_says_when_no_session_uses_the_device_and_when_its_link_is_dead
         expect=201,
     )["id"]
     assert api.post(f"/api/sessions/{sid}/start")["state"] == "running"
-    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'open'", 20)
+    wait_until(lambda: _connection(page) == "open", 20, "the socket of the started session")
     page.get_by_role("button", name="Stop").click()
     assert page.locator("#connection-text").inner_text() == "Connected · paused"
     page.get_by_role("button", name="Start").click()
@@ -236,7 +240,7 @@ def test_the_page_says_when_no_session_uses_the_device_and_when_its_link_is_dead
 
     # the clinician makes a new phone link: this one is dead, and the page says so
     api.post(f"/api/devices/{device['id']}/token")
-    _wait(page, "() => window.cardiopaceSensor.stats().connection === 'replaced'", 10)
+    wait_until(lambda: _connection(page) == "replaced", 10, "the page to show its replaced link")
     assert page.locator("#connection-text").inner_text().startswith("This link is no longer valid")
     assert page.get_by_role("button", name="Start").is_visible()
     time.sleep(3)  # and it stays so: no reconnecting with the dead token

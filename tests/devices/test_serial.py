@@ -41,6 +41,7 @@ from cardiopace.devices.samples import (
     Sample,
 )
 from cardiopace.devices.serial import SerialCsafeDevice, SerialLineDevice
+from tests.support.waiting import until
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs POSIX ptys")
 
@@ -89,17 +90,9 @@ def pty_pair() -> Iterator[Pty]:
     pty.close()
 
 
-async def _until(pred: Callable[[], bool], timeout: float = 3.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not reached in time")
-        await asyncio.sleep(0.002)
-
-
 async def _start(dev: SerialLineDevice | SerialCsafeDevice, sink: Sink) -> asyncio.Task[None]:
     task = asyncio.create_task(dev.run(sink))
-    await _until(lambda: dev.is_open or task.done())
+    await until(lambda: dev.is_open or task.done(), 3.0, "the port to open", interval=0.002)
     return task
 
 
@@ -121,7 +114,7 @@ def test_good_lines_give_samples_in_order(pty_pair: Pty) -> None:
         pty.write(b"# gateway v1.2\r\nHR,12.000,72\r\nRR,12.000,0.833\r\nACC,12.02,0.1")
         await asyncio.sleep(0.02)  # the line is cut between two reads
         pty.write(b"2,-9.79,0.40\nRESP,12.04,512\n")
-        await _until(lambda: len(sink.samples) == 4)
+        await until(lambda: len(sink.samples) == 4, 3.0, "4 samples", interval=0.002)
         await dev.close()
         await asyncio.wait_for(task, 2.0)
         return sink
@@ -145,7 +138,7 @@ def test_bad_lines_are_non_fatal_and_the_stream_goes_on(pty_pair: Pty) -> None:
         sink = Sink()
         task = await _start(dev, sink)
         pty.write(b"HR,1,70\n\x00\xff\xfe noise\nHR,2,400\nRR,2\nHR,3,71\n")
-        await _until(lambda: len(sink.samples) == 2)
+        await until(lambda: len(sink.samples) == 2, 3.0, "2 samples", interval=0.002)
         await dev.close()
         await asyncio.wait_for(task, 2.0)
         return sink
@@ -170,7 +163,7 @@ def test_closing_the_master_is_one_fatal_port_lost(pty_pair: Pty) -> None:
         sink = Sink()
         task = await _start(dev, sink)
         pty.write(b"HR,1,70\nHR,2,7")  # the last line is cut by the loss
-        await _until(lambda: len(sink.samples) == 1)
+        await until(lambda: len(sink.samples) == 1, 3.0, "1 sample", interval=0.002)
         await asyncio.sleep(0.02)
         pty.close()
         await asyncio.wait_for(task, 2.0)  # run returns by itself
@@ -207,7 +200,12 @@ def test_cancelling_run_stops_the_reader_and_frees_the_port(pty_pair: Pty) -> No
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
-        await _until(lambda: not dev.is_open and dev._port is None)
+        await until(
+            lambda: not dev.is_open and dev._port is None,
+            3.0,
+            "the cancelled device to close its port",
+            interval=0.002,
+        )
         assert sink.faults == []
         return dev
 
@@ -219,7 +217,9 @@ def test_cancelling_run_stops_the_reader_and_frees_the_port(pty_pair: Pty) -> No
         dev = SerialLineDevice(path)
         task = await _start(dev, sink)
         pty.write(b"HR,5,80\n")
-        await _until(lambda: bool(sink.samples))
+        await until(
+            lambda: bool(sink.samples), 3.0, "a sample on the reopened port", interval=0.002
+        )
         await dev.close()
         await asyncio.wait_for(task, 2.0)
 
@@ -269,7 +269,7 @@ async def _run_csafe(
     master: int,
     path: str,
     reply: Callable[[int], bytes | None],
-    until: Callable[[Sink, Ergometer], bool],
+    done: Callable[[Sink, Ergometer], bool],
     **kw: float,
 ) -> tuple[Sink, Ergometer]:
     erg = Ergometer(master, reply)
@@ -281,7 +281,7 @@ async def _run_csafe(
     # only now: a master whose slave is not open yet polls readable (hang-up)
     loop.add_reader(master, erg.on_readable)
     try:
-        await _until(lambda: until(sink, erg))
+        await until(lambda: done(sink, erg), 3.0, "the exchange to end", interval=0.002)
         await dev.close()
         await asyncio.wait_for(task, 2.0)
     finally:

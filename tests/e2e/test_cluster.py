@@ -13,7 +13,6 @@ import secrets
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import httpx2
 import pytest
@@ -21,6 +20,7 @@ import redis as redis_lib
 
 from cardiopace.localservers import RedisServer
 from tests.e2e.conftest import Reader, Server, create_clinician, free_port, login
+from tests.support.waiting import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -51,16 +51,6 @@ def pair(tmp_path: Path, pg_url: str, redis: RedisServer) -> Iterator[tuple[Serv
     finally:
         for s in servers:
             s.stop()
-
-
-def _wait(pred: Any, timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = pred()
-        if got:
-            return got
-        time.sleep(0.05)
-    pytest.fail(f"timed out after {timeout} s waiting for {what}")
 
 
 def test_two_processes_share_sessions_and_take_over_after_kill9(
@@ -99,16 +89,22 @@ def test_two_processes_share_sessions_and_take_over_after_kill9(
     assert again.status_code == 409, again.text
 
     # the other process sees it live (through Redis) and forwards commands to the owner
-    _wait(lambda: live_b.of("samples"), 20, "samples on the non-owner's socket")
-    viewed = _wait(
+    wait_until(lambda: live_b.of("samples"), 20, "samples on the non-owner's socket", interval=0.05)
+    viewed = wait_until(
         lambda: (v := api_b.get(f"/api/sessions/{sid}"))["phase"] == "rest" and v,
         20,
         "the live view on the non-owner",
+        interval=0.05,
     )
     assert viewed["state"] == "running"
     assert api_b.post(f"/api/sessions/{sid}/loop-on")["loop_on"] is True
     assert api_a.get(f"/api/sessions/{sid}")["loop_on"] is True
-    _wait(lambda: [t for t in live_b.of("tick") if t["t"] >= 100], 30, "ticks on both sockets")
+    wait_until(
+        lambda: [t for t in live_b.of("tick") if t["t"] >= 100],
+        30,
+        "ticks on both sockets",
+        interval=0.05,
+    )
     seen_a = {t["tick"] for t in live_a.of("tick")}
     seen_b = {t["tick"] for t in live_b.of("tick")}
     assert seen_a and seen_b and len(seen_a & seen_b) >= 5
@@ -126,16 +122,18 @@ def test_two_processes_share_sessions_and_take_over_after_kill9(
     killed.kill9()
     live_k.stop_flag.set()
 
-    new_owner = _wait(
+    new_owner = wait_until(
         lambda: (o := _lease(r, sid)) is not None and o != owner and o,
         TAKEOVER_LIMIT_S + 5,
         "the takeover",
+        interval=0.05,
     )
     assert new_owner != owner
-    _wait(
+    wait_until(
         lambda: [t for t in live_s.of("tick") if t["t"] > ticks_before],
         TAKEOVER_LIMIT_S + 5,
         "a tick of the resumed session",
+        interval=0.05,
     )
     took = time.monotonic() - t_kill
     print(f"\ntakeover after kill -9: new owner's first tick {took:.1f} s after the kill")
@@ -198,19 +196,24 @@ def test_a_graceful_shutdown_hands_the_sessions_over(
     live_b = Reader(f"{b.ws_base}/ws/sessions/{sid}/live?token={api_b.token}")
     live_b.start()
     assert live_b.connected.wait(20)
-    _wait(lambda: live_b.of("tick"), 20, "a tick through the other process")
+    wait_until(lambda: live_b.of("tick"), 20, "a tick through the other process", interval=0.05)
     t_stop = time.monotonic()
     a.stop()  # SIGTERM: uvicorn shuts down gracefully
     assert a.proc is not None and a.proc.returncode is not None
     # the lease was released, not left to expire: the next scan (every ttl/4 = 2 s) adopts it
-    new_owner = _wait(lambda: _owner_of(b, r, sid), 10, "the handover")
+    new_owner = wait_until(lambda: _owner_of(b, r, sid), 10, "the handover", interval=0.05)
     assert new_owner != owner
     assert time.monotonic() - t_stop < 8.0  # sooner than a dead owner's lease expiry
     # never marked interrupted: the session went on, with no end announced to its viewers
     assert b.sql("SELECT state FROM sessions WHERE id = :sid", sid=sid) == [("running",)]
     assert not [m for m in live_b.of("end")]
     last = max(t["t"] for t in live_b.of("tick"))
-    _wait(lambda: max(t["t"] for t in live_b.of("tick")) > last, 20, "ticks after the handover")
+    wait_until(
+        lambda: max(t["t"] for t in live_b.of("tick")) > last,
+        20,
+        "ticks after the handover",
+        interval=0.05,
+    )
     assert api_b.post(f"/api/sessions/{sid}/stop")["state"] == "stopped"
 
 
@@ -276,7 +279,9 @@ def test_a_phone_connected_to_the_other_process_feeds_the_session(
             return int(hr), int(rr)
 
         # every accepted record is stored by the owner (the writer flushes every second)
-        _wait(lambda: stored()[1] == n, 15, "the relayed R-R records in the store")
+        wait_until(
+            lambda: stored()[1] == n, 15, "the relayed R-R records in the store", interval=0.05
+        )
 
         # the closed socket reached the owner as a device fault
         def disconnected() -> bool:
@@ -291,7 +296,12 @@ def test_a_phone_connected_to_the_other_process_feeds_the_session(
                     ).scalar_one()
                 )
 
-        _wait(disconnected, 15, "the owner's device_fault alarm for the closed socket")
+        wait_until(
+            disconnected,
+            15,
+            "the owner's device_fault alarm for the closed socket",
+            interval=0.05,
+        )
     finally:
         engine.dispose()
         api_a.post(f"/api/sessions/{sid}/stop")

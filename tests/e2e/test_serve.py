@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cardiopace.science.presets import exercise_spec
 from cardiopace.cli.serve import DEMO_EMAIL
+from cardiopace.science.presets import exercise_spec
 from tests.e2e.conftest import Reader, Server, free_port, login
 from tests.e2e.reference import bound
 

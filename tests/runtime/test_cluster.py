@@ -12,18 +12,11 @@ import pytest
 from cardiopace.localservers import RedisServer
 from cardiopace.runtime.cluster import Cluster, RemoteCallError
 from cardiopace.runtime.redis_bus import RedisBus, decode, encode
+from tests.support.waiting import until
 
 
 def _run(coro: Any) -> Any:
     return asyncio.run(coro)
-
-
-async def _until(pred: Any, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(0.02)
 
 
 def test_wire_form_round_trips_and_refuses_foreign_messages() -> None:
@@ -49,7 +42,9 @@ def test_messages_reach_the_other_process_once_and_this_one_at_once(redis: Redis
                 assert a.publish("live:1", {"type": "tick", "i": i}) == 1
             # local delivery is immediate, before any network round trip
             assert sub_a.queue.qsize() == 50
-            await _until(lambda: sub_b.queue.qsize() == 50)
+            await until(
+                lambda: sub_b.queue.qsize() == 50, 10.0, "the 50 messages in the other process"
+            )
             got = [sub_b.queue.get_nowait()["i"] for _ in range(50)]
             assert got == list(range(50))  # in order
             await asyncio.sleep(0.3)
@@ -100,7 +95,7 @@ def test_leases_are_exclusive_renewed_only_by_their_owner_and_expire(redis: Redi
             assert await b.owners([7, 8]) == {7: "a", 8: None}
             t_dead = time.monotonic()
             await a.close()  # a dies without releasing: no more renewals
-            await _until(lambda: not fence.is_valid(), timeout=5.0)
+            await until(lambda: not fence.is_valid(), 5.0, "the dead owner's fence to lapse")
             while await b.owner(7) is not None:  # free again, ttl after the last renewal
                 assert time.monotonic() - t_dead < 5.0, "the lease did not expire"
                 await asyncio.sleep(0.05)

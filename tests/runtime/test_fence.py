@@ -32,6 +32,7 @@ from cardiopace.runtime.manager import SessionManager
 from cardiopace.runtime.writer import Fenced, FenceLike, StoreWriter
 from cardiopace.store import models as m
 from cardiopace.store.db import make_engine, make_sessionmaker, upgrade_to_head
+from tests.support.waiting import until, wait_until
 
 T = TypeVar("T")
 
@@ -42,25 +43,6 @@ _rows = sa.Table(
     sa.Column("id", sa.Integer, primary_key=True),
     sa.Column("sid", sa.Integer, nullable=False),
 )
-
-
-def _wait(pred: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        got = pred()
-        if got:
-            return got
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
-
-
-async def _until(pred: Callable[[], Any], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.02)
 
 
 class _Proxy:
@@ -254,11 +236,11 @@ def test_the_renewal_thread_keeps_the_lease_while_the_event_loop_is_blocked(
             fence = a.fence(1)
             assert fence is not None
             probe.start()
-            await _until(lambda: tries, 10, "the other member's first try")
+            await until(lambda: tries, 10, "the other member's first try")
             t0 = time.monotonic()
             time.sleep(2 * ttl)  # blocks this event loop: nothing of a's runs on it
             t1 = time.monotonic()
-            await _until(lambda: tries and tries[-1][0] > t1, 10, "a try after the block")
+            await until(lambda: tries and tries[-1][0] > t1, 10, "a try after the block")
             stop.set()
             await asyncio.to_thread(probe.join, 10)
             during = [got for t, got in tries if t0 < t < t1]
@@ -299,9 +281,9 @@ def test_a_lease_lost_to_another_owner_fences_its_writes_at_once(
             assert _count(sm) == 1
             # right after one of a's renewals, another process overwrites the lease
             before = fence.renewed_at
-            await _until(lambda: fence.renewed_at > before, 10, "a renewal")
+            await until(lambda: fence.renewed_at > before, 10, "a renewal")
             r.set(key, "intruder", px=int(ttl * 1000))
-            await _until(lambda: fenced, 10, "the renewal thread to report the fence")
+            await until(lambda: fenced, 10, "the renewal thread to report the fence")
             assert fenced == [fence] and not fence.is_valid()
             assert fence.reason is not None and fence.reason.startswith("lease lost"), fence
             assert a.fence(5) is None and a.held() == {}
@@ -360,10 +342,10 @@ def test_renewals_that_cannot_reach_redis_fence_the_writes_within_the_margin(
             with pytest.raises(Fenced):
                 await writer.submit(_insert(4, 6), fence=fence, rows=4)
             assert _count(sm) == 2
-            await _until(lambda: fenced, 10, "the renewal thread to report the fence")
+            await until(lambda: fenced, 10, "the renewal thread to report the fence")
             assert fenced == [fence] and a.fence(6) is None
             # the lease itself outlives the fence by the other half of the ttl, then expires
-            await _until(lambda: direct.get("f3:lease:6") is None, 10, "the lease to expire")
+            await until(lambda: direct.get("f3:lease:6") is None, 10, "the lease to expire")
             assert time.monotonic() - fence.renewed_at >= ttl - 0.05
         finally:
             await a.close()
@@ -558,7 +540,7 @@ def _block(seconds: float | None = None, until: Callable[[], bool] | None = None
         if seconds is not None:
             time.sleep(seconds)
         if until is not None:
-            _wait(until, 60, "the condition to end the block")
+            wait_until(until, 60, "the condition to end the block")
         return time.monotonic() - t0
 
     return block()
@@ -579,7 +561,7 @@ def test_a_blocked_event_loop_keeps_the_session_in_its_owner(
     a_member, b_member = (_Member(n, pg_url, redis.url, prefix, ttl) for n in ("a", "b"))
     with a_member as a, b_member as b:
         runner = a.call(a.mgr.start(sid))
-        _wait(lambda: len(_ticks(pg_url, sid)) >= 2, 30, "two ticks")
+        wait_until(lambda: len(_ticks(pg_url, sid)) >= 2, 30, "two ticks")
         future = asyncio.run_coroutine_threadsafe(_block(seconds=2.5 * ttl), a.loop)
         owners = []
         while not future.done():  # b's loop runs on meanwhile, and scans for orphans
@@ -587,7 +569,7 @@ def test_a_blocked_event_loop_keeps_the_session_in_its_owner(
             time.sleep(0.05)
         assert future.result() >= 2.5 * ttl
         last = max(t for _, _, t in _ticks(pg_url, sid))
-        _wait(lambda: max(t for _, _, t in _ticks(pg_url, sid)) >= last + 20, 30, "more ticks")
+        wait_until(lambda: max(t for _, _, t in _ticks(pg_url, sid)) >= last + 20, 30, "more ticks")
         assert a.call(a.mgr.stop(sid, "test")) == "stopped"
         assert len(owners) >= 20 and set(owners) == {a.name.encode()}, set(owners)
         assert b.acquired == [] and b.mgr.takeovers == 0 and not b.mgr.runners
@@ -617,7 +599,7 @@ def test_a_partitioned_owner_is_fenced_and_the_taker_runs_the_session_alone(
     )
     with a_member as a, b_member as b:
         old = a.call(a.mgr.start(sid))
-        _wait(lambda: len(_ticks(pg_url, sid)) >= 2, 30, "two ticks")
+        wait_until(lambda: len(_ticks(pg_url, sid)) >= 2, 30, "two ticks")
 
         def taken_over() -> bool:
             new = b.mgr.runners.get(sid)
@@ -630,10 +612,10 @@ def test_a_partitioned_owner_is_fenced_and_the_taker_runs_the_session_alone(
         future.result(90)
         # a's loop runs again: its runner catches up on the lost time and tries to store
         # it, all of which the fence drops, and is abandoned
-        _wait(lambda: not a.mgr.runners, 30, "a to let the session go")
+        wait_until(lambda: not a.mgr.runners, 30, "a to let the session go")
         new = b.mgr.runners[sid]
         ticks_then = new.ticks
-        _wait(lambda: new.ticks >= ticks_then + 2, 30, "b's ticks after a woke up")
+        wait_until(lambda: new.ticks >= ticks_then + 2, 30, "b's ticks after a woke up")
         assert b.call(b.mgr.stop(sid, "test")) == "stopped"
         proxy.heal()
         assert old.abandoned and a.mgr.takeovers == 0 and b.mgr.takeovers == 1
@@ -684,19 +666,19 @@ def test_a_fenced_session_stays_running_and_its_member_takes_it_back(
     prefix = f"fence-{secrets.token_hex(4)}:"
     with _Member("a", pg_url, proxy.url, prefix) as a:
         old = a.call(a.mgr.start(sid))
-        _wait(lambda: len(_ticks(pg_url, sid)) >= 2, 30, "two ticks")
+        wait_until(lambda: len(_ticks(pg_url, sid)) >= 2, 30, "two ticks")
         proxy.cut()  # the event loop runs on: the fence alone stops the session here
-        _wait(lambda: not a.mgr.runners, 30, "a to let the session go")
+        wait_until(lambda: not a.mgr.runners, 30, "a to let the session go")
         assert old.abandoned
         state = _sql(pg_url, "SELECT state FROM sessions WHERE id = :sid", sid=sid)
         assert state == [("running",)]  # not interrupted: to be taken over
-        _wait(lambda: direct.get(f"{prefix}lease:{sid}") is None, 30, "the lease to expire")
+        wait_until(lambda: direct.get(f"{prefix}lease:{sid}") is None, 30, "the lease to expire")
         stored = len(_ticks(pg_url, sid))
         proxy.heal()
-        _wait(lambda: a.mgr.takeovers == 1, 30, "a to take the session back")
+        wait_until(lambda: a.mgr.takeovers == 1, 30, "a to take the session back")
         new = a.mgr.runners[sid]
         assert new is not old and new.fence is not None and new.fence is not old.fence
-        _wait(lambda: len(_ticks(pg_url, sid)) >= stored + 2, 30, "ticks of the resumed run")
+        wait_until(lambda: len(_ticks(pg_url, sid)) >= stored + 2, 30, "ticks of the resumed run")
         assert a.call(a.mgr.stop(sid, "test")) == "stopped"
     assert _sql(pg_url, "SELECT state FROM sessions WHERE id = :sid", sid=sid) == [("stopped",)]
     _assert_ticks_whole(pg_url, sid)

@@ -30,6 +30,7 @@ from cardiopace.science.vo2_control import Vo2ModelController
 from cardiopace.sim.registry import make_controller
 from cardiopace.store import models as m
 from tests.runtime.conftest import create_session, read_log, start_manager
+from tests.support.waiting import until
 
 pytestmark = pytest.mark.slow
 
@@ -40,14 +41,6 @@ PHASES = [
     {"name": "rest", "duration_s": 120.0, "target_bpm": None},
     {"name": "exercise", "duration_s": 1200.0, "target_bpm": 100.0},
 ]
-
-
-async def _until(cond: Any, timeout_s: float = 60.0) -> None:
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while not cond():
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError("timed out")
-        await asyncio.sleep(0.02)
 
 
 @dataclass
@@ -110,7 +103,7 @@ def _interrupt_and_continue(
                 and LO + 0.6 < (cue.er_target or 0) < HI - 0.15
             )
 
-        await _until(mid_band)
+        await until(mid_band, 60.0, "a cue mid-band, 30 ticks in")
         if loop_off_first:
             await first.loop(sid, False, "clinician:1")
             # answered once stored: what a process that takes over reads back
@@ -131,7 +124,7 @@ def _interrupt_and_continue(
                 db.commit()
         runner = await second.start(sid, resume=how == "resume", takeover=how == "takeover")
         out.t0 = runner.clock_start
-        await _until(lambda: runner.ticks >= 6)
+        await until(lambda: runner.ticks >= 6, 60.0, "6 ticks of the continued run")
         await second.shutdown()
         for _ in range(live.queue.qsize()):
             msg = live.queue.get_nowait()
@@ -299,12 +292,12 @@ def test_a_resumed_vo2_session_goes_on_from_its_last_cue(
         bus = Bus(maxsize=100_000)
         first = await start_manager(sm, bus)
         runner = await first.start(sid)
-        await _until(lambda: runner.ticks >= 26)  # 14 ticks into the exercise
+        await until(lambda: runner.ticks >= 26, 60.0, "26 ticks")  # 14 into the exercise
         await first.shutdown()
         second = await start_manager(sm, bus)
         runner = await second.start(sid, resume=True)
         t0.append(runner.clock_start)
-        await _until(lambda: runner.ticks >= 6)
+        await until(lambda: runner.ticks >= 6, 60.0, "6 ticks of the resumed run")
         await second.shutdown()
 
     asyncio.run(main())

@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -22,15 +22,9 @@ from starlette.websockets import WebSocketDisconnect
 from cardiopace.api.revocation import TokenWatch, announce_revoked, share_token_topic
 from cardiopace.runtime.bus import Bus
 from tests.security.conftest import FAST_PHASES, Account, hang_up
+from tests.support.waiting import wait_until
 
 _HR = '{"type": "samples", "hr": [[%s, 72]]}'
-
-
-def _wait_for(predicate: Callable[[], bool], timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.02)
 
 
 def _closed_code(ws: Any) -> int:
@@ -76,7 +70,7 @@ def live(client: TestClient, clinician_a: Account, subject_a: int) -> Iterator[d
         "runner": manager.get(sid),
     }
     client.post(f"/api/sessions/{sid}/stop", headers=headers)
-    _wait_for(lambda: manager.get(sid) is None)
+    wait_until(lambda: manager.get(sid) is None, 20.0, "the stopped session to leave the manager")
 
 
 def test_rotating_the_tokens_closes_the_old_sockets(
@@ -90,7 +84,7 @@ def test_rotating_the_tokens_closes_the_old_sockets(
         assert cues.receive_json()["type"] == "hello"
         ingest.send_text(_HR % "1.0")
         assert ingest.receive_json()["type"] == "accepted"  # works before the rotation
-        _wait_for(lambda: runner.received["hr"] == 1)
+        wait_until(lambda: runner.received["hr"] == 1, 20.0, "the first HR sample at the runner")
 
         rotated = client.post(f"/api/devices/{live['device_id']}/token", headers=headers)
         assert rotated.status_code == 200, rotated.text
@@ -111,7 +105,7 @@ def test_rotating_the_tokens_closes_the_old_sockets(
     with client.websocket_connect(f"/ws/ingest?token={rotated.json()['token']}") as ingest:
         ingest.send_text(_HR % "3.0")
         assert ingest.receive_json()["type"] == "accepted"
-    _wait_for(lambda: runner.received["hr"] == 2)
+    wait_until(lambda: runner.received["hr"] == 2, 20.0, "the new token's HR sample at the runner")
     with client.websocket_connect(f"/ws/cues?token={shared.json()['share_token']}") as cues:
         assert cues.receive_json()["type"] == "hello"
         hang_up(cues)
