@@ -14,8 +14,6 @@ ASGI client).
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -28,6 +26,7 @@ from starlette.websockets import WebSocketDisconnect
 from cardiopace.store.models import Alarm, AuditLogEntry
 from tests.api import conftest as _api
 from tests.api.conftest import SUBJECT_BODY, Account, bearer
+from tests.support.waiting import wait_until
 
 __all__ = ["SUBJECT_BODY", "Account", "World", "bearer", "make_world"]
 
@@ -84,14 +83,6 @@ class World:
         }
 
 
-def wait_for(predicate: Callable[[], bool], timeout: float = 30.0, what: str = "") -> None:
-    """Poll ``predicate`` every 20 ms until true; fail after ``timeout`` s (a loaded machine)."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, f"timed out waiting for {what or predicate}"
-        time.sleep(0.02)
-
-
 def _ok(response: Any, status: int = 200) -> Any:
     assert response.status_code == status, response.text
     return response.json()
@@ -122,9 +113,10 @@ def make_world(
     recorded = _ok(client.post("/api/sessions", json=body, headers=headers), 201)
     sid = recorded["id"]
     _ok(client.post(f"/api/sessions/{sid}/start", headers=headers))
-    wait_for(
+    wait_until(
         lambda: _ok(client.get(f"/api/sessions/{sid}/log", headers=headers))["total"] >= 3,
-        what="three control-log rows",
+        30.0,
+        "three control-log rows",
     )
     _ok(client.post(f"/api/sessions/{sid}/stop", headers=headers))
     # short, so that a fuzzer that starts it does not record an hour of data

@@ -44,8 +44,8 @@ from tests.security.conftest import (
     hang_up,
     make_world,
     refused,
-    wait_for,
 )
+from tests.support.waiting import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -366,7 +366,7 @@ def test_another_clinicians_device_cannot_feed_a_live_session(
     assert client.post(f"/api/sessions/{sid}/start", headers=clinician_a.headers).is_success
     manager = app.state.manager
     try:
-        wait_for(lambda: manager.get(sid) is not None, what="A's session to run")
+        wait_until(lambda: manager.get(sid) is not None, 30.0, "A's session to run")
         hr_before = _rows(db)["hr_samples"]
         forged = f"cpd_{secrets.token_urlsafe(32)}"
         for token, code in ((b_world.device_token, 4404), (forged, 4401)):
@@ -385,4 +385,4 @@ def test_another_clinicians_device_cannot_feed_a_live_session(
     finally:
         response = client.post(f"/api/sessions/{sid}/stop", headers=clinician_a.headers)
         assert response.status_code == 200, response.text
-        wait_for(lambda: manager.get(sid) is None, what="A's session to stop")
+        wait_until(lambda: manager.get(sid) is None, 30.0, "A's session to stop")

@@ -13,8 +13,9 @@ from typing import Any
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from tests.security.conftest import Account, wait_for
+from tests.security.conftest import Account
 from tests.security.test_token_rotation import live  # noqa: F401 (the fixture)
+from tests.support.waiting import wait_until
 
 _HR = '{"type": "samples", "hr": [%s]}'
 
@@ -36,7 +37,7 @@ def test_hr_sent_late_after_a_gap_is_stored(
         time.sleep(5.0)  # the seconds after it go out as missing meanwhile
         ingest.send_text(_HR % ", ".join(f"[{100.0 + k}, {70 + k}]" for k in (1, 2, 3)))
         assert ingest.receive_json()["accepted"] == 3
-    wait_for(lambda: runner.acknowledged["hr"] == 4, what="the four HR records stored")
+    wait_until(lambda: runner.acknowledged["hr"] == 4, 30.0, "the four HR records stored")
     assert runner.rejected == {}
     assert runner.snapshot()["late_hr"] >= 1
     factory = client.app.state.sessionmaker  # type: ignore[attr-defined]
