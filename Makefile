@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 LOCK := requirements/dev.txt
 
-.PHONY: run test lint typecheck pytest bench clean lock lock-upgrade test-latest missing-packages
+.PHONY: run test test-fast lint typecheck pytest bench clean lock lock-upgrade test-latest missing-packages
 
 # A changed lock gets a new environment: installing over the old one would keep packages
 # that the lock no longer has.
@@ -63,6 +63,37 @@ pytest: $(STAMP)
 	  if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
 
 test: lint typecheck pytest
+
+# The pure units, for a quick check while editing: the science core, the simulator and the
+# device parsers, their doctests too, without the tests marked slow and without the unit
+# tests of FAST_DESELECT, which take more than a few seconds of CPU each (H-infinity over
+# the tables, Hammerstein fits, the oracle's floor searches, the receding-horizon
+# references). No server, no browser. CPU-bound: one worker per core.
+FAST_TESTS := tests/science tests/sim tests/devices \
+  backend/cardiopace/science backend/cardiopace/sim backend/cardiopace/devices
+FAST_DESELECT := \
+  tests/science/test_hammerstein.py::test_the_stall_rule_stops_a_start_that_no_longer_improves \
+  tests/science/test_hammerstein.py::test_fit_recovers_known_system_noise_free \
+  tests/science/test_hammerstein.py::test_fit_recovers_known_system_with_output_noise \
+  tests/science/test_hammerstein.py::test_fit_is_deterministic \
+  tests/science/test_hinf.py::test_worst_case_over_table_models_reported \
+  tests/science/test_hinf.py::test_is_stable_on_agrees_with_the_full_loop_checks \
+  tests/sim/test_oracle.py::test_floor_is_below_the_thesis_floor_and_the_causal_controller \
+  tests/sim/test_oracle.py::test_floor_is_deterministic_given_the_seed \
+  tests/sim/test_oracle.py::test_coordinate_sweep_never_increases_the_cost \
+  tests/sim/test_receding.py::test_on_s1_walking_the_first_cue_alone_decides_more_than_a_tenth_of_the_floor \
+  tests/sim/test_receding.py::test_no_first_cue_brings_both_rowing_subjects_within_a_tenth_of_the_floor \
+  tests/sim/test_receding.py::test_the_causal_reference_reproduces_the_table_or_improves_on_it \
+  tests/sim/test_receding.py::test_bench_adds_the_references_on_the_clean_variant \
+  tests/sim/test_receding.py::test_with_the_plant_and_ten_ticks_of_preview_the_loop_reaches_the_floor \
+  tests/sim/test_receding.py::test_the_causal_form_does_not_read_the_future_and_the_preview_form_does \
+  tests/sim/test_bench.py::test_cohort_rows_carry_the_final_law_verdict \
+  tests/sim/test_sensors.py::test_closed_loop_pi_in_sensor_mode
+FAST_WORKERS ?= 2
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -n $(FAST_WORKERS) -m "not slow" \
+	  $(addprefix --deselect ,$(FAST_DESELECT)) $(FAST_TESTS); rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
 
 # The lock: `make lock` after editing pyproject.toml's dependencies (keeps every pin that
 # still fits); `make lock-upgrade` moves to the newest allowed versions, runs the suite on a
