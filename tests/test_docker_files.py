@@ -548,7 +548,8 @@ def _files_under(path: Path) -> Iterator[Path]:
         yield path
         return
     for f in sorted(path.rglob("*")):
-        if f.is_file() and "__pycache__" not in f.parts and f.suffix in _SOURCE_SUFFIXES:
+        local = {"__pycache__", "node_modules"}  # caches and the linter's packages
+        if f.is_file() and not local & set(f.parts) and f.suffix in _SOURCE_SUFFIXES:
             yield f
 
 

@@ -94,6 +94,25 @@ def test_static_files_carry_the_policy_too(client: TestClient) -> None:
         assert r.headers["content-security-policy"] == plotly_page_csp(), path
 
 
+def test_static_serves_the_pages_assets_and_not_the_tooling_beside_them(
+    client: TestClient,
+) -> None:
+    # frontend/ also holds ESLint's package.json, lock, config and (once linted)
+    # node_modules/: /static published them all
+    for path in (
+        "/static/package.json",
+        "/static/package-lock.json",
+        "/static/eslint.config.js",
+        "/static/node_modules/eslint/package.json",
+        "/static/css/../package.json",
+    ):
+        r = client.get(path)
+        assert r.status_code == 404, path
+        assert r.headers["content-security-policy"] == plotly_page_csp(), path
+    for path in ("/static/js/session.js", "/static/js/session/plots.js", "/static/cue.html"):
+        assert client.get(path).status_code == 200, path
+
+
 def test_no_page_loads_anything_from_another_host(client: TestClient) -> None:
     # FastAPI's Swagger UI would load its script from a CDN: it is not served
     assert client.get("/docs").status_code == 404

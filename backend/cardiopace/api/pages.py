@@ -12,7 +12,7 @@ into ``<style>`` elements of its own when it loads (its map library's CSS). The 
 read off the bundle that is served, so a plotly release that changes that CSS changes the
 hashes with it, and no other inline style is allowed. plotly's own global rules, which it
 adds through ``insertRule`` on a ``<style>`` element it creates, are not injected at all:
-``frontend/css/app.css`` carries them, and the pages link it with
+``frontend/css/vendor/plotly.js-<version>.css`` carries them, and the session page links it with
 ``id="plotly.js-style-global" class="no-inline-styles"``, plotly's switch for this.
 
 Finding ``frontend/``: the ``CARDIOPACE_FRONTEND_DIR`` variable, else the checkout's
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import plotly
 from fastapi import APIRouter, FastAPI, HTTPException
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, PlainTextResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.responses import Response
 from starlette.types import Scope
@@ -220,12 +220,22 @@ def _page(directory: Path, name: str) -> FileResponse:
     )
 
 
+_SERVED = ("css/", "js/")
+"""What ``/static`` serves of ``frontend/``: the style sheets and the scripts, and the
+pages' HTML at its top. The tooling beside them (``package.json``, ``eslint.config.js``,
+``node_modules/``) is not the service's to publish."""
+
+
 class _StaticWithPolicy(StaticFiles):
     """``/static`` with the pages' policy on every file: the pages' HTML is there too
     (``/static/session.html``), and must not be a way around the policy."""
 
     async def get_response(self, path: str, scope: Scope) -> Response:
-        response = await super().get_response(path, scope)
+        served = path.startswith(_SERVED) or ("/" not in path and path.endswith(".html"))
+        if not served:
+            response: Response = PlainTextResponse("Not Found", status_code=404)
+        else:
+            response = await super().get_response(path, scope)
         response.headers["Content-Security-Policy"] = plotly_page_csp()
         return response
 

@@ -1,6 +1,6 @@
 """The report's figures, as plotly figure specifications (``data`` and ``layout`` dicts).
 
-The look is the live session page's (``frontend/js/session.js``): the same traces, names,
+The look is the live session page's (``frontend/js/session/plots.js``): the same traces, names,
 colours and axes, drawn over the whole session with the time in minutes. Phase boundaries
 are light grey lines, markers dash-dotted green lines (as on the live HR plot), redesigns
 dotted purple lines on the parameter plot, and an interruption a red line on every plot.
