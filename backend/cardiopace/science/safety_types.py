@@ -19,7 +19,9 @@ from cardiopace.science.presets import TS
 __all__ = [
     "CEILING_FRACTION",
     "CEILING_GUARD_RAILS",
+    "CUE_TTL_S",
     "HR_VALID_RANGE",
+    "MAX_STEP_HZ",
     "MISSING_KINDS",
     "PRIORITY",
     "Alarm",
@@ -35,6 +37,11 @@ __all__ = [
 
 HR_VALID_RANGE: tuple[float, float] = (30.0, 230.0)
 """Plausible HR, bpm; values outside are treated as missing."""
+MAX_STEP_HZ = 0.1
+"""ER_T's largest rise per 10-s tick, Hz (rule 1): 6 steps, revolutions or strokes per
+minute."""
+CUE_TTL_S = 15.0
+"""A cue's lifetime, session s: one tick and a half (rule 4, expiry)."""
 CEILING_FRACTION = 0.85
 """Default HR ceiling as a fraction of HRmax (top of the thesis's aerobic zone)."""
 CEILING_GUARD_RAILS: tuple[float, float] = (0.50, 0.95)
@@ -235,7 +242,7 @@ class SafetyConfig:
     band: tuple[float, float]
     age: float
     hr_ceiling_bpm: float | None = None
-    max_step_hz: float = 0.1
+    max_step_hz: float = MAX_STEP_HZ
     max_fall_hz: float | None = None
     ceiling_hold_s: float = 10.0
     ceiling_clear_s: float = 10.0
@@ -243,7 +250,7 @@ class SafetyConfig:
     flatline_s: float = 30.0
     flatline_spread_bpm: float = 0.5
     hr_valid_range: tuple[float, float] = HR_VALID_RANGE
-    cue_ttl_s: float = 15.0
+    cue_ttl_s: float = CUE_TTL_S
     tick_s: float = TS
     alarm_latency_s: float = 1.0
     start_in_advisory: bool = True

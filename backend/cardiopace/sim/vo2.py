@@ -71,6 +71,7 @@ from cardiopace.science.errors import InvalidInputError
 from cardiopace.science.hammerstein import HammersteinModel
 from cardiopace.science.physiology import hr_max, vo2_max, vo2_rest
 from cardiopace.science.presets import TS, exercise_spec
+from cardiopace.science.safety_types import MAX_STEP_HZ
 from cardiopace.science.vo2 import (
     Vo2Baseline,
     Vo2Estimator,
@@ -106,8 +107,6 @@ __all__ = [
 PROTOCOLS: tuple[str, ...] = ("vo2-sbf", "vo2-control")
 REST_S = 300.0
 """Rest phase, s."""
-MAX_STEP_HZ = 0.1
-"""Rate limit of ER_T per tick, Hz (the safety supervisor's default)."""
 _RESP_GAIN = {"cycling": 13.0, "rowing": 26.0}
 _SELF_SELECTED = {"cycling": 60.0 / 60.0, "rowing": 24.0 / 60.0}
 _SBF_STEP = {"cycling": 3.0 / 60.0, "rowing": 2.0 / 60.0}

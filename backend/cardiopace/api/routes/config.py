@@ -3,19 +3,22 @@
 The pages draw a session's band, say when a cue has expired and hint at the HR ceiling.
 They read those numbers here, at sign-in, so that they never keep a copy of their own:
 the bands come from :mod:`cardiopace.science.presets`, the rate limit, the cue's lifetime
-and the ceiling's fractions of HRmax from :mod:`cardiopace.science.safety`.
+and the ceiling's fractions of HRmax from :mod:`cardiopace.science.safety_types`.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from cardiopace.api.deps import CurrentClinician
 from cardiopace.science.presets import Exercise, exercise_spec
-from cardiopace.science.safety import CEILING_FRACTION, CEILING_GUARD_RAILS, SafetyConfig
+from cardiopace.science.safety_types import (
+    CEILING_FRACTION,
+    CEILING_GUARD_RAILS,
+    CUE_TTL_S,
+    MAX_STEP_HZ,
+)
 
 __all__ = ["ExerciseRules", "ServiceRules", "router", "service_rules"]
 
@@ -40,17 +43,12 @@ class ServiceRules(BaseModel):
     )
 
 
-def _default(name: str) -> float:
-    field = next(f for f in dataclasses.fields(SafetyConfig) if f.name == name)
-    return float(field.default)  # type: ignore[arg-type]
-
-
 def service_rules() -> ServiceRules:
     """The rules, read from the science core."""
     return ServiceRules(
         exercises={e.value: ExerciseRules(band_hz=exercise_spec(e).band) for e in Exercise},
-        max_step_hz=_default("max_step_hz"),
-        cue_ttl_s=_default("cue_ttl_s"),
+        max_step_hz=MAX_STEP_HZ,
+        cue_ttl_s=CUE_TTL_S,
         hr_ceiling_fraction=CEILING_FRACTION,
         hr_ceiling_range=CEILING_GUARD_RAILS,
     )
