@@ -494,6 +494,9 @@ def _malformed_bodies(subject_id: int) -> list[tuple[str, Any, int, str]]:
         ("huge device", {**ok, "device": {**device, "pad": "x" * 5000}}, 422, "at most 4096 bytes"),
         ("device_id as a string", {**ok, "device_id": "3"}, 422, "device_id:"),
         ("loop_on_at_start a list", {**ok, "loop_on_at_start": []}, 422, "loop_on_at_start:"),
+        # a switch of the loop is a JSON boolean: "yes" and 1 were taken as true
+        ("loop_on_at_start a word", {**ok, "loop_on_at_start": "yes"}, 422, "loop_on_at_start:"),
+        ("loop_on_at_start a number", {**ok, "loop_on_at_start": 1}, 422, "loop_on_at_start:"),
         ("body a list", [ok], 422, "Input should be"),
         ("body a string", "session", 422, "Input should be"),
         ("body null", None, 422, "Input should be"),
@@ -830,3 +833,27 @@ def test_a_stored_subject_outside_the_formulas_is_a_422_naming_the_field(
     assert response.status_code == 422, response.text
     assert f"{column} must satisfy" in response.json()["detail"][0]["msg"]
     assert _count(db, "sessions") == before
+
+
+def test_a_device_feeds_one_running_session_at_a_time(
+    client: TestClient, clinician_a: Account, subject_a: int
+) -> None:
+    """Two sessions on one websocket device both started: the device's records went to one
+    of them, and the other sat with a missing-HR alarm. The second start is a conflict
+    until the first session ends."""
+    device_id, _ = _device_token(client, clinician_a)
+    first = _create(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
+    second = _create(client, clinician_a, subject_a, device=None, device_id=device_id)["id"]
+    h = clinician_a.headers
+    assert client.post(f"/api/sessions/{first}/start", headers=h).status_code == 200
+    try:
+        refused = client.post(f"/api/sessions/{second}/start", headers=h)
+        assert refused.status_code == 409, refused.text
+        assert f"session {first}" in refused.json()["detail"], refused.text
+    finally:
+        assert client.post(f"/api/sessions/{first}/stop", headers=h).status_code == 200
+    manager = client.app.state.manager  # type: ignore[attr-defined]
+    wait_until(lambda: manager.get(first) is None, 10.0, "the first session's runner gone")
+    started = client.post(f"/api/sessions/{second}/start", headers=h)
+    assert started.status_code == 200, started.text
+    assert client.post(f"/api/sessions/{second}/stop", headers=h).status_code == 200

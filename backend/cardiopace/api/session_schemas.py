@@ -135,7 +135,7 @@ class SessionIn(_In):
     time_scale: Annotated[float, Field(strict=True, gt=0, le=1000, allow_inf_nan=False)] | None = (
         None
     )
-    loop_on_at_start: bool = False
+    loop_on_at_start: Annotated[bool, Field(strict=True)] = False
     initial_model: Literal["auto", "personal", "thesis"] = Field(
         "auto",
         description="what the RLS, the first H∞ design and the VO2 estimator start from: "
