@@ -11,6 +11,7 @@ session created with ``initial_model`` ``auto`` or ``personal`` starts from them
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -90,6 +91,35 @@ def identify_session(db: Session, session: m.ExerciseSession) -> list[m.Personal
         raise IdentifyError(f"session {session.id} is {session.state}: identify a recorded one")
     if session.hr_rest is None:
         raise IdentifyError(f"session {session.id} has no measured HR_rest")
+    log = _session_log(db, session)
+    if int(log.exercising.sum()) < _MIN_TICKS:
+        raise IdentifyError(
+            f"session {session.id} has {int(log.exercising.sum())} exercising ticks; "
+            f"identification needs at least {_MIN_TICKS} (5 minutes)"
+        )
+    out = [_hr_model(session, log)]
+    vo2_model = _vo2_model(db, session, log)
+    if vo2_model is not None:
+        out.append(vo2_model)
+    for pm in out:
+        db.add(pm)
+    db.flush()
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class _SessionLog:
+    """A session's control log as arrays, one entry per tick."""
+
+    t: NDArray[np.float64]
+    hr: NDArray[np.float64]
+    er: NDArray[np.float64]
+    resp: NDArray[np.float64]
+    exercising: NDArray[np.bool_]
+
+
+def _session_log(db: Session, session: m.ExerciseSession) -> _SessionLog:
+    """The session's control log: times, HR, ER_est, RespR and whether exercising."""
     rows = db.execute(
         sa.select(
             m.ControlLogEntry.t,
@@ -107,84 +137,86 @@ def identify_session(db: Session, session: m.ExerciseSession) -> list[m.Personal
         .phases[0]
         .name
     )
-    t = np.array([r[0] for r in rows], dtype=np.float64)
-    hr = np.array([np.nan if r[1] is None else r[1] for r in rows], dtype=np.float64)
-    er = np.array([np.nan if r[2] is None else r[2] for r in rows], dtype=np.float64)
-    resp = np.array([np.nan if r[3] is None else r[3] for r in rows], dtype=np.float64)
-    exercising = np.array([r[4] is not None and r[4] != rest_name for r in rows], dtype=bool)
-    if int(exercising.sum()) < _MIN_TICKS:
-        raise IdentifyError(
-            f"session {session.id} has {int(exercising.sum())} exercising ticks; "
-            f"identification needs at least {_MIN_TICKS} (5 minutes)"
-        )
-    out: list[m.PersonalModel] = []
+    return _SessionLog(
+        t=np.array([r[0] for r in rows], dtype=np.float64),
+        hr=np.array([np.nan if r[1] is None else r[1] for r in rows], dtype=np.float64),
+        er=np.array([np.nan if r[2] is None else r[2] for r in rows], dtype=np.float64),
+        resp=np.array([np.nan if r[3] is None else r[3] for r in rows], dtype=np.float64),
+        exercising=np.array([r[4] is not None and r[4] != rest_name for r in rows], dtype=bool),
+    )
+
+
+def _hr_model(session: m.ExerciseSession, log: _SessionLog) -> m.PersonalModel:
+    """The ARX HR model of the session's control phases."""
+    assert session.hr_rest is not None
+    ex = log.exercising
     try:
         hr_model = identify_hr(
-            np.where(exercising, er, np.nan), np.where(exercising, hr, np.nan), session.hr_rest
+            np.where(ex, log.er, np.nan), np.where(ex, log.hr, np.nan), session.hr_rest
         )
     except (InvalidInputError, ScienceError) as exc:
         raise IdentifyError(f"HR model: {exc}") from exc
     hr_dict = hr_model.to_dict()
-    out.append(
-        m.PersonalModel(
-            subject_id=session.subject_id,
-            source_session_id=session.id,
-            kind="hr-arx",
-            exercise=session.exercise,
-            params=hr_dict,
-            fit={
-                k: hr_dict[k]
-                for k in (
-                    "theta",
-                    "static_gain",
-                    "fit_pct",
-                    "r2",
-                    "order",
-                    "order_aic",
-                    "order_fit_pct",
-                    "n_samples",
-                )
-            },
-        )
-    )
-    t_grid, measured = measured_vo2_grid(db, session.id)
-    if t_grid.size and session.exercise in vo2_preset_names():
-        subject = session.subject
-        base = vo2_baseline(
-            age=float(subject.age),
-            sex=subject.sex,
-            mass_kg=float(subject.mass_kg),
-            height_cm=float(subject.height_cm),
-            hr_rest=float(session.hr_rest),
-            resp_rest=float(session.resp_rest or 12.0),
-            vo2max_measured=subject.vo2max,
-            vo2rest_measured=subject.vo2rest,
-        )
-        by_t = dict(zip(t_grid.tolist(), measured.tolist(), strict=True))
-        vo2 = np.array([by_t.get(float(x), np.nan) for x in t], dtype=np.float64)
-        er0 = np.where(exercising, er, 0.0)  # at rest the cadence is 0
-        u = np.column_stack([er0, resp - base.resp_rest, (hr - base.hr_rest) / base.hr_max])
-        y = (vo2 - base.vo2_rest) / base.vo2_max
-        run = _longest_finite_run(np.isfinite(u).all(axis=1) & np.isfinite(y))
-        if run.stop - run.start >= _MIN_TICKS:
-            try:
-                vo2_model = identify_vo2(
-                    u[run], y[run], exercise=session.exercise, time_budget_s=FIT_BUDGET_S
-                )
-            except (InvalidInputError, ScienceError) as exc:
-                raise IdentifyError(f"VO2 model: {exc}") from exc
-            vd = vo2_model.to_dict()
-            out.append(
-                m.PersonalModel(
-                    subject_id=session.subject_id,
-                    source_session_id=session.id,
-                    kind="vo2-hammerstein",
-                    exercise=session.exercise,
-                    params=vd,
-                    fit={k: vd[k] for k in ("fit_pct", "init_fit_pct", "cost", "n_samples")},
-                )
+    return m.PersonalModel(
+        subject_id=session.subject_id,
+        source_session_id=session.id,
+        kind="hr-arx",
+        exercise=session.exercise,
+        params=hr_dict,
+        fit={
+            k: hr_dict[k]
+            for k in (
+                "theta",
+                "static_gain",
+                "fit_pct",
+                "r2",
+                "order",
+                "order_aic",
+                "order_fit_pct",
+                "n_samples",
             )
-    for pm in out:
-        db.add(pm)
-    db.flush()
-    return out
+        },
+    )
+
+
+def _vo2_model(db: Session, session: m.ExerciseSession, log: _SessionLog) -> m.PersonalModel | None:
+    """The Hammerstein VO2 model against the measured VO2 attached (None without one, or
+    with fewer than ``_MIN_TICKS`` usable ticks in a row)."""
+    t_grid, measured = measured_vo2_grid(db, session.id)
+    if not t_grid.size or session.exercise not in vo2_preset_names():
+        return None
+    assert session.hr_rest is not None
+    subject = session.subject
+    base = vo2_baseline(
+        age=float(subject.age),
+        sex=subject.sex,
+        mass_kg=float(subject.mass_kg),
+        height_cm=float(subject.height_cm),
+        hr_rest=float(session.hr_rest),
+        resp_rest=float(session.resp_rest or 12.0),
+        vo2max_measured=subject.vo2max,
+        vo2rest_measured=subject.vo2rest,
+    )
+    by_t = dict(zip(t_grid.tolist(), measured.tolist(), strict=True))
+    vo2 = np.array([by_t.get(float(x), np.nan) for x in log.t], dtype=np.float64)
+    er0 = np.where(log.exercising, log.er, 0.0)  # at rest the cadence is 0
+    u = np.column_stack([er0, log.resp - base.resp_rest, (log.hr - base.hr_rest) / base.hr_max])
+    y = (vo2 - base.vo2_rest) / base.vo2_max
+    run = _longest_finite_run(np.isfinite(u).all(axis=1) & np.isfinite(y))
+    if run.stop - run.start < _MIN_TICKS:
+        return None
+    try:
+        vo2_model = identify_vo2(
+            u[run], y[run], exercise=session.exercise, time_budget_s=FIT_BUDGET_S
+        )
+    except (InvalidInputError, ScienceError) as exc:
+        raise IdentifyError(f"VO2 model: {exc}") from exc
+    vd = vo2_model.to_dict()
+    return m.PersonalModel(
+        subject_id=session.subject_id,
+        source_session_id=session.id,
+        kind="vo2-hammerstein",
+        exercise=session.exercise,
+        params=vd,
+        fit={k: vd[k] for k in ("fit_pct", "init_fit_pct", "cost", "n_samples")},
+    )

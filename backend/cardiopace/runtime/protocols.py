@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 from cardiopace.science.prbs import prbs_phases
 from cardiopace.science.presets import exercise_spec
@@ -48,6 +49,7 @@ __all__ = [
     "Phase",
     "Protocol",
     "ProtocolError",
+    "ProtocolMode",
     "get_protocol",
     "mode_of",
     "protocol_from_phases",
@@ -60,15 +62,39 @@ MAX_PHASES = 50
 _DURATION_RANGE = (10.0, 7200.0)
 _TARGET_RANGE = (40.0, 220.0)
 _VO2_RANGE = (3.0, 80.0)
-MODES = ("hr", "prbs", "vo2-sbf", "vo2-control")
+
+
+class ProtocolMode(StrEnum):
+    """What a protocol's phase targets mean (see the module docstring); each value is the
+    string the API and the store use."""
+
+    HR = "hr"
+    PRBS = "prbs"
+    VO2_SBF = "vo2-sbf"
+    VO2_CONTROL = "vo2-control"
+
+    @property
+    def is_vo2(self) -> bool:
+        """True for the VO2 modes (``vo2-sbf``, ``vo2-control``)."""
+        return self in (ProtocolMode.VO2_SBF, ProtocolMode.VO2_CONTROL)
+
+
+MODES = tuple(mode.value for mode in ProtocolMode)
 """What the phases' targets mean (see the module docstring)."""
-_NAMED_MODES = {"prbs": "prbs", "vo2-sbf": "vo2-sbf", "vo2-control": "vo2-control"}
+_NAMED_MODES = {mode.value: mode for mode in ProtocolMode if mode is not ProtocolMode.HR}
+_TARGET_FIELD = {
+    ProtocolMode.HR: "target_bpm",
+    ProtocolMode.PRBS: "er_hz",
+    ProtocolMode.VO2_SBF: "target_vo2",
+    ProtocolMode.VO2_CONTROL: "target_vo2",
+}
+"""The phase field that holds a control phase's target, by mode."""
 
 
-def mode_of(name: str) -> str:
+def mode_of(name: str) -> ProtocolMode:
     """The mode of a protocol called ``name``: ``prbs``, ``vo2-sbf``, ``vo2-control`` or
     ``hr``."""
-    return _NAMED_MODES.get(name, "hr")
+    return _NAMED_MODES.get(name, ProtocolMode.HR)
 
 
 class ProtocolError(ValueError):
@@ -121,14 +147,14 @@ class Protocol:
     phases: tuple[Phase, ...]
 
     @property
-    def mode(self) -> str:
+    def mode(self) -> ProtocolMode:
         """``hr``, ``prbs``, ``vo2-sbf`` or ``vo2-control``."""
         return mode_of(self.name)
 
     def vo2_target(self, t_prof: float) -> float | None:
         """VO2 target (ml/min/kg) at profile time ``t_prof`` (s since the end of rest);
         None outside a VO2 protocol; the last phase's target holds after the end."""
-        if self.mode not in ("vo2-sbf", "vo2-control"):
+        if not self.mode.is_vo2:
             return None
         _, phase, _ = self.phase_at(self.rest_s + max(t_prof, 0.0))
         return phase.target_vo2
@@ -189,7 +215,11 @@ def _number(i: int, name: str, field: str, value: object) -> float:
 
 
 def _check_phase(
-    i: int, row: dict[str, object], rest: bool, mode: str, band: tuple[float, float] | None
+    i: int,
+    row: dict[str, object],
+    rest: bool,
+    mode: ProtocolMode,
+    band: tuple[float, float] | None,
 ) -> Phase:
     name, duration = row.get("name"), row.get("duration_s")
     if not isinstance(name, str) or not 1 <= len(name.strip()) <= 40:
@@ -202,8 +232,7 @@ def _check_phase(
             f"phase {i} ({name}): duration_s must satisfy {lo:g} <= duration_s <= {hi:g} s, "
             f"got {duration}"
         )
-    fields = {"hr": "target_bpm", "prbs": "er_hz", "vo2-sbf": "target_vo2"}
-    needed = fields.get(mode, "target_vo2")
+    needed = _TARGET_FIELD[mode]
     for other in ("target_bpm", "target_vo2", "er_hz"):
         if other != needed and row.get(other) is not None:
             raise ProtocolError(
