@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cardiopace.runtime.session import _MAX_FALL_HZ
+from cardiopace.runtime.session.config import MAX_FALL_HZ as _MAX_FALL_HZ
 from cardiopace.science.presets import exercise_spec
 from cardiopace.sim.loop import run_closed_loop
 from cardiopace.sim.registry import make_controller, make_plant

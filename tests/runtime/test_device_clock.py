@@ -105,7 +105,7 @@ def test_late_records_are_still_rejected() -> None:
     r, _ = _with_runner(steps)
     assert r.rejected == {"out-of-order": 1 + 2 + 4}
     assert len(r._buf.rr) == 50 and len(r._buf.acc) == 1500 + 100
-    assert r._offset == 30.0 - 1000.0  # never mapped afresh
+    assert r._feed.offset == 30.0 - 1000.0  # never mapped afresh
 
 
 def test_implausible_direct_hr_is_stored_as_it_came() -> None:
@@ -151,8 +151,8 @@ def test_an_alarm_is_never_cleared_before_it_was_raised() -> None:
 
     def steps(r: SessionRunner, now: list[float]) -> None:
         sub.append(r.bus.subscribe(live_topic(1)))
-        r._raise("no_hr", "high", "no HR for 10 s", 221.8)
-        r._clear("no_hr", "HR back", 221.0)
+        r._alarms.raise_("no_hr", "high", "no HR for 10 s", 221.8)
+        r._alarms.clear("no_hr", "HR back", 221.0)
 
     _with_runner(steps)
     q = sub[0].queue

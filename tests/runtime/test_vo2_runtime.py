@@ -268,7 +268,7 @@ def test_prbs_cues_the_bits_levels_open_loop(tmp_path: Path) -> None:
 def test_a_vo2_controller_that_cannot_start_leaves_a_safe_session_and_an_alarm(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import cardiopace.runtime.session as session_mod
+    import cardiopace.runtime.session.modes as session_mod
 
     class _Broken(session_mod.SbfController):  # type: ignore[misc,name-defined]
         def reset(self, context: object) -> None:
