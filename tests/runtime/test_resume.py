@@ -34,7 +34,7 @@ from tests.runtime.conftest import create_session, read_log, start_manager
 pytestmark = pytest.mark.slow
 
 LO, HI = exercise_spec("cycling").band
-STEP, FALL = 0.1, 0.5  # the service's limits in an HR protocol (runtime/session.py)
+STEP, FALL = 0.1, 0.5  # the service's limits in an HR protocol (runtime/session/modes.py)
 SIM = {"kind": "simulated", "subject": "S1", "exercise": "cycling"}
 PHASES = [
     {"name": "rest", "duration_s": 120.0, "target_bpm": None},
@@ -267,7 +267,7 @@ VO2_PHASES = [
     {"name": "rest", "duration_s": 120.0},
     {"name": "high", "duration_s": 1200.0, "target_vo2": 20.0},
 ]
-VO2_STEP = 0.1  # the service's limit both ways in a VO2 protocol (runtime/session.py)
+VO2_STEP = 0.1  # the service's limit both ways in a VO2 protocol (runtime/session/modes.py)
 
 
 def test_a_resumed_vo2_session_goes_on_from_its_last_cue(

@@ -69,7 +69,7 @@ def _check_vo2_replay(run: Run, min_complete: float = 0.75) -> None:
     complete = sum(r["hr"] is not None and r["resp_rate"] is not None for r in ctl)
     assert complete >= min_complete * len(ctl), (complete, len(ctl))
     d_pct = vo2_preset("cycling").simulate(u, initial=np.zeros(3))
-    # floored at VO2rest (runtime/session.py docstring)
+    # floored at VO2rest (runtime/session/vo2.py docstring)
     expected = np.maximum(v_rest + v_max * d_pct, v_rest)
     np.testing.assert_allclose([r["vo2_est"] for r in ctl], expected, rtol=1e-6, atol=1e-6)
 

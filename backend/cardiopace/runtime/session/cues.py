@@ -10,6 +10,8 @@ the tick the clinician sees).
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -18,6 +20,7 @@ from typing import Any
 from cardiopace.devices.base import DeviceClient
 from cardiopace.runtime.bus import Bus, cues_topic, live_topic
 from cardiopace.runtime.clock import SessionClock
+from cardiopace.runtime.session.config import wait_done
 from cardiopace.runtime.session.outbox import ControlLogOutbox, delivery_marks
 from cardiopace.runtime.session.tick import cue_release
 from cardiopace.runtime.writer import FenceLike
@@ -137,6 +140,45 @@ class TickOutput:
         if prbs_bit is not None:
             msg["prbs_bit"] = prbs_bit if deliver else None
         self.bus.publish(cues_topic(self.sid), msg)
+
+    async def after_row(
+        self,
+        cue: sf.SupervisedCue,
+        row: dict[str, Any],
+        written: asyncio.Future[str],
+        *,
+        wait_s: float,
+        before: sf.SafetyState,
+        now: Callable[[], sf.SafetyState],
+        phase: str,
+        left: float,
+        prbs_bit: int | None,
+    ) -> None:
+        """Send a control tick's cue once its row is stored: a process that dies between
+        the two has stored every cue the subject saw, and a resumed run is rate limited
+        from the one they saw last. A slow store holds the cue up by ``wait_s`` (wall s)
+        at most; ``now`` gives the safety state in force after the wait."""
+        send = functools.partial(
+            self.release,
+            cue,
+            row,
+            written,
+            before=before,
+            phase=phase,
+            left=left,
+            prbs_bit=prbs_bit,
+        )
+        try:
+            await wait_done(written, wait_s)
+        except asyncio.CancelledError:
+            # the session is ending (a shutdown, a handover) while the row is on its way:
+            # its cue goes out only once the row is stored (within the same bound), so
+            # that a run going on from this log is limited from what the subject got
+            with contextlib.suppress(asyncio.CancelledError):
+                await wait_done(written, wait_s)
+            send(now=now(), only_if_stored=True)
+            raise
+        send(now=now())
 
     def release(
         self,

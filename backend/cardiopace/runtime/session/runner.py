@@ -5,29 +5,20 @@ runs these tasks until the protocol ends, the session is stopped, or it is cance
 (server shutdown: the session is then *interrupted*, its data intact):
 
 - the device (:class:`~cardiopace.devices.base.DeviceClient`), which pushes records into
-  :meth:`SessionRunner.on_samples`, mapped to session time by
-  :mod:`~cardiopace.runtime.session.intake`;
-- the watchdog, every session second: the streaming estimators
-  (:class:`~cardiopace.runtime.pipeline.SignalPipeline`), the safety rules' HR intake and
-  watchdog (:mod:`cardiopace.science.safety`), and the live samples on the bus;
-- the writer, every ``flush_s`` of wall time: the raw records in one committed
-  transaction per batch (:class:`~cardiopace.runtime.writer.StoreWriter`); only then are
-  they *acknowledged* (counted in :attr:`SessionRunner.acknowledged` and announced on the
-  bus). Records whose write failed are kept and written at the next flush; none of these
-  writes is cancelled with the session, which waits for them before it ends;
+  :meth:`SessionRunner.on_samples` (:mod:`~cardiopace.runtime.session.feed`);
+- the watchdog, every session second: the streaming estimators, the safety rules' HR
+  intake and watchdog (:mod:`cardiopace.science.safety`), and the live samples on the bus;
+- the writer, every ``flush_s`` of wall time (:mod:`~cardiopace.runtime.session.records`):
+  a record is *acknowledged* once its commit returns; no write is cancelled with the
+  session, which waits for them before it ends;
 - the control tick, every 10 session seconds, on the schedule of
-  :mod:`~cardiopace.runtime.session.tick` (``DATA_LATENCY_S`` = 2 s after the period's
-  end, once its last records are in, plus ``WALL_SLACK_S`` = 0.1 s of wall time in
-  session seconds on a sped-up clock): in the rest phase HR is logged and HR_rest and
-  RespR_rest are measured (mean of the rest's last 2 minutes); then the protocol's mode
-  (:mod:`~cardiopace.runtime.session.modes`) asks for an ER_T, the safety rules turn it
-  into the cue, the cue goes to the device (the simulator's virtual subject follows it)
-  and to the subject screen. The tick's control-log row is stored before the cue is sent
-  (:mod:`~cardiopace.runtime.session.outbox`; waited for ``CUE_LOG_WAIT_S`` = 0.25 s of
-  wall time at most, and at most a twentieth of a tick on a sped-up clock). The cue then
-  goes out as things stand after the wait (:func:`~cardiopace.runtime.session.tick.
-  cue_release`: not after a stop or a fenced row, advisory after a loop-off, and, when
-  the session is cancelled meanwhile, sent only once its row is stored).
+  :func:`~cardiopace.runtime.session.tick.decide_tick`: in the rest phase HR is logged and
+  HR_rest and RespR_rest are measured (mean of the rest's last 2 minutes); then the
+  protocol's mode (:mod:`~cardiopace.runtime.session.modes`) asks for an ER_T, the safety
+  rules turn it into the cue, the tick's control-log row is stored
+  (:mod:`~cardiopace.runtime.session.outbox`) and then the cue goes to the device (the
+  simulator's virtual subject follows it) and the subject screen
+  (:mod:`~cardiopace.runtime.session.cues`).
 
 The alarms are listed in :mod:`~cardiopace.runtime.session.alarms`, the controller's first
 design and deadlines in :mod:`~cardiopace.runtime.session.slot`, the VO2 estimate in
@@ -38,7 +29,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -62,7 +52,6 @@ from cardiopace.runtime.session.config import (
     START_GRACE_S,
     WALL_SLACK_S,
     RunnerConfig,
-    wait_done,
 )
 from cardiopace.runtime.session.cues import TickOutput
 from cardiopace.runtime.session.feed import SignalFeed
@@ -625,37 +614,18 @@ class SessionRunner:
             prbs_bit=mode.prbs_bit_logged(t_prof),
             publish=False,
         )
-        await self._cue_after_row(cue, row, d)
-
-    async def _cue_after_row(
-        self, cue: sf.SupervisedCue, row: dict[str, Any], d: TickDecision
-    ) -> None:
-        """Store the row, then send the cue: a process that dies between the two has
-        stored every cue the subject saw, and a resumed run is rate limited from the one
-        they saw last. A slow store holds the cue up by ``_cue_log_wait_s`` at most."""
-        assert d.phase is not None
-        written = self._outbox.store(row)
-        send = functools.partial(
-            self._out.release,
+        # the row first, then the cue (TickOutput.after_row)
+        await self._out.after_row(
             cue,
             row,
-            written,
+            self._outbox.store(row),
+            wait_s=self._cue_log_wait_s,
             before=self.safety,
-            phase=d.phase.name,
+            now=lambda: self.safety,
+            phase=phase.name,
             left=d.left,
-            prbs_bit=self._mode.cue_bit(d.phase),
+            prbs_bit=mode.cue_bit(phase),
         )
-        try:
-            await wait_done(written, self._cue_log_wait_s)
-        except asyncio.CancelledError:
-            # the session is ending (a shutdown, a handover) while the row is on its way:
-            # its cue goes out only once the row is stored (within the same bound), so
-            # that a run going on from this log is limited from what the subject got
-            with contextlib.suppress(asyncio.CancelledError):
-                await wait_done(written, self._cue_log_wait_s)
-            send(now=self.safety, only_if_stored=True)
-            raise
-        send(now=self.safety)
 
     def _log_row(
         self,
