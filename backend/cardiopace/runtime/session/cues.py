@@ -23,7 +23,6 @@ from cardiopace.runtime.clock import SessionClock
 from cardiopace.runtime.session.config import wait_done
 from cardiopace.runtime.session.outbox import ControlLogOutbox, delivery_marks
 from cardiopace.runtime.session.tick import cue_release
-from cardiopace.runtime.writer import FenceLike
 from cardiopace.science import safety as sf
 from cardiopace.science.cues import Cue
 
@@ -41,7 +40,7 @@ class TickOutput:
     device : DeviceClient
     bus : Bus
     outbox : ControlLogOutbox
-    fence : FenceLike or None
+        Its writes' fence is the session's.
     clock : callable
         The session clock (the runner's, looked up at each use).
 
@@ -62,7 +61,6 @@ class TickOutput:
         device: DeviceClient,
         bus: Bus,
         outbox: ControlLogOutbox,
-        fence: FenceLike | None,
         clock: Callable[[], SessionClock],
     ) -> None:
         self.sid = sid
@@ -70,7 +68,6 @@ class TickOutput:
         self.device = device
         self.bus = bus
         self.outbox = outbox
-        self.fence = fence
         self.clock = clock
         self.cue: sf.SupervisedCue | None = None
         self.last_tick: dict[str, Any] | None = None
@@ -198,7 +195,7 @@ class TickOutput:
         safety state the cue was made in, ``now`` the one in force. Then publish the tick
         to the clinician."""
         outcome = written.result() if written.done() and not written.cancelled() else None
-        fence = self.fence
+        fence = self.outbox.writes.fence
         decided = cue_release(
             cue,
             outcome,

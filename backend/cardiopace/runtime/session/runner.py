@@ -112,11 +112,11 @@ class SessionRunner:
         fence: FenceLike | None = None,
     ) -> None:
         self.config = config
-        self.fence = fence
         self.device = device
         self.writer = writer
         self.bus = bus
         self.sid = config.session_id
+        self._writes = SessionWrites(self.sid, writer, fence)
         spec = exercise_spec(config.exercise)
         self.band = config.band or spec.band
         self.unit = spec.unit
@@ -147,7 +147,6 @@ class SessionRunner:
     def _init_parts(self, controller_factory: Callable[[str], Controller]) -> None:
         """The session's writes, alarms, control-log outbox, controller slot, VO2
         estimate and mode."""
-        self._writes = SessionWrites(self.sid, self.writer, self.fence)
         self._alarms = Alarms(self._writes, self.bus, lambda: self.clock.now())
         self._outbox = ControlLogOutbox(self._writes, self._alarms)
         self._slot = ControllerSlot(self.config, self._alarms, controller_factory)
@@ -169,7 +168,7 @@ class SessionRunner:
         self.received = self._feed.received
         self.rejected = self._feed.rejected
         self._out = TickOutput(
-            self.sid, self.unit, self.device, self.bus, self._outbox, self.fence, lambda: self.clock
+            self.sid, self.unit, self.device, self.bus, self._outbox, lambda: self.clock
         )
         self._mode = make_mode(ModeEnv(self.config, self.band, self._alarms, self._slot, self._vo2))
 
@@ -208,6 +207,14 @@ class SessionRunner:
         self._rest_closed = False
 
     # -- the parts' state, as the API and the tests see it -----------------------------
+    @property
+    def fence(self) -> FenceLike | None:
+        """The session's lease fence (None: not fenced); every store write goes behind it."""
+        return self._writes.fence
+
+    @fence.setter
+    def fence(self, fence: FenceLike | None) -> None:
+        self._writes.fence = fence
 
     @property
     def faults(self) -> int:
@@ -251,11 +258,9 @@ class SessionRunner:
         of its records not taken.
 
         Records the estimators drop (not after their stream's previous record, a repeated
-        time stamp included, or a value they cannot take) are not stored as good values:
-        they are counted in :attr:`rejected` and raise a ``device_fault`` alarm. A batch
-        that shows the device clock restarted maps the device clock afresh first (see
-        :mod:`~cardiopace.runtime.session.intake`), with a ``device_fault`` alarm that
-        says so.
+        time stamp included, or a value they cannot take) are not stored: they are
+        counted in :attr:`rejected` and raise a ``device_fault`` alarm. A batch that shows
+        the device clock restarted maps it afresh first (:mod:`.intake`), with an alarm.
         """
         if not samples:
             return 0
@@ -494,22 +499,20 @@ class SessionRunner:
         t_prof = t - self.config.protocol.rest_s
         hr, er = self.pipeline.hr_mean(t), self.pipeline.er_mean(t)
         resp = self.pipeline.resp_last(t)
-        mode = self._mode
-        row = self._log_row(
-            k,
-            t,
-            phase,
-            hr=hr,
-            resp=resp,
-            target=mode.period_target(t_prof),
-            er=er,
-            vo2=self._vo2.update(hr, er, resp),
-            vo2_target=mode.period_vo2_target(t_prof),
-            prbs_bit=mode.prbs_bit_logged(t_prof),
-        )
+        vo2 = self._vo2.update(hr, er, resp)
+        row = self._log_row(k, t, phase, hr=hr, resp=resp, er=er, vo2=vo2, **self._period(t_prof))
         if reason is not None:
             row["reason"] = reason
         self._outbox.store(row)
+
+    def _period(self, t_prof: float) -> dict[str, Any]:
+        """The targets and the PRBS bit of the period a tick logs, by the mode."""
+        mode = self._mode
+        return {
+            "target": mode.period_target(t_prof),
+            "vo2_target": mode.period_vo2_target(t_prof),
+            "prbs_bit": mode.prbs_bit_logged(t_prof),
+        }
 
     def _rest_tick(self, k: int, t: float, phase: str, left: float) -> None:
         """Log the rest period; cue rest."""
@@ -606,13 +609,11 @@ class SessionRunner:
             phase.name,
             hr=hr,
             resp=resp,
-            target=mode.period_target(t_prof),
             er=er,
             cue=cue,
             vo2=vo2,
-            vo2_target=mode.period_vo2_target(t_prof),
-            prbs_bit=mode.prbs_bit_logged(t_prof),
             publish=False,
+            **self._period(t_prof),
         )
         # the row first, then the cue (TickOutput.after_row)
         await self._out.after_row(
