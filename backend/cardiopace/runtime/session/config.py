@@ -64,12 +64,15 @@ async def wait_done(fut: asyncio.Future[Any], timeout: float | None) -> bool:
     """Wait up to ``timeout`` s (None: without limit) for ``fut``; True if it is done.
 
     A timeout leaves ``fut`` running, and a cancellation of the waiting task always
-    propagates. ``asyncio.wait_for(asyncio.shield(fut), t)``, used here before, loses the
-    cancellation on Python 3.11 when ``fut`` completes in the same loop iteration as the
-    cancel: it returns ``fut``'s result instead (CPython gh-86296; 3.12 rebuilt ``wait_for``
-    on ``asyncio.timeout``, python/cpython#98518). A
-    server's shutdown then failed to interrupt a session whose controller had just
-    answered, and it ran on to its end.
+    propagates.
+
+    Notes
+    -----
+    ``asyncio.wait_for(asyncio.shield(fut), t)`` does not do: on Python 3.11 it loses the
+    cancellation when ``fut`` completes in the same loop iteration as the cancel, and
+    returns ``fut``'s result instead (CPython gh-86296; 3.12 rebuilt ``wait_for`` on
+    ``asyncio.timeout``, python/cpython#98518), so that a server's shutdown would not
+    interrupt a session whose controller had just answered.
     """
     done, _ = await asyncio.wait({fut}, timeout=timeout)
     return bool(done)

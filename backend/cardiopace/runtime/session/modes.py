@@ -101,7 +101,7 @@ class ControlInputs:
 
 
 class ModeStrategy:
-    """The ``hr``-agnostic part of a mode: what every mode logs (see the subclasses)."""
+    """A mode's strategy: what it asks the supervisor for, and what its ticks log."""
 
     mode: ClassVar[ProtocolMode]
     max_fall_hz: ClassVar[float | None] = None
