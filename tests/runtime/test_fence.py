@@ -418,6 +418,10 @@ def _new_session(url: str) -> int:
         engine.dispose()
 
 
+_SESSION_JOBS = "cardiopace.runtime.session."
+"""The module prefix of every store job a session runner submits."""
+
+
 class _RecordingWriter(StoreWriter):
     """A store writer that notes when each committed job's commit returned."""
 
@@ -427,7 +431,7 @@ class _RecordingWriter(StoreWriter):
 
     def _run(self, job: Callable[[Session], T], fence: FenceLike | None = None, rows: int = 1) -> T:
         result = super()._run(job, fence, rows)
-        self.commits.append((job.__qualname__, time.monotonic()))
+        self.commits.append((f"{job.__module__}:{job.__qualname__}", time.monotonic()))
         return result
 
 
@@ -641,7 +645,8 @@ def test_a_partitioned_owner_is_fenced_and_the_taker_runs_the_session_alone(
         assert taken_sid == sid
         t_start = new.config.t_start  # the takeover point: the last tick a stored
         old_acked, new_acked = dict(old.acknowledged), dict(new.acknowledged)
-        a_commits = [(name, t) for name, t in a.writer.commits if "SessionRunner" in name]
+        # the session's own writes (cardiopace.runtime.session.*), not the manager's
+        a_commits = [(name, t) for name, t in a.writer.commits if name.startswith(_SESSION_JOBS)]
         assert a_commits, "a stored nothing before the partition"
         # exactly one process at a time: each of a's commits returned before b took the lease
         late = [(name, t - t_acquired) for name, t in a_commits if t >= t_acquired]
