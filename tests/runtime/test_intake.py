@@ -3,7 +3,7 @@ time, and a batch sorted into store rows and counts."""
 
 from __future__ import annotations
 
-from cardiopace.devices.samples import AccSample, CadenceSample, HrSample, RrSample
+from cardiopace.devices.samples import AccSample, CadenceSample, HrSample, RrSample, Sample
 from cardiopace.runtime.pipeline import OUT_OF_ORDER
 from cardiopace.runtime.session.config import FUTURE
 from cardiopace.runtime.session.intake import (
@@ -28,7 +28,7 @@ def test_the_first_batch_sets_the_offset_and_later_ones_keep_it() -> None:
 def test_a_device_clock_that_restarted_is_mapped_afresh() -> None:
     off = 30.0 - 1000.0
     last = {RrSample: 30.0, AccSample: 30.0}
-    batch = [RrSample(5.0, 0.6), AccSample(5.0, 0.0, 0.0, 9.8)]
+    batch: list[Sample] = [RrSample(5.0, 0.6), AccSample(5.0, 0.0, 0.0, 9.8)]
     assert clock_restarted(batch, off, last)
     m = map_clock(off, batch, 40.0, last)
     assert m.offset == 35.0 and m.moved_s == 35.0 - off
@@ -65,7 +65,7 @@ def test_verdicts_merge_the_refused_records_back_in_order() -> None:
 
 
 def test_a_batch_is_sorted_into_rows_and_counts() -> None:
-    batch = [
+    batch: list[Sample] = [
         RrSample(10.0, 0.6),
         AccSample(10.0, 0.1, 0.2, 9.8),
         CadenceSample(10.0, 1.2),
