@@ -127,6 +127,32 @@ def _last_cue(db: Session, session_id: int) -> float | None:
     return float(er) if er is not None and math.isfinite(er) else None
 
 
+def _check_device_free(db: Session, row: m.ExerciseSession) -> None:
+    """Refuse a start whose registered device feeds another running session.
+
+    A device's records go to one session: with two running on it, one got them all and
+    the other sat with a missing-HR alarm.
+
+    Raises
+    ------
+    SessionError
+        ``conflict``, naming the running session.
+    """
+    if row.device_id is None:
+        return
+    other = db.execute(
+        sa.select(m.ExerciseSession.id)
+        .where(m.ExerciseSession.device_id == row.device_id)
+        .where(m.ExerciseSession.state == "running")
+        .where(m.ExerciseSession.id != row.id)
+        .limit(1)
+    ).scalar()
+    if other is not None:
+        raise SessionError(
+            "conflict", f"device {row.device_id} feeds session {other}, which is running"
+        )
+
+
 def _default_device_factory(config: Mapping[str, Any]) -> DeviceClient:
     from cardiopace.devices.factory import make_device
 
@@ -179,6 +205,7 @@ class SessionManager:
         self.flush_s = flush_s
         self.runners: dict[int, SessionRunner] = {}
         self._tasks: dict[int, asyncio.Task[str]] = {}
+        self._starting: set[int] = set()  # sessions between start() and their runner
 
     # -- lifecycle ---------------------------------------------------------------------
 
@@ -338,8 +365,20 @@ class SessionManager:
             ``not_found``; ``conflict`` when it is not in a state that can start, or another
             process holds it; ``invalid`` when its device or protocol cannot be built.
         """
-        if session_id in self.runners:
+        if session_id in self.runners or session_id in self._starting:
             raise SessionError("conflict", f"session {session_id} is already running")
+        # from here to its runner, a start of the same session is refused: two clicks at
+        # once would otherwise both pass the stored state's check and run it twice
+        self._starting.add(session_id)
+        try:
+            return await self._acquire_and_start(session_id, resume=resume, takeover=takeover)
+        finally:
+            self._starting.discard(session_id)
+
+    async def _acquire_and_start(
+        self, session_id: int, *, resume: bool, takeover: bool
+    ) -> SessionRunner:
+        """:meth:`start` once it holds the session's start: the lease, then the runner."""
         taken = takeover or self.cluster is None or await self.cluster.acquire(session_id)
         if not taken:
             raise SessionError(
@@ -369,6 +408,7 @@ class SessionManager:
                 raise SessionError(
                     "conflict", f"session {session_id} is {row.state}: only a {want} one can {verb}"
                 )
+            _check_device_free(db, row)
             info: dict[str, Any] | None = None
             if resume:
                 last = db.execute(
@@ -402,6 +442,14 @@ class SessionManager:
             return self._config(row, subject, resume=info)
 
         cfg, device_cfg = await self.writer.submit(load)
+        in_use = next(
+            (sid for sid, r in self.runners.items() if r.config.device_id == cfg.device_id),
+            None,
+        )
+        if cfg.device_id is not None and in_use is not None:
+            raise SessionError(
+                "conflict", f"device {cfg.device_id} feeds session {in_use}, which is running"
+            )
         try:
             device = self.device_factory(device_cfg)
         except (ValueError, TypeError) as exc:
