@@ -24,7 +24,7 @@ import sqlalchemy as sa
 
 from cardiopace.runtime.bus import Bus, live_topic
 from cardiopace.runtime.design_worker import WORKER_EXECUTOR
-from cardiopace.runtime.manager import _last_cue
+from cardiopace.runtime.start_config import last_cue
 from cardiopace.science.controllers import Controller
 from cardiopace.science.presets import exercise_spec
 from cardiopace.science.registry import make_controller
@@ -244,15 +244,15 @@ def test_the_last_cue_passes_over_missed_ticks(tmp_path: Path) -> None:
             db.commit()
 
     with sm() as db:
-        assert _last_cue(db, sid) is None  # nothing logged
+        assert last_cue(db, sid) is None  # nothing logged
     add(11, None, None, "rest")
     with sm() as db:
-        assert _last_cue(db, sid) is None  # the rest cues no cadence
+        assert last_cue(db, sid) is None  # the rest cues no cadence
     add(13, 0.9, "control", "exercise")
     add(14, None, "tick_missed", "exercise")
     add(15, None, "tick_missed", "exercise")
     with sm() as db:
-        assert _last_cue(db, sid) == pytest.approx(0.9)
+        assert last_cue(db, sid) == pytest.approx(0.9)
     engine.dispose()
 
 

@@ -24,7 +24,7 @@ from cardiopace.devices.base import DeviceClient, DeviceFault, DeviceKind, Sampl
 from cardiopace.devices.samples import HrSample, RrSample, Sample
 from cardiopace.devices.simulated import SimulatedDevice
 from cardiopace.runtime.bus import Bus, live_topic
-from cardiopace.runtime.manager import _last_cue
+from cardiopace.runtime.start_config import last_cue
 from cardiopace.science.controllers import ControlContext, Controller, PiController
 from cardiopace.science.errors import DesignError
 from cardiopace.science.presets import exercise_spec
@@ -465,7 +465,7 @@ SUBJECT = {"age": 40, "sex": "male", "mass_kg": 75.0, "height_cm": 178.0}
 @pytest.mark.parametrize("protocol", ["custom", "prbs"])
 def test_each_cue_is_stored_before_the_subject_gets_it(tmp_path: Path, protocol: str) -> None:
     """A resumed session is rate limited from the last cue its log holds
-    (``runtime/manager.py``, ``_last_cue``). Were a cue sent before its row is stored, a
+    (``runtime/start_config.py``, ``last_cue``). Were a cue sent before its row is stored, a
     process that died between the two would leave the subject with a cue the log does
     not hold, and the first cue after the resume could step from it by more than the
     limits (up to 0.5 Hz down and 0.1 Hz up, 0.6 Hz). So at the moment each cue reaches
@@ -717,7 +717,7 @@ def test_a_shutdown_while_a_cue_waits_for_its_row_sends_it_once_stored(
     cadence = [c for c in calls[0] if c[1] is not None]
     before = [r for r in log if r["er_target"] is not None and r["tick"] < last["tick"]][-1]
     with sm() as db:
-        resumed_from = _last_cue(db, sid)  # what a resumed run is rate limited from
+        resumed_from = last_cue(db, sid)  # what a resumed run is rate limited from
     engine.dispose()
     if write == "stored":
         assert last["delivered"] is True and last["sent"] is True, last
