@@ -307,8 +307,9 @@ def test_pacing_on_the_real_clock() -> None:
     elapsed = time.monotonic() - t0
     assert len(sink.batches) == 10
     # 10 simulated seconds at x100 is 0.1 s; the device cannot be early, and the upper
-    # bound only guards against gross errors (seconds instead of tenths)
-    assert 0.099 <= elapsed < 1.5
+    # bound only guards against gross errors (seconds instead of tenths: 10 s), with room
+    # for a loaded machine (a CI run took 2.0 s)
+    assert 0.099 <= elapsed < 5.0
 
 
 def test_close_interrupts_a_real_time_run_promptly() -> None:

@@ -33,7 +33,7 @@ LONG = [
 ]
 SLACK_S = 5.0
 HR_FAULT_SCALE = 25.0
-"""The HR faults' time scale: half the others', so that a loaded machine's stall of the
+"""The HR and accelerometer faults' time scale: half the others', so that a loaded machine's stall of the
 event loop (0.7 s of wall time was seen in CI, 37 session seconds at time_scale 50) moves
 their windows' ticks half as far."""
 
@@ -96,7 +96,7 @@ def test_hr_faults_fall_back_to_maintain_and_alarm(
 
 
 def test_accelerometer_stop_raises_er_missing_and_maintains(tmp_path: Path) -> None:
-    run = run_session(tmp_path, _sim("acc-stop"))
+    run = run_session(tmp_path, _sim("acc-stop"), time_scale=HR_FAULT_SCALE)
     _common(run)
     raised = [a for a in run.alarms if a["kind"] == "er_missing"]
     assert raised and WINDOW[0] <= raised[0]["t"] <= WINDOW[0] + 5.0 + 2.0 + SLACK_S

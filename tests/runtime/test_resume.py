@@ -67,7 +67,7 @@ def _interrupt_and_continue(
     a killed process leaves it, and taken over). With ``loop_off_first`` the clinician
     switches the loop off just before the process stops."""
     engine, sm, sid = create_session(
-        tmp_path, SIM, controller=controller, phases=PHASES, time_scale=50.0
+        tmp_path, SIM, controller=controller, phases=PHASES, time_scale=25.0
     )
     out = Continued([], 0.0, [], [], [], [], [], None)
 
@@ -276,7 +276,7 @@ def test_a_resumed_vo2_session_goes_on_from_its_last_cue(
         phases=VO2_PHASES,
         protocol="vo2-control",
         subject=VO2_SUBJECT,
-        time_scale=50.0,
+        time_scale=25.0,
     )
     answers: list[tuple[Vo2ModelController, float, float]] = []
     update = Vo2ModelController.update
