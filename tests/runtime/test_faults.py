@@ -33,9 +33,9 @@ LONG = [
 ]
 SLACK_S = 5.0
 HR_FAULT_SCALE = 25.0
-"""The HR and accelerometer faults' time scale: half the others', so that a loaded machine's stall of the
-event loop (0.7 s of wall time was seen in CI, 37 session seconds at time_scale 50) moves
-their windows' ticks half as far."""
+"""The HR and accelerometer faults' time scale: half the others', so that a loaded
+machine's stall of the event loop (0.7 s of wall time was seen in CI, 37 session seconds
+at time_scale 50) moves their windows' ticks half as far."""
 
 
 def _sim(fault: str | None = None) -> dict[str, Any]:

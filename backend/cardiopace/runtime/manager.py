@@ -528,9 +528,17 @@ class SessionManager:
             raise SessionError("conflict", f"session {session_id} is not running")
         return runner
 
+    async def _start_settled(self, session_id: int) -> None:
+        """Wait while this process is starting the session, so that a stop meets its
+        runner: a stop between the start's checks and its runner would end the stored
+        session while the runner starts anyway, and the subject would be cued on."""
+        while session_id in self._starting:
+            await asyncio.sleep(0.01)
+
     async def stop(self, session_id: int, who: str) -> str:
         """Stop a running session (STOP cue at once) or end an interrupted / created one;
         returns the new state."""
+        await self._start_settled(session_id)
         runner = self.runners.get(session_id)
         if runner is not None:
             runner.stop(who)
@@ -556,6 +564,7 @@ class SessionManager:
     async def stop_running(self, session_id: int, who: str) -> bool:
         """Stop the session if a process runs it (here or in another member); True if one
         did. Unlike :meth:`stop`, never ends a created or interrupted session."""
+        await self._start_settled(session_id)
         runner = self.runners.get(session_id)
         if runner is not None:
             runner.stop(who)
