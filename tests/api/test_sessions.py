@@ -494,6 +494,13 @@ def _malformed_bodies(subject_id: int) -> list[tuple[str, Any, int, str]]:
         ("huge device", {**ok, "device": {**device, "pad": "x" * 5000}}, 422, "at most 4096 bytes"),
         ("device_id as a string", {**ok, "device_id": "3"}, 422, "device_id:"),
         ("loop_on_at_start a list", {**ok, "loop_on_at_start": []}, 422, "loop_on_at_start:"),
+        # a cycling session ran a rowing virtual subject
+        (
+            "simulated exercise other than the session's",
+            {**ok, "device": {**device, "exercise": "rowing"}},
+            422,
+            "device.exercise:",
+        ),
         # a switch of the loop is a JSON boolean: "yes" and 1 were taken as true
         ("loop_on_at_start a word", {**ok, "loop_on_at_start": "yes"}, 422, "loop_on_at_start:"),
         ("loop_on_at_start a number", {**ok, "loop_on_at_start": 1}, 422, "loop_on_at_start:"),

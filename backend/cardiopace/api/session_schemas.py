@@ -30,6 +30,7 @@ from cardiopace.api.schemas import (
     stripped,
 )
 from cardiopace.science.controller_names import ControllerName
+from cardiopace.science.safety_types import CEILING_FRACTION
 
 __all__ = [
     "AlarmOut",
@@ -204,7 +205,9 @@ class SessionOut(BaseModel):
     hr_rest: float | None
     resp_rest: float | None
     hr_ceiling_bpm: float = Field(
-        description="the ceiling in force: the session's, else 85 % HRmax"
+        description=(
+            f"the ceiling in force: the session's, else {round(100 * CEILING_FRACTION)} % HRmax"
+        )
     )
     device_id: int | None
     device_kind: str

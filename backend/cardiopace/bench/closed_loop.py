@@ -418,7 +418,7 @@ def law_stable_on(
     theta: Sequence[float],
 ) -> bool:
     """Whether the linear law ``den(z) u = num(z) e`` stabilises the ARX(2,2) model ``theta``:
-    every closed-loop pole (:func:`cardiopace.science.hinf.closed_loop_poles`) strictly
+    every closed-loop pole (:func:`cardiopace.science.hinf_loop.closed_loop_poles`) strictly
     inside the unit circle, and the characteristic polynomial finite.
 
     Parameters

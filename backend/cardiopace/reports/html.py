@@ -31,6 +31,7 @@ from cardiopace.reports.metrics import (
 )
 from cardiopace.reports.model import Report
 from cardiopace.runtime.clock import mmss
+from cardiopace.science.safety_types import CEILING_FRACTION
 
 __all__ = ["BASE_CSS", "fmt", "mmss", "page_html", "report_html", "utc"]
 
@@ -435,7 +436,7 @@ def report_html(report: Report) -> str:
     r = report
     s = r.subject
     ceiling = f"{bpm_text(r.hr_ceiling_bpm)} bpm" + (
-        " (default 85 % HRmax)" if r.ceiling_is_default else ""
+        f" (default {round(100 * CEILING_FRACTION)} % HRmax)" if r.ceiling_is_default else ""
     )
     subject = _kv(
         [

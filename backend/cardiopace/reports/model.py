@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session
 from cardiopace.reports import metrics as rm
 from cardiopace.runtime.measurements import measured_vo2_grid
 from cardiopace.runtime.protocols import Protocol, ProtocolError, get_protocol
+from cardiopace.science.physiology import hr_max
 from cardiopace.science.presets import exercise_spec
 from cardiopace.science.safety import CEILING_FRACTION
 from cardiopace.store import models as m
@@ -630,7 +631,7 @@ def build_report(db: Session, session_id: int) -> Report:
     phases = _phase_items(protocol, end_t, mode)
     rejected = sum(1 for a in alarms if a.kind == "design_rejected")
     ceiling = params.get("hr_ceiling_bpm")
-    default_ceiling = CEILING_FRACTION * (220.0 - float(subj.age))
+    default_ceiling = CEILING_FRACTION * hr_max(float(subj.age))
     return Report(
         session_id=row.id,
         subject=_subject(subj),

@@ -29,7 +29,7 @@ er[k]``.
 
 VO2 (:func:`identify_vo2`)
 --------------------------
-A Hammerstein fit (:func:`cardiopace.science.hammerstein.fit_hammerstein`) with the
+A Hammerstein fit (:func:`cardiopace.science.hammerstein_fit.fit_hammerstein`) with the
 structure of the exercise's thesis preset, started from the preset; NaN rows split the
 record into experiments as for HR.
 

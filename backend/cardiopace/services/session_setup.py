@@ -152,6 +152,11 @@ def _device(db: Session, me: m.Clinician, spec: NewSession) -> _Device:
         make_device(config)
     except (ValueError, TypeError) as exc:
         raise Invalid(f"device: {exc}") from exc
+    if config["kind"] == "simulated" and config["exercise"] != spec.exercise:
+        raise Invalid(
+            f"device.exercise: the virtual subject exercises as the session does "
+            f"({spec.exercise}), got {config['exercise']!r}"
+        )
     return device
 
 

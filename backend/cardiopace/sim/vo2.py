@@ -37,7 +37,7 @@ Humans:
   4 s / 15 s / 5 % rowing).
 - For model-based control, :class:`~cardiopace.sim.human.HumanActuation` following ER_T.
 
-Protocol (:data:`~cardiopace.science.vo2.THESIS_VO2_PROFILE`): 5 min rest, 10 min at
+Protocol (:data:`~cardiopace.science.vo2_control.THESIS_VO2_PROFILE`): 5 min rest, 10 min at
 20 ml/min/kg, 10 min at 10 ml/min/kg, Ts = 10 s, rate limit 0.1 Hz per tick (the safety
 supervisor's default).
 
