@@ -85,7 +85,7 @@ def build_in_worker(database_url: str, session_id: int, fmt: Format) -> bytes:
         if fmt == "html":
             return str(rep.report_html(report)).encode("utf-8")
         if fmt == "pdf":
-            return bytes(rep.report_pdf(report))
+            return bytes(rep.report_pdf(report, keep_browser=True))  # a worker: kept
         return bytes(rep.report_tcx(report))
     except rep.ReportError as exc:
         raise ReportFailed(str(exc)) from None
