@@ -43,6 +43,13 @@ def test_a_loop_switched_off_and_on_is_on_the_timeline(
         0
     ]
     assert n_cued > 20
+    # the cued ticks among 21-30, which the edit marks undelivered (a tick the loaded
+    # machine missed cued nothing)
+    (n_off,) = c.rows(
+        "SELECT count(*) FROM control_log WHERE cue IS NOT NULL AND cue != 'stop'"
+        " AND tick BETWEEN 21 AND 30"
+    )[0]
+    assert n_off >= 8
 
     def edit(db: object) -> None:
         for t, kind in ((200.0, "loop_off"), (300.0, "loop_on")):
@@ -67,9 +74,9 @@ def test_a_loop_switched_off_and_on_is_on_the_timeline(
         ActionItem(200.0, "loop_off", "clinician:1"),
         ActionItem(300.0, "loop_on", "clinician:1"),
     )
-    assert (report.cues_logged, report.cues_delivered) == (n_cued, n_cued - 10)  # type: ignore[attr-defined]
+    assert (report.cues_logged, report.cues_delivered) == (n_cued, n_cued - n_off)  # type: ignore[attr-defined]
     assert "loop switched off: advisory" in html and "loop switched on" in html
-    assert f"{n_cued - 10} of the {n_cued} control ticks cued the subject" in html
+    assert f"{n_cued - n_off} of the {n_cued} control ticks cued the subject" in html
 
 
 def test_a_session_never_cued_says_so(cases: dict[str, Case], tmp_path: Path) -> None:
